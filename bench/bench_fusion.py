@@ -1,0 +1,82 @@
+"""Fusion throughput and memory on the synthetic scene (640x360).
+
+Prints, in one run: time to merely decode the PNGs with OpenCV, time to fuse the same
+frames, their ratio, and peak RSS of fusion runs over 250 and 1000 frames (each in a fresh
+process, so the peaks are comparable).
+
+    python bench/bench_fusion.py [--frames 1000] [--workdir /tmp/ipmap-bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+
+
+def decode_only(folder: Path, n: int) -> float:
+    t0 = time.perf_counter()
+    for i in range(n):
+        cv2.imread(str(folder / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
+    return time.perf_counter() - t0
+
+
+def fuse_child(folder: str, n: int) -> None:
+    from ipmap.config import FusionConfig, SourceConfig
+    from ipmap.fusion import fuse
+    from ipmap.sources import open_source
+
+    seq = open_source(folder, SourceConfig(max_frames=n))
+    t0 = time.perf_counter()
+    res = fuse(seq, FusionConfig())
+    dt = time.perf_counter() - t0
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"frames": n, "seconds": dt, "peak_rss_mb": peak_mb,
+                      "voxels": len(res.points), "points": res.points_integrated,
+                      "table_mb": res.peak_table_bytes / 1e6}))
+
+
+def run_child(folder: Path, n: int) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", str(folder), str(n)],
+                         check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
+    ap.add_argument("--child", nargs=2)
+    args = ap.parse_args()
+    if args.child:
+        fuse_child(args.child[0], int(args.child[1]))
+        return
+    from ipmap.synth import write_demo_scene
+
+    folder = args.workdir / f"garage_{args.frames}"
+    if not (folder / "depth" / f"{args.frames - 1}.png").is_file():
+        print(f"rendering {args.frames} frames into {folder} ...", flush=True)
+        write_demo_scene(folder, seed=0, n_frames=args.frames)
+    decode_only(folder, min(50, args.frames))  # warm the page cache
+    t_decode = decode_only(folder, args.frames)
+    full = run_child(folder, args.frames)
+    quarter = run_child(folder, args.frames // 4)
+    n = args.frames
+    print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s ({t_decode / n * 1e3:.2f} ms/frame)")
+    print(f"fuse (decode + back-project + voxelise): {full['seconds']:.2f} s "
+          f"({full['seconds'] / n * 1e3:.2f} ms/frame), {full['points'] / 1e6:.0f} M points -> "
+          f"{full['voxels'] / 1e6:.2f} M voxels")
+    print(f"ratio fuse / decode: {full['seconds'] / t_decode:.2f}")
+    print(f"peak RSS: {quarter['frames']} frames {quarter['peak_rss_mb']:.0f} MB, "
+          f"{full['frames']} frames {full['peak_rss_mb']:.0f} MB "
+          f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB)")
+
+
+if __name__ == "__main__":
+    main()

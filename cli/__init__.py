@@ -1,0 +1,1 @@
+"""ipmap's command line: a thin click layer over the library's config objects."""

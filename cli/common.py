@@ -1,0 +1,157 @@
+"""Shared option groups, error handling and progress for the commands."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from collections.abc import Callable
+
+import click
+
+from ipmap.config import FusionConfig, SourceConfig
+from ipmap.errors import IpmapError
+
+
+def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float, ...] | None:
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: expected numbers separated by commas",
+                                 param_hint=name) from None
+    if len(vals) not in n:
+        raise click.BadParameter(f"expected {' or '.join(map(str, n))} numbers, got {len(vals)}",
+                                 param_hint=name)
+    return vals
+
+
+def source_options(f: Callable) -> Callable:
+    """Options every command that reads a SOURCE takes; they fill a SourceConfig."""
+    opts = [
+        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes", "bag"]),
+                     help="Force the source kind instead of auto-detecting it."),
+        click.option("--intrinsics", metavar="FX,FY,CX,CY",
+                     help="Intrinsics for sources without them (TUM, bags without CameraInfo)."),
+        click.option("--iplanner-compat", is_flag=True,
+                     help="iPlanner's own pose approximation (unrotated extrinsic, flat ground)."),
+        click.option("--no-flat-ground", is_flag=True,
+                     help="With --iplanner-compat: keep base pitch and z."),
+        click.option("--sync-tolerance", type=float, default=0.02, show_default=True,
+                     help="Largest image-to-pose time gap, seconds."),
+        click.option("--stride", type=int, default=1, show_default=True,
+                     help="Use every N-th frame."),
+        click.option("--max-frames", type=int, help="Use at most N frames."),
+        click.option("--min-translation", type=float, default=0.0,
+                     help="Keyframes: minimum camera motion, metres."),
+        click.option("--min-rotation", type=float, default=0.0,
+                     help="Keyframes: minimum camera rotation, degrees."),
+        click.option("--depth-topic", help="Bag: depth image topic."),
+        click.option("--camera-info-topic", help="Bag: CameraInfo topic."),
+        click.option("--pose-topic", help="Bag: Odometry / PoseStamped topic (default: TF)."),
+        click.option("--world-frame", help="Bag: TF world frame."),
+        click.option("--camera-frame", help="Bag: camera optical frame (default: image frame_id)."),
+        click.option("--extrinsic", metavar="QX,QY,QZ,QW,X,Y,Z",
+                     help="Bag: pose-topic frame to camera transform."),
+        click.option("--log-time", is_flag=True, help="Bag: sync by log time, not header stamps."),
+    ]
+    for opt in reversed(opts):
+        f = opt(f)
+    return f
+
+
+def source_config(kw: dict) -> SourceConfig:
+    """Pop the source options out of a command's keyword arguments."""
+    return SourceConfig(
+        source_type=kw.pop("source_type"),
+        intrinsics=parse_floats(kw.pop("intrinsics"), (4,), "--intrinsics"),
+        iplanner_compat=kw.pop("iplanner_compat"),
+        flat_ground=False if kw.pop("no_flat_ground") else None,
+        sync_tolerance_s=kw.pop("sync_tolerance"),
+        stride=kw.pop("stride"),
+        max_frames=kw.pop("max_frames"),
+        min_translation_m=kw.pop("min_translation"),
+        min_rotation_deg=kw.pop("min_rotation"),
+        depth_topic=kw.pop("depth_topic"),
+        camera_info_topic=kw.pop("camera_info_topic"),
+        pose_topic=kw.pop("pose_topic"),
+        world_frame=kw.pop("world_frame"),
+        camera_frame=kw.pop("camera_frame"),
+        extrinsic=parse_floats(kw.pop("extrinsic"), (7,), "--extrinsic"),
+        use_log_time=kw.pop("log_time"),
+    )
+
+
+def fusion_options(f: Callable) -> Callable:
+    opts = [
+        click.option("--voxel-size", type=float, default=0.05, show_default=True,
+                     help="Voxel edge, metres (one output point per voxel)."),
+        click.option("--min-depth", type=float, default=0.2, show_default=True,
+                     help="Discard depth below this, metres."),
+        click.option("--max-depth", type=float, default=10.0, show_default=True,
+                     help="Discard depth beyond this, metres."),
+        click.option("--min-points-per-voxel", type=int, default=1, show_default=True,
+                     help="Drop voxels hit by fewer raw points."),
+        click.option("--outlier-neighbors", type=int, default=0, show_default=True,
+                     help="Statistical outlier removal: neighbours (0 = off)."),
+        click.option("--outlier-std", type=float, default=2.0, show_default=True,
+                     help="Statistical outlier removal: std ratio."),
+        click.option("--tsdf", is_flag=True, help="Fuse with a TSDF (Open3D VoxelBlockGrid)."),
+    ]
+    for opt in reversed(opts):
+        f = opt(f)
+    return f
+
+
+def fusion_config(kw: dict) -> FusionConfig:
+    cfg = FusionConfig(
+        voxel_size_m=kw.pop("voxel_size"), min_depth_m=kw.pop("min_depth"),
+        max_depth_m=kw.pop("max_depth"), min_points_per_voxel=kw.pop("min_points_per_voxel"),
+        outlier_nb_neighbors=kw.pop("outlier_neighbors"), outlier_std_ratio=kw.pop("outlier_std"),
+        tsdf=kw.pop("tsdf"),
+    )
+    cfg.validate()
+    return cfg
+
+
+def handle_errors(f: Callable) -> Callable:
+    """Turn IpmapError (and OS errors) into one line on stderr and exit status 2."""
+
+    @functools.wraps(f)
+    def wrapper(*args, **kwargs):
+        try:
+            return f(*args, **kwargs)
+        except IpmapError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            name = f"{exc.filename}: " if exc.filename else ""
+            click.echo(f"error: {name}{exc.strerror or exc}", err=True)
+            sys.exit(2)
+        except MemoryError:
+            click.echo("error: out of memory (try a coarser resolution or fewer frames)", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+def progress(total: int, desc: str, unit: str = "frame"):
+    """A tqdm progress bar on stderr (quiet when stderr is not a terminal)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
+                disable=None, leave=False)
+
+
+def echo_summary(title: str, summary: dict, as_json: bool = False) -> None:
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+        return
+    click.echo(title)
+    for key, value in summary.items():
+        if isinstance(value, dict):
+            text = ", ".join(f"{k}: {v}" for k, v in value.items()) or "none"
+        else:
+            text = value
+        click.echo(f"  {key.replace('_', ' ')}: {text}")

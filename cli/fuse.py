@@ -1,0 +1,40 @@
+"""``ipmap fuse``: frames -> world point cloud (PLY)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from cli.common import (
+    echo_summary,
+    fusion_config,
+    fusion_options,
+    handle_errors,
+    progress,
+    source_config,
+    source_options,
+)
+from ipmap.pipeline import fuse_source
+
+
+@click.command("fuse")
+@click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+              help="Output PLY file.")
+@source_options
+@fusion_options
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@handle_errors
+def fuse_cmd(source, output, as_json, **kw):
+    """Fuse depth frames of SOURCE into a world point cloud (one point per voxel)."""
+    src_cfg = source_config(kw)
+    fus_cfg = fusion_config(kw)
+    result, seq = fuse_source(list(source) if len(source) > 1 else source[0], output,
+                              src_cfg, fus_cfg, progress_factory=progress)
+    summary = {"output": str(output), **result.summary()}
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+    else:
+        echo_summary(f"fused {seq.kind} source {seq.path}", summary)

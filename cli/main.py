@@ -1,0 +1,33 @@
+"""The ``ipmap`` command group."""
+
+from __future__ import annotations
+
+import click
+
+from ipmap import __version__
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.version_option(__version__, prog_name="ipmap")
+def cli() -> None:
+    """ipmap: robot recordings -> cost maps and training data for iPlanner-style planners."""
+
+
+def _register() -> None:
+    from cli.demo import demo_cmd
+    from cli.fuse import fuse_cmd
+    from cli.info import info_cmd
+
+    for cmd in (demo_cmd, fuse_cmd, info_cmd):
+        cli.add_command(cmd)
+
+
+_register()
+
+
+def main() -> None:
+    cli(prog_name="ipmap")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,124 @@
+"""Configuration dataclasses shared by the Python API and the CLI (options map 1:1)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ipmap.errors import ConfigError
+
+
+@dataclass
+class SourceConfig:
+    """How to read a recording."""
+
+    source_type: str | None = None
+    """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``bag``); auto-detect if None."""
+    intrinsics: tuple[float, float, float, float] | None = None
+    """fx, fy, cx, cy in pixels, for sources that carry none (TUM, bags without CameraInfo)."""
+    iplanner_compat: bool = False
+    """Use iPlanner's own pose approximation (unrotated extrinsic translation, flat ground)."""
+    flat_ground: bool | None = None
+    """With ``iplanner_compat``: zero base pitch and use the mean base z (default True)."""
+    sync_tolerance_s: float = 0.02
+    """Largest time gap between an image and its pose sample(s)."""
+    stride: int = 1
+    """Use every N-th frame."""
+    max_frames: int | None = None
+    """Use at most this many frames (after stride)."""
+    min_translation_m: float = 0.0
+    """Keyframes: skip frames until the camera moved this far (0 = off)."""
+    min_rotation_deg: float = 0.0
+    """Keyframes: or turned this much (0 = off)."""
+    depth_topic: str | None = None
+    """Bags: depth image topic (auto-detected if None)."""
+    camera_info_topic: str | None = None
+    """Bags: CameraInfo topic (auto-detected if None)."""
+    pose_topic: str | None = None
+    """Bags: Odometry / PoseStamped topic; None = use TF (or auto-detect)."""
+    world_frame: str | None = None
+    """Bags: TF world frame (auto-detected root if None)."""
+    camera_frame: str | None = None
+    """Bags: camera optical frame (the image header's frame_id if None)."""
+    extrinsic: tuple[float, ...] | None = None
+    """Bags: pose-topic child frame to camera, ``qx,qy,qz,qw,x,y,z`` (when not in /tf_static)."""
+    use_log_time: bool = False
+    """Bags: match by log (receive) time instead of header stamps."""
+
+
+@dataclass
+class FusionConfig:
+    """How frames become a world point cloud."""
+
+    voxel_size_m: float = 0.05
+    """Edge of the accumulation voxel; the cloud has one point (centroid) per voxel."""
+    min_depth_m: float = 0.2
+    """Depth below this is discarded."""
+    max_depth_m: float = 10.0
+    """Depth beyond this is discarded."""
+    min_points_per_voxel: int = 1
+    """Voxels hit by fewer points are dropped (a cheap noise filter)."""
+    outlier_nb_neighbors: int = 0
+    """Statistical outlier removal: neighbours considered (0 = off)."""
+    outlier_std_ratio: float = 2.0
+    """Statistical outlier removal: distance threshold in standard deviations."""
+    tsdf: bool = False
+    """Integrate a TSDF (Open3D VoxelBlockGrid) and extract its surface instead."""
+    tsdf_trunc_voxels: float = 4.0
+    """TSDF truncation distance in voxels."""
+
+    def validate(self) -> None:
+        if not self.voxel_size_m > 0:
+            raise ConfigError(f"voxel size must be positive, got {self.voxel_size_m}")
+        if not 0 <= self.min_depth_m < self.max_depth_m:
+            raise ConfigError(
+                f"need 0 <= min depth < max depth, got {self.min_depth_m}, {self.max_depth_m}"
+            )
+
+
+def to_dict(cfg: Any) -> dict:
+    """A dataclass config as a JSON-friendly dict (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+
+
+def load_config_file(path: Path) -> dict:
+    """Read a YAML or JSON config file into a dict (never executes anything)."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read config ({exc})") from None
+    try:
+        if Path(path).suffix.lower() == ".json":
+            data = json.loads(text)
+        else:
+            import yaml
+
+            data = yaml.safe_load(text)
+    except Exception as exc:  # yaml and json raise many types; all mean "does not parse"
+        msg = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        raise ConfigError(f"{path}: config does not parse: {msg}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: config must be a mapping of option names to values")
+    return data
+
+
+def apply_overrides(cfg: Any, values: dict, origin: str) -> Any:
+    """Return a copy of dataclass ``cfg`` with ``values`` set; unknown keys are an error."""
+    names = {f.name: f for f in dataclasses.fields(cfg)}
+    changes = {}
+    for key, value in values.items():
+        name = key.replace("-", "_")
+        if name not in names:
+            raise ConfigError(f"{origin}: unknown option {key!r}")
+        if isinstance(value, list):
+            value = tuple(value)
+        changes[name] = value
+    return dataclasses.replace(cfg, **changes)
+
+
+__all__ = ["FusionConfig", "SourceConfig", "apply_overrides", "load_config_file", "to_dict"]

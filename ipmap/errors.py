@@ -1,0 +1,32 @@
+"""Error classes. The CLI prints ``str(error)`` on one line and exits non-zero.
+
+Every message names the file (and line, topic or field) and what is wrong with it, so that a
+user can fix the input without reading a traceback.
+"""
+
+from __future__ import annotations
+
+
+class IpmapError(Exception):
+    """Base class of every error ipmap raises on purpose."""
+
+
+class InputError(IpmapError):
+    """An input file or folder is missing, unreadable or not what it claims to be."""
+
+
+class FormatError(InputError):
+    """A file exists but its content does not parse (wrong count, not a number, ...)."""
+
+
+class ConfigError(IpmapError):
+    """An option or configuration value is invalid or inconsistent."""
+
+
+class DataError(IpmapError):
+    """The data is readable but unusable for the requested job (e.g. no valid depth)."""
+
+
+def where(path: object, line: int | None = None) -> str:
+    """Format a location as ``path`` or ``path:line`` for error messages."""
+    return f"{path}:{line}" if line is not None else f"{path}"

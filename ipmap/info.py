@@ -1,0 +1,89 @@
+"""What a path holds: sources, point clouds (and later maps and datasets)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ipmap.config import SourceConfig
+from ipmap.errors import InputError
+from ipmap.sources import detect, open_source
+
+
+def describe_source(path, cfg: SourceConfig | None = None, sample_frames: int = 12) -> dict:
+    seq = open_source(path, cfg or SourceConfig())
+    cam = seq.camera
+    n = len(seq)
+    picks = np.unique(np.linspace(0, n - 1, min(sample_frames, n)).round().astype(int)) if n else []
+    lo, hi, med, valid_frac = [], [], [], []
+    for i in picks:
+        z = seq.frame(int(i)).depth_m()
+        ok = np.isfinite(z)
+        valid_frac.append(float(ok.mean()))
+        if ok.any():
+            v = z[ok]
+            lo.append(float(v.min()))
+            hi.append(float(v.max()))
+            med.append(float(np.median(v)))
+    t = seq.timestamps_s
+    pos = seq.T_world_cam[:, :3, 3]
+    out = {
+        "kind": seq.kind,
+        "path": seq.path,
+        "frames": n,
+        "image_size": f"{cam.width}x{cam.height}",
+        "intrinsics": {"fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy},
+        "depth_scale_m": cam.depth_scale_m,
+        "depth_range_m": [round(min(lo), 3), round(max(hi), 3)] if lo else None,
+        "median_depth_m": round(float(np.median(med)), 3) if med else None,
+        "valid_pixel_fraction": round(float(np.mean(valid_frac)), 3) if valid_frac else None,
+        "depth_sampled_frames": len(picks),
+        "time_span_s": round(float(t[-1] - t[0]), 3) if n else 0.0,
+        "trajectory_length_m": round(seq.trajectory_length_m(), 3),
+        "camera_position_min_m": [round(float(v), 3) for v in pos.min(0)] if n else None,
+        "camera_position_max_m": [round(float(v), 3) for v in pos.max(0)] if n else None,
+        "dropped": dict(seq.dropped),
+        "notes": list(seq.notes),
+    }
+    return out
+
+
+def describe_ply(path: Path) -> dict:
+    from ipmap.fusion import read_ply
+
+    pts = read_ply(path)
+    out = {
+        "kind": "point cloud (PLY)",
+        "path": str(path),
+        "points": int(len(pts)),
+        "bounds_min_m": [round(float(v), 4) for v in pts.min(0)],
+        "bounds_max_m": [round(float(v), 4) for v in pts.max(0)],
+    }
+    side = Path(str(path) + ".json")
+    if side.is_file():
+        meta = json.loads(side.read_text())
+        out["made_by"] = f"ipmap {meta.get('ipmap_version')}"
+        out["fusion_config"] = meta.get("fusion_config")
+        out["source"] = meta.get("source", {}).get("path")
+    return out
+
+
+def describe(path, cfg: SourceConfig | None = None) -> dict:
+    """A JSON-friendly description of any path ipmap knows."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if path.suffix.lower() == ".ply":
+        return describe_ply(path)
+    try:
+        from ipmap import describe_hooks
+    except ImportError:  # pragma: no cover - hooks module always ships
+        describe_hooks = None
+    if describe_hooks is not None:
+        found = describe_hooks.describe(path)
+        if found is not None:
+            return found
+    detect(path)
+    return describe_source(path, cfg)

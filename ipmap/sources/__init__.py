@@ -1,0 +1,76 @@
+"""Sources: one module per input kind, each turning a path into a :class:`Sequence`."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+from ipmap.config import SourceConfig
+from ipmap.errors import ConfigError, InputError
+from ipmap.frames import Sequence
+from ipmap.sources import iplanner, sevenscenes, tum
+
+FOLDER_KINDS = ("iplanner", "tum", "7scenes")
+BAG_SUFFIXES = (".bag", ".db3", ".mcap")
+KINDS = (*FOLDER_KINDS, "bag")
+
+
+def is_bag(path: Path) -> bool:
+    path = Path(path)
+    if path.suffix in BAG_SUFFIXES:
+        return True
+    return path.is_dir() and (path / "metadata.yaml").is_file()
+
+
+def detect(path: Path) -> str:
+    """The source kind of ``path`` (raises InputError when nothing matches)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or folder")
+    if is_bag(path):
+        return "bag"
+    if not path.is_dir():
+        raise InputError(f"{path}: not a folder source or a bag (.bag, .db3, .mcap)")
+    for kind, module in (("iplanner", iplanner), ("tum", tum), ("7scenes", sevenscenes)):
+        if module.looks_like(path):
+            return kind
+    raise InputError(
+        f"{path}: not a known source (expected an iPlanner folder with depth/ and "
+        f"odom_ground_truth.txt, a TUM folder with depth.txt and groundtruth.txt, a 7-Scenes "
+        f"folder with frame-*.depth.png, or a bag)"
+    )
+
+
+def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Sequence:
+    """Open any supported source and apply stride / keyframe / max-frame selection."""
+    cfg = cfg or SourceConfig()
+    paths = [Path(p) for p in path] if isinstance(path, list | tuple) else [Path(path)]
+    kind = cfg.source_type or detect(paths[0])
+    if kind not in KINDS:
+        raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
+    if len(paths) > 1 and kind != "bag":
+        raise ConfigError("several inputs are only supported for ROS 1 bags")
+    p = paths[0]
+    if kind != "bag" and not p.is_dir():
+        raise InputError(f"{p}: not a folder (source type {kind})")
+    if kind == "iplanner":
+        seq = iplanner.open_folder(p, iplanner_compat=cfg.iplanner_compat,
+                                   flat_ground=cfg.flat_ground)
+    elif kind == "tum":
+        seq = tum.open_folder(p, intrinsics=cfg.intrinsics, sync_tolerance_s=cfg.sync_tolerance_s)
+    elif kind == "7scenes":
+        seq = sevenscenes.open_folder(p)
+    else:
+        from ipmap.sources import bag
+
+        seq = bag.open_bag(paths, cfg)
+    if cfg.stride < 1:
+        raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
+    return seq.thin(
+        stride=cfg.stride, max_frames=cfg.max_frames,
+        min_translation_m=cfg.min_translation_m,
+        min_rotation_rad=math.radians(cfg.min_rotation_deg),
+    )
+
+
+__all__ = ["KINDS", "detect", "is_bag", "open_source"]

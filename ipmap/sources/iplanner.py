@@ -1,0 +1,114 @@
+"""iPlanner CollectedData / TrainingData environment folders.
+
+``depth/<i>.png`` (uint16 mm), ``odom_ground_truth.txt`` (base pose per image,
+``[x, y, z, qx, qy, qz, qw]``), ``depth_intrinsic.txt`` (12 or 16 numbers) and
+``camera_extrinsic.txt`` (``[qx, qy, qz, qw, x, y, z]``, optical frame in the base frame).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ipmap.camera import Camera
+from ipmap.depth_io import read_depth_image
+from ipmap.errors import FormatError, InputError
+from ipmap.frames import Sequence
+from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_single_line
+from ipmap.transforms import pose_matrix, quat_is_unit
+
+KIND = "iplanner"
+ODOM = "odom_ground_truth.txt"
+INTRINSIC = "depth_intrinsic.txt"
+EXTRINSIC = "camera_extrinsic.txt"
+
+
+def looks_like(path: Path) -> bool:
+    return (path / "depth").is_dir() and (path / ODOM).is_file()
+
+
+def _check_quats(q: np.ndarray, path: Path) -> np.ndarray:
+    bad = np.flatnonzero(~quat_is_unit(q))
+    if len(bad):
+        line = int(bad[0]) + 1
+        norm = float(np.linalg.norm(q[bad[0]]))
+        raise FormatError(f"{path}:{line}: quaternion is not unit length (norm {norm:.6g})")
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def read_base_poses(path: Path) -> np.ndarray:
+    """(N, 4, 4) world-from-base poses of an ``odom_ground_truth.txt``."""
+    rows = read_number_lines(path, (7,))
+    quats = _check_quats(rows[:, 3:7], path)
+    return pose_matrix(rows[:, :3], quats)
+
+
+def read_extrinsic(path: Path) -> np.ndarray:
+    """4x4 base-from-camera pose of a ``camera_extrinsic.txt``."""
+    row = read_single_line(path, (7,))
+    quat = _check_quats(row[None, :4], path)[0]
+    return pose_matrix(row[4:7], quat)
+
+
+def iplanner_reference_poses(T_world_base: np.ndarray, T_base_cam: np.ndarray,
+                             flat_ground: bool) -> np.ndarray:
+    """iPlanner's own approximation: R = R_base R_ext; t = t_base + t_ext (unrotated);
+    with ``flat_ground`` the base pitch is zeroed and base z set to the sequence mean."""
+    T_wb = T_world_base.copy()
+    if flat_ground:
+        euler = Rotation.from_matrix(T_wb[:, :3, :3]).as_euler("xyz")
+        euler[:, 1] = 0.0
+        T_wb[:, :3, :3] = Rotation.from_euler("xyz", euler).as_matrix()
+        T_wb[:, 2, 3] = T_wb[:, 2, 3].mean()
+    T = np.zeros_like(T_wb)
+    T[:, :3, :3] = T_wb[:, :3, :3] @ T_base_cam[:3, :3]
+    T[:, :3, 3] = T_wb[:, :3, 3] + T_base_cam[:3, 3]
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def open_folder(path: Path, *, iplanner_compat: bool = False,
+                flat_ground: bool | None = None) -> Sequence:
+    """Open an iPlanner environment folder.
+
+    By default the camera pose is the exact rigid composition ``T_world_base @ T_base_cam``.
+    ``iplanner_compat`` reproduces iPlanner's approximation instead (``flat_ground`` defaults
+    to True there, as in its data generation).
+    """
+    path = Path(path)
+    if not (path / "depth").is_dir():
+        raise InputError(f"{path / 'depth'}: folder not found (not an iPlanner environment?)")
+    T_world_base = read_base_poses(path / ODOM)
+    T_base_cam = read_extrinsic(path / EXTRINSIC)
+    fx, fy, cx, cy = intrinsics_from_numbers(read_single_line(path / INTRINSIC, (12, 16)))
+    n = len(T_world_base)
+    missing = [i for i in range(n) if not (path / "depth" / f"{i}.png").is_file()]
+    if missing:
+        raise InputError(
+            f"{path / 'depth'}: {len(missing)} of {n} depth images listed by {ODOM} are "
+            f"missing (first: {missing[0]}.png)"
+        )
+    first = read_depth_image(path / "depth" / "0.png")
+    h, w = first.shape
+    camera = Camera(w, h, fx, fy, cx, cy, 0.001 if first.dtype == np.uint16 else 1.0)
+    notes = ["no timestamps in an iPlanner folder: timestamp = frame index (s)"]
+    if iplanner_compat:
+        flat = True if flat_ground is None else flat_ground
+        T_world_cam = iplanner_reference_poses(T_world_base, T_base_cam, flat)
+        notes.append(f"iPlanner pose approximation (unrotated extrinsic, flat_ground={flat})")
+    else:
+        T_world_cam = T_world_base @ T_base_cam
+    extra = sum(1 for p in (path / "depth").glob("*.png") if p.stem.isdigit()) - n
+    if extra > 0:
+        notes.append(f"{extra} depth images beyond the {n} poses were ignored")
+
+    def read(i: int) -> np.ndarray:
+        return read_depth_image(path / "depth" / f"{i}.png", (w, h))
+
+    return Sequence(
+        kind=KIND, path=str(path), camera=camera, timestamps_s=np.arange(n, dtype=np.float64),
+        T_world_cam=T_world_cam, read_depth=read, source_indices=np.arange(n),
+        T_world_base=T_world_base, T_base_cam=T_base_cam, notes=notes,
+    )

@@ -1,0 +1,310 @@
+"""A built-in synthetic scene with exactly known geometry, ray-cast with Open3D.
+
+A walled "garage" of boxes and pillars on flat ground (or a ramp), a robot driving a loop
+through it, and a forward-looking depth camera. Frames are written in iPlanner's
+CollectedData layout, and the primitives in ``scene.json``, so every later stage can be
+tested against analytic truth.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from ipmap.camera import Camera
+from ipmap.iplanner_io import format_list_line
+from ipmap.transforms import matrix_to_translation_quat
+
+#: iPlanner's simulated camera: 640x360, fx = fy = 205.47.
+DEMO_CAMERA = Camera(640, 360, 205.4696, 205.4696, 320.5, 180.5, 0.001)
+
+
+@dataclass
+class Box:
+    """Axis-aligned box, world frame, metres."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+    label: str = "box"
+
+
+@dataclass
+class Cylinder:
+    """Vertical cylinder."""
+
+    x: float
+    y: float
+    radius: float
+    z_lo: float
+    z_hi: float
+    label: str = "pillar"
+
+
+@dataclass
+class SceneSpec:
+    """Primitives of a synthetic scene plus its ground and robot path."""
+
+    boxes: list[Box] = field(default_factory=list)
+    cylinders: list[Cylinder] = field(default_factory=list)
+    half_extent_m: float = 12.0
+    """Walls stand at +-half_extent (x and y)."""
+    ramp: tuple[float, float, float] | None = None
+    """(x_start, x_end, slope): ground rises linearly over x in [start, end], flat after."""
+    path_radii_m: tuple[float, float] = (7.0, 5.0)
+    """Semi-axes of the elliptical robot path about the origin."""
+    base_height_m: float = 0.5
+    """Robot base frame height above the ground."""
+    camera_offset_m: tuple[float, float, float] = (0.3, 0.0, 0.4)
+    """Optical centre in the base frame."""
+    camera_pitch_deg: float = 10.0
+    """Downward pitch of the camera."""
+    seed: int = 0
+
+    # ground -------------------------------------------------------------------------
+    def ground_height(self, x: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        if self.ramp is None:
+            return np.zeros_like(x)
+        x0, x1, slope = self.ramp
+        return np.clip(x - x0, 0.0, x1 - x0) * slope
+
+    # analytic distances --------------------------------------------------------------
+    def solids(self) -> tuple[list[Box], list[Cylinder]]:
+        return self.boxes, self.cylinders
+
+    def surface_distance(self, pts: np.ndarray, chunk: int = 200_000) -> np.ndarray:
+        """Unsigned distance of each point to the nearest surface (solids or ground; ground
+        distance is vertical, an upper bound on a ramp)."""
+        pts = np.asarray(pts, dtype=np.float64)
+        out = np.empty(len(pts))
+        for s in range(0, len(pts), chunk):
+            p = pts[s:s + chunk]
+            d = np.abs(p[:, 2] - self.ground_height(p[:, 0], p[:, 1]))
+            for b in self.boxes:
+                d = np.minimum(d, np.abs(box_sdf(p, b)))
+            for c in self.cylinders:
+                d = np.minimum(d, np.abs(cylinder_sdf(p, c)))
+            out[s:s + chunk] = d
+        return out
+
+    # robot path ---------------------------------------------------------------------
+    def base_poses(self, n_frames: int) -> np.ndarray:
+        """(N, 4, 4) world-from-base poses along the loop, yaw along travel, pitch with the
+        ground slope."""
+        a, b = self.path_radii_m
+        s = np.linspace(0.0, 2 * math.pi, n_frames, endpoint=False)
+        x, y = a * np.cos(s), b * np.sin(s)
+        dx, dy = -a * np.sin(s), b * np.cos(s)
+        yaw = np.arctan2(dy, dx)
+        eps = 1e-3
+        gx = (self.ground_height(x + eps * np.cos(yaw)) - self.ground_height(x - eps * np.cos(yaw)))
+        pitch = -np.arctan2(gx, 2 * eps)  # nose up on an ascending slope (ROS: +pitch = down)
+        T = np.zeros((n_frames, 4, 4))
+        ypr = np.stack([yaw, pitch, np.zeros_like(yaw)], 1)
+        T[:, :3, :3] = Rotation.from_euler("ZYX", ypr).as_matrix()
+        T[:, 0, 3], T[:, 1, 3] = x, y
+        T[:, 2, 3] = self.ground_height(x, y) + self.base_height_m
+        T[:, 3, 3] = 1.0
+        return T
+
+    def T_base_cam(self) -> np.ndarray:
+        """Optical frame (z fwd, x right, y down) in the base frame (x fwd, y left, z up)."""
+        R_base_opt = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+        R = Rotation.from_euler("y", math.radians(self.camera_pitch_deg)).as_matrix() @ R_base_opt
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = self.camera_offset_m
+        return T
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(data: dict) -> SceneSpec:
+        data = dict(data)
+        data["boxes"] = [Box(tuple(b["lo"]), tuple(b["hi"]), b.get("label", "box"))
+                         for b in data.get("boxes", [])]
+        data["cylinders"] = [Cylinder(**c) for c in data.get("cylinders", [])]
+        for k in ("ramp", "path_radii_m", "camera_offset_m"):
+            if data.get(k) is not None:
+                data[k] = tuple(data[k])
+        return SceneSpec(**data)
+
+
+def box_sdf(p: np.ndarray, b: Box) -> np.ndarray:
+    lo, hi = np.asarray(b.lo), np.asarray(b.hi)
+    q = np.abs(p - (lo + hi) / 2) - (hi - lo) / 2
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(q.max(axis=1), 0.0)
+    return outside + inside
+
+
+def cylinder_sdf(p: np.ndarray, c: Cylinder) -> np.ndarray:
+    dr = np.hypot(p[:, 0] - c.x, p[:, 1] - c.y) - c.radius
+    dz = np.abs(p[:, 2] - (c.z_lo + c.z_hi) / 2) - (c.z_hi - c.z_lo) / 2
+    outside = np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
+    return outside + np.minimum(np.maximum(dr, dz), 0.0)
+
+
+def _ellipse_distance(spec: SceneSpec, x: float, y: float) -> float:
+    a, b = spec.path_radii_m
+    s = np.linspace(0, 2 * math.pi, 720)
+    return float(np.min(np.hypot(a * np.cos(s) - x, b * np.sin(s) - y)))
+
+
+def make_scene(seed: int = 0, ramp: bool = False, n_boxes: int = 24, n_pillars: int = 10,
+               clearance_m: float = 1.3) -> SceneSpec:
+    """A random garage (deterministic for a seed): four walls, boxes of mixed height, pillars,
+    a few low boxes (below obstacle height) and overhanging slabs (above robot height), all
+    kept ``clearance_m`` off the robot's path."""
+    rng = np.random.default_rng(seed)
+    spec = SceneSpec(seed=seed, ramp=(1.0, 5.0, math.tan(math.radians(8.0))) if ramp else None)
+    E, t = spec.half_extent_m, 0.2
+    wall_h = 2.5 + (spec.ground_height(E) if ramp else 0.0)
+    spec.boxes += [
+        Box((-E - t, -E - t, 0.0), (E + t, -E, wall_h), "wall"),
+        Box((-E - t, E, 0.0), (E + t, E + t, wall_h), "wall"),
+        Box((-E - t, -E, 0.0), (-E, E, wall_h), "wall"),
+        Box((E, -E, 0.0), (E + t, E, wall_h), "wall"),
+    ]
+
+    def place(half_size: float) -> tuple[float, float] | None:
+        for _ in range(200):
+            x, y = rng.uniform(-E + 1.0, E - 1.0, 2)
+            if _ellipse_distance(spec, x, y) > clearance_m + half_size:
+                return float(x), float(y)
+        return None
+
+    for _ in range(n_boxes):
+        sx, sy = rng.uniform(0.4, 1.6, 2)
+        h = float(rng.choice([0.5, 0.8, 1.2, 2.0]))
+        xy = place(math.hypot(sx, sy) / 2)
+        if xy is None:
+            continue
+        g = float(spec.ground_height(xy[0]))
+        spec.boxes.append(Box((xy[0] - sx / 2, xy[1] - sy / 2, g - 0.2 if ramp else 0.0),
+                              (xy[0] + sx / 2, xy[1] + sy / 2, g + h)))
+    for _ in range(n_pillars):
+        r = float(rng.uniform(0.15, 0.4))
+        xy = place(r)
+        if xy is None:
+            continue
+        g = float(spec.ground_height(xy[0]))
+        spec.cylinders.append(Cylinder(xy[0], xy[1], r, g - 0.2 if ramp else 0.0, g + 2.5))
+    for _ in range(4):  # low clutter a robot drives over
+        xy = place(0.5)
+        if xy is not None:
+            g = float(spec.ground_height(xy[0]))
+            spec.boxes.append(Box((xy[0] - 0.4, xy[1] - 0.4, g - 0.2 if ramp else 0.0),
+                                  (xy[0] + 0.4, xy[1] + 0.4, g + 0.08), "low"))
+    # Overhangs over the path: slabs well above the robot (a robot drives under them).
+    a, b = spec.path_radii_m
+    for ang in (0.6, 2.4, 4.0):
+        x, y = a * math.cos(ang), b * math.sin(ang)
+        g = float(spec.ground_height(x))
+        spec.boxes.append(Box((x - 0.6, y - 0.6, g + 1.6), (x + 0.6, y + 0.6, g + 1.75),
+                              "overhang"))
+    return spec
+
+
+def build_raycasting_scene(spec: SceneSpec):
+    """An Open3D RaycastingScene of the ground mesh and every primitive."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    E = spec.half_extent_m + 2.0
+    xs = np.arange(-E, E + 0.25, 0.5)
+    if spec.ramp is not None:
+        xs = np.unique(np.concatenate([xs, spec.ramp[:2]]))
+    ys = np.array([-E, E])
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    verts = np.stack([X.ravel(), Y.ravel(), spec.ground_height(X.ravel())], axis=1)
+    nx, ny = len(xs), len(ys)
+    tris = []
+    for i in range(nx - 1):
+        a, b, c, d = i * ny, i * ny + 1, (i + 1) * ny, (i + 1) * ny + 1
+        tris += [(a, c, b), (b, c, d)]
+    ground = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(verts),
+                                       o3d.utility.Vector3iVector(np.array(tris)))
+    meshes = [ground]
+    for bx in spec.boxes:
+        lo, hi = np.asarray(bx.lo), np.asarray(bx.hi)
+        m = o3d.geometry.TriangleMesh.create_box(*(hi - lo))
+        m.translate(lo)
+        meshes.append(m)
+    for c in spec.cylinders:
+        m = o3d.geometry.TriangleMesh.create_cylinder(c.radius, c.z_hi - c.z_lo, resolution=96)
+        m.translate((c.x, c.y, (c.z_lo + c.z_hi) / 2))
+        meshes.append(m)
+    for m in meshes:
+        scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))
+    return scene
+
+
+def render_depth(scene, camera: Camera, T_world_cam: np.ndarray,
+                 max_range_m: float = 20.0) -> np.ndarray:
+    """Depth (metres, float32, 0 = no return) seen from ``T_world_cam``."""
+    import open3d.core as o3c
+
+    rx, ry = camera.ray_grid()
+    dirs_cam = np.stack([rx, ry, np.ones_like(rx)], axis=-1).reshape(-1, 3)
+    dirs = dirs_cam @ T_world_cam[:3, :3].T.astype(np.float32)
+    rays = np.concatenate([np.broadcast_to(T_world_cam[:3, 3].astype(np.float32), dirs.shape),
+                           dirs], axis=1)
+    # Unnormalised directions with unit z in the camera: t_hit is the depth itself.
+    t_hit = scene.cast_rays(o3c.Tensor(rays))["t_hit"].numpy()
+    depth = t_hit.reshape(camera.height, camera.width).astype(np.float32)
+    depth[~np.isfinite(depth) | (depth > max_range_m)] = 0.0
+    return depth
+
+
+def write_demo_scene(out_dir: Path | str, seed: int = 0, n_frames: int = 300, ramp: bool = False,
+                     camera: Camera = DEMO_CAMERA, spec: SceneSpec | None = None,
+                     progress=None) -> Path:
+    """Render the scene along the path and write an iPlanner CollectedData folder.
+
+    Returns the folder. Writes ``scene.json`` with the primitives (the ground truth).
+    """
+    import cv2
+
+    out = Path(out_dir)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    spec = spec or make_scene(seed, ramp=ramp)
+    scene = build_raycasting_scene(spec)
+    T_wb = spec.base_poses(n_frames)
+    T_bc = spec.T_base_cam()
+    lines = []
+    for i in range(n_frames):
+        depth = render_depth(scene, camera, T_wb[i] @ T_bc)
+        mm = np.round(depth * 1000.0)
+        mm[(mm > 65535) | (mm < 0)] = 0
+        cv2.imwrite(str(out / "depth" / f"{i}.png"), mm.astype(np.uint16))
+        t, q = matrix_to_translation_quat(T_wb[i])
+        lines.append(format_list_line([*t, *q]))
+        if progress is not None:
+            progress.update(1)
+    t, q = matrix_to_translation_quat(T_bc)
+    _write(out / "odom_ground_truth.txt", "".join(lines))
+    _write(out / "camera_extrinsic.txt", format_list_line([*q, *t]))
+    P = [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    _write(out / "depth_intrinsic.txt", format_list_line(P))
+    _write(out / "scene.json", json.dumps({"seed": seed, "frames": n_frames,
+                                            "spec": spec.to_json()}, indent=1))
+    return out
+
+
+def load_scene_spec(folder: Path | str) -> SceneSpec:
+    data = json.loads((Path(folder) / "scene.json").read_text())
+    return SceneSpec.from_json(data["spec"])
+
+
+def _write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
