@@ -1,9 +1,50 @@
-"""Describers of ipmap's own outputs (maps, datasets); None when the path is not one."""
+"""Describers of ipmap's own outputs (maps; datasets later); None when the path is not one."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
+from ipmap.errors import InputError
+
+
+def is_dataset(path: Path) -> bool:
+    return (Path(path) / "manifest.json").is_file()
+
+
+def dataset_env_map(path: Path, env: str | None):
+    raise InputError(f"{path}: not a dataset (no manifest.json)")
+
 
 def describe(path: Path) -> dict | None:
+    path = Path(path)
+    map_file = path / "map.h5" if path.is_dir() else path
+    if map_file.suffix == ".h5" and map_file.is_file():
+        from ipmap.costmap import OBSTACLE, UNKNOWN, CostMap
+
+        cm = CostMap.load(map_file)
+        occ = cm.layers.get("occupancy")
+        out = {
+            "kind": "ipmap cost map",
+            "path": str(map_file),
+            "made_by": f"ipmap {cm.metadata.get('ipmap_version')}",
+            "grid_cells": f"{cm.grid.shape[0]} x {cm.grid.shape[1]}",
+            "resolution_m": cm.grid.resolution_m,
+            "origin_xy_m": [round(float(v), 4) for v in cm.grid.origin_xy],
+            "extent_m": [round(v, 3) for v in cm.grid.extent_m],
+            "frame": cm.frame,
+            "layers": {k: f"{v.dtype} {v.shape}" for k, v in cm.layers.items()},
+            "cost_range": [float(np.nanmin(cm.layers["cost"])),
+                           float(np.nanmax(cm.layers["cost"]))] if "cost" in cm.layers else None,
+            "obstacle_fraction": round(float((occ == OBSTACLE).mean()), 4) if occ is not None
+            else None,
+            "unknown_fraction": round(float((occ == UNKNOWN).mean()), 4) if occ is not None
+            else None,
+            "cost_model": cm.metadata.get("map_config", {}).get("cost", {}).get("model"),
+            "terrain": cm.metadata.get("map_config", {}).get("terrain", {}).get("mode"),
+            "esdf_3d": None if cm.esdf3d is None else f"{cm.esdf3d.shape} at {cm.esdf3d_voxel_m} m",
+            "source": (cm.metadata.get("source") or {}).get("path"),
+        }
+        return out
     return None

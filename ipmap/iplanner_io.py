@@ -92,3 +92,86 @@ def intrinsics_from_numbers(values: np.ndarray) -> tuple[float, float, float, fl
     cols = {9: 3, 12: 4, 16: 4}[n]
     M = values.reshape(-1, cols)
     return float(M[0, 0]), float(M[1, 1]), float(M[0, 2]), float(M[1, 2])
+
+
+# -- TrainingData folders (output) -------------------------------------------------------
+
+def write_training_folder(out: Path, seq, cost_map, cloud_points: np.ndarray,
+                          map_points: np.ndarray, name: str = "tsdf1",
+                          clear_distance_m: float = 1.0, progress=None) -> Path:
+    """Write an iPlanner TrainingData environment folder its trainer loads unchanged.
+
+    ``seq`` gives depth images and poses (base poses and extrinsic when known, otherwise the
+    camera poses with an identity extrinsic); ``cost_map`` gives the cost and ground layers.
+    The folder is assembled under a temporary name and renamed when complete.
+    """
+    import shutil
+
+    import cv2
+
+    from ipmap.fusion import write_ply
+    from ipmap.transforms import matrix_to_translation_quat
+
+    out = Path(out)
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "depth").mkdir(parents=True)
+    for sub in ("data", "cloud", "params"):
+        (tmp / "maps" / sub).mkdir(parents=True)
+    if seq.T_world_base is not None and seq.T_base_cam is not None:
+        T_base, T_ext = seq.T_world_base, seq.T_base_cam
+    else:
+        T_base, T_ext = seq.T_world_cam, np.eye(4)
+    odom = []
+    for frame in seq.frames():
+        depth = frame.depth
+        if depth.dtype != np.uint16 or seq.camera.depth_scale_m != 0.001:
+            mm = np.nan_to_num(frame.depth_m(), nan=0.0) * 1000.0
+            depth = np.clip(np.round(mm), 0, 65535).astype(np.uint16)
+        if not cv2.imwrite(str(tmp / "depth" / f"{frame.index}.png"), depth):
+            raise InputError(f"{tmp}: cannot write depth image {frame.index}")
+        t, q = matrix_to_translation_quat(T_base[frame.index])
+        odom.append(format_list_line([*t, *q]))
+        if progress is not None:
+            progress.update(1)
+    (tmp / "odom_ground_truth.txt").write_text("".join(odom))
+    t, q = matrix_to_translation_quat(T_ext)
+    (tmp / "camera_extrinsic.txt").write_text(format_list_line([*q, *t]))
+    cam = seq.camera
+    K4 = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+          0.0, 0.0, 0.0, 1.0]
+    (tmp / "depth_intrinsic.txt").write_text(format_list_line(K4))
+    write_ply(tmp / "cloud.ply", cloud_points)
+    np.savetxt(tmp / "maps" / "data" / f"{name}_map.txt", cost_map.layer("cost"))
+    np.savetxt(tmp / "maps" / "data" / f"{name}_ground.txt", cost_map.layer("ground_height"))
+    np.savetxt(tmp / "maps" / "cloud" / f"{name}_cloud.txt", map_points)
+    g = cost_map.grid
+    (tmp / "maps" / "params" / f"{name}_param.txt").write_text(
+        "".join(f"{v!r}\n" for v in (float(g.resolution_m), float(g.origin_xy[0]),
+                                    float(g.origin_xy[1]), float(clear_distance_m))))
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return out
+
+
+def read_training_maps(folder: Path, name: str = "tsdf1") -> dict:
+    """Parse an iPlanner TrainingData folder's map files back (cost, ground, cloud, params)."""
+    folder = Path(folder)
+    params = read_number_lines(folder / "maps" / "params" / f"{name}_param.txt", (1,)).ravel()
+    if len(params) != 4:
+        raise FormatError(f"{folder}/maps/params/{name}_param.txt: expected 4 lines")
+
+    def load(p: Path) -> np.ndarray:
+        try:
+            return np.loadtxt(p, ndmin=2)
+        except (OSError, ValueError) as exc:
+            raise FormatError(f"{p}: {exc}") from None
+
+    return {
+        "cost": load(folder / "maps" / "data" / f"{name}_map.txt"),
+        "ground": load(folder / "maps" / "data" / f"{name}_ground.txt"),
+        "cloud": load(folder / "maps" / "cloud" / f"{name}_cloud.txt"),
+        "voxel_m": params[0], "start_xy": params[1:3], "clear_m": params[3],
+    }

@@ -44,3 +44,112 @@ def fuse_source(source, output: Path | None, src_cfg: SourceConfig | None = None
         tmp.write_text(json.dumps(meta, indent=1))
         os.replace(tmp, side)
     return result, seq
+
+
+def _fingerprint(seq_desc: dict, src_cfg: SourceConfig, fus_cfg: FusionConfig) -> str:
+    import hashlib
+
+    blob = json.dumps({"source": seq_desc, "source_config": to_dict(src_cfg),
+                       "fusion_config": to_dict(fus_cfg)}, sort_keys=True, default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def source_fingerprint_desc(seq: Sequence) -> dict:
+    """What identifies a source's content cheaply: path, frame list, poses, file stamps."""
+    import hashlib
+
+    h = hashlib.sha256()
+    h.update(seq.T_world_cam.tobytes())
+    h.update(seq.source_indices.tobytes())
+    p = Path(seq.path)
+    stamp = p.stat().st_mtime_ns if p.exists() else 0
+    return {"path": str(p.resolve()), "frames": len(seq), "poses_sha256": h.hexdigest(),
+            "mtime_ns": stamp, "camera": seq.describe()["camera"]}
+
+
+def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
+              fus_cfg: FusionConfig | None = None, map_cfg=None,
+              iplanner_out: Path | None = None, name: str = "tsdf1",
+              progress_factory=None) -> dict:
+    """SOURCE (anything ``fuse`` reads, or a .ply) -> MAP_DIR with map.h5, cloud.ply,
+    preview.png (and optionally an iPlanner TrainingData folder). Returns a summary.
+
+    An existing ``cloud.ply`` fused from the same source with the same source and fusion
+    config is reused, so changing only cost parameters does not re-fuse.
+    """
+    import time
+
+    import numpy as np
+
+    from ipmap.errors import ConfigError
+    from ipmap.fusion import read_ply
+    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.render import render_panel, write_png
+
+    t0 = time.perf_counter()
+    src_cfg = src_cfg or SourceConfig()
+    map_cfg = map_cfg or MapConfig()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cloud_path = out_dir / "cloud.ply"
+    seq = None
+    base_heights = traj = None
+    fusion_summary: dict = {"reused": False}
+    srcs = source if isinstance(source, list | tuple) else [source]
+    if len(srcs) == 1 and Path(srcs[0]).suffix.lower() == ".ply":
+        if iplanner_out is not None:
+            raise ConfigError("--iplanner-out needs the frames: give a source, not a .ply")
+        points = read_ply(srcs[0])
+        fusion_summary = {"input_cloud": str(srcs[0]), "points": int(len(points))}
+        source_desc = {"kind": "ply", "path": str(srcs[0])}
+        import shutil
+
+        if Path(srcs[0]).resolve() != cloud_path.resolve():
+            shutil.copyfile(srcs[0], cloud_path)
+    else:
+        if fus_cfg is None:
+            scale = 0.9 if map_cfg.cost.model == "iplanner" else 1.0
+            fus_cfg = FusionConfig(voxel_size_m=round(scale * map_cfg.cost.resolution_m, 6))
+        seq = open_source(source, src_cfg)
+        source_desc = seq.describe()
+        fp = _fingerprint(source_fingerprint_desc(seq), src_cfg, fus_cfg)
+        side = cloud_path.with_suffix(".ply.json")
+        reuse = False
+        if cloud_path.is_file() and side.is_file():
+            try:
+                reuse = json.loads(side.read_text()).get("fingerprint") == fp
+            except (OSError, ValueError):
+                reuse = False
+        if reuse:
+            points = read_ply(cloud_path)
+            fusion_summary = {"reused": True, "points": int(len(points))}
+        else:
+            result, _ = fuse_source(source, cloud_path, src_cfg, fus_cfg, progress_factory)
+            meta = json.loads(side.read_text())
+            meta["fingerprint"] = fp
+            tmp = side.with_name(f".{side.name}.tmp{os.getpid()}")
+            tmp.write_text(json.dumps(meta, indent=1))
+            os.replace(tmp, side)
+            points = result.points
+            fusion_summary = {"reused": False, **result.summary()}
+        traj = seq.T_world_cam[:, :3, 3]
+        if seq.T_world_base is not None:
+            base_heights = seq.T_world_base[:, 2, 3]
+    cm, summary = build_cost_map(
+        points, map_cfg, base_heights=base_heights, trajectory_xyz=traj,
+        metadata={"source": source_desc, "source_config": to_dict(src_cfg),
+                  "fusion_config": to_dict(fus_cfg) if fus_cfg else None},
+    )
+    cm.save(out_dir / "map.h5")
+    write_png(out_dir / "preview.png", render_panel(cm, trajectory=traj))
+    if iplanner_out is not None:
+        from ipmap.iplanner_io import write_training_folder
+
+        occ_pts = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))]
+        bar = progress_factory(len(seq), "iplanner folder") if progress_factory else None
+        write_training_folder(Path(iplanner_out), seq, cm, points, occ_pts, name,
+                              map_cfg.cost.clear_distance_m, bar)
+        if bar is not None:
+            bar.close()
+    return {"map": str(out_dir / "map.h5"), "fusion": fusion_summary, **summary,
+            "seconds": round(time.perf_counter() - t0, 3)}

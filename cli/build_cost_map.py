@@ -1,0 +1,93 @@
+"""``ipmap build-cost-map``: SOURCE or cloud -> cost map directory."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import click
+
+from cli.common import echo_summary, handle_errors, progress, source_config, source_options
+from ipmap.config import FusionConfig, apply_overrides, load_config_file
+from ipmap.cost_models import CostConfig
+from ipmap.mapping import MapConfig
+from ipmap.pipeline import build_map
+from ipmap.terrain import TerrainConfig
+
+#: CLI option -> (config section, field). Options left unset keep the config file's value.
+MAP_OPTIONS = {
+    "resolution": ("cost", "resolution_m"),
+    "robot_radius": ("cost", "robot_radius_m"),
+    "clear_distance": ("cost", "clear_distance_m"),
+    "cost_model": ("cost", "model"),
+    "robot_height": ("terrain", "robot_height_m"),
+    "obstacle_height": ("terrain", "obstacle_height_m"),
+    "terrain": ("terrain", "mode"),
+}
+
+
+def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, FusionConfig | None]:
+    """Defaults <- config file (sections terrain / cost / fusion / top level) <- options."""
+    data = load_config_file(config_file) if config_file else {}
+    origin = str(config_file)
+    terrain = apply_overrides(TerrainConfig(), data.pop("terrain", {}) or {}, f"{origin}: terrain")
+    cost = apply_overrides(CostConfig(), data.pop("cost", {}) or {}, f"{origin}: cost")
+    fusion_data = data.pop("fusion", None)
+    cfg = apply_overrides(MapConfig(terrain=terrain, cost=cost), data, origin)
+    for opt, (section, name) in MAP_OPTIONS.items():
+        value = kw.pop(opt)
+        if value is not None:
+            setattr(getattr(cfg, section), name, value)
+    if kw.pop("esdf_3d"):
+        cfg.esdf_3d = True
+    fus = None
+    voxel = kw.pop("voxel_size")
+    if fusion_data or voxel is not None:
+        fus = apply_overrides(FusionConfig(), fusion_data or {}, f"{origin}: fusion")
+        if voxel is not None:
+            fus = dataclasses.replace(fus, voxel_size_m=voxel)
+    for name in ("min_depth", "max_depth"):
+        value = kw.pop(name)
+        if value is not None:
+            fus = dataclasses.replace(fus or FusionConfig(
+                voxel_size_m=cfg.cost.resolution_m * (0.9 if cfg.cost.model == "iplanner" else 1)),
+                **{f"{name}_m": value})
+    return cfg, fus
+
+
+@click.command("build-cost-map")
+@click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+              help="Map directory (map.h5, cloud.ply, preview.png).")
+@click.option("--config", "config_file", type=click.Path(path_type=Path),
+              help="YAML/JSON config (sections terrain, cost, fusion); options override it.")
+@click.option("--resolution", type=float, help="Cell size, m (default 0.05).")
+@click.option("--robot-radius", type=float, help="Robot radius, m (default 0.3).")
+@click.option("--robot-height", type=float, help="Robot height, m (default 0.7).")
+@click.option("--obstacle-height", type=float, help="relative terrain: obstacle threshold, m.")
+@click.option("--clear-distance", type=float, help="Grid margin around the data, m (default 1).")
+@click.option("--terrain", type=click.Choice(["absolute", "relative"]),
+              help="Terrain analysis (default relative).")
+@click.option("--cost-model", type=click.Choice(["iplanner", "esdf"]), help="Default esdf.")
+@click.option("--esdf-3d", is_flag=True, help="Also store the 3-D ESDF of the voxel grid.")
+@click.option("--iplanner-out", type=click.Path(path_type=Path),
+              help="Also write an iPlanner TrainingData environment folder here.")
+@click.option("--name", default="tsdf1", show_default=True, help="iPlanner map name.")
+@click.option("--voxel-size", type=float,
+              help="Fusion voxel, m (default: resolution; 0.9 x resolution for iplanner).")
+@click.option("--min-depth", type=float, help="Fusion: discard depth below, m (default 0.2).")
+@click.option("--max-depth", type=float, help="Fusion: discard depth beyond, m (default 10).")
+@source_options
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@handle_errors
+def build_cost_map_cmd(source, output, config_file, iplanner_out, name, as_json, **kw):
+    """Build the cost map of SOURCE (a recording or a fused .ply) into OUTPUT."""
+    map_cfg, fus_cfg = map_config_from(config_file, kw)
+    src_cfg = source_config(kw)
+    summary = build_map(list(source) if len(source) > 1 else source[0], output, src_cfg, fus_cfg,
+                        map_cfg, iplanner_out=iplanner_out, name=name, progress_factory=progress)
+    if as_json:
+        click.echo(json.dumps(summary, indent=1, default=str))
+    else:
+        echo_summary(f"cost map written to {output}", summary)

@@ -1,0 +1,141 @@
+"""Cost models: iPlanner's exact recipe, and a smooth ESDF-based cost.
+
+``iplanner`` (FORMATS.md section 2, steps 1-6) reproduces the map iPlanner's data generation
+builds. ``esdf`` is a documented function of the signed distance d to the nearest obstacle
+edge and the robot radius r (see :func:`esdf_cost`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ipmap.costmap import Grid2D, grid_around
+from ipmap.errors import DataError
+
+
+@dataclass
+class CostConfig:
+    """Cost layer parameters."""
+
+    model: str = "esdf"
+    """``esdf`` (default, smooth function of the signed distance) or ``iplanner``."""
+    resolution_m: float = 0.05
+    """Cell size of the 2-D grid."""
+    robot_radius_m: float = 0.3
+    """Robot radius r: cost rises steeply for d < r."""
+    clear_distance_m: float = 1.0
+    """Grid extent = data bounds grown by this."""
+    inflation_m: float = 0.5
+    """esdf: cost decays from 1 at d = r to 0 at d = r + inflation."""
+    obstacle_cost: float = 10.0
+    """esdf: cost at an obstacle edge (d = 0); it keeps rising inside obstacles."""
+    unknown_cost: float = 5.0
+    """esdf: cost of unobserved cells."""
+    unknown_blur_m: float = 0.1
+    """esdf: the unknown mask is blurred by this sigma so the cost has no steps."""
+    iplanner_sigma_cells: float = 2.5
+    """iplanner: Gaussian sigma of the free-space and final blurs (cells)."""
+    iplanner_outlier_neighbors: int = 50
+    """iplanner: statistical outlier removal on the obstacle points."""
+    iplanner_outlier_std: float = 2.0
+    min_obstacle_points: int = 1
+    """esdf: points an obstacle cell needs (raise on noisy data)."""
+
+
+def esdf_cost(sdf_m: np.ndarray, unknown: np.ndarray, cfg: CostConfig) -> np.ndarray:
+    """Smooth cost of a signed distance field.
+
+    With r = robot radius, m = inflation, c0 = obstacle cost and d the signed distance:
+
+    * d >= r + m: 0 (open space costs nothing);
+    * r <= d < r + m: ((r + m - d) / m)^2, from 1 at the robot radius down to 0 (C1 at both ends);
+    * d < r: 1 + (2/m)(r - d) + k (r - d)^2 with k chosen so that the cost is c0 at d = 0;
+      continuous with matching slope at d = r, rising quadratically inside the radius and
+      further inside obstacles (so gradients push paths out).
+
+    Unobserved cells cost at least ``unknown_cost`` (the mask blurred by ``unknown_blur_m``).
+    """
+    r, m, c0 = cfg.robot_radius_m, cfg.inflation_m, cfg.obstacle_cost
+    d = np.asarray(sdf_m, dtype=np.float64)
+    k = max(0.0, (c0 - 1.0 - 2.0 * r / m) / (r * r)) if r > 0 else 0.0
+    cost = np.zeros_like(d)
+    band = (d >= r) & (d < r + m)
+    cost[band] = ((r + m - d[band]) / m) ** 2
+    inner = d < r
+    e = r - d[inner]
+    cost[inner] = 1.0 + (2.0 / m) * e + k * e * e
+    if unknown is not None and unknown.any():
+        sigma = cfg.unknown_blur_m / cfg.resolution_m
+        soft = ndimage.gaussian_filter(unknown.astype(np.float64), sigma) if sigma > 0 \
+            else unknown.astype(np.float64)
+        cost = np.maximum(cost, cfg.unknown_cost * soft)
+    return cost.astype(np.float32)
+
+
+@dataclass
+class IPlannerMap:
+    grid: Grid2D
+    cost: np.ndarray
+    obstacle_points: np.ndarray
+    free_points: np.ndarray
+    inflated_obstacle: np.ndarray
+
+
+def iplanner_grid(obstacle_xy: np.ndarray, cfg: CostConfig) -> Grid2D:
+    """iPlanner's grid: obstacle bounds grown by the clear distance, cell counts rounded up to
+    multiples of 10, centred on the obstacles."""
+    return grid_around(obstacle_xy.min(axis=0), obstacle_xy.max(axis=0), cfg.resolution_m,
+                       cfg.clear_distance_m, multiple=10)
+
+
+def iplanner_prepare_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.ndarray:
+    """Step 1's obstacle filtering: Open3D voxel downsampling, then statistical outliers."""
+    import open3d as o3d
+
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obstacle_pts.astype(np.float64)))
+    pcd = pcd.voxel_down_sample(cfg.resolution_m)
+    if len(pcd.points) > cfg.iplanner_outlier_neighbors:
+        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.iplanner_outlier_neighbors,
+                                                std_ratio=cfg.iplanner_outlier_std)
+    return np.asarray(pcd.points)
+
+
+def iplanner_cost(obstacle_pts: np.ndarray, free_pts: np.ndarray, cfg: CostConfig,
+                  prepared: bool = False) -> IPlannerMap:
+    """iPlanner's cost recipe (steps 1-6 of FORMATS.md section 2)."""
+    if len(obstacle_pts) == 0:
+        raise DataError("no obstacle points: iPlanner's map is defined by the obstacles' bounds")
+    obs = obstacle_pts if prepared else iplanner_prepare_obstacles(obstacle_pts, cfg)
+    if len(obs) == 0:
+        raise DataError("no obstacle points left after outlier removal")
+    grid = iplanner_grid(obs[:, :2], cfg)
+    sigma = cfg.iplanner_sigma_cells
+    # 3. inflated obstacles
+    obs_grid = np.zeros(grid.shape)
+    ij = grid.cell_of(obs[:, :2])
+    ij = ij[grid.inside(ij)]
+    obs_grid[ij[:, 0], ij[:, 1]] = 1.0
+    obs_grid = ndimage.gaussian_filter(obs_grid, sigma=cfg.robot_radius_m / cfg.resolution_m)
+    obs_grid /= obs_grid.max() + 1e-5
+    inflated = obs_grid > 0.3
+    # 4. free space
+    free_grid = np.ones(grid.shape)
+    if len(free_pts):
+        fij = grid.cell_of(free_pts[:, :2])
+        fij = fij[grid.inside(fij)]
+        free_grid[fij[:, 0], fij[:, 1]] = 0.0
+    free_grid = ndimage.gaussian_filter(free_grid, sigma=sigma)
+    mx = free_grid.max()
+    if mx > 0:
+        free_grid /= mx
+    free_grid[free_grid < 0.7] = 0.0
+    free_grid[inflated] = 1.0
+    # 5. distance (cells) of every non-free cell to the nearest free cell
+    dist = ndimage.distance_transform_edt(free_grid) if (free_grid == 0).any() else \
+        np.full(grid.shape, float(max(grid.shape)))
+    # 6. smooth and compress
+    cost = np.log(ndimage.gaussian_filter(dist, sigma=sigma) + 1.00001)
+    return IPlannerMap(grid, cost.astype(np.float32), obs, free_pts, inflated)

@@ -1,0 +1,143 @@
+"""Point cloud -> CostMap: terrain analysis, occupancy, ESDF, ground height and cost."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ipmap import __version__
+from ipmap.config import to_dict
+from ipmap.cost_models import CostConfig, esdf_cost, iplanner_cost, iplanner_prepare_obstacles
+from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, grid_around
+from ipmap.errors import DataError
+from ipmap.esdf import esdf_3d, signed_distance
+from ipmap.terrain import TerrainConfig, classify
+
+
+@dataclass
+class MapConfig:
+    """Everything that shapes a cost map."""
+
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    esdf_3d: bool = False
+    """Also compute the 3-D signed distance over the fused voxel grid."""
+    esdf_3d_voxel_m: float | None = None
+    """3-D ESDF voxel size (default: the 2-D resolution)."""
+    esdf_3d_margin_m: float = 0.5
+    """3-D ESDF volume = cloud bounds grown by this."""
+    frame: str = "world"
+
+
+def occupancy_grid(grid: Grid2D, obstacle_pts: np.ndarray, ground_pts: np.ndarray,
+                   min_obstacle_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """(occupancy int8, obstacle point count per cell)."""
+    counts = np.zeros(grid.shape, dtype=np.int32)
+    ij = grid.cell_of(obstacle_pts[:, :2])
+    ij = ij[grid.inside(ij)]
+    np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
+    occ = np.full(grid.shape, UNKNOWN, dtype=np.int8)
+    gij = grid.cell_of(ground_pts[:, :2])
+    gij = gij[grid.inside(gij)]
+    occ[gij[:, 0], gij[:, 1]] = FREE
+    occ[counts >= min_obstacle_points] = OBSTACLE
+    return occ, counts
+
+
+@dataclass
+class MapTimings:
+    seconds: dict[str, float] = field(default_factory=dict)
+
+    def lap(self, name: str, t0: float) -> float:
+        t = time.perf_counter()
+        self.seconds[name] = round(t - t0, 4)
+        return t
+
+
+def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
+                   base_heights: np.ndarray | None = None,
+                   voxel_coords: np.ndarray | None = None, voxel_m: float | None = None,
+                   trajectory_xyz: np.ndarray | None = None,
+                   metadata: dict | None = None) -> tuple[CostMap, dict]:
+    """Build every layer from a world point cloud. Returns (map, summary with timings)."""
+    cfg = cfg or MapConfig()
+    cc = cfg.cost
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise DataError("the point cloud is empty (or all points are invalid)")
+    tm = MapTimings()
+    t = time.perf_counter()
+    # Terrain analysis runs on a grid over all the data.
+    data_grid = grid_around(pts[:, :2].min(0), pts[:, :2].max(0), cc.resolution_m,
+                            cc.clear_distance_m)
+    terr = classify(pts, data_grid, cfg.terrain, base_heights)
+    obstacle_pts, ground_pts = pts[terr.obstacle], pts[terr.ground]
+    if len(obstacle_pts) == 0:
+        raise DataError(
+            f"no obstacle points ({cfg.terrain.mode} terrain: nothing between "
+            f"{'the ground band' if cfg.terrain.mode == 'absolute' else cfg.terrain.obstacle_height_m} "
+            f"and the robot height): check the frame's z axis and --robot-height")
+    if len(ground_pts) == 0:
+        raise DataError(f"no ground points ({cfg.terrain.mode} terrain): is z up?")
+    t = tm.lap("terrain", t)
+    if cc.model == "iplanner":
+        obs_f = iplanner_prepare_obstacles(obstacle_pts, cc)
+        ip = iplanner_cost(obs_f, ground_pts, cc, prepared=True)
+        grid, cost = ip.grid, ip.cost
+        ground_height = _resample_ground(terr.ground_height, data_grid, grid)
+    elif cc.model == "esdf":
+        grid = data_grid
+        ground_height = terr.ground_height
+        cost = None
+    else:
+        raise DataError(f"unknown cost model {cc.model!r} (iplanner or esdf)")
+    occ, counts = occupancy_grid(grid, obstacle_pts, ground_pts, cc.min_obstacle_points)
+    t = tm.lap("occupancy", t)
+    sdf = signed_distance(occ == OBSTACLE, grid.resolution_m)
+    t = tm.lap("esdf_2d", t)
+    if cost is None:
+        cost = esdf_cost(sdf, occ == UNKNOWN, cc)
+    t = tm.lap("cost", t)
+    cm = CostMap(grid, {"occupancy": occ, "esdf": sdf, "ground_height": ground_height,
+                        "cost": cost, "obstacle_points": counts}, frame=cfg.frame)
+    if cfg.esdf_3d:
+        if voxel_coords is None or voxel_m is None:
+            vm = cfg.esdf_3d_voxel_m or cc.resolution_m
+            voxel_coords = np.unique(np.floor(pts / vm).astype(np.int64), axis=0)
+            voxel_m = vm
+        margin = cfg.esdf_3d_margin_m
+        cm.esdf3d, cm.esdf3d_origin = esdf_3d(voxel_coords, voxel_m, pts.min(0) - margin,
+                                              pts.max(0) + margin)
+        cm.esdf3d_voxel_m = voxel_m
+        t = tm.lap("esdf_3d", t)
+    cm.trajectory_xyz = trajectory_xyz
+    cm.metadata = {"ipmap_version": __version__, "map_config": to_dict(cfg), **(metadata or {})}
+    summary = {
+        "grid_cells": f"{grid.shape[0]} x {grid.shape[1]}",
+        "extent_m": f"{grid.extent_m[0]:.2f} x {grid.extent_m[1]:.2f}",
+        "resolution_m": grid.resolution_m,
+        "origin_xy_m": [round(float(v), 4) for v in grid.origin_xy],
+        "points": int(len(pts)),
+        "obstacle_points": int(len(obstacle_pts)),
+        "ground_points": int(len(ground_pts)),
+        "cells_obstacle_free_unknown": [int((occ == OBSTACLE).sum()), int((occ == FREE).sum()),
+                                        int((occ == UNKNOWN).sum())],
+        "cost_model": cc.model,
+        "terrain": cfg.terrain.mode,
+        "stage_seconds": tm.seconds,
+    }
+    cm.metadata["summary"] = summary
+    return cm, summary
+
+
+def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D) -> np.ndarray:
+    """Nearest-cell transfer of a layer between two grids of the same resolution."""
+    xs, ys = dst.cell_centres()
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    ij = src.cell_of(np.stack([X, Y], -1))
+    ij[..., 0] = np.clip(ij[..., 0], 0, src.shape[0] - 1)
+    ij[..., 1] = np.clip(ij[..., 1], 0, src.shape[1] - 1)
+    return height[ij[..., 0], ij[..., 1]].astype(np.float32)

@@ -1,0 +1,124 @@
+"""Terrain analysis: which points are obstacles, which are ground, and how high the ground is.
+
+Two modes:
+
+* ``absolute`` is iPlanner's rule: obstacle if ``ground_band < z < 1.5 h``, ground if
+  ``|z| < ground_band``, with ``h`` the mean height of the robot base (FORMATS.md section 2).
+  It assumes the world z = 0 plane is the floor.
+* ``relative`` estimates a ground elevation per cell, then classifies each point by its
+  height above local ground, so slopes, ramps and odometry frames whose z = 0 is not the
+  floor work. Ground estimation follows the idea of the CMU exploration stack's terrain
+  analysis (a low quantile of z per planar cell), made robust to object tops by accepting
+  a cell as ground only when it is not higher than the lowest cell around it by more than
+  a slope allowance; other cells take the elevation of the nearest ground cell.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+
+from ipmap.costmap import Grid2D
+from ipmap.errors import DataError
+
+
+@dataclass
+class TerrainConfig:
+    """Obstacle / ground classification."""
+
+    mode: str = "relative"
+    """``relative`` (ground-relative, default) or ``absolute`` (iPlanner's rule)."""
+    obstacle_height_m: float = 0.2
+    """relative: points higher than this above local ground are obstacles ..."""
+    robot_height_m: float = 0.7
+    """... up to this height; higher points (ceilings, overhangs) are not obstacles."""
+    ground_quantile: float = 0.1
+    """relative: the low quantile of z in a cell taken as its ground candidate."""
+    ground_window_m: float = 3.0
+    """relative: neighbourhood over which a ground cell must be among the lowest."""
+    max_slope: float = 0.25
+    """relative: steepest ground accepted (rise over run) inside that neighbourhood."""
+    ground_tolerance_m: float = 0.1
+    """relative: extra height allowance for ground candidates (sensor noise)."""
+    ground_band_m: float = 0.25
+    """absolute: |z| below this is ground, obstacles start above it."""
+    base_height_m: float | None = None
+    """absolute: mean base height h (from odometry when None and known, else robot height)."""
+
+
+@dataclass
+class TerrainResult:
+    obstacle: np.ndarray
+    """(N,) bool per point."""
+    ground: np.ndarray
+    """(N,) bool per point (traversable surface)."""
+    ground_height: np.ndarray
+    """Grid-shaped ground elevation, metres (zeros in absolute mode)."""
+    height_above_ground: np.ndarray
+    """(N,) per point."""
+
+
+def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
+                       q: float) -> np.ndarray:
+    """Per-cell q-quantile of z (NaN for empty cells), vectorised via one lexsort."""
+    lin = ij[:, 0] * shape[1] + ij[:, 1]
+    order = np.lexsort((z, lin))
+    lin_s, z_s = lin[order], z[order]
+    starts = np.flatnonzero(np.concatenate(([True], lin_s[1:] != lin_s[:-1])))
+    counts = np.diff(np.append(starts, len(lin_s)))
+    pick = starts + np.floor(q * (counts - 1)).astype(np.int64)
+    out = np.full(shape[0] * shape[1], np.nan)
+    out[lin_s[starts]] = z_s[pick]
+    return out.reshape(shape)
+
+
+def estimate_ground(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig) -> np.ndarray:
+    """Ground elevation per cell (metres), from all points of a cloud."""
+    ij = grid.cell_of(points[:, :2])
+    ok = grid.inside(ij)
+    low = _cell_low_quantile(ij[ok], points[ok, 2], grid.shape, cfg.ground_quantile)
+    seen = np.isfinite(low)
+    if not seen.any():
+        raise DataError("no points inside the map grid: cannot estimate the ground")
+    w = max(3, int(round(cfg.ground_window_m / grid.resolution_m)) | 1)
+    filled = np.where(seen, low, np.inf)
+    local_min = ndimage.minimum_filter(filled, size=w, mode="nearest")
+    allowance = cfg.ground_tolerance_m + cfg.max_slope * cfg.ground_window_m / 2
+    is_ground = seen & (low - local_min <= allowance)
+    if not is_ground.any():
+        raise DataError("no ground found: every cell is far above its neighbourhood minimum")
+    _, idx = ndimage.distance_transform_edt(~is_ground, return_indices=True)
+    ground = low[idx[0], idx[1]]
+    # Light smoothing keeps ramps linear and removes per-cell quantile noise.
+    return ndimage.gaussian_filter(ground, sigma=1.0, mode="nearest")
+
+
+def classify(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig,
+             base_heights: np.ndarray | None = None) -> TerrainResult:
+    """Classify points into obstacle / ground (and neither: overhangs, noise below ground)."""
+    if len(points) == 0:
+        raise DataError("the point cloud is empty: nothing to classify")
+    z = points[:, 2]
+    if cfg.mode == "absolute":
+        h = cfg.base_height_m
+        if h is None:
+            h = float(np.mean(base_heights)) if base_heights is not None and len(base_heights) \
+                else cfg.robot_height_m / 1.5
+        band = cfg.ground_band_m
+        obstacle = (z > band) & (z < 1.5 * h)
+        ground = (z > -band) & (z < band)
+        ground_height = np.zeros(grid.shape)
+        hag = z.copy()
+    elif cfg.mode == "relative":
+        ground_height = estimate_ground(points, grid, cfg)
+        ij = grid.cell_of(points[:, :2])
+        ij[:, 0] = np.clip(ij[:, 0], 0, grid.shape[0] - 1)
+        ij[:, 1] = np.clip(ij[:, 1], 0, grid.shape[1] - 1)
+        hag = z - ground_height[ij[:, 0], ij[:, 1]]
+        obstacle = (hag > cfg.obstacle_height_m) & (hag < cfg.robot_height_m)
+        ground = np.abs(hag) <= cfg.obstacle_height_m
+    else:
+        raise DataError(f"unknown terrain mode {cfg.mode!r} (absolute or relative)")
+    return TerrainResult(obstacle, ground, ground_height.astype(np.float32), hag)
