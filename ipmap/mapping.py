@@ -76,10 +76,11 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     terr = classify(pts, data_grid, cfg.terrain, base_heights)
     obstacle_pts, ground_pts = pts[terr.obstacle], pts[terr.ground]
     if len(obstacle_pts) == 0:
+        low = ("the ground band" if cfg.terrain.mode == "absolute"
+               else f"{cfg.terrain.obstacle_height_m} m above ground")
         raise DataError(
-            f"no obstacle points ({cfg.terrain.mode} terrain: nothing between "
-            f"{'the ground band' if cfg.terrain.mode == 'absolute' else cfg.terrain.obstacle_height_m} "
-            f"and the robot height): check the frame's z axis and --robot-height")
+            f"no obstacle points ({cfg.terrain.mode} terrain: nothing between {low} and the "
+            f"robot height): check the frame's z axis and --robot-height")
     if len(ground_pts) == 0:
         raise DataError(f"no ground points ({cfg.terrain.mode} terrain): is z up?")
     t = tm.lap("terrain", t)

@@ -93,6 +93,46 @@ class SceneSpec:
             out[s:s + chunk] = d
         return out
 
+    def obstacles_between(self, z_lo: float, z_hi: float) -> tuple[list[Box], list[Cylinder]]:
+        """Primitives with some part between z_lo and z_hi above the local ground."""
+        def hits(lo: float, hi: float, g: float) -> bool:
+            return hi > g + z_lo and lo < g + z_hi
+
+        boxes = [b for b in self.boxes
+                 if hits(b.lo[2], b.hi[2], float(self.ground_height((b.lo[0] + b.hi[0]) / 2)))]
+        cyls = [c for c in self.cylinders
+                if hits(c.z_lo, c.z_hi, float(self.ground_height(c.x)))]
+        return boxes, cyls
+
+    def footprint_closest(self, xy: np.ndarray, z_lo: float = 0.2, z_hi: float = 0.7,
+                          ) -> tuple[np.ndarray, np.ndarray]:
+        """(signed 2-D distance, closest footprint point) from each xy to the footprints of
+        the primitives reaching into [z_lo, z_hi] above ground (negative inside)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        best = np.full(len(xy), np.inf)
+        closest = np.full((len(xy), 2), np.nan)
+        boxes, cyls = self.obstacles_between(z_lo, z_hi)
+        for b in boxes:
+            lo, hi = np.asarray(b.lo[:2]), np.asarray(b.hi[:2])
+            q = np.abs(xy - (lo + hi) / 2) - (hi - lo) / 2
+            sd = np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+            cp = np.clip(xy, lo, hi)
+            better = sd < best
+            best[better], closest[better] = sd[better], cp[better]
+        for c in cyls:
+            v = xy - (c.x, c.y)
+            n = np.linalg.norm(v, axis=1)
+            sd = n - c.radius
+            cp = np.array([c.x, c.y]) + v / np.maximum(n, 1e-12)[:, None] * c.radius
+            better = sd < best
+            best[better], closest[better] = sd[better], cp[better]
+        return best, closest
+
+    def footprint_distance(self, xy: np.ndarray, z_lo: float = 0.2, z_hi: float = 0.7,
+                           ) -> np.ndarray:
+        """Signed 2-D distance to the nearest obstacle footprint (see footprint_closest)."""
+        return self.footprint_closest(xy, z_lo, z_hi)[0]
+
     # robot path ---------------------------------------------------------------------
     def base_poses(self, n_frames: int) -> np.ndarray:
         """(N, 4, 4) world-from-base poses along the loop, yaw along travel, pitch with the

@@ -36,9 +36,9 @@ class TerrainConfig:
     """... up to this height; higher points (ceilings, overhangs) are not obstacles."""
     ground_quantile: float = 0.1
     """relative: the low quantile of z in a cell taken as its ground candidate."""
-    ground_window_m: float = 3.0
+    ground_window_m: float = 4.0
     """relative: neighbourhood over which a ground cell must be among the lowest."""
-    max_slope: float = 0.25
+    max_slope: float = 0.15
     """relative: steepest ground accepted (rise over run) inside that neighbourhood."""
     ground_tolerance_m: float = 0.1
     """relative: extra height allowance for ground candidates (sensor noise)."""
