@@ -68,7 +68,8 @@ def main() -> None:
     full = run_child(folder, args.frames)
     quarter = run_child(folder, args.frames // 4)
     n = args.frames
-    print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s ({t_decode / n * 1e3:.2f} ms/frame)")
+    print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s "
+          f"({t_decode / n * 1e3:.2f} ms/frame)")
     print(f"fuse (decode + back-project + voxelise): {full['seconds']:.2f} s "
           f"({full['seconds'] / n * 1e3:.2f} ms/frame), {full['points'] / 1e6:.0f} M points -> "
           f"{full['voxels'] / 1e6:.2f} M voxels")

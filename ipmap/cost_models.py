@@ -93,7 +93,8 @@ def iplanner_grid(obstacle_xy: np.ndarray, cfg: CostConfig) -> Grid2D:
 
 def iplanner_prepare_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.ndarray:
     """Step 1's obstacle filtering: Open3D voxel downsampling, then statistical outliers."""
-    import open3d as o3d
+    from ipmap._o3d import o3d as _load_o3d
+    o3d = _load_o3d()
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obstacle_pts.astype(np.float64)))
     pcd = pcd.voxel_down_sample(cfg.resolution_m)

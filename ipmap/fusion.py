@@ -333,7 +333,8 @@ def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | No
 
 def remove_outliers(pts: np.ndarray, nb_neighbors: int, std_ratio: float) -> np.ndarray:
     """Indices of the points Open3D's statistical outlier removal keeps."""
-    import open3d as o3d
+    from ipmap._o3d import o3d as _load_o3d
+    o3d = _load_o3d()
 
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     _, idx = pcd.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
@@ -342,7 +343,8 @@ def remove_outliers(pts: np.ndarray, nb_neighbors: int, std_ratio: float) -> np.
 
 def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None) -> FusionResult:
     """Integrate frames into an Open3D VoxelBlockGrid TSDF and extract its surface points."""
-    import open3d as o3d
+    from ipmap._o3d import o3d as _load_o3d
+    o3d = _load_o3d()
     import open3d.core as o3c
 
     t0 = time.perf_counter()
@@ -398,7 +400,8 @@ def write_ply(path, points: np.ndarray) -> None:
     import os
     from pathlib import Path
 
-    import open3d as o3d
+    from ipmap._o3d import o3d as _load_o3d
+    o3d = _load_o3d()
 
     path = Path(path)
     if len(points) == 0:
@@ -415,7 +418,8 @@ def read_ply(path) -> np.ndarray:
     """Points (N, 3) float64 of a PLY file; a clear error when unreadable or empty."""
     from pathlib import Path
 
-    import open3d as o3d
+    from ipmap._o3d import o3d as _load_o3d
+    o3d = _load_o3d()
 
     from ipmap.errors import InputError
 
@@ -429,6 +433,7 @@ def read_ply(path) -> np.ndarray:
     pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise InputError(f"{path}: PLY holds no points (or could not be parsed)")
-    if not np.all(np.isfinite(pts)):
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise InputError(f"{path}: PLY holds no points with finite coordinates")
     return pts

@@ -37,7 +37,8 @@ def occupancy_grid(grid: Grid2D, obstacle_pts: np.ndarray, ground_pts: np.ndarra
     counts = np.zeros(grid.shape, dtype=np.int32)
     ij = grid.cell_of(obstacle_pts[:, :2])
     ij = ij[grid.inside(ij)]
-    np.add.at(counts, (ij[:, 0], ij[:, 1]), 1)
+    counts += np.bincount(ij[:, 0] * grid.shape[1] + ij[:, 1],
+                          minlength=counts.size).reshape(grid.shape).astype(np.int32)
     occ = np.full(grid.shape, UNKNOWN, dtype=np.int8)
     gij = grid.cell_of(ground_pts[:, :2])
     gij = gij[grid.inside(gij)]
@@ -86,6 +87,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     t = tm.lap("terrain", t)
     if cc.model == "iplanner":
         obs_f = iplanner_prepare_obstacles(obstacle_pts, cc)
+        t = tm.lap("iplanner_obstacle_filter", t)
         ip = iplanner_cost(obs_f, ground_pts, cc, prepared=True)
         grid, cost = ip.grid, ip.cost
         ground_height = _resample_ground(terr.ground_height, data_grid, grid)
@@ -95,6 +97,8 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
         cost = None
     else:
         raise DataError(f"unknown cost model {cc.model!r} (iplanner or esdf)")
+    if cc.model == "iplanner":
+        t = tm.lap("iplanner_cost", t)
     occ, counts = occupancy_grid(grid, obstacle_pts, ground_pts, cc.min_obstacle_points)
     t = tm.lap("occupancy", t)
     sdf = signed_distance(occ == OBSTACLE, grid.resolution_m)

@@ -255,7 +255,8 @@ def make_scene(seed: int = 0, ramp: bool = False, n_boxes: int = 24, n_pillars: 
 
 def build_raycasting_scene(spec: SceneSpec):
     """An Open3D RaycastingScene of the ground mesh and every primitive."""
-    import open3d as o3d
+    from ipmap._o3d import o3d as _load_o3d
+    o3d = _load_o3d()
 
     scene = o3d.t.geometry.RaycastingScene()
     E = spec.half_extent_m + 2.0

@@ -62,16 +62,38 @@ class TerrainResult:
 
 def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
                        q: float) -> np.ndarray:
-    """Per-cell q-quantile of z (NaN for empty cells), vectorised via one lexsort."""
+    """Per-cell q-quantile of z (NaN for empty cells), vectorised with one integer sort.
+
+    z is quantised to 1 mm and packed below the cell index, so a single ``np.sort`` of int64
+    keys orders points by (cell, z); a lexsort of two arrays is several times slower.
+    """
     lin = ij[:, 0] * shape[1] + ij[:, 1]
-    order = np.lexsort((z, lin))
-    lin_s, z_s = lin[order], z[order]
-    starts = np.flatnonzero(np.concatenate(([True], lin_s[1:] != lin_s[:-1])))
-    counts = np.diff(np.append(starts, len(lin_s)))
+    z0 = float(z.min())
+    zq = np.round((z - z0) * 1000.0).astype(np.int64)
+    bits = max(1, int(zq.max()).bit_length())
+    keys = np.sort((lin << bits) | zq)
+    cell = keys >> bits
+    starts = np.flatnonzero(np.concatenate(([True], cell[1:] != cell[:-1])))
+    counts = np.diff(np.append(starts, len(cell)))
     pick = starts + np.floor(q * (counts - 1)).astype(np.int64)
     out = np.full(shape[0] * shape[1], np.nan)
-    out[lin_s[starts]] = z_s[pick]
+    out[cell[starts]] = (keys[pick] & ((1 << bits) - 1)) / 1000.0 + z0
     return out.reshape(shape)
+
+
+def _window_min(a: np.ndarray, window_cells: float, block: int = 4) -> np.ndarray:
+    """Minimum over a square window of ~window_cells, computed on ``block``-times coarser
+    cells (min-pooled) so that large windows stay cheap; the window is rounded up to whole
+    blocks, which only makes the neighbourhood slightly larger."""
+    if window_cells < 4 * block:
+        return ndimage.minimum_filter(a, size=max(3, int(round(window_cells)) | 1), mode="nearest")
+    nx, ny = a.shape
+    px, py = (-nx) % block, (-ny) % block
+    padded = np.pad(a, ((0, px), (0, py)), mode="edge")
+    coarse = padded.reshape(padded.shape[0] // block, block, -1, block).min(axis=(1, 3))
+    w = int(np.ceil(window_cells / block)) | 1
+    coarse = ndimage.minimum_filter(coarse, size=w, mode="nearest")
+    return np.repeat(np.repeat(coarse, block, axis=0), block, axis=1)[:nx, :ny]
 
 
 def estimate_ground(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig) -> np.ndarray:
@@ -82,9 +104,8 @@ def estimate_ground(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig) -> np.
     seen = np.isfinite(low)
     if not seen.any():
         raise DataError("no points inside the map grid: cannot estimate the ground")
-    w = max(3, int(round(cfg.ground_window_m / grid.resolution_m)) | 1)
     filled = np.where(seen, low, np.inf)
-    local_min = ndimage.minimum_filter(filled, size=w, mode="nearest")
+    local_min = _window_min(filled, cfg.ground_window_m / grid.resolution_m)
     allowance = cfg.ground_tolerance_m + cfg.max_slope * cfg.ground_window_m / 2
     is_ground = seen & (low - local_min <= allowance)
     if not is_ground.any():

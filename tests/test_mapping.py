@@ -100,7 +100,6 @@ def test_occupancy_finds_every_tall_obstacle_and_no_phantoms(garage, garage_map)
 def test_low_boxes_and_overhangs_are_free(garage, garage_map):
     _, _, spec = garage
     cm = garage_map
-    occ = cm.layer("occupancy")
     tall = lambda xy: spec.footprint_distance(xy, 0.2, 0.7)  # noqa: E731
     checked = 0
     for b in spec.boxes:

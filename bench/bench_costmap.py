@@ -1,0 +1,94 @@
+"""Cost map stage timings on the synthetic scene.
+
+Fuses the garage (default 1000 frames), tiles the cloud 2x2 to cover a >= 40 m x 40 m map,
+then times terrain analysis + 2-D layers at 0.05 m, and the 3-D ESDF of a 20 m x 20 m x 4 m
+volume at 0.05 m. A naive scipy-only pipeline (binned_statistic_2d per-cell minimum with a
+generic_filter neighbourhood, the same EDT) runs in the same process for the ratio.
+
+    python bench/bench_costmap.py [--frames 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def naive_pipeline(pts: np.ndarray, res: float) -> float:
+    from scipy import ndimage, stats
+
+    t0 = time.perf_counter()
+    lo, hi = pts[:, :2].min(0) - 1, pts[:, :2].max(0) + 1
+    nx, ny = np.ceil((hi - lo) / res).astype(int)
+    low, _, _, _ = stats.binned_statistic_2d(pts[:, 0], pts[:, 1], pts[:, 2], "min",
+                                             bins=[nx, ny], range=[[lo[0], hi[0]], [lo[1], hi[1]]])
+    filled = np.where(np.isfinite(low), low, np.inf)
+    local_min = ndimage.generic_filter(filled, np.min, size=9, mode="nearest")
+    ground = np.where(np.isfinite(low) & (low - local_min < 0.4), low, np.nan)
+    _, idx = ndimage.distance_transform_edt(np.isnan(ground), return_indices=True)
+    g = ground[idx[0], idx[1]]
+    ij = np.clip(((pts[:, :2] - lo) / res).astype(int), 0, [nx - 1, ny - 1])
+    hag = pts[:, 2] - g[ij[:, 0], ij[:, 1]]
+    obst = np.zeros((nx, ny), bool)
+    sel = (hag > 0.2) & (hag < 0.7)
+    obst[ij[sel, 0], ij[sel, 1]] = True
+    ndimage.distance_transform_edt(~obst)
+    ndimage.distance_transform_edt(obst)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
+    args = ap.parse_args()
+    from ipmap.config import FusionConfig
+    from ipmap.esdf import esdf_3d
+    from ipmap.fusion import fuse
+    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.sources import open_source
+    from ipmap.synth import write_demo_scene
+
+    folder = args.workdir / f"garage_{args.frames}"
+    if not (folder / "depth" / f"{args.frames - 1}.png").is_file():
+        write_demo_scene(folder, seed=0, n_frames=args.frames)
+    t = time.perf_counter()
+    res = fuse(open_source(folder), FusionConfig(voxel_size_m=0.05))
+    t_fuse = time.perf_counter() - t
+    span = res.points[:, :2].max(0) - res.points[:, :2].min(0) + 0.5
+    tiles = [res.points + [dx * span[0], dy * span[1], 0] for dx in (0, 1) for dy in (0, 1)]
+    big = np.vstack(tiles)
+    ext = big[:, :2].max(0) - big[:, :2].min(0)
+    print(f"fusion of {args.frames} frames: {t_fuse:.2f} s, {len(res.points) / 1e6:.2f} M voxels")
+    print(f"tiled cloud: {len(big) / 1e6:.2f} M points, {ext[0]:.1f} m x {ext[1]:.1f} m")
+    for model in ("esdf", "iplanner"):
+        cfg = MapConfig()
+        cfg.cost.model = model
+        t = time.perf_counter()
+        _, summary = build_cost_map(big, cfg)
+        total = time.perf_counter() - t
+        st = summary["stage_seconds"]
+        print(f"  {model:8s} map {summary['grid_cells']} cells: total {total:.3f} s "
+              f"({', '.join(f'{k} {v:.3f}' for k, v in st.items())})")
+    t_naive = naive_pipeline(big, 0.05)
+    cfg = MapConfig()
+    t = time.perf_counter()
+    build_cost_map(big, cfg)
+    t_ours = time.perf_counter() - t
+    print(f"  naive scipy-only terrain + ESDF: {t_naive:.3f} s; ipmap esdf pipeline "
+          f"{t_ours:.3f} s; ratio naive / ipmap = {t_naive / t_ours:.1f}")
+    # 3-D ESDF of a 20 x 20 x 4 m volume at 0.05 m
+    lo = np.array([-10.0, -10.0, -0.5])
+    hi = lo + [20.0, 20.0, 4.0]
+    vox = res.voxel_coords
+    t = time.perf_counter()
+    sdf, _ = esdf_3d(vox, 0.05, lo, hi)
+    print(f"3-D ESDF {sdf.shape[0]}x{sdf.shape[1]}x{sdf.shape[2]} "
+          f"({sdf.size / 1e6:.1f} M voxels): {time.perf_counter() - t:.2f} s")
+
+
+if __name__ == "__main__":
+    main()
