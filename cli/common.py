@@ -30,10 +30,10 @@ def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float
 def source_options(f: Callable) -> Callable:
     """Options every command that reads a SOURCE takes; they fill a SourceConfig."""
     opts = [
-        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes", "bag"]),
+        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes"]),
                      help="Force the source kind instead of auto-detecting it."),
         click.option("--intrinsics", metavar="FX,FY,CX,CY",
-                     help="Intrinsics for sources without them (TUM, bags without CameraInfo)."),
+                     help="Intrinsics for sources without them (TUM)."),
         click.option("--iplanner-compat", is_flag=True,
                      help="iPlanner's own pose approximation (unrotated extrinsic, flat ground)."),
         click.option("--no-flat-ground", is_flag=True,
@@ -47,14 +47,6 @@ def source_options(f: Callable) -> Callable:
                      help="Keyframes: minimum camera motion, metres."),
         click.option("--min-rotation", type=float, default=0.0,
                      help="Keyframes: minimum camera rotation, degrees."),
-        click.option("--depth-topic", help="Bag: depth image topic."),
-        click.option("--camera-info-topic", help="Bag: CameraInfo topic."),
-        click.option("--pose-topic", help="Bag: Odometry / PoseStamped topic (default: TF)."),
-        click.option("--world-frame", help="Bag: TF world frame."),
-        click.option("--camera-frame", help="Bag: camera optical frame (default: image frame_id)."),
-        click.option("--extrinsic", metavar="QX,QY,QZ,QW,X,Y,Z",
-                     help="Bag: pose-topic frame to camera transform."),
-        click.option("--log-time", is_flag=True, help="Bag: sync by log time, not header stamps."),
     ]
     for opt in reversed(opts):
         f = opt(f)
@@ -73,13 +65,6 @@ def source_config(kw: dict) -> SourceConfig:
         max_frames=kw.pop("max_frames"),
         min_translation_m=kw.pop("min_translation"),
         min_rotation_deg=kw.pop("min_rotation"),
-        depth_topic=kw.pop("depth_topic"),
-        camera_info_topic=kw.pop("camera_info_topic"),
-        pose_topic=kw.pop("pose_topic"),
-        world_frame=kw.pop("world_frame"),
-        camera_frame=kw.pop("camera_frame"),
-        extrinsic=parse_floats(kw.pop("extrinsic"), (7,), "--extrinsic"),
-        use_log_time=kw.pop("log_time"),
     )
 
 

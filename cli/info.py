@@ -17,7 +17,7 @@ from ipmap.info import describe
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @handle_errors
 def info_cmd(path, as_json, **kw):
-    """Describe PATH: a source folder or bag, a PLY cloud, a map directory or a dataset."""
+    """Describe PATH: a source folder, a PLY cloud or a map directory."""
     cfg = source_config(kw)
     out = describe(path, cfg)
     if as_json:

@@ -16,9 +16,9 @@ class SourceConfig:
     """How to read a recording."""
 
     source_type: str | None = None
-    """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``bag``); auto-detect if None."""
+    """Force a source kind (``iplanner``, ``tum``, ``7scenes``); auto-detect if None."""
     intrinsics: tuple[float, float, float, float] | None = None
-    """fx, fy, cx, cy in pixels, for sources that carry none (TUM, bags without CameraInfo)."""
+    """fx, fy, cx, cy in pixels, for sources that carry none (TUM)."""
     iplanner_compat: bool = False
     """Use iPlanner's own pose approximation (unrotated extrinsic translation, flat ground)."""
     flat_ground: bool | None = None
@@ -33,20 +33,6 @@ class SourceConfig:
     """Keyframes: skip frames until the camera moved this far (0 = off)."""
     min_rotation_deg: float = 0.0
     """Keyframes: or turned this much (0 = off)."""
-    depth_topic: str | None = None
-    """Bags: depth image topic (auto-detected if None)."""
-    camera_info_topic: str | None = None
-    """Bags: CameraInfo topic (auto-detected if None)."""
-    pose_topic: str | None = None
-    """Bags: Odometry / PoseStamped topic; None = use TF (or auto-detect)."""
-    world_frame: str | None = None
-    """Bags: TF world frame (auto-detected root if None)."""
-    camera_frame: str | None = None
-    """Bags: camera optical frame (the image header's frame_id if None)."""
-    extrinsic: tuple[float, ...] | None = None
-    """Bags: pose-topic child frame to camera, ``qx,qy,qz,qw,x,y,z`` (when not in /tf_static)."""
-    use_log_time: bool = False
-    """Bags: match by log (receive) time instead of header stamps."""
 
 
 @dataclass

@@ -49,7 +49,7 @@ class Sequence:
     """A recording: camera, per-frame poses and stamps, and a lazy depth reader."""
 
     kind: str
-    """Source kind (``iplanner``, ``tum``, ``7scenes``, ``bag``, ``synthetic``)."""
+    """Source kind (``iplanner``, ``tum``, ``7scenes``)."""
     path: str
     """Where it came from."""
     camera: Camera

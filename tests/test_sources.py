@@ -231,3 +231,9 @@ def test_bad_7scenes_pose(tmp_path):
 def test_source_errors_are_input_errors(tmp_path):
     with pytest.raises(InputError):
         open_source(tmp_path / "missing")
+
+
+def test_bag_input_is_a_clear_error(tmp_path):
+    bag = tmp_path / "rec.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n")
+    _fuse_fails(bag, tmp_path, "rec.bag", "not supported")

@@ -12,7 +12,7 @@ from ipmap.sources import iplanner, sevenscenes, tum
 
 FOLDER_KINDS = ("iplanner", "tum", "7scenes")
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
-KINDS = (*FOLDER_KINDS, "bag")
+KINDS = FOLDER_KINDS
 
 
 def is_bag(path: Path) -> bool:
@@ -28,16 +28,17 @@ def detect(path: Path) -> str:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if is_bag(path):
-        return "bag"
+        raise InputError(f"{path}: ROS bag input is not supported by this version of ipmap yet "
+                         f"(convert it to an iPlanner, TUM or 7-Scenes folder)")
     if not path.is_dir():
-        raise InputError(f"{path}: not a folder source or a bag (.bag, .db3, .mcap)")
+        raise InputError(f"{path}: not a source folder")
     for kind, module in (("iplanner", iplanner), ("tum", tum), ("7scenes", sevenscenes)):
         if module.looks_like(path):
             return kind
     raise InputError(
         f"{path}: not a known source (expected an iPlanner folder with depth/ and "
         f"odom_ground_truth.txt, a TUM folder with depth.txt and groundtruth.txt, a 7-Scenes "
-        f"folder with frame-*.depth.png, or a bag)"
+        f"folder with frame-*.depth.png)"
     )
 
 
@@ -48,22 +49,18 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
     kind = cfg.source_type or detect(paths[0])
     if kind not in KINDS:
         raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
-    if len(paths) > 1 and kind != "bag":
-        raise ConfigError("several inputs are only supported for ROS 1 bags")
+    if len(paths) > 1:
+        raise ConfigError("give one source folder")
     p = paths[0]
-    if kind != "bag" and not p.is_dir():
+    if not p.is_dir():
         raise InputError(f"{p}: not a folder (source type {kind})")
     if kind == "iplanner":
         seq = iplanner.open_folder(p, iplanner_compat=cfg.iplanner_compat,
                                    flat_ground=cfg.flat_ground)
     elif kind == "tum":
         seq = tum.open_folder(p, intrinsics=cfg.intrinsics, sync_tolerance_s=cfg.sync_tolerance_s)
-    elif kind == "7scenes":
-        seq = sevenscenes.open_folder(p)
     else:
-        from ipmap.sources import bag
-
-        seq = bag.open_bag(paths, cfg)
+        seq = sevenscenes.open_folder(p)
     if cfg.stride < 1:
         raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
     return seq.thin(
