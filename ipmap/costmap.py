@@ -117,7 +117,6 @@ class CostMap:
         shape = c.shape[:-1]
         c = c.reshape(-1, 2)
         i0 = np.floor(c).astype(np.int64)
-        f = c - i0
         nx, ny = arr.shape
         ok = (c[:, 0] >= 0) & (c[:, 0] <= nx - 1) & (c[:, 1] >= 0) & (c[:, 1] <= ny - 1)
         i0x = np.clip(i0[:, 0], 0, nx - 2) if nx > 1 else np.zeros(len(c), np.int64)
@@ -129,7 +128,6 @@ class CostMap:
         v = (arr[i0x, i0y] * (1 - fx) * (1 - fy) + arr[x1, i0y] * fx * (1 - fy)
              + arr[i0x, y1] * (1 - fx) * fy + arr[x1, y1] * fx * fy)
         v[~ok] = outside
-        del f
         return v.reshape(shape)
 
     def lookup(self, name: str, xy: np.ndarray, outside: float = np.nan) -> np.ndarray:

@@ -77,13 +77,10 @@ def describe(path, cfg: SourceConfig | None = None) -> dict:
         raise InputError(f"{path}: no such file or folder")
     if path.suffix.lower() == ".ply":
         return describe_ply(path)
-    try:
-        from ipmap import describe_hooks
-    except ImportError:  # pragma: no cover - hooks module always ships
-        describe_hooks = None
-    if describe_hooks is not None:
-        found = describe_hooks.describe(path)
-        if found is not None:
-            return found
+    from ipmap import describe_hooks
+
+    found = describe_hooks.describe(path)
+    if found is not None:
+        return found
     detect(path)
     return describe_source(path, cfg)
