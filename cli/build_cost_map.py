@@ -12,7 +12,7 @@ from cli.common import echo_summary, handle_errors, progress, source_config, sou
 from ipmap.config import FusionConfig, apply_overrides, load_config_file
 from ipmap.cost_models import CostConfig
 from ipmap.mapping import MapConfig
-from ipmap.pipeline import build_map
+from ipmap.pipeline import build_map, default_fusion_config
 from ipmap.terrain import TerrainConfig
 
 #: CLI option -> (config section, field). Options left unset keep the config file's value.
@@ -41,18 +41,13 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
             setattr(getattr(cfg, section), name, value)
     if kw.pop("esdf_3d"):
         cfg.esdf_3d = True
+    fusion_options = {k: v for k, v in (("voxel_size_m", kw.pop("voxel_size")),
+                                         ("min_depth_m", kw.pop("min_depth")),
+                                         ("max_depth_m", kw.pop("max_depth"))) if v is not None}
     fus = None
-    voxel = kw.pop("voxel_size")
-    if fusion_data or voxel is not None:
-        fus = apply_overrides(FusionConfig(), fusion_data or {}, f"{origin}: fusion")
-        if voxel is not None:
-            fus = dataclasses.replace(fus, voxel_size_m=voxel)
-    for name in ("min_depth", "max_depth"):
-        value = kw.pop(name)
-        if value is not None:
-            fus = dataclasses.replace(fus or FusionConfig(
-                voxel_size_m=cfg.cost.resolution_m * (0.9 if cfg.cost.model == "iplanner" else 1)),
-                **{f"{name}_m": value})
+    if fusion_data or fusion_options:
+        fus = apply_overrides(default_fusion_config(cfg), fusion_data or {}, f"{origin}: fusion")
+        fus = dataclasses.replace(fus, **fusion_options)
     return cfg, fus
 
 

@@ -18,22 +18,13 @@ from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write
                                             "esdf3d"]),
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
-@click.option("--env", help="Dataset: the environment to draw.")
 @click.option("--max-px", type=int, default=1400, show_default=True, help="Largest image side.")
 @handle_errors
-def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, env: str | None,
-               max_px: int):
+def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: int):
     """Render the map in PATH (a map directory or map.h5) top-down, north up."""
-    from ipmap import describe_hooks
-
+    cm = CostMap.load(path)
+    traj = cm.trajectory_xyz if trajectory else None
     pairs = None
-    if env is not None or describe_hooks.is_dataset(path):
-        cm, traj, pairs = describe_hooks.dataset_env_map(path, env)
-        trajectory = True
-    else:
-        cm = CostMap.load(path)
-        traj = cm.trajectory_xyz
-    traj = traj if trajectory else None
     if layer == "all":
         img = render_panel(cm, traj, pairs)
     elif layer == "esdf3d":

@@ -1,20 +1,10 @@
-"""Describers of ipmap's own outputs (maps; datasets later); None when the path is not one."""
+"""Describers of ipmap's own outputs (maps); None when the path is not one."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-
-from ipmap.errors import InputError
-
-
-def is_dataset(path: Path) -> bool:
-    return (Path(path) / "manifest.json").is_file()
-
-
-def dataset_env_map(path: Path, env: str | None):
-    raise InputError(f"{path}: not a dataset (no manifest.json)")
 
 
 def describe(path: Path) -> dict | None:

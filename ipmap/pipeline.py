@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 from ipmap import __version__
 from ipmap.config import FusionConfig, SourceConfig, to_dict
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
+from ipmap.iplanner_io import write_text_atomic
 from ipmap.sources import open_source
 
 
@@ -40,9 +40,7 @@ def fuse_source(source, output: Path | None, src_cfg: SourceConfig | None = None
             "summary": result.summary(),
         }
         side = output.with_suffix(output.suffix + ".json")
-        tmp = side.with_name(f".{side.name}.tmp{os.getpid()}")
-        tmp.write_text(json.dumps(meta, indent=1))
-        os.replace(tmp, side)
+        write_text_atomic(side, json.dumps(meta, indent=1))
     return result, seq
 
 
@@ -65,6 +63,13 @@ def source_fingerprint_desc(seq: Sequence) -> dict:
     stamp = p.stat().st_mtime_ns if p.exists() else 0
     return {"path": str(p.resolve()), "frames": len(seq), "poses_sha256": h.hexdigest(),
             "mtime_ns": stamp, "camera": seq.describe()["camera"]}
+
+
+def default_fusion_config(map_cfg) -> FusionConfig:
+    """Fusion for a cost map: voxel = resolution, or 0.9 x resolution for the iplanner model
+    (iPlanner fuses its cloud at 0.9 x its map voxel)."""
+    scale = 0.9 if map_cfg.cost.model == "iplanner" else 1.0
+    return FusionConfig(voxel_size_m=round(scale * map_cfg.cost.resolution_m, 6))
 
 
 def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
@@ -108,8 +113,7 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
             shutil.copyfile(srcs[0], cloud_path)
     else:
         if fus_cfg is None:
-            scale = 0.9 if map_cfg.cost.model == "iplanner" else 1.0
-            fus_cfg = FusionConfig(voxel_size_m=round(scale * map_cfg.cost.resolution_m, 6))
+            fus_cfg = default_fusion_config(map_cfg)
         seq = open_source(source, src_cfg)
         source_desc = seq.describe()
         fp = _fingerprint(source_fingerprint_desc(seq), src_cfg, fus_cfg)
@@ -127,9 +131,7 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
             result, _ = fuse_source(source, cloud_path, src_cfg, fus_cfg, progress_factory)
             meta = json.loads(side.read_text())
             meta["fingerprint"] = fp
-            tmp = side.with_name(f".{side.name}.tmp{os.getpid()}")
-            tmp.write_text(json.dumps(meta, indent=1))
-            os.replace(tmp, side)
+            write_text_atomic(side, json.dumps(meta, indent=1))
             points = result.points
             fusion_summary = {"reused": False, **result.summary()}
         traj = seq.T_world_cam[:, :3, 3]

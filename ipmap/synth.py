@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -18,7 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ipmap.camera import Camera
-from ipmap.iplanner_io import format_list_line
+from ipmap.iplanner_io import format_list_line, write_text_atomic
 from ipmap.transforms import matrix_to_translation_quat
 
 #: iPlanner's simulated camera: 640x360, fx = fy = 205.47.
@@ -331,11 +330,11 @@ def write_demo_scene(out_dir: Path | str, seed: int = 0, n_frames: int = 300, ra
         if progress is not None:
             progress.update(1)
     t, q = matrix_to_translation_quat(T_bc)
-    _write(out / "odom_ground_truth.txt", "".join(lines))
-    _write(out / "camera_extrinsic.txt", format_list_line([*q, *t]))
+    write_text_atomic(out / "odom_ground_truth.txt", "".join(lines))
+    write_text_atomic(out / "camera_extrinsic.txt", format_list_line([*q, *t]))
     P = [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-    _write(out / "depth_intrinsic.txt", format_list_line(P))
-    _write(out / "scene.json", json.dumps({"seed": seed, "frames": n_frames,
+    write_text_atomic(out / "depth_intrinsic.txt", format_list_line(P))
+    write_text_atomic(out / "scene.json", json.dumps({"seed": seed, "frames": n_frames,
                                             "spec": spec.to_json()}, indent=1))
     return out
 
@@ -343,9 +342,3 @@ def write_demo_scene(out_dir: Path | str, seed: int = 0, n_frames: int = 300, ra
 def load_scene_spec(folder: Path | str) -> SceneSpec:
     data = json.loads((Path(folder) / "scene.json").read_text())
     return SceneSpec.from_json(data["spec"])
-
-
-def _write(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
