@@ -27,10 +27,24 @@ def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float
     return vals
 
 
+def parse_extrinsic_option(text: str | None) -> tuple[float, ...] | str | None:
+    """Seven numbers, or else the name of a file."""
+    if text is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in text.replace(",", " ").split())
+    except ValueError:
+        return text
+    if len(vals) != 7:
+        raise click.BadParameter(f"expected x,y,z,qx,qy,qz,qw (7 numbers), got {len(vals)}",
+                                 param_hint="--extrinsic")
+    return vals
+
+
 def source_options(f: Callable) -> Callable:
     """Options every command that reads a SOURCE takes; they fill a SourceConfig."""
     opts = [
-        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes"]),
+        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes", "rosbag"]),
                      help="Force the source kind instead of auto-detecting it."),
         click.option("--intrinsics", metavar="FX,FY,CX,CY",
                      help="Intrinsics for sources without them (TUM)."),
@@ -42,6 +56,22 @@ def source_options(f: Callable) -> Callable:
                      help="Largest image-to-pose time gap, seconds."),
         click.option("--stride", type=int, default=1, show_default=True,
                      help="Use every N-th frame."),
+        click.option("--depth-topic", help="Bags: depth image topic (auto when unambiguous)."),
+        click.option("--camera-info-topic", help="Bags: CameraInfo topic for the intrinsics."),
+        click.option("--pose-topic",
+                     help="Bags: Odometry / PoseStamped / PoseWithCovarianceStamped topic, or "
+                          "'tf' for the TF tree."),
+        click.option("--world-frame", help="Bags: frame the poses are expressed in."),
+        click.option("--camera-frame", help="Bags: depth optical frame (default: frame_id)."),
+        click.option("--base-frame",
+                     help="Bags: robot base frame (child of a PoseStamped topic, parent of "
+                          "--extrinsic)."),
+        click.option("--extrinsic", metavar="X,Y,Z,QX,QY,QZ,QW|FILE",
+                     help="Bags: camera optical frame in the base frame (numbers, or a "
+                          "camera_extrinsic.txt / 4x4 file); replaces the recorded one."),
+        click.option("--sync-by", type=click.Choice(["header", "log"]), default="header",
+                     show_default=True,
+                     help="Bags: match images to poses by header stamps or log times."),
         click.option("--max-frames", type=int, help="Use at most N frames."),
         click.option("--min-translation", type=float, default=0.0,
                      help="Keyframes: minimum camera motion, metres."),
@@ -62,6 +92,14 @@ def source_config(kw: dict) -> SourceConfig:
         flat_ground=False if kw.pop("no_flat_ground") else None,
         sync_tolerance_s=kw.pop("sync_tolerance"),
         stride=kw.pop("stride"),
+        depth_topic=kw.pop("depth_topic"),
+        camera_info_topic=kw.pop("camera_info_topic"),
+        pose_topic=kw.pop("pose_topic"),
+        world_frame=kw.pop("world_frame"),
+        camera_frame=kw.pop("camera_frame"),
+        base_frame=kw.pop("base_frame"),
+        extrinsic=parse_extrinsic_option(kw.pop("extrinsic")),
+        time_source=kw.pop("sync_by"),
         max_frames=kw.pop("max_frames"),
         min_translation_m=kw.pop("min_translation"),
         min_rotation_deg=kw.pop("min_rotation"),

@@ -16,7 +16,8 @@ class SourceConfig:
     """How to read a recording."""
 
     source_type: str | None = None
-    """Force a source kind (``iplanner``, ``tum``, ``7scenes``); auto-detect if None."""
+    """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``rosbag``); auto-detect if
+    None."""
     intrinsics: tuple[float, float, float, float] | None = None
     """fx, fy, cx, cy in pixels, for sources that carry none (TUM)."""
     iplanner_compat: bool = False
@@ -24,7 +25,26 @@ class SourceConfig:
     flat_ground: bool | None = None
     """With ``iplanner_compat``: zero base pitch and use the mean base z (default True)."""
     sync_tolerance_s: float = 0.02
-    """Largest time gap between an image and its pose sample(s)."""
+    """Largest time gap between an image and its nearest pose (or transform) sample."""
+    depth_topic: str | None = None
+    """Bags: the depth image topic (auto-detected when only one is plausible)."""
+    camera_info_topic: str | None = None
+    """Bags: the CameraInfo topic giving the intrinsics."""
+    pose_topic: str | None = None
+    """Bags: an Odometry / PoseStamped / PoseWithCovarianceStamped topic, or ``tf``."""
+    world_frame: str | None = None
+    """Bags: the frame poses are expressed in (default: the pose topic's frame or the root of
+    the TF tree)."""
+    camera_frame: str | None = None
+    """Bags: the depth camera's optical frame (default: the images' frame_id)."""
+    base_frame: str | None = None
+    """Bags: the robot base frame: what a PoseStamped topic or ``extrinsic`` refers to, and the
+    base pose exported to iPlanner folders (default: the Odometry child or ``base_link``)."""
+    extrinsic: tuple[float, ...] | str | None = None
+    """Bags: camera optical frame in the base frame, ``x,y,z,qx,qy,qz,qw`` or a file (an
+    iPlanner ``camera_extrinsic.txt`` line or a 4x4 matrix); replaces the recorded one."""
+    time_source: str = "header"
+    """Bags: match images and poses by ``header`` stamps or by bag ``log`` times."""
     stride: int = 1
     """Use every N-th frame."""
     max_frames: int | None = None

@@ -19,6 +19,10 @@ class FormatError(InputError):
     """A file exists but its content does not parse (wrong count, not a number, ...)."""
 
 
+class BagError(InputError):
+    """A ROS bag cannot be read, or its topics and frames do not give a usable recording."""
+
+
 class ConfigError(IpmapError):
     """An option or configuration value is invalid or inconsistent."""
 

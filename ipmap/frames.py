@@ -42,6 +42,7 @@ class Frame:
 
 
 DepthReader = Callable[[int], np.ndarray]
+DepthStream = Callable[..., Iterator[np.ndarray]]
 
 
 @dataclass
@@ -70,6 +71,9 @@ class Sequence:
     """Frames the source skipped, by reason (never silently)."""
     notes: list[str] = field(default_factory=list)
     """Human-readable remarks on how the source was interpreted."""
+    stream_depth: DepthStream | None = None
+    """Optional sequential reader: given increasing source indices, yields their raw depth in
+    order (one pass over a bag instead of a seek per frame)."""
 
     def __len__(self) -> int:
         return len(self.source_indices)
@@ -103,6 +107,7 @@ class Sequence:
             read_depth=self.read_depth, source_indices=self.source_indices[keep],
             T_world_base=None if self.T_world_base is None else self.T_world_base[keep],
             T_base_cam=self.T_base_cam, dropped=dropped, notes=list(self.notes),
+            stream_depth=self.stream_depth,
         )
 
     def thin(
@@ -147,25 +152,33 @@ class Sequence:
             T_world_base=None if self.T_world_base is None else self.T_world_base[i],
         )
 
-    def frames(self, prefetch: int = 4, workers: int = 2) -> Iterator[Frame]:
-        """Yield frames in order. Up to ``prefetch`` images are decoded ahead in threads
-        (OpenCV releases the GIL), so decoding overlaps with the consumer's work."""
-        n = len(self)
-        if prefetch <= 0 or n <= 1:
-            for i in range(n):
-                yield self.frame(i)
+    def iter_depth(self, prefetch: int = 4, workers: int = 2) -> Iterator[np.ndarray]:
+        """Raw depth of every frame in order, decoded ahead (in threads) by up to
+        ``prefetch`` images."""
+        if self.stream_depth is not None:
+            yield from self.stream_depth(self.source_indices, prefetch=prefetch, workers=workers)
             return
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            pending: deque = deque()
-            next_i = 0
-            while next_i < n and len(pending) < prefetch:
-                pending.append(pool.submit(self.read_depth, int(self.source_indices[next_i])))
-                next_i += 1
-            for i in range(n):
-                depth = pending.popleft().result()
-                if next_i < n:
-                    pending.append(
-                        pool.submit(self.read_depth, int(self.source_indices[next_i]))
-                    )
-                    next_i += 1
-                yield self._make_frame(i, depth)
+        yield from ordered_map(self.read_depth, (int(i) for i in self.source_indices),
+                               workers, prefetch)
+
+    def frames(self, prefetch: int = 4, workers: int = 2) -> Iterator[Frame]:
+        """Yield frames in order; decoding overlaps with the consumer's work."""
+        for i, depth in enumerate(self.iter_depth(prefetch, workers)):
+            yield self._make_frame(i, depth)
+
+
+def ordered_map(fn: Callable, items, workers: int, prefetch: int) -> Iterator:
+    """``map(fn, items)`` in worker threads with at most ``prefetch`` results pending,
+    yielded in input order."""
+    if workers <= 1 or prefetch <= 0:
+        for item in items:
+            yield fn(item)
+        return
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        pending: deque = deque()
+        for item in items:
+            pending.append(pool.submit(fn, item))
+            if len(pending) > prefetch:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()

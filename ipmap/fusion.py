@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import cv2
@@ -18,7 +17,7 @@ import numpy as np
 from ipmap.camera import Camera
 from ipmap.config import FusionConfig
 from ipmap.errors import DataError
-from ipmap.frames import Frame, Sequence
+from ipmap.frames import Sequence, ordered_map
 
 #: Voxel coordinates are packed into one int64 key, 21 bits per axis (+-2^20 voxels).
 _BITS = 21
@@ -271,29 +270,24 @@ class Progress:
 
 
 def _reduce_stream(seq: Sequence, integ: FrameIntegrator, workers: int,
-                   prefetch: int) -> Iterable[tuple[Frame | None, FrameReduction]]:
+                   prefetch: int) -> Iterable[tuple[int, FrameReduction]]:
     """Decode + reduce frames in worker threads (OpenCV and numpy release the GIL), yielding
     results in frame order with a bounded look-ahead."""
+    if seq.stream_depth is not None:
+        # Sequential sources (bags) decode in their own reader threads; reduce here.
+        def reduce(item: tuple[int, np.ndarray]) -> tuple[int, FrameReduction]:
+            i, depth = item
+            return i, integ.reduce(depth, seq.T_world_cam[i])
+
+        depths = enumerate(seq.iter_depth(prefetch, workers))
+        yield from ordered_map(reduce, depths, workers, prefetch)
+        return
 
     def job(i: int) -> tuple[int, FrameReduction]:
         depth = seq.read_depth(int(seq.source_indices[i]))
         return i, integ.reduce(depth, seq.T_world_cam[i])
 
-    n = len(seq)
-    if workers <= 1:
-        for i in range(n):
-            yield job(i)
-        return
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(job, i) for i in range(min(prefetch, n))]
-        nxt = len(futures)
-        for k in range(n):
-            res = futures[k].result()
-            futures[k] = None  # release
-            if nxt < n:
-                futures.append(pool.submit(job, nxt))
-                nxt += 1
-            yield res
+    yield from ordered_map(job, range(len(seq)), workers, prefetch)
 
 
 def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | None = None,

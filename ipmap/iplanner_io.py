@@ -96,64 +96,110 @@ def intrinsics_from_numbers(values: np.ndarray) -> tuple[float, float, float, fl
 
 # -- TrainingData folders (output) -------------------------------------------------------
 
+def depth_as_millimetres(depth: np.ndarray, camera) -> np.ndarray:
+    """Raw depth as iPlanner's uint16 millimetres; invalid or beyond 65.535 m becomes 0."""
+    if depth.dtype == np.uint16 and camera.depth_scale_m == 0.001:
+        return depth
+    mm = np.round(camera.depth_to_metres(depth) * 1000.0)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(mm) & (mm > 0) & (mm <= 65535)
+    return np.where(ok, mm, 0).astype(np.uint16)
+
+
+def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
+    """Write ``seq`` as the frame part of an iPlanner environment folder: ``depth/<i>.png``
+    (mm), ``odom_ground_truth.txt``, ``camera_extrinsic.txt``, ``depth_intrinsic.txt`` (4x4).
+
+    Base poses and extrinsic are written when the source knows them, otherwise the camera
+    poses with an identity extrinsic (iPlanner composes the two, so the camera is right)."""
+    import cv2
+
+    from ipmap.frames import ordered_map
+    from ipmap.transforms import matrix_to_translation_quat
+
+    folder = Path(folder)
+    (folder / "depth").mkdir(parents=True, exist_ok=True)
+    with_base = seq.T_world_base is not None and seq.T_base_cam is not None
+    T_base, T_ext = (seq.T_world_base, seq.T_base_cam) if with_base else (seq.T_world_cam,
+                                                                         np.eye(4))
+
+    def write(item: tuple[int, np.ndarray]) -> None:
+        i, depth = item
+        path = folder / "depth" / f"{i}.png"
+        if not cv2.imwrite(str(path), depth_as_millimetres(depth, seq.camera)):
+            raise InputError(f"{path}: cannot write depth image")
+
+    for _ in ordered_map(write, enumerate(seq.iter_depth()), workers, 2 * workers):
+        if progress is not None:
+            progress.update(1)
+    odom = []
+    for T in T_base:
+        t, q = matrix_to_translation_quat(T)
+        odom.append(format_list_line([*t, *q]))
+    (folder / "odom_ground_truth.txt").write_text("".join(odom))
+    t, q = matrix_to_translation_quat(T_ext)
+    (folder / "camera_extrinsic.txt").write_text(format_list_line([*q, *t]))
+    cam = seq.camera
+    K4 = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
+          0.0, 0.0, 0.0, 1.0]
+    (folder / "depth_intrinsic.txt").write_text(format_list_line(K4))
+    return {"frames": len(seq), "base_poses": "base" if with_base else
+            "camera poses (identity extrinsic): the source has no base frame"}
+
+
+class AtomicFolder:
+    """Assemble a folder under a temporary sibling name; rename it into place on success,
+    remove it on failure, so no half-written folder ever carries the final name."""
+
+    def __init__(self, out: Path, overwrite: bool = True):
+        self.out = Path(out)
+        self.overwrite = overwrite
+        self.tmp = self.out.with_name(f".{self.out.name}.tmp{os.getpid()}")
+
+    def __enter__(self) -> Path:
+        import shutil
+
+        if self.out.exists() and not self.overwrite:
+            raise InputError(f"{self.out}: already exists (use --overwrite to replace it)")
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.tmp.mkdir(parents=True)
+        return self.tmp
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        import shutil
+
+        if exc_type is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            return
+        if self.out.exists():
+            shutil.rmtree(self.out)
+        os.replace(self.tmp, self.out)
+
+
 def write_training_folder(out: Path, seq, cost_map, cloud_points: np.ndarray,
                           map_points: np.ndarray, name: str = "tsdf1",
                           clear_distance_m: float = 1.0, progress=None) -> Path:
     """Write an iPlanner TrainingData environment folder its trainer loads unchanged.
 
-    ``seq`` gives depth images and poses (base poses and extrinsic when known, otherwise the
-    camera poses with an identity extrinsic); ``cost_map`` gives the cost and ground layers.
-    The folder is assembled under a temporary name and renamed when complete.
+    ``seq`` gives depth images and poses (see :func:`write_frames`); ``cost_map`` gives the
+    cost and ground layers. The folder is assembled under a temporary name and renamed.
     """
-    import shutil
-
-    import cv2
-
     from ipmap.fusion import write_ply
-    from ipmap.transforms import matrix_to_translation_quat
 
-    out = Path(out)
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    (tmp / "depth").mkdir(parents=True)
-    for sub in ("data", "cloud", "params"):
-        (tmp / "maps" / sub).mkdir(parents=True)
-    if seq.T_world_base is not None and seq.T_base_cam is not None:
-        T_base, T_ext = seq.T_world_base, seq.T_base_cam
-    else:
-        T_base, T_ext = seq.T_world_cam, np.eye(4)
-    odom = []
-    for frame in seq.frames():
-        depth = frame.depth
-        if depth.dtype != np.uint16 or seq.camera.depth_scale_m != 0.001:
-            mm = np.nan_to_num(frame.depth_m(), nan=0.0) * 1000.0
-            depth = np.clip(np.round(mm), 0, 65535).astype(np.uint16)
-        if not cv2.imwrite(str(tmp / "depth" / f"{frame.index}.png"), depth):
-            raise InputError(f"{tmp}: cannot write depth image {frame.index}")
-        t, q = matrix_to_translation_quat(T_base[frame.index])
-        odom.append(format_list_line([*t, *q]))
-        if progress is not None:
-            progress.update(1)
-    (tmp / "odom_ground_truth.txt").write_text("".join(odom))
-    t, q = matrix_to_translation_quat(T_ext)
-    (tmp / "camera_extrinsic.txt").write_text(format_list_line([*q, *t]))
-    cam = seq.camera
-    K4 = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-          0.0, 0.0, 0.0, 1.0]
-    (tmp / "depth_intrinsic.txt").write_text(format_list_line(K4))
-    write_ply(tmp / "cloud.ply", cloud_points)
-    np.savetxt(tmp / "maps" / "data" / f"{name}_map.txt", cost_map.layer("cost"))
-    np.savetxt(tmp / "maps" / "data" / f"{name}_ground.txt", cost_map.layer("ground_height"))
-    np.savetxt(tmp / "maps" / "cloud" / f"{name}_cloud.txt", map_points)
-    g = cost_map.grid
-    (tmp / "maps" / "params" / f"{name}_param.txt").write_text(
-        "".join(f"{v!r}\n" for v in (float(g.resolution_m), float(g.origin_xy[0]),
-                                    float(g.origin_xy[1]), float(clear_distance_m))))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return out
+    with AtomicFolder(out) as tmp:
+        for sub in ("data", "cloud", "params"):
+            (tmp / "maps" / sub).mkdir(parents=True)
+        write_frames(tmp, seq, progress)
+        write_ply(tmp / "cloud.ply", cloud_points)
+        np.savetxt(tmp / "maps" / "data" / f"{name}_map.txt", cost_map.layer("cost"))
+        np.savetxt(tmp / "maps" / "data" / f"{name}_ground.txt", cost_map.layer("ground_height"))
+        np.savetxt(tmp / "maps" / "cloud" / f"{name}_cloud.txt", map_points)
+        g = cost_map.grid
+        (tmp / "maps" / "params" / f"{name}_param.txt").write_text(
+            "".join(f"{v!r}\n" for v in (float(g.resolution_m), float(g.origin_xy[0]),
+                                         float(g.origin_xy[1]), float(clear_distance_m))))
+    return Path(out)
 
 
 def read_training_maps(folder: Path, name: str = "tsdf1") -> dict:

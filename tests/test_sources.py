@@ -233,7 +233,10 @@ def test_source_errors_are_input_errors(tmp_path):
         open_source(tmp_path / "missing")
 
 
-def test_bag_input_is_a_clear_error(tmp_path):
+def test_truncated_bag_is_a_clear_error(tmp_path):
     bag = tmp_path / "rec.bag"
     bag.write_bytes(b"#ROSBAG V2.0\n")
-    _fuse_fails(bag, tmp_path, "rec.bag", "not supported")
+    _fuse_fails(bag, tmp_path, "rec.bag", "cannot read bag")
+    mcap = tmp_path / "rec.mcap"
+    mcap.write_bytes(b"\x89MCAP0\r\n" + b"\0" * 40)
+    _fuse_fails(mcap, tmp_path, "rec.mcap", "cannot read bag")

@@ -8,18 +8,11 @@ from pathlib import Path
 from ipmap.config import SourceConfig
 from ipmap.errors import ConfigError, InputError
 from ipmap.frames import Sequence
-from ipmap.sources import iplanner, sevenscenes, tum
+from ipmap.sources import iplanner, rosbag, sevenscenes, tum
+from ipmap.sources.rosbag import is_bag
 
 FOLDER_KINDS = ("iplanner", "tum", "7scenes")
-BAG_SUFFIXES = (".bag", ".db3", ".mcap")
-KINDS = FOLDER_KINDS
-
-
-def is_bag(path: Path) -> bool:
-    path = Path(path)
-    if path.suffix in BAG_SUFFIXES:
-        return True
-    return path.is_dir() and (path / "metadata.yaml").is_file()
+KINDS = (*FOLDER_KINDS, rosbag.KIND)
 
 
 def detect(path: Path) -> str:
@@ -28,8 +21,7 @@ def detect(path: Path) -> str:
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
     if is_bag(path):
-        raise InputError(f"{path}: ROS bag input is not supported by this version of ipmap yet "
-                         f"(convert it to an iPlanner, TUM or 7-Scenes folder)")
+        return rosbag.KIND
     if not path.is_dir():
         raise InputError(f"{path}: not a source folder")
     for kind, module in (("iplanner", iplanner), ("tum", tum), ("7scenes", sevenscenes)):
@@ -38,7 +30,7 @@ def detect(path: Path) -> str:
     raise InputError(
         f"{path}: not a known source (expected an iPlanner folder with depth/ and "
         f"odom_ground_truth.txt, a TUM folder with depth.txt and groundtruth.txt, a 7-Scenes "
-        f"folder with frame-*.depth.png)"
+        f"folder with frame-*.depth.png, or a ROS bag)"
     )
 
 
@@ -49,8 +41,13 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
     kind = cfg.source_type or detect(paths[0])
     if kind not in KINDS:
         raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
+    if cfg.stride < 1:
+        raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
+    if kind == rosbag.KIND:
+        seq = rosbag.open_bag(paths, cfg)
+        return _thin(seq, cfg)
     if len(paths) > 1:
-        raise ConfigError("give one source folder")
+        raise ConfigError("give one source folder (several files only for ROS 1 bags)")
     p = paths[0]
     if not p.is_dir():
         raise InputError(f"{p}: not a folder (source type {kind})")
@@ -61,8 +58,10 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
         seq = tum.open_folder(p, intrinsics=cfg.intrinsics, sync_tolerance_s=cfg.sync_tolerance_s)
     else:
         seq = sevenscenes.open_folder(p)
-    if cfg.stride < 1:
-        raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
+    return _thin(seq, cfg)
+
+
+def _thin(seq: Sequence, cfg: SourceConfig) -> Sequence:
     return seq.thin(
         stride=cfg.stride, max_frames=cfg.max_frames,
         min_translation_m=cfg.min_translation_m,
