@@ -21,6 +21,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_fusion.py
+	$(PY) bench/bench_bags.py
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -175,6 +175,8 @@ def echo_summary(title: str, summary: dict, as_json: bool = False) -> None:
     for key, value in summary.items():
         if isinstance(value, dict):
             text = ", ".join(f"{k}: {v}" for k, v in value.items()) or "none"
+        elif isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+            text = "; ".join(value)
         else:
             text = value
         click.echo(f"  {key.replace('_', ' ')}: {text}")

@@ -33,7 +33,7 @@ def fuse_cmd(source, output, as_json, **kw):
     fus_cfg = fusion_config(kw)
     result, seq = fuse_source(list(source) if len(source) > 1 else source[0], output,
                               src_cfg, fus_cfg, progress_factory=progress)
-    summary = {"output": str(output), **result.summary()}
+    summary = {"output": str(output), **result.summary(), "source_notes": seq.notes}
     if as_json:
         click.echo(json.dumps(summary, indent=1))
     else:

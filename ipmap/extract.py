@@ -36,6 +36,7 @@ def extract(source, out_dir: Path, cfg: SourceConfig | None = None, overwrite: b
             "poses": written["base_poses"],
             "camera": seq.camera.describe(),
             "trajectory_m": round(seq.trajectory_length_m(), 3),
+            "source_notes": list(seq.notes),
             "seconds": round(time.perf_counter() - t0, 3),
         }
         meta = {"ipmap_version": __version__, "source": seq.describe(),

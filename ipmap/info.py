@@ -18,8 +18,9 @@ def describe_source(path, cfg: SourceConfig | None = None, sample_frames: int = 
     n = len(seq)
     picks = np.unique(np.linspace(0, n - 1, min(sample_frames, n)).round().astype(int)) if n else []
     lo, hi, med, valid_frac = [], [], [], []
-    for i in picks:
-        z = seq.frame(int(i)).depth_m()
+    # One pass over the sampled frames (a bag is read sequentially, not seeked per frame).
+    for depth in seq.subset(np.asarray(picks, dtype=np.int64)).iter_depth():
+        z = cam.depth_to_metres(depth)
         ok = np.isfinite(z)
         valid_frac.append(float(ok.mean()))
         if ok.any():

@@ -15,13 +15,14 @@ from ipmap.sources import open_source
 
 def fuse_source(source, output: Path | None, src_cfg: SourceConfig | None = None,
                 fus_cfg: FusionConfig | None = None,
-                progress_factory=None) -> tuple[FusionResult, Sequence]:
-    """Open ``source``, fuse it and (if ``output``) write the PLY plus a ``.json`` sidecar
-    recording the config and ipmap version."""
+                progress_factory=None, seq: Sequence | None = None
+                ) -> tuple[FusionResult, Sequence]:
+    """Open ``source`` (unless already opened as ``seq``), fuse it and (if ``output``) write
+    the PLY plus a ``.json`` sidecar recording the config and ipmap version."""
     src_cfg = src_cfg or SourceConfig()
     fus_cfg = fus_cfg or FusionConfig()
     fus_cfg.validate()
-    seq = open_source(source, src_cfg)
+    seq = seq if seq is not None else open_source(source, src_cfg)
     bar = progress_factory(len(seq), "fuse") if progress_factory else None
     try:
         result = fuse(seq, fus_cfg, progress=bar)
@@ -128,7 +129,8 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
             points = read_ply(cloud_path)
             fusion_summary = {"reused": True, "points": int(len(points))}
         else:
-            result, _ = fuse_source(source, cloud_path, src_cfg, fus_cfg, progress_factory)
+            result, _ = fuse_source(source, cloud_path, src_cfg, fus_cfg, progress_factory,
+                                    seq=seq)
             meta = json.loads(side.read_text())
             meta["fingerprint"] = fp
             write_text_atomic(side, json.dumps(meta, indent=1))
@@ -153,5 +155,6 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
                               map_cfg.cost.clear_distance_m, bar)
         if bar is not None:
             bar.close()
-    return {"map": str(out_dir / "map.h5"), "fusion": fusion_summary, **summary,
+    notes = {"source_notes": seq.notes} if seq is not None else {}
+    return {"map": str(out_dir / "map.h5"), "fusion": fusion_summary, **summary, **notes,
             "seconds": round(time.perf_counter() - t0, 3)}

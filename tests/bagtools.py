@@ -145,6 +145,14 @@ class BagWriter:
         self.write(topic, "geometry_msgs/msg/PoseStamped", m,
                    stamp_ns if log_ns is None else log_ns)
 
+    def pose_with_covariance(self, topic: str, stamp_ns: int, frame_id: str,
+                             T: np.ndarray) -> None:
+        pwc = self.msg("geometry_msgs/msg/PoseWithCovariance", pose=self._pose(T),
+                       covariance=np.zeros(36))
+        m = self.msg("geometry_msgs/msg/PoseWithCovarianceStamped",
+                     header=self.header(stamp_ns, frame_id), pose=pwc)
+        self.write(topic, "geometry_msgs/msg/PoseWithCovarianceStamped", m, stamp_ns)
+
     def odometry(self, topic: str, stamp_ns: int, frame_id: str, child: str,
                  T: np.ndarray) -> None:
         cov = np.zeros(36)

@@ -80,7 +80,7 @@ def write_bag(path: Path, kind: str, rec: Recording, *, depth: str = "16UC1",
     cam = rec.camera
     frames = frames if frames is not None else range(rec.n)
     with BagWriter(path, kind) as w:
-        if poses in ("tf", "odom"):
+        if poses in ("tf", "odom", "amcl"):
             static = [("base_link", "camera", rec.T_base_cam)]
             if T_map_odom is not None:
                 static.append(("map", "odom", T_map_odom))
@@ -120,6 +120,8 @@ def write_bag(path: Path, kind: str, rec: Recording, *, depth: str = "16UC1",
                 w.odometry("/odom", s, "odom", "base_link", rec.T_world_base[i])
             elif poses == "pose_camera":
                 w.pose_stamped("/camera_pose", s, "odom", rec.T_world_cam[i], log_ns=s + 1)
+            elif poses == "amcl":
+                w.pose_with_covariance("/amcl_pose", s, "map", rec.T_world_base[i])
             elif poses == "pose_base":
                 w.pose_stamped("/base_pose", s, "odom", rec.T_world_base[i], log_ns=s + 1)
     return path
@@ -146,6 +148,7 @@ CASES = [
     ("sqlite3", "32FC1", "tf", {"bigendian": True}),
     ("mcap", "compressed", "odom", {}),
     ("mcap", "16UC1", "tf", {"shuffle_tf": True}),
+    ("sqlite3", "compressed", "amcl", {}),
 ]
 
 
@@ -158,7 +161,7 @@ def test_written_bag_poses_and_depth_exact(tmp_path, rec, kind, depth, poses, ex
     assert_poses(seq, rec.T_world_cam)
     assert np.allclose(seq.timestamps_s, [rec.stamp(i) * 1e-9 for i in range(rec.n)])
     assert (seq.camera.width, seq.camera.height, seq.camera.fx) == (160, 90, rec.camera.fx)
-    if poses in ("tf", "odom"):
+    if poses in ("tf", "odom", "amcl"):
         assert np.allclose(seq.T_base_cam, rec.T_base_cam, atol=1e-12)
         assert np.allclose(seq.T_world_base, rec.T_world_base, atol=1e-9)
     frames = list(seq.frames())

@@ -418,9 +418,25 @@ def _install_pose_topic(tree: TransformTree, rec: dict, topic: str, camera_frame
     parent = rec["parent"] or "world"
     child = rec["child"] or base_frame
     if not child:
-        child = "base" if has_extrinsic else camera_frame
-        what = "the robot base" if has_extrinsic else f"the camera ({camera_frame})"
-        notes.append(f"{topic} has no child frame: taken as the pose of {what}")
+        # A robot pose (amcl_pose, a mocap PoseStamped) is usually of the base the camera is
+        # mounted on; take the base frame from the camera's static TF chain when there is one.
+        static_base = None
+        if not has_extrinsic and camera_frame in tree.frames():
+            chain = tree.chain_up(camera_frame)
+            for lower, f in zip(chain, chain[1:], strict=False):
+                if not tree.edges[lower].static:
+                    break
+                if f in BASE_FRAME_NAMES:
+                    static_base = f
+                    break
+        if has_extrinsic:
+            child, what = "base", "the robot base (--extrinsic)"
+        elif static_base:
+            child, what = static_base, f"{static_base} (the camera's static TF parent)"
+        else:
+            child, what = camera_frame, f"the camera ({camera_frame})"
+        notes.append(f"{topic} has no child frame: taken as the pose of {what}; set "
+                     f"--base-frame to change")
     tree.remove_child(child)
     edge = Edge(parent, child, static=False, source=topic)
     for s, row in zip(rec["stamps"], rec["rows"], strict=True):
@@ -706,10 +722,14 @@ def format_inspect(report: dict) -> list[str]:
     if report["topics"]:
         w = max(len(t["topic"]) for t in report["topics"])
         wt = max(len(t["type"]) for t in report["topics"])
-        lines.append("topics:")
+        t_start = report["start_s"] or 0.0
+        lines.append("topics: (span in seconds after the bag start)")
         for t in report["topics"]:
             rate = f"{t['rate_hz']:.2f} Hz" if t["rate_hz"] else "-"
-            lines.append(f"  {t['topic']:<{w}}  {t['type']:<{wt}}  {t['count']:>7}  {rate}")
+            span = (f"{t['first_s'] - t_start:8.3f} - {t['last_s'] - t_start:8.3f} s"
+                    if t["first_s"] is not None else "")
+            lines.append(f"  {t['topic']:<{w}}  {t['type']:<{wt}}  {t['count']:>7}  "
+                         f"{rate:>11}  {span}")
     else:
         lines.append("topics: none")
     lines.append("tf tree:" if report["tf_tree"] else "tf tree: none")
