@@ -16,13 +16,14 @@ def cli() -> None:
 def _register() -> None:
     from cli.bags import extract_cmd, inspect_cmd
     from cli.build_cost_map import build_cost_map_cmd
+    from cli.dataset import export_dataset_cmd, validate_cmd
     from cli.demo import demo_cmd
     from cli.fuse import fuse_cmd
     from cli.info import info_cmd
     from cli.render import render_cmd
 
-    for cmd in (build_cost_map_cmd, demo_cmd, extract_cmd, fuse_cmd, info_cmd, inspect_cmd,
-                render_cmd):
+    for cmd in (build_cost_map_cmd, demo_cmd, export_dataset_cmd, extract_cmd, fuse_cmd,
+                info_cmd, inspect_cmd, render_cmd, validate_cmd):
         cli.add_command(cmd)
 
 

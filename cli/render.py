@@ -19,12 +19,25 @@ from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
 @click.option("--max-px", type=int, default=1400, show_default=True, help="Largest image side.")
+@click.option("--env", "env_name", help="Dataset: the environment to draw (with its trajectory "
+                                        "and a sample of start/goal pairs).")
+@click.option("--pairs", "n_pairs", type=int, default=40, show_default=True,
+              help="Dataset: how many start/goal pairs to draw.")
 @handle_errors
-def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: int):
-    """Render the map in PATH (a map directory or map.h5) top-down, north up."""
-    cm = CostMap.load(path)
-    traj = cm.trajectory_xyz if trajectory else None
+def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: int,
+               env_name: str | None, n_pairs: int):
+    """Render the map in PATH (a map directory, map.h5, or a dataset with --env) top-down,
+    north up."""
     pairs = None
+    if (path / "manifest.json").is_file():
+        from ipmap.dataset.render import environment_overlay
+
+        cm, traj, pairs = environment_overlay(path, env_name, n_pairs)
+    else:
+        if env_name:
+            raise click.UsageError("--env is for dataset directories")
+        cm = CostMap.load(path)
+        traj = cm.trajectory_xyz if trajectory else None
     if layer == "all":
         img = render_panel(cm, traj, pairs)
     elif layer == "esdf3d":

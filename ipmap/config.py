@@ -85,6 +85,72 @@ class FusionConfig:
             )
 
 
+@dataclass
+class ExportConfig:
+    """How a recording and its cost map become one environment of a training set."""
+
+    env_name: str | None = None
+    """Environment name in the dataset (default: the source's folder or file name)."""
+    shard_frames: int = 1024
+    """At most this many frames per shard file."""
+    compression: str = "lzf"
+    """Depth chunk compression: ``lzf`` (fast), ``gzip`` (smaller), ``none``."""
+    goals: str = "iplanner"
+    """``iplanner``: future trajectory poses (look-aheads); ``costmap``: sampled on the map."""
+    lookahead_frames: tuple[int, ...] = (1, 6, 11, 16, 21)
+    """``iplanner`` goals: frame offsets of the goal poses (iPlanner's range(1, 26, 5))."""
+    goal_distance_m: tuple[float, float] = (1.0, 10.0)
+    """``costmap`` goals: range of start-to-goal distances."""
+    goals_per_frame: int = 5
+    """``costmap`` goals: goals sampled per start frame."""
+    goal_max_bearing_deg: float = 90.0
+    """``costmap`` goals: largest angle between the robot's heading and the goal."""
+    val_fraction: float = 0.1
+    """Share of segments (or frames) in the validation split."""
+    split_by: str = "segment"
+    """``segment``: contiguous blocks of frames; ``frame``: single frames (iPlanner; leaks)."""
+    segment_frames: int = 50
+    """Frames per split segment."""
+    guard_frames: int = 10
+    """Training samples starting this close to a validation frame are left out."""
+    seed: int = 0
+    """Seed of the split and of costmap goals."""
+    image_size: tuple[int, int] | None = None
+    """Store depth resized to (height, width) (nearest neighbour, intrinsics scaled)."""
+    format: str = "hdf5"
+    """``hdf5`` shards, or ``iplanner`` TrainingData folders with a training list."""
+    overwrite: bool = False
+    """Replace an environment of the same name (only that one)."""
+
+    def validate(self) -> None:
+        checks = [
+            (self.shard_frames >= 1, f"shard frames must be >= 1, got {self.shard_frames}"),
+            (self.compression in ("lzf", "gzip", "none"),
+             f"compression must be lzf, gzip or none, got {self.compression!r}"),
+            (self.goals in ("iplanner", "costmap"),
+             f"goals must be iplanner or costmap, got {self.goals!r}"),
+            (0.0 <= self.val_fraction < 1.0,
+             f"val fraction must be in [0, 1), got {self.val_fraction}"),
+            (self.split_by in ("segment", "frame"),
+             f"split must be by segment or frame, got {self.split_by!r}"),
+            (self.segment_frames >= 1, "segment frames must be >= 1"),
+            (self.guard_frames >= 0, "guard frames must be >= 0"),
+            (all(a >= 1 for a in self.lookahead_frames) and len(self.lookahead_frames) > 0,
+             "look-aheads must be positive frame counts"),
+            (0 < self.goal_distance_m[0] <= self.goal_distance_m[1],
+             f"goal distances must be 0 < min <= max, got {self.goal_distance_m}"),
+            (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
+            (self.format in ("hdf5", "iplanner"), f"format must be hdf5 or iplanner, got "
+                                                  f"{self.format!r}"),
+            (self.image_size is None or (len(self.image_size) == 2
+                                         and min(self.image_size) > 0),
+             f"image size must be HEIGHTxWIDTH, got {self.image_size}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(msg)
+
+
 def to_dict(cfg: Any) -> dict:
     """A dataclass config as a JSON-friendly dict (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
@@ -127,4 +193,5 @@ def apply_overrides(cfg: Any, values: dict, origin: str) -> Any:
     return dataclasses.replace(cfg, **changes)
 
 
-__all__ = ["FusionConfig", "SourceConfig", "apply_overrides", "load_config_file", "to_dict"]
+__all__ = ["ExportConfig", "FusionConfig", "SourceConfig", "apply_overrides",
+           "load_config_file", "to_dict"]

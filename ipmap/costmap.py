@@ -147,30 +147,34 @@ class CostMap:
         path = Path(path)
         tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
         with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = "ipmap.costmap"
-            f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["ipmap_version"] = __version__
-            f.attrs["frame"] = self.frame
-            f.attrs["origin_xy"] = self.grid.origin_xy
-            f.attrs["resolution_m"] = self.grid.resolution_m
-            f.attrs["shape"] = np.asarray(self.grid.shape)
-            f.attrs["index_order"] = "[ix, iy]; cell (ix, iy) centred at origin + (ix, iy) * res"
-            f.attrs["metadata"] = json.dumps(self.metadata, default=str)
-            g = f.create_group("layers")
-            for name, arr in self.layers.items():
-                d = g.create_dataset(name, data=arr, compression="gzip", compression_opts=4,
-                                     shuffle=True)
-                d.attrs["units"] = LAYER_UNITS.get(name, "")
-            if self.esdf3d is not None:
-                d = f.create_dataset("esdf3d", data=self.esdf3d.astype(np.float32),
-                                     compression="gzip", compression_opts=4, shuffle=True,
-                                     chunks=True)
-                d.attrs["origin_xyz"] = self.esdf3d_origin
-                d.attrs["voxel_m"] = self.esdf3d_voxel_m
-                d.attrs["units"] = "m"
-            if self.trajectory_xyz is not None:
-                f.create_dataset("trajectory_xyz", data=self.trajectory_xyz)
+            self.write_h5(f)
         os.replace(tmp, path)
+
+    def write_h5(self, f, with_3d: bool = True) -> None:
+        """Write the map into an open HDF5 file or group (``with_3d``: the 3-D ESDF too)."""
+        f.attrs["format"] = "ipmap.costmap"
+        f.attrs["schema_version"] = SCHEMA_VERSION
+        f.attrs["ipmap_version"] = __version__
+        f.attrs["frame"] = self.frame
+        f.attrs["origin_xy"] = self.grid.origin_xy
+        f.attrs["resolution_m"] = self.grid.resolution_m
+        f.attrs["shape"] = np.asarray(self.grid.shape)
+        f.attrs["index_order"] = "[ix, iy]; cell (ix, iy) centred at origin + (ix, iy) * res"
+        f.attrs["metadata"] = json.dumps(self.metadata, default=str)
+        g = f.create_group("layers")
+        for name, arr in self.layers.items():
+            d = g.create_dataset(name, data=arr, compression="gzip", compression_opts=4,
+                                 shuffle=True)
+            d.attrs["units"] = LAYER_UNITS.get(name, "")
+        if self.esdf3d is not None and with_3d:
+            d = f.create_dataset("esdf3d", data=self.esdf3d.astype(np.float32),
+                                 compression="gzip", compression_opts=4, shuffle=True,
+                                 chunks=True)
+            d.attrs["origin_xyz"] = self.esdf3d_origin
+            d.attrs["voxel_m"] = self.esdf3d_voxel_m
+            d.attrs["units"] = "m"
+        if self.trajectory_xyz is not None:
+            f.create_dataset("trajectory_xyz", data=self.trajectory_xyz)
 
     @staticmethod
     def load(path: Path | str) -> CostMap:
@@ -183,25 +187,31 @@ class CostMap:
             raise InputError(f"{path}: map file not found")
         try:
             with h5py.File(path, "r") as f:
-                if f.attrs.get("format") != "ipmap.costmap":
-                    raise InputError(f"{path}: not an ipmap cost map")
-                grid = Grid2D(np.asarray(f.attrs["origin_xy"], float),
-                              float(f.attrs["resolution_m"]),
-                              tuple(int(v) for v in f.attrs["shape"]))
-                layers = {k: f["layers"][k][()] for k in f["layers"]}
-                cm = CostMap(grid, layers, frame=str(f.attrs["frame"]),
-                             metadata=json.loads(f.attrs["metadata"]))
-                if "esdf3d" in f:
-                    cm.esdf3d = f["esdf3d"][()]
-                    cm.esdf3d_origin = np.asarray(f["esdf3d"].attrs["origin_xyz"])
-                    cm.esdf3d_voxel_m = float(f["esdf3d"].attrs["voxel_m"])
-                if "trajectory_xyz" in f:
-                    cm.trajectory_xyz = f["trajectory_xyz"][()]
+                return CostMap.read_h5(f, str(path))
         except OSError as exc:
             raise InputError(f"{path}: unreadable HDF5 ({exc})") from None
+
+    @staticmethod
+    def read_h5(f, where: str) -> CostMap:
+        """Read a map from an open HDF5 file or group; ``where`` names it in errors."""
+        if f.attrs.get("format") != "ipmap.costmap":
+            raise InputError(f"{where}: not an ipmap cost map")
+        try:
+            grid = Grid2D(np.asarray(f.attrs["origin_xy"], float),
+                          float(f.attrs["resolution_m"]),
+                          tuple(int(v) for v in f.attrs["shape"]))
+            layers = {k: f["layers"][k][()] for k in f["layers"]}
+            cm = CostMap(grid, layers, frame=str(f.attrs["frame"]),
+                         metadata=json.loads(f.attrs["metadata"]))
+            if "esdf3d" in f:
+                cm.esdf3d = f["esdf3d"][()]
+                cm.esdf3d_origin = np.asarray(f["esdf3d"].attrs["origin_xyz"])
+                cm.esdf3d_voxel_m = float(f["esdf3d"].attrs["voxel_m"])
+            if "trajectory_xyz" in f:
+                cm.trajectory_xyz = f["trajectory_xyz"][()]
         except KeyError as exc:
-            raise InputError(f"{path}: cost map is missing {exc}") from None
+            raise InputError(f"{where}: cost map is missing {exc}") from None
         for name, arr in cm.layers.items():
             if arr.shape != grid.shape:
-                raise InputError(f"{path}: layer {name} has shape {arr.shape}, grid {grid.shape}")
+                raise InputError(f"{where}: layer {name} has shape {arr.shape}, grid {grid.shape}")
         return cm

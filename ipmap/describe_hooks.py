@@ -7,8 +7,35 @@ from pathlib import Path
 import numpy as np
 
 
+def describe_dataset(root: Path) -> dict:
+    from ipmap.dataset.schema import read_manifest
+
+    m = read_manifest(root)
+    envs = m["environments"]
+    sizes = [s["bytes"] for e in envs for s in e["shards"]]
+    return {
+        "kind": "ipmap dataset",
+        "path": str(root),
+        "made_by": f"ipmap {m.get('ipmap_version')} (schema {m.get('schema_version')})",
+        "environments": {e["name"]: f"{e['frames']} frames, {e['samples']['train']} train / "
+                                    f"{e['samples']['val']} val samples, "
+                                    f"{e['image_size'][0]}x{e['image_size'][1]}, "
+                                    f"{len(e['shards'])} shards, {e['goals']} goals"
+                         for e in envs},
+        "frames": sum(e["frames"] for e in envs),
+        "samples_train": sum(e["samples"]["train"] for e in envs),
+        "samples_val": sum(e["samples"]["val"] for e in envs),
+        "image_sizes": sorted({f"{e['image_size'][0]}x{e['image_size'][1]}" for e in envs}),
+        "shards": len(sizes),
+        "shard_mb": ({"min": round(min(sizes) / 1e6, 2), "max": round(max(sizes) / 1e6, 2),
+                      "total": round(sum(sizes) / 1e6, 2)} if sizes else {}),
+    }
+
+
 def describe(path: Path) -> dict | None:
     path = Path(path)
+    if path.is_dir() and (path / "manifest.json").is_file():
+        return describe_dataset(path)
     map_file = path / "map.h5" if path.is_dir() else path
     if map_file.suffix == ".h5" and map_file.is_file():
         from ipmap.costmap import OBSTACLE, UNKNOWN, CostMap

@@ -1,0 +1,85 @@
+"""``ipmap export-dataset`` and ``ipmap validate``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from cli.common import echo_summary, handle_errors, progress, source_config, source_options
+from ipmap.config import ExportConfig
+from ipmap.dataset import export_dataset, validate
+
+
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: expected HEIGHTxWIDTH, e.g. 360x640",
+                                 param_hint="--image-size") from None
+    return h, w
+
+
+@click.command("export-dataset")
+@click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--map", "map_dir", required=True, type=click.Path(path_type=Path),
+              help="The map directory build-cost-map made from SOURCE.")
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+              help="Dataset directory (created, or extended by a new environment).")
+@click.option("--env-name", help="Environment name (default: the source's name).")
+@click.option("--shard-frames", type=int, default=1024, show_default=True,
+              help="Frames per shard file.")
+@click.option("--compression", type=click.Choice(["lzf", "gzip", "none"]), default="lzf",
+              show_default=True, help="Depth compression.")
+@click.option("--goals", type=click.Choice(["iplanner", "costmap"]), default="iplanner",
+              show_default=True, help="Trajectory look-ahead goals, or goals sampled on the map.")
+@click.option("--val-fraction", type=float, default=0.1, show_default=True,
+              help="Share of segments for validation.")
+@click.option("--split-by", type=click.Choice(["segment", "frame"]), default="segment",
+              show_default=True, help="Split whole trajectory segments (leak-free) or frames.")
+@click.option("--segment-frames", type=int, default=50, show_default=True,
+              help="Frames per split segment.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Split / goal seed.")
+@click.option("--image-size", metavar="HxW", help="Resize stored depth (nearest).")
+@click.option("--format", "fmt", type=click.Choice(["hdf5", "iplanner"]), default="hdf5",
+              show_default=True, help="HDF5 shards, or iPlanner TrainingData folders.")
+@click.option("--overwrite", is_flag=True, help="Replace this environment if it exists.")
+@source_options
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@handle_errors
+def export_dataset_cmd(source, map_dir, output, env_name, shard_frames, compression, goals,
+                       val_fraction, split_by, segment_frames, seed, image_size, fmt,
+                       overwrite, as_json, **kw):
+    """Export SOURCE with its cost map as one environment of the training set OUTPUT."""
+    cfg = ExportConfig(env_name=env_name, shard_frames=shard_frames, compression=compression,
+                       goals=goals, val_fraction=val_fraction, split_by=split_by,
+                       segment_frames=segment_frames, seed=seed,
+                       image_size=parse_size(image_size), format=fmt, overwrite=overwrite)
+    summary = export_dataset(list(source) if len(source) > 1 else source[0], map_dir, output,
+                             source_config(kw), cfg, progress_factory=progress)
+    echo_summary(f"environment {summary['environment']} exported to {output}", summary,
+                 as_json)
+
+
+@click.command("validate")
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
+@handle_errors
+def validate_cmd(path, as_json):
+    """Check a dataset (manifest, checksums, schema, shapes, indices, maps) or a map;
+    exit status 1 when anything is wrong."""
+    problems, summary = validate(path)
+    if as_json:
+        click.echo(json.dumps({"ok": not problems, "problems": problems, **summary}, indent=1))
+    elif problems:
+        for p in problems:
+            click.echo(f"problem: {p}")
+        click.echo(f"{path}: {len(problems)} problem(s)")
+    else:
+        click.echo(f"{path}: ok ({summary.get('kind')})")
+    if problems:
+        sys.exit(1)

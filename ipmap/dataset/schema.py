@@ -1,0 +1,81 @@
+"""The on-disk layout of an ipmap dataset (schema version 1).
+
+    DATASET_DIR/
+      manifest.json                     environments, shards, counts, SHA-256s, config
+      envs/<name>/env.h5                map, camera, per-frame index, samples, split
+      envs/<name>/shard-00000.h5 ...    depth (uint16 mm, one chunk per frame) + frame poses
+
+Every file is written under a temporary name and renamed when complete; the manifest is
+rewritten (atomically) after an environment's folder is complete, so a file that is not
+listed in the manifest is never part of the dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+from ipmap.errors import ConfigError, InputError
+
+SCHEMA = "ipmap.dataset"
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+ENVS = "envs"
+ENV_FILE = "env.h5"
+DEPTH_SCALE_M = 0.001
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+#: Datasets of a shard: name -> (dtype, per-frame shape; None = image shape).
+SHARD_ARRAYS = {
+    "depth": ("uint16", None),
+    "timestamp_s": ("float64", ()),
+    "T_world_cam": ("float64", (4, 4)),
+    "T_world_base": ("float64", (4, 4)),
+    "source_index": ("int64", ()),
+    "frame_index": ("int64", ()),
+}
+#: Per-frame index in env.h5 (group ``frames``).
+FRAME_ARRAYS = {
+    "shard": "int32", "row": "int32", "timestamp_s": "float64", "T_world_cam": "float64",
+    "T_world_base": "float64", "source_index": "int64", "segment": "int64", "split": "int8",
+}
+#: Per-sample arrays in env.h5 (group ``samples``).
+SAMPLE_ARRAYS = {
+    "start_frame": "int64", "goal_frame": "int64", "goal_start": "float64",
+    "goal_world": "float64", "split": "int8",
+}
+
+
+def shard_name(i: int) -> str:
+    return f"shard-{i:05d}.h5"
+
+
+def check_env_name(name: str) -> str:
+    if not NAME_RE.match(name):
+        raise ConfigError(f"environment name {name!r}: use letters, digits, '_', '-', '.' "
+                          f"(starting with a letter or digit)")
+    return name
+
+
+def read_manifest(root: Path) -> dict:
+    path = Path(root) / MANIFEST
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{root}: not an ipmap dataset (no {MANIFEST})") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: unreadable manifest ({exc})") from None
+    if not isinstance(data, dict) or data.get("schema") != SCHEMA:
+        raise InputError(f"{path}: not an ipmap dataset manifest")
+    if data.get("schema_version") != SCHEMA_VERSION:
+        raise InputError(f"{path}: schema version {data.get('schema_version')} is not "
+                         f"{SCHEMA_VERSION} (written by ipmap {data.get('ipmap_version')})")
+    if not isinstance(data.get("environments"), list):
+        raise InputError(f"{path}: manifest has no environment list")
+    return data
+
+
+__all__ = ["DEPTH_SCALE_M", "ENVS", "ENV_FILE", "FRAME_ARRAYS", "MANIFEST", "SAMPLE_ARRAYS",
+           "SCHEMA", "SCHEMA_VERSION", "SHARD_ARRAYS", "check_env_name", "read_manifest",
+           "shard_name"]
