@@ -33,8 +33,9 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--env-name", help="Environment name (default: the source's name).")
 @click.option("--shard-frames", type=int, default=1024, show_default=True,
               help="Frames per shard file.")
-@click.option("--compression", type=click.Choice(["lzf", "gzip", "none"]), default="lzf",
-              show_default=True, help="Depth compression.")
+@click.option("--compression", type=click.Choice(["zstd", "lz4", "lzf", "gzip", "none"]),
+              default="zstd", show_default=True,
+              help="Depth compression (zstd/lz4 need hdf5plugin in other readers).")
 @click.option("--goals", type=click.Choice(["iplanner", "costmap"]), default="iplanner",
               show_default=True, help="Trajectory look-ahead goals, or goals sampled on the map.")
 @click.option("--val-fraction", type=float, default=0.1, show_default=True,

@@ -93,8 +93,9 @@ class ExportConfig:
     """Environment name in the dataset (default: the source's folder or file name)."""
     shard_frames: int = 1024
     """At most this many frames per shard file."""
-    compression: str = "lzf"
-    """Depth chunk compression: ``lzf`` (fast), ``gzip`` (smaller), ``none``."""
+    compression: str = "zstd"
+    """Depth chunk compression: ``zstd`` (small and fast to read), ``lz4`` (fastest),
+    ``lzf``, ``gzip`` (readable by plain h5py, slower), ``none``."""
     goals: str = "iplanner"
     """``iplanner``: future trajectory poses (look-aheads); ``costmap``: sampled on the map."""
     lookahead_frames: tuple[int, ...] = (1, 6, 11, 16, 21)
@@ -125,8 +126,8 @@ class ExportConfig:
     def validate(self) -> None:
         checks = [
             (self.shard_frames >= 1, f"shard frames must be >= 1, got {self.shard_frames}"),
-            (self.compression in ("lzf", "gzip", "none"),
-             f"compression must be lzf, gzip or none, got {self.compression!r}"),
+            (self.compression in ("zstd", "lz4", "lzf", "gzip", "none"),
+             f"compression must be zstd, lz4, lzf, gzip or none, got {self.compression!r}"),
             (self.goals in ("iplanner", "costmap"),
              f"goals must be iplanner or costmap, got {self.goals!r}"),
             (0.0 <= self.val_fraction < 1.0,

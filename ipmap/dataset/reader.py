@@ -123,7 +123,7 @@ class DatasetReader:
         return state
 
     def _shard(self, env_id: int, shard: int):
-        import h5py
+        h5py = schema.h5py_filters()
 
         if os.getpid() != self._pid:  # forked into a worker: never reuse the parent's handles
             self._handles, self._pid = {}, os.getpid()

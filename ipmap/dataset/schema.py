@@ -47,6 +47,36 @@ SAMPLE_ARRAYS = {
 }
 
 
+#: Depth compressions: name -> how to build the h5py filter arguments. ``zstd`` and ``lz4``
+#: are standard registered HDF5 filters (32015, 32004) from hdf5plugin; a reader outside
+#: ipmap needs ``import hdf5plugin`` before h5py can decompress them.
+COMPRESSIONS = ("zstd", "lz4", "lzf", "gzip", "none")
+
+
+def h5py_filters():
+    """h5py, with the zstd / lz4 filters registered (import before reading shards)."""
+    import h5py
+    import hdf5plugin  # noqa: F401  (registers the filters on import)
+
+    return h5py
+
+
+def compression_args(name: str) -> dict:
+    import hdf5plugin
+
+    if name == "zstd":
+        return dict(hdf5plugin.Zstd(clevel=1))
+    if name == "lz4":
+        return dict(hdf5plugin.LZ4())
+    if name == "lzf":
+        return {"compression": "lzf", "shuffle": True}
+    if name == "gzip":
+        return {"compression": "gzip", "compression_opts": 4, "shuffle": True}
+    if name == "none":
+        return {}
+    raise ConfigError(f"compression must be one of {', '.join(COMPRESSIONS)}, got {name!r}")
+
+
 def shard_name(i: int) -> str:
     return f"shard-{i:05d}.h5"
 
@@ -76,6 +106,6 @@ def read_manifest(root: Path) -> dict:
     return data
 
 
-__all__ = ["DEPTH_SCALE_M", "ENVS", "ENV_FILE", "FRAME_ARRAYS", "MANIFEST", "SAMPLE_ARRAYS",
-           "SCHEMA", "SCHEMA_VERSION", "SHARD_ARRAYS", "check_env_name", "read_manifest",
-           "shard_name"]
+__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "FRAME_ARRAYS", "MANIFEST",
+           "SAMPLE_ARRAYS", "SCHEMA", "SCHEMA_VERSION", "SHARD_ARRAYS", "check_env_name",
+           "compression_args", "h5py_filters", "read_manifest", "shard_name"]

@@ -51,7 +51,7 @@ def _check_array(problems: list, where: str, f, name: str, n: int, dtype_kind: s
 
 
 def _validate_env(root: Path, entry: dict, problems: list) -> None:
-    import h5py
+    h5py = schema.h5py_filters()
 
     from ipmap.costmap import CostMap
     from ipmap.dataset.writer import file_sha256

@@ -91,17 +91,9 @@ def plan_environment(seq: Sequence, cm: CostMap, cfg: ExportConfig) -> Plan:
                 {**goals.dropped, **dropped_split}, camera)
 
 
-def _compression(name: str) -> dict:
-    if name == "lzf":
-        return {"compression": "lzf", "shuffle": True}
-    if name == "gzip":
-        return {"compression": "gzip", "compression_opts": 4, "shuffle": True}
-    return {}
-
-
 def _write_shards(folder: Path, seq: Sequence, plan: Plan, cfg: ExportConfig, name: str,
                   progress=None, frame_hook=None) -> list[dict]:
-    import h5py
+    h5py = schema.h5py_filters()
 
     n = len(seq)
     cam = plan.camera
@@ -118,7 +110,8 @@ def _write_shards(folder: Path, seq: Sequence, plan: Plan, cfg: ExportConfig, na
                             "environment": name, "shard": s, "first_frame": lo,
                             "frames": hi - lo, "depth_scale_m": schema.DEPTH_SCALE_M})
             d = f.create_dataset("depth", (hi - lo, cam.height, cam.width), np.uint16,
-                                 chunks=(1, cam.height, cam.width), **_compression(cfg.compression))
+                                 chunks=(1, cam.height, cam.width),
+                                 **schema.compression_args(cfg.compression))
             d.attrs["units"] = "mm (0 = invalid)"
             for j in range(lo, hi):
                 mm = depth_as_millimetres(next(depths), seq.camera)
