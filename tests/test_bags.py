@@ -365,6 +365,12 @@ def test_cli_fuse_inspect_extract_and_build_from_a_bag(tmp_path, rec):
     r = run_cli("build-cost-map", path, "-o", tmp_path / "map", "--resolution", "0.1")
     assert r.exit_code == 0, r.output
     assert (tmp_path / "map" / "map.h5").is_file()
+    r = run_cli("export-dataset", path, "--map", tmp_path / "map", "-o", tmp_path / "ds",
+                "--json")
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["environment"] == "rec"
+    r = run_cli("validate", tmp_path / "ds")
+    assert r.exit_code == 0, r.output
 
 
 def test_extract_of_float_bag_writes_millimetres(tmp_path, rec):

@@ -215,6 +215,12 @@ def test_costmap_goals_are_free_observed_and_reachable_distances(demo_scene, sce
     assert np.all(cm.sample("esdf", env.T_world_base[env.start_frame, :2, 3]) > 0.3)
     other = DatasetReader(tmp_path / "b", split=None).envs[0]
     assert np.array_equal(env.goal_world, other.goal_world)  # same seed, same goals
+    # Reproducible to the byte: same input and config, same files and manifest.
+    for name in ("env.h5", "shard-00000.h5", "shard-00002.h5"):
+        assert file_sha256(tmp_path / "a" / "envs" / "garage" / name) == file_sha256(
+            tmp_path / "b" / "envs" / "garage" / name)
+    assert (tmp_path / "a" / "manifest.json").read_text() == (
+        tmp_path / "b" / "manifest.json").read_text()
 
 
 def _read_some(reader: DatasetReader, idx: list[int]) -> list[float]:
