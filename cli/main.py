@@ -21,9 +21,10 @@ def _register() -> None:
     from cli.fuse import fuse_cmd
     from cli.info import info_cmd
     from cli.render import render_cmd
+    from cli.train import predict_cmd, train_cmd
 
     for cmd in (build_cost_map_cmd, demo_cmd, export_dataset_cmd, extract_cmd, fuse_cmd,
-                info_cmd, inspect_cmd, render_cmd, validate_cmd):
+                info_cmd, inspect_cmd, predict_cmd, render_cmd, train_cmd, validate_cmd):
         cli.add_command(cmd)
 
 

@@ -1,0 +1,80 @@
+"""``ipmap train`` and ``ipmap predict`` (the optional torch part, imported only here)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from cli.common import echo_summary, handle_errors, progress
+from cli.dataset import parse_size
+
+
+@click.command("train")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
+              help="Run directory (checkpoints, config, metrics.jsonl, previews/).")
+@click.option("--epochs", type=int, default=10, show_default=True)
+@click.option("--batch-size", type=int, default=16, show_default=True)
+@click.option("--lr", type=float, default=1e-4, show_default=True, help="AdamW learning rate.")
+@click.option("--image-size", default="360x640", show_default=True, metavar="HxW",
+              help="Network input size.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True)
+@click.option("--workers", type=int, default=2, show_default=True, help="Loader processes.")
+@click.option("--max-steps", type=int, help="Stop after N optimisation steps.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--resume", is_flag=True, help="Continue from OUTPUT/last.pt.")
+@click.option("--keypoints", type=int, default=5, show_default=True, help="Path key points.")
+@click.option("--encoder-width", type=int, default=64, show_default=True,
+              help="First-stage channels of the ResNet-18 encoder.")
+@click.option("--alpha", type=float, default=0.5, show_default=True, help="Obstacle weight.")
+@click.option("--delta", type=float, default=5.0, show_default=True, help="Goal weight.")
+@click.option("--gamma", type=float, default=2.0, show_default=True, help="Motion weight.")
+@click.option("--epsilon", type=float, default=1.0, show_default=True, help="Fear weight.")
+@click.option("--collision-cost", type=float,
+              help="Collision threshold on the cost (default: 1 for esdf maps, 0.5 iplanner).")
+@handle_errors
+def train_cmd(dataset, output, image_size, **kw):
+    """Train an iPlanner-style planner on DATASET by imperative learning (no labels)."""
+    from ipmap.train import require_torch
+
+    require_torch()
+    from ipmap.train.config import TrainConfig
+    from ipmap.train.loop import train
+
+    cfg = TrainConfig(image_size=parse_size(image_size), **kw)
+    summary = train(dataset, output, cfg, progress_factory=progress, log=click.echo)
+    echo_summary(f"trained: {output}", summary)
+
+
+@click.command("predict")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--sample", "index", type=int, default=0, show_default=True,
+              help="Sample index in the split.")
+@click.option("--split", type=click.Choice(["val", "train", "all"]), default="val",
+              show_default=True)
+@click.option("--checkpoint", type=click.Choice(["best", "last"]), default="best",
+              show_default=True)
+@click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="PNG.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu",
+              show_default=True)
+@handle_errors
+def predict_cmd(run, dataset, index, split, checkpoint, output, device):
+    """Draw the planner of RUN on one sample of DATASET (map and depth views)."""
+    from ipmap.train import require_torch
+
+    require_torch()
+    from ipmap.errors import ConfigError
+    from ipmap.render import write_png
+    from ipmap.train.loop import load_planner
+    from ipmap.train.preview import draw_prediction
+
+    planner, ds, _ = load_planner(run, dataset, checkpoint, device,
+                                  None if split == "all" else split)
+    if not 0 <= index < len(ds):
+        raise ConfigError(f"--sample {index}: the {split} split has {len(ds)} samples")
+    img = draw_prediction(planner, ds, index)
+    write_png(output, img)
+    click.echo(f"wrote {output} ({img.shape[1]}x{img.shape[0]})")

@@ -1,0 +1,78 @@
+"""Training configuration (fields map 1:1 to ``ipmap train`` options)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ipmap.errors import ConfigError
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 10
+    """Passes over the training split."""
+    batch_size: int = 16
+    lr: float = 1e-4
+    """AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    image_size: tuple[int, int] = (360, 640)
+    """Network input (height, width); depth is resized with nearest neighbour."""
+    device: str = "auto"
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
+    workers: int = 2
+    """DataLoader worker processes (0 = load in the training process)."""
+    max_steps: int | None = None
+    """Stop after this many optimisation steps in total."""
+    seed: int = 0
+    resume: bool = False
+    """Continue from RUN_DIR/last.pt."""
+    keypoints: int = 5
+    """Key points of the predicted path (n)."""
+    points_per_segment: int = 10
+    """Spline points between neighbouring key points (m)."""
+    encoder_width: int = 64
+    """Channels of the first ResNet-18 stage (64 as in ResNet-18; smaller trains faster)."""
+    straight_prior: bool = True
+    """Predict key points as offsets from the straight line to the goal."""
+    alpha: float = 0.5
+    """Weight of the obstacle cost (paper's code: 0.5)."""
+    delta: float = 5.0
+    """Weight of the goal cost log(d + 1) (paper's code: 5)."""
+    gamma: float = 2.0
+    """Weight of the motion cost (paper's code: 2)."""
+    epsilon: float = 1.0
+    """Weight of the fear (collision probability) loss."""
+    collision_cost: float | None = None
+    """Cost above which a path point counts as a collision (default: 1.0 for esdf maps, where
+    cost 1 is the robot radius; 0.5 for iplanner maps, iPlanner's own threshold)."""
+    fear_horizon_m: float = 2.0
+    """The fear label looks at this much of the path's length."""
+    max_depth_m: float = 10.0
+    """Depth beyond this is treated as no return (0), and input depth is divided by it."""
+    sampling: str = "bilinear"
+    """Cost map interpolation at path points: ``bilinear`` or ``bicubic``."""
+    preview_samples: int = 4
+    """Validation samples drawn in each epoch's preview image."""
+
+    def validate(self) -> None:
+        checks = [
+            (self.epochs >= 1, "epochs must be >= 1"),
+            (self.batch_size >= 1, "batch size must be >= 1"),
+            (self.lr > 0, "learning rate must be positive"),
+            (len(self.image_size) == 2 and min(self.image_size) >= 32,
+             f"image size must be at least 32x32, got {self.image_size}"),
+            (self.device in ("auto", "cpu", "cuda"), f"device {self.device!r}: auto, cpu or cuda"),
+            (self.workers >= 0, "workers must be >= 0"),
+            (self.max_steps is None or self.max_steps >= 1, "max steps must be >= 1"),
+            (self.keypoints >= 1 and self.points_per_segment >= 1,
+             "need at least one key point and one point per segment"),
+            (self.encoder_width >= 4, "encoder width must be >= 4"),
+            (self.sampling in ("bilinear", "bicubic"), "sampling: bilinear or bicubic"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(msg)
+
+
+__all__ = ["TrainConfig"]

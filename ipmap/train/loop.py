@@ -1,0 +1,257 @@
+"""``ipmap train``: imperative learning on an ipmap dataset (no labels: the map is the teacher)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from ipmap import __version__
+from ipmap.dataset import validate
+from ipmap.errors import ConfigError, DataError
+from ipmap.iplanner_io import write_text_atomic
+from ipmap.train.config import TrainConfig
+from ipmap.train.cost import CostField
+from ipmap.train.data import PlannerDataset
+from ipmap.train.loss import PathCost, path_cost
+from ipmap.train.model import PlannerNet
+from ipmap.train.spline import Spline
+
+TERMS = ("total", "obstacle", "goal", "motion", "fear")
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda: no CUDA device is available")
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(name)
+
+
+def default_collision_cost(dataset: PlannerDataset) -> float:
+    """1.0 on esdf maps (cost 1 = robot radius), 0.5 on iplanner maps (iPlanner's)."""
+    models = set()
+    for k in range(len(dataset.reader.envs)):
+        meta = dataset.reader.cost_map(k).metadata
+        models.add(meta.get("map_config", {}).get("cost", {}).get("model", "esdf"))
+    return 0.5 if models == {"iplanner"} else 1.0
+
+
+def check_dataset(root: Path) -> None:
+    problems, _ = validate(root)
+    if problems:
+        raise DataError(f"{root}: the dataset fails validation ({len(problems)} problem(s), "
+                        f"first: {problems[0]}); run 'ipmap validate {root}'")
+
+
+class Planner:
+    """Network + spline + cost fields: what both training and prediction need."""
+
+    def __init__(self, cfg: TrainConfig, device: torch.device, fields: list[CostField]):
+        self.cfg, self.device, self.fields = cfg, device, fields
+        self.net = PlannerNet(cfg.keypoints, cfg.encoder_width, cfg.max_depth_m,
+                              cfg.straight_prior).to(device)
+        self.spline = Spline(cfg.keypoints, cfg.points_per_segment)
+
+    def run(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, PathCost]:
+        b = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
+        kp, fear = self.net(b["depth"], b["goal"])
+        path = self.spline(kp)
+        cost = path_cost(path, fear, b["goal"], b["T_world_base"], b["env_id"], self.fields,
+                         self.cfg)
+        return path, fear, cost
+
+
+def _loader(ds: PlannerDataset, cfg: TrainConfig, shuffle: bool, epoch: int) -> DataLoader:
+    gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
+    return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle, generator=gen,
+                      num_workers=cfg.workers, drop_last=False,
+                      persistent_workers=False, pin_memory=False)
+
+
+def _save(path: Path, state: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, device: torch.device) -> dict:
+    """A checkpoint (plain tensors, numbers and strings): never unpickles objects."""
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no checkpoint") from None
+    except Exception as exc:  # torch raises several types for damaged or foreign files
+        raise DataError(f"{path}: not a loadable checkpoint ({str(exc).splitlines()[0]})") \
+            from None
+
+
+@torch.no_grad()
+def evaluate(planner: Planner, loader: DataLoader) -> dict:
+    planner.net.eval()
+    sums = dict.fromkeys(TERMS, 0.0)
+    n = correct = collide = straight_collide = 0
+    for batch in loader:
+        path, fear, c = planner.run(batch)
+        k = len(fear)
+        for t in TERMS:
+            sums[t] += float(getattr(c, t).sum())
+        correct += int(((fear > 0.5).float() == c.fear_label).sum())
+        collide += int(c.collides.sum())
+        # The straight line from start to goal, sampled like the path, as the baseline.
+        frac = torch.linspace(0, 1, path.shape[1], device=path.device)[None, :, None]
+        line = frac * batch["goal"].to(path.device)[:, None, :]
+        lc = path_cost(line, fear, batch["goal"].to(path.device),
+                       batch["T_world_base"].to(path.device), batch["env_id"].to(path.device),
+                       planner.fields, planner.cfg)
+        straight_collide += int(lc.collides.sum())
+        n += k
+    planner.net.train()
+    if n == 0:
+        return {}
+    out = {t: sums[t] / n for t in TERMS}
+    out.update({"fear_accuracy": correct / n, "collision_fraction": collide / n,
+                "straight_line_collision_fraction": straight_collide / n, "samples": n})
+    return out
+
+
+def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
+          progress_factory=None, log=print) -> dict:
+    """Train a planner on ``dataset_dir``; checkpoints, metrics and previews go to ``run_dir``."""
+    from ipmap.train.preview import write_previews
+
+    cfg = cfg or TrainConfig()
+    cfg.validate()
+    dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
+    check_dataset(dataset_dir)
+    torch.manual_seed(cfg.seed)
+    np.random.seed(cfg.seed)
+    device = pick_device(cfg.device)
+    train_ds = PlannerDataset(dataset_dir, "train", cfg.image_size, cfg.max_depth_m)
+    val_ds = PlannerDataset(dataset_dir, "val", cfg.image_size, cfg.max_depth_m)
+    if len(train_ds) == 0:
+        raise DataError(f"{dataset_dir}: the training split is empty")
+    if cfg.collision_cost is None:
+        cfg = replace(cfg, collision_cost=default_collision_cost(train_ds))
+    fields = [CostField(train_ds.reader.cost_map(k), device, cfg.sampling)
+              for k in range(len(train_ds.reader.envs))]
+    planner = Planner(cfg, device, fields)
+    opt = torch.optim.AdamW(planner.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    metrics_path = run_dir / "metrics.jsonl"
+    start_epoch, step, best = 0, 0, math.inf
+    last = run_dir / "last.pt"
+    if cfg.resume:
+        if not last.is_file():
+            raise ConfigError(f"{run_dir}: --resume but there is no last.pt")
+        state = load_checkpoint(last, device)
+        planner.net.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        start_epoch, step, best = int(state["epoch"]) + 1, int(state["step"]), float(
+            state["best_val"])
+    elif metrics_path.exists():
+        metrics_path.unlink()  # a fresh run does not append to an old one's metrics
+    run_config = {"ipmap_version": __version__, "dataset": str(dataset_dir),
+                  "train_config": asdict(cfg), "device": str(device),
+                  "torch_version": torch.__version__,
+                  "environments": [e.name for e in train_ds.reader.envs]}
+    write_text_atomic(run_dir / "config.json", json.dumps(run_config, indent=1, default=str))
+    t0 = time.perf_counter()
+    load_s = 0.0
+    epoch = start_epoch - 1
+    done = False
+    for epoch in range(start_epoch, cfg.epochs):
+        planner.net.train()
+        sums = dict.fromkeys(TERMS, 0.0)
+        seen = 0
+        loader = _loader(train_ds, cfg, True, epoch)
+        bar = progress_factory(len(loader), f"epoch {epoch + 1}/{cfg.epochs}", "step") \
+            if progress_factory else None
+        t_wait = time.perf_counter()
+        for batch in loader:
+            load_s += time.perf_counter() - t_wait
+            _, _, c = planner.run(batch)
+            loss = c.total.mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            k = len(c.total)
+            for t in TERMS:
+                sums[t] += float(getattr(c, t).detach().sum())
+            seen += k
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{sums['total'] / seen:.3f}")
+            if cfg.max_steps is not None and step >= cfg.max_steps:
+                done = True
+                break
+            t_wait = time.perf_counter()
+        if bar is not None:
+            bar.close()
+        val = evaluate(planner, _loader(val_ds, cfg, False, 0)) if len(val_ds) else {}
+        record = {"epoch": epoch + 1, "step": step,
+                  "train": {t: sums[t] / max(seen, 1) for t in TERMS}, "val": val,
+                  "seconds": round(time.perf_counter() - t0, 2)}
+        with open(metrics_path, "a") as f:
+            f.write(json.dumps(record) + "\n")
+        score = val.get("total", record["train"]["total"])
+        state = {"model": planner.net.state_dict(), "optimizer": opt.state_dict(),
+                 "epoch": epoch, "step": step, "best_val": min(best, score),
+                 "config": json.dumps(asdict(cfg), default=str)}
+        _save(last, state)
+        if score < best:
+            best = score
+            _save(run_dir / "best.pt", state)
+        if len(val_ds) and cfg.preview_samples > 0:
+            write_previews(planner, val_ds, run_dir / "previews" / f"epoch_{epoch + 1:03d}.png",
+                           cfg.preview_samples)
+        if log is not None:
+            v = (f", val {val['total']:.3f}, collisions {val['collision_fraction']:.1%} "
+                 f"(straight lines {val['straight_line_collision_fraction']:.1%})") if val else ""
+            log(f"epoch {epoch + 1}: train {record['train']['total']:.3f}{v}")
+        if done:
+            break
+    seconds = time.perf_counter() - t0
+    return {"run": str(run_dir), "epochs_done": epoch + 1, "steps": step, "device": str(device),
+            "best_val_total": None if math.isinf(best) else round(best, 4),
+            "train_samples": len(train_ds), "val_samples": len(val_ds),
+            "seconds": round(seconds, 2),
+            "data_loading_share": round(load_s / seconds, 3) if seconds > 0 else None}
+
+
+def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
+                 device: str = "cpu", split: str | None = "val"
+                 ) -> tuple[Planner, PlannerDataset, TrainConfig]:
+    """A trained planner from RUN_DIR (config + checkpoint) on the maps of DATASET_DIR."""
+    run_dir = Path(run_dir)
+    try:
+        run_config = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{run_dir}: not a training run ({exc})") from None
+    raw = run_config["train_config"]
+    raw["image_size"] = tuple(raw["image_size"])
+    cfg = TrainConfig(**raw)
+    dev = pick_device(device)
+    path = run_dir / f"{checkpoint}.pt"
+    if checkpoint == "best" and not path.is_file():
+        path = run_dir / "last.pt"
+    state = load_checkpoint(path, dev)
+    check_dataset(Path(dataset_dir))
+    ds = PlannerDataset(dataset_dir, split, cfg.image_size, cfg.max_depth_m)
+    fields = [CostField(ds.reader.cost_map(k), dev, cfg.sampling)
+              for k in range(len(ds.reader.envs))]
+    planner = Planner(cfg, dev, fields)
+    planner.net.load_state_dict(state["model"])
+    planner.net.eval()
+    return planner, ds, cfg
+
+
+__all__ = ["Planner", "evaluate", "load_checkpoint", "load_planner", "train"]

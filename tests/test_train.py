@@ -1,0 +1,164 @@
+"""The optional trainer: spline, cost sampling, a tiny end-to-end run, checkpoints."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch", reason="torch is optional (pip install 'ipmap[train]')")
+
+from ipmap.config import ExportConfig  # noqa: E402
+from ipmap.dataset import export_dataset  # noqa: E402
+from ipmap.train.config import TrainConfig  # noqa: E402
+from tests.conftest import ROOT, assert_clean_error, run_cli  # noqa: E402
+
+TINY = TrainConfig(image_size=(32, 48), encoder_width=8, batch_size=8, lr=1e-3, workers=0,
+                   epochs=2, max_steps=6, preview_samples=2)
+
+
+@pytest.fixture(scope="module")
+def train_dataset(demo_scene, tmp_path_factory) -> Path:
+    from ipmap.cost_models import CostConfig
+    from ipmap.mapping import MapConfig
+    from ipmap.pipeline import build_map
+
+    root = tmp_path_factory.mktemp("train")
+    build_map(demo_scene, root / "map", map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
+    export_dataset(demo_scene, root / "map", root / "ds",
+                   cfg=ExportConfig(segment_frames=5, goals="costmap", image_size=(45, 80)))
+    return root / "ds"
+
+
+def test_spline_passes_through_key_points_and_is_differentiable():
+    from ipmap.train.spline import Spline, spline_basis
+
+    B = spline_basis(4, 5)
+    assert B.shape == (21, 5)
+    assert np.allclose(B[::5], np.eye(5))  # the path passes exactly through the controls
+    spline = Spline(4, 5)
+    kp = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True)
+    path = spline(kp)
+    assert torch.allclose(path[:, 0], torch.zeros(2, 3, dtype=torch.float64))
+    assert torch.allclose(path[:, 5::5], kp)
+    assert torch.autograd.gradcheck(lambda k: spline(k), (kp,))
+    # Natural spline of collinear, evenly spaced points is the straight line itself.
+    line = torch.linspace(0.25, 1, 4, dtype=torch.float64)[None, :, None] * torch.tensor(
+        [[[4.0, 2.0, 0.0]]], dtype=torch.float64)
+    p = spline(line)[0]
+    t = torch.linspace(0, 1, 21, dtype=torch.float64)[:, None]
+    assert torch.allclose(p, t * torch.tensor([4.0, 2.0, 0.0], dtype=torch.float64), atol=1e-12)
+
+
+def test_cost_sampling_matches_the_map_and_gradients_point_downhill(train_dataset):
+    from ipmap.dataset import DatasetReader
+    from ipmap.train.cost import CostField
+
+    cm = DatasetReader(train_dataset, split=None).cost_map(0)
+    field = CostField(cm, torch.device("cpu"))
+    rng = np.random.default_rng(0)
+    lo = cm.grid.origin_xy + 1.0
+    hi = cm.grid.origin_xy + np.array(cm.grid.shape) * cm.grid.resolution_m - 1.0
+    xy = rng.uniform(lo, hi, size=(500, 2))
+    got = field.sample(torch.tensor(xy, dtype=torch.float32)).numpy()
+    assert np.allclose(got, cm.sample("cost", xy), atol=1e-4)
+    # Near obstacles: a small step against the gradient lowers the cost.
+    pts = xy[(cm.sample("cost", xy) > 0.3) & (cm.sample("cost", xy) < 5)][:50]
+    assert len(pts) > 5
+    t = torch.tensor(pts, dtype=torch.float32, requires_grad=True)
+    c = field.sample(t)
+    c.sum().backward()
+    g = t.grad.numpy()
+    step = pts - 0.02 * g / (np.linalg.norm(g, axis=1, keepdims=True) + 1e-9)
+    assert (cm.sample("cost", step) < cm.sample("cost", pts)).mean() > 0.9
+
+
+def test_loss_decreases_when_fitting_a_batch(train_dataset):
+    from torch.utils.data import DataLoader
+
+    from ipmap.train.cost import CostField
+    from ipmap.train.data import PlannerDataset
+    from ipmap.train.loop import Planner
+
+    torch.manual_seed(0)
+    ds = PlannerDataset(train_dataset, "train", (32, 48))
+    cfg = replace(TINY, collision_cost=1.0)
+    planner = Planner(cfg, torch.device("cpu"), [CostField(ds.reader.cost_map(0), "cpu")])
+    batch = next(iter(DataLoader(ds, batch_size=16, shuffle=False)))
+    opt = torch.optim.AdamW(planner.net.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(25):
+        _, _, c = planner.run(batch)
+        loss = c.total.mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
+
+
+def test_tiny_run_writes_checkpoints_metrics_previews_and_reloads(train_dataset, tmp_path):
+    from ipmap.train.loop import load_checkpoint, load_planner, train
+    from ipmap.train.preview import draw_prediction
+
+    run = tmp_path / "run"
+    summary = train(train_dataset, run, TINY, log=None)
+    assert summary["steps"] == 6
+    for name in ("best.pt", "last.pt", "config.json", "metrics.jsonl"):
+        assert (run / name).is_file(), name
+    rec = [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rec[-1]["step"] == 6
+    assert {"total", "obstacle", "goal", "motion", "fear"} <= set(rec[0]["train"])
+    assert {"fear_accuracy", "collision_fraction"} <= set(rec[0]["val"])
+    assert list((run / "previews").glob("epoch_*.png"))
+    state = load_checkpoint(run / "last.pt", torch.device("cpu"))  # weights_only=True inside
+    assert isinstance(state["model"], dict)
+    p1, ds, _ = load_planner(run, train_dataset, "last")
+    p2, _, _ = load_planner(run, train_dataset, "last")
+    batch = {k: v[None] for k, v in ds[0].items()}
+    with torch.no_grad():
+        a, fa, _ = p1.run(batch)
+        b, fb, _ = p2.run(batch)
+    assert torch.equal(a, b) and torch.equal(fa, fb)
+    assert draw_prediction(p1, ds, 0).ndim == 3
+    # Resume continues the step count and appends to the metrics.
+    more = train(train_dataset, run, replace(TINY, resume=True, max_steps=9), log=None)
+    assert more["steps"] == 9
+    assert len((run / "metrics.jsonl").read_text().splitlines()) == len(rec) + 1
+
+
+def test_cli_train_predict_and_refusals(train_dataset, tmp_path):
+    run = tmp_path / "run"
+    r = run_cli("train", train_dataset, "-o", run, "--image-size", "32x48", "--encoder-width",
+                "8", "--batch-size", "8", "--workers", "0", "--max-steps", "3", "--epochs", "1")
+    assert r.exit_code == 0, r.output
+    assert "epoch 1" in r.output
+    r = run_cli("predict", run, train_dataset, "--sample", "1", "-o", tmp_path / "p.png")
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "p.png").is_file()
+    r = run_cli("predict", run, train_dataset, "--sample", "99999", "-o", tmp_path / "q.png")
+    assert_clean_error(r, "--sample 99999")
+    # A damaged dataset is refused before any training.
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(train_dataset, bad)
+    shard = next((bad / "envs").glob("*/shard-00000.h5"))
+    shard.write_bytes(shard.read_bytes()[:500])
+    r = run_cli("train", bad, "-o", tmp_path / "run2", "--max-steps", "1")
+    assert_clean_error(r, "fails validation", "shard-00000.h5")
+    assert not (tmp_path / "run2").exists()
+    (run / "last.pt").write_bytes(b"not a checkpoint")
+    r = run_cli("predict", run, train_dataset, "--checkpoint", "last", "-o", tmp_path / "z.png")
+    assert_clean_error(r, "last.pt", "not a loadable checkpoint")
+
+
+def test_core_never_imports_torch():
+    code = ("import sys, ipmap, ipmap.dataset, ipmap.sources, ipmap.pipeline, cli.main; "
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
