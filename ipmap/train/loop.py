@@ -57,7 +57,7 @@ class Planner:
     def __init__(self, cfg: TrainConfig, device: torch.device, fields: list[CostField]):
         self.cfg, self.device, self.fields = cfg, device, fields
         self.net = PlannerNet(cfg.keypoints, cfg.encoder_width, cfg.max_depth_m,
-                              cfg.straight_prior).to(device)
+                              cfg.straight_prior, tuple(cfg.image_size)).to(device)
         self.spline = Spline(cfg.keypoints, cfg.points_per_segment)
 
     def run(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, PathCost]:

@@ -35,14 +35,13 @@ def sample_costs(fields: list[CostField], env_id: torch.Tensor, xy: torch.Tensor
 
 
 def motion_cost(path: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """(B,) equal spacing (squared deviation of segment lengths from their mean, relative to
-    it) plus length regularity (path length over the straight distance, minus 1)."""
+    """(B,) mean absolute deviation of the segment lengths from those of the straight line
+    to the goal split into as many equal segments (metres): it asks for evenly spaced points
+    and for no more length than needed, and grows only linearly with a detour, so going
+    around an obstacle stays cheaper than going through it."""
     seg = torch.linalg.norm(path[:, 1:] - path[:, :-1], dim=-1)
-    mean = seg.mean(dim=1, keepdim=True)
-    spacing = ((seg - mean) ** 2).mean(dim=1) / (mean.squeeze(1) ** 2 + 1e-3)
-    straight = torch.linalg.norm(goal, dim=-1)
-    detour = torch.relu(seg.sum(dim=1) / (straight + 0.1) - 1.0)
-    return spacing + detour
+    desired = torch.linalg.norm(goal, dim=-1, keepdim=True) / seg.shape[1]
+    return (seg - desired).abs().mean(dim=1)
 
 
 def path_cost(path: torch.Tensor, fear: torch.Tensor, goal: torch.Tensor,

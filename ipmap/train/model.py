@@ -49,7 +49,7 @@ class PlannerNet(nn.Module):
     """(depth (B, 1, H, W) in metres, goal (B, 3)) -> (key points (B, n, 3), fear (B,))."""
 
     def __init__(self, n_keypoints: int = 5, width: int = 64, max_depth_m: float = 10.0,
-                 straight_prior: bool = True):
+                 straight_prior: bool = True, image_size: tuple[int, int] = (360, 640)):
         super().__init__()
         self.n = n_keypoints
         self.max_depth_m = max_depth_m
@@ -58,10 +58,14 @@ class PlannerNet(nn.Module):
         c = self.encoder.out_channels
         g = max(16, c // 8)
         self.goal_embed = nn.Sequential(nn.Linear(3, g), nn.ReLU(inplace=True))
+        # Flattened, not pooled: where an obstacle is in the image decides where to go.
+        with torch.no_grad():
+            fh, fw = self.encoder(torch.zeros(1, 1, *image_size)).shape[2:]
+        k = 64
         self.fuse = nn.Sequential(nn.Conv2d(c + g, c // 2, 3, 1, 1), nn.ReLU(inplace=True),
-                                  nn.Conv2d(c // 2, c // 2, 3, 1, 1), nn.ReLU(inplace=True),
-                                  nn.AdaptiveAvgPool2d(1), nn.Flatten())
-        self.mlp = nn.Sequential(nn.Linear(c // 2, 256), nn.ReLU(inplace=True))
+                                  nn.Conv2d(c // 2, k, 3, 1, 1), nn.ReLU(inplace=True),
+                                  nn.Flatten())
+        self.mlp = nn.Sequential(nn.Linear(k * fh * fw, 256), nn.ReLU(inplace=True))
         self.keypoint_head = nn.Linear(256, 3 * n_keypoints)
         self.fear_head = nn.Linear(256, 1)
         if straight_prior:  # start as the straight line to the goal

@@ -1,0 +1,119 @@
+"""Trainer throughput and a functional check on the synthetic scene (CPU here).
+
+1. Steps/s and samples/s at 96x160 and 360x640 (ResNet-18 width 64), and the share of the
+   step time spent waiting for the data loader (2 worker processes).
+2. Train on a two-environment synthetic dataset with goals sampled on the map for a fixed
+   time budget, then report on the validation split the fraction of predicted paths that
+   enter obstacles (cost above the collision threshold) next to straight lines to the goal.
+
+    python bench/bench_train.py [--budget-s 600] [--workdir /tmp/ipmap-bench-train]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def make_dataset(work: Path, frames: int) -> Path:
+    from ipmap.config import ExportConfig
+    from ipmap.cost_models import CostConfig
+    from ipmap.dataset import export_dataset
+    from ipmap.mapping import MapConfig
+    from ipmap.pipeline import build_map
+    from ipmap.synth import write_demo_scene
+
+    ds = work / "ds"
+    for seed in (0, 1):
+        scene = write_demo_scene(work / f"scene{seed}", seed=seed, n_frames=frames)
+        build_map(scene, work / f"map{seed}", map_cfg=MapConfig(cost=CostConfig(
+            resolution_m=0.1)))
+        export_dataset(scene, work / f"map{seed}", ds, cfg=ExportConfig(
+            env_name=f"garage{seed}", goals="costmap", goal_distance_m=(2.0, 8.0),
+            image_size=(96, 160), segment_frames=30, val_fraction=0.2))
+    return ds
+
+
+def throughput(ds: Path, size: tuple[int, int], batch: int, steps: int) -> dict:
+    import torch
+
+    from ipmap.train.config import TrainConfig
+    from ipmap.train.cost import CostField
+    from ipmap.train.data import PlannerDataset
+    from ipmap.train.loop import Planner, _loader
+
+    cfg = TrainConfig(image_size=size, batch_size=batch, workers=2, collision_cost=1.0)
+    data = PlannerDataset(ds, "train", size)
+    fields = [CostField(data.reader.cost_map(k), "cpu") for k in range(len(data.reader.envs))]
+    planner = Planner(cfg, torch.device("cpu"), fields)
+    opt = torch.optim.AdamW(planner.net.parameters(), lr=1e-4)
+    it = iter(_loader(data, cfg, True, 0))
+    next(it)  # workers started
+    wait = work = 0.0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        batch_data = next(it)
+        t1 = time.perf_counter()
+        _, _, c = planner.run(batch_data)
+        opt.zero_grad()
+        c.total.mean().backward()
+        opt.step()
+        t2 = time.perf_counter()
+        wait += t1 - t0
+        work += t2 - t1
+    total = wait + work
+    return {"size": f"{size[0]}x{size[1]}", "batch": batch, "steps_per_s": steps / total,
+            "samples_per_s": steps * batch / total, "loader_share": wait / total}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--budget-s", type=float, default=600.0)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench-train"))
+    args = ap.parse_args()
+    shutil.rmtree(args.workdir, ignore_errors=True)
+    args.workdir.mkdir(parents=True)
+    ds = make_dataset(args.workdir, args.frames)
+    print("throughput (ResNet-18 width 64, CPU, 2 loader workers):")
+    for size, batch, steps in (((96, 160), 16, 10), ((360, 640), 4, 3)):
+        r = throughput(ds, size, batch, steps)
+        print(f"  {r['size']:>8} batch {r['batch']:>2}: {r['steps_per_s']:.2f} steps/s, "
+              f"{r['samples_per_s']:.1f} samples/s, loader {r['loader_share']:.1%} of step time")
+
+    from ipmap.train.config import TrainConfig
+    from ipmap.train.loop import train
+
+    cfg = TrainConfig(image_size=(96, 160), batch_size=16, lr=1e-3, workers=2, epochs=1000,
+                      encoder_width=32, preview_samples=4)
+    # Fit the step budget to the time budget: measure one short run first.
+    probe = train(ds, args.workdir / "probe", replace(cfg, epochs=1, max_steps=10,
+                                                      preview_samples=0), log=None)
+    steps = max(10, int(args.budget_s / (probe["seconds"] / 10)))
+    t0 = time.perf_counter()
+    summary = train(ds, args.workdir / "run", replace(cfg, max_steps=steps), log=print)
+    rec = [json.loads(x) for x in (args.workdir / "run" / "metrics.jsonl").read_text().split(
+        "\n") if x]
+    v0, v = rec[0]["val"], rec[-1]["val"]
+    print(f"functional check: {summary['steps']} steps in {time.perf_counter() - t0:.0f} s "
+          f"({summary['epochs_done']} epochs, {summary['train_samples']} train / "
+          f"{summary['val_samples']} val samples)")
+    print(f"  val paths entering obstacles: planner {v['collision_fraction']:.1%} (after epoch 1: "
+          f"{v0['collision_fraction']:.1%}), straight lines "
+          f"{v['straight_line_collision_fraction']:.1%}")
+    terms = {k: round(v[k], 4) for k in ("total", "obstacle", "goal", "motion", "fear")}
+    print(f"  val loss terms: {json.dumps(terms)}")
+    print(f"  fear accuracy {v['fear_accuracy']:.1%}; previews in "
+          f"{args.workdir / 'run' / 'previews'}")
+
+
+if __name__ == "__main__":
+    main()
