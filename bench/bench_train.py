@@ -94,12 +94,8 @@ def main() -> None:
 
     cfg = TrainConfig(image_size=(96, 160), batch_size=16, lr=1e-3, workers=2, epochs=1000,
                       encoder_width=32, preview_samples=4)
-    # Fit the step budget to the time budget: measure one short run first.
-    probe = train(ds, args.workdir / "probe", replace(cfg, epochs=1, max_steps=10,
-                                                      preview_samples=0), log=None)
-    steps = max(10, int(args.budget_s / (probe["seconds"] / 10)))
     t0 = time.perf_counter()
-    summary = train(ds, args.workdir / "run", replace(cfg, max_steps=steps), log=print)
+    summary = train(ds, args.workdir / "run", replace(cfg, max_seconds=args.budget_s), log=print)
     rec = [json.loads(x) for x in (args.workdir / "run" / "metrics.jsonl").read_text().split(
         "\n") if x]
     v0, v = rec[0]["val"], rec[-1]["val"]

@@ -23,6 +23,7 @@ from cli.dataset import parse_size
               show_default=True)
 @click.option("--workers", type=int, default=2, show_default=True, help="Loader processes.")
 @click.option("--max-steps", type=int, help="Stop after N optimisation steps.")
+@click.option("--max-seconds", type=float, help="Stop after this much training time.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUTPUT/last.pt.")
 @click.option("--keypoints", type=int, default=5, show_default=True, help="Path key points.")

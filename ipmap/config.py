@@ -104,8 +104,9 @@ class ExportConfig:
     """``costmap`` goals: range of start-to-goal distances."""
     goals_per_frame: int = 5
     """``costmap`` goals: goals sampled per start frame."""
-    goal_max_bearing_deg: float = 90.0
-    """``costmap`` goals: largest angle between the robot's heading and the goal."""
+    goal_max_bearing_deg: float = 45.0
+    """``costmap`` goals: largest angle between the robot's heading and the goal (45 keeps
+    goals inside a typical depth camera's field of view: a planner avoids what it sees)."""
     val_fraction: float = 0.1
     """Share of segments (or frames) in the validation split."""
     split_by: str = "segment"

@@ -211,8 +211,10 @@ def test_costmap_goals_are_free_observed_and_reachable_distances(demo_scene, sce
     d = np.linalg.norm(env.goal_start[:, :2], axis=1)
     assert d.min() >= 1.0 - 1e-6 and d.max() <= 6.0 + 1e-6
     bearing = np.degrees(np.abs(np.arctan2(env.goal_start[:, 1], env.goal_start[:, 0])))
-    assert bearing.max() <= 90.0 + 1e-6
+    assert bearing.max() <= 45.0 + 1e-6
     assert np.all(cm.sample("esdf", env.T_world_base[env.start_frame, :2, 3]) > 0.3)
+    # Reaching the goal never forces a collision: its cost is below the threshold (1.0).
+    assert np.all(cm.sample("cost", g[:, :2]) < 1.0)
     other = DatasetReader(tmp_path / "b", split=None).envs[0]
     assert np.array_equal(env.goal_world, other.goal_world)  # same seed, same goals
     # Reproducible to the byte: same input and config, same files and manifest.

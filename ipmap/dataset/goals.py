@@ -72,17 +72,21 @@ def iplanner_goals(T_world_plan: np.ndarray, lookaheads: tuple[int, ...]) -> Goa
 
 def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
                   distance_m: tuple[float, float], per_frame: int, max_bearing_deg: float,
-                  rng: np.random.Generator, tries: int = 32) -> Goals:
+                  rng: np.random.Generator, tries: int = 32,
+                  max_cost: float = np.inf) -> Goals:
     """Goals sampled on the map around each start: distance uniform in ``distance_m``, bearing
     within ``max_bearing_deg`` of the heading, accepted on observed free cells at least
-    ``robot_radius_m`` from obstacles. Starts inside the inflated obstacles are left out."""
+    ``robot_radius_m`` from obstacles whose cost is below ``max_cost`` (so that reaching the
+    goal never forces a collision, e.g. right next to unobserved space). Starts inside the
+    inflated obstacles (or above ``max_cost``) are left out."""
     xy0 = T_world_plan[:, :2, 3]
     esdf_start = cm.sample("esdf", xy0, outside=-np.inf)
-    ok_start = esdf_start > robot_radius_m
+    ok_start = (esdf_start > robot_radius_m) & (cm.sample("cost", xy0, outside=np.inf)
+                                                < max_cost)
     dropped = {}
     if (~ok_start).any():
-        dropped["start inside the inflated obstacles or off the map"] = int(
-            (~ok_start).sum()) * per_frame
+        dropped["start inside the inflated obstacles, near unobserved space or off the "
+                "map"] = int((~ok_start).sum()) * per_frame
     starts = np.flatnonzero(ok_start)
     heading = np.arctan2(T_world_plan[starts, 1, 0], T_world_plan[starts, 0, 0])
     shape = (len(starts), per_frame, tries)
@@ -92,8 +96,9 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
     gx = xy0[starts, 0, None, None] + d * np.cos(ang)
     gy = xy0[starts, 1, None, None] + d * np.sin(ang)
     gxy = np.stack([gx, gy], -1)
-    good = (cm.sample("esdf", gxy, outside=-np.inf) > robot_radius_m) & (
-        cm.lookup("occupancy", gxy, outside=-1) == FREE)
+    good = ((cm.sample("esdf", gxy, outside=-np.inf) > robot_radius_m)
+            & (cm.lookup("occupancy", gxy, outside=-1) == FREE)
+            & (cm.sample("cost", gxy, outside=np.inf) < max_cost))
     found = good.any(axis=2)
     first = good.argmax(axis=2)
     if (~found).any():
@@ -115,4 +120,12 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
                  in_frame(T_world_plan[start], p_world), dropped)
 
 
-__all__ = ["Goals", "costmap_goals", "heading_frames", "in_frame", "iplanner_goals"]
+def collision_cost(cm: CostMap) -> float:
+    """The cost above which a point counts as a collision on this map: 1.0 for esdf maps
+    (the cost at the robot radius), 0.5 for iplanner maps (iPlanner's own threshold)."""
+    model = cm.metadata.get("map_config", {}).get("cost", {}).get("model", "esdf")
+    return 0.5 if model == "iplanner" else 1.0
+
+
+__all__ = ["Goals", "collision_cost", "costmap_goals", "heading_frames", "in_frame",
+           "iplanner_goals"]

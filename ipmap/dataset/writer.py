@@ -18,7 +18,13 @@ from ipmap import __version__
 from ipmap.config import ExportConfig, SourceConfig, to_dict
 from ipmap.costmap import CostMap
 from ipmap.dataset import schema
-from ipmap.dataset.goals import Goals, costmap_goals, heading_frames, iplanner_goals
+from ipmap.dataset.goals import (
+    Goals,
+    collision_cost,
+    costmap_goals,
+    heading_frames,
+    iplanner_goals,
+)
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
 from ipmap.errors import DataError, InputError
 from ipmap.frames import Sequence
@@ -78,7 +84,8 @@ def plan_environment(seq: Sequence, cm: CostMap, cfg: ExportConfig) -> Plan:
         radius = float(cm.metadata.get("map_config", {}).get("cost", {})
                        .get("robot_radius_m", 0.3))
         goals = costmap_goals(T_plan, cm, radius, cfg.goal_distance_m, cfg.goals_per_frame,
-                              cfg.goal_max_bearing_deg, np.random.default_rng(cfg.seed + 1))
+                              cfg.goal_max_bearing_deg, np.random.default_rng(cfg.seed + 1),
+                              max_cost=collision_cost(cm))
     segment, frame_split = split_frames(n, cfg.val_fraction, cfg.split_by, cfg.segment_frames,
                                         cfg.seed)
     s_split, dropped_split = sample_split(goals.start_frame, goals.goal_frame, frame_split,

@@ -24,6 +24,8 @@ class TrainConfig:
     """DataLoader worker processes (0 = load in the training process)."""
     max_steps: int | None = None
     """Stop after this many optimisation steps in total."""
+    max_seconds: float | None = None
+    """Stop after this much training time (a fixed compute budget)."""
     seed: int = 0
     resume: bool = False
     """Continue from RUN_DIR/last.pt."""
@@ -65,6 +67,7 @@ class TrainConfig:
             (self.device in ("auto", "cpu", "cuda"), f"device {self.device!r}: auto, cpu or cuda"),
             (self.workers >= 0, "workers must be >= 0"),
             (self.max_steps is None or self.max_steps >= 1, "max steps must be >= 1"),
+            (self.max_seconds is None or self.max_seconds > 0, "max seconds must be > 0"),
             (self.keypoints >= 1 and self.points_per_segment >= 1,
              "need at least one key point and one point per segment"),
             (self.encoder_width >= 4, "encoder width must be >= 4"),

@@ -36,12 +36,11 @@ def pick_device(name: str) -> torch.device:
 
 
 def default_collision_cost(dataset: PlannerDataset) -> float:
-    """1.0 on esdf maps (cost 1 = robot radius), 0.5 on iplanner maps (iPlanner's)."""
-    models = set()
-    for k in range(len(dataset.reader.envs)):
-        meta = dataset.reader.cost_map(k).metadata
-        models.add(meta.get("map_config", {}).get("cost", {}).get("model", "esdf"))
-    return 0.5 if models == {"iplanner"} else 1.0
+    """The maps' collision threshold (see :func:`ipmap.dataset.goals.collision_cost`)."""
+    from ipmap.dataset.goals import collision_cost
+
+    return min(collision_cost(dataset.reader.cost_map(k))
+               for k in range(len(dataset.reader.envs)))
 
 
 def check_dataset(root: Path) -> None:
@@ -190,7 +189,8 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{sums['total'] / seen:.3f}")
-            if cfg.max_steps is not None and step >= cfg.max_steps:
+            if (cfg.max_steps is not None and step >= cfg.max_steps) or (
+                    cfg.max_seconds is not None and time.perf_counter() - t0 >= cfg.max_seconds):
                 done = True
                 break
             t_wait = time.perf_counter()
@@ -236,8 +236,11 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
         run_config = json.loads((run_dir / "config.json").read_text())
     except (OSError, ValueError) as exc:
         raise ConfigError(f"{run_dir}: not a training run ({exc})") from None
-    raw = run_config["train_config"]
-    raw["image_size"] = tuple(raw["image_size"])
+    from dataclasses import fields
+
+    known = {f.name for f in fields(TrainConfig)}
+    raw = {k: v for k, v in run_config.get("train_config", {}).items() if k in known}
+    raw["image_size"] = tuple(raw.get("image_size", TrainConfig.image_size))
     cfg = TrainConfig(**raw)
     dev = pick_device(device)
     path = run_dir / f"{checkpoint}.pt"

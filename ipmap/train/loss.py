@@ -35,22 +35,24 @@ def sample_costs(fields: list[CostField], env_id: torch.Tensor, xy: torch.Tensor
 
 
 def motion_cost(path: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
-    """(B,) mean absolute deviation of the segment lengths from those of the straight line
-    to the goal split into as many equal segments (metres): it asks for evenly spaced points
-    and for no more length than needed, and grows only linearly with a detour, so going
-    around an obstacle stays cheaper than going through it."""
+    """(B,) summed absolute deviation of the segment lengths from those of the straight line
+    to the goal split into as many equal segments (metres), as in iPlanner's code: it asks for
+    evenly spaced points and no more length than needed, and grows only linearly with a
+    detour, so going around an obstacle stays cheaper than going through it."""
     seg = torch.linalg.norm(path[:, 1:] - path[:, :-1], dim=-1)
     desired = torch.linalg.norm(goal, dim=-1, keepdim=True) / seg.shape[1]
-    return (seg - desired).abs().mean(dim=1)
+    return (seg - desired).abs().sum(dim=1)
 
 
 def path_cost(path: torch.Tensor, fear: torch.Tensor, goal: torch.Tensor,
               T_world_base: torch.Tensor, env_id: torch.Tensor, fields: list[CostField],
               cfg) -> PathCost:
-    """The loss of paths (B, T, 3) in the start planning frames (per-sample means)."""
+    """The loss of paths (B, T, 3) in the start planning frames, per sample. As in iPlanner's
+    code the obstacle and motion terms are sums over the path's points, so a path that
+    crosses an obstacle is pushed out however finely it is sampled."""
     world = to_world(T_world_base, path)
     c = sample_costs(fields, env_id, world[..., :2])
-    obstacle = c.mean(dim=1)
+    obstacle = c.sum(dim=1)
     goal_term = torch.log1p(torch.linalg.norm(path[:, -1] - goal, dim=-1))
     motion = motion_cost(path, goal)
     arclen = torch.cat([torch.zeros_like(c[:, :1]), torch.cumsum(
