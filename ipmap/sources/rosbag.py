@@ -25,7 +25,13 @@ from ipmap.frames import Sequence
 from ipmap.iplanner_io import read_single_line
 from ipmap.sources.ros_depth import DepthLayout, decode_depth, depth_layout
 from ipmap.sources.tf_tree import Edge, TransformTree, clean_frame
-from ipmap.transforms import invert, pose_matrix, quat_is_unit
+from ipmap.transforms import (
+    invert,
+    matrix_to_translation_quat,
+    pose_matrix,
+    quat_is_unit,
+    rotation_error,
+)
 
 KIND = "rosbag"
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
@@ -362,8 +368,6 @@ def parse_extrinsic(value) -> np.ndarray:
         row = read_single_line(path, (7, 16))
         if row.size == 16:
             T = row.reshape(4, 4)
-            from ipmap.transforms import rotation_error
-
             if rotation_error(T) or not np.allclose(T[3], (0, 0, 0, 1)):
                 raise ConfigError(f"{path}: not a rigid 4x4 transform")
             return T
@@ -550,8 +554,6 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
                               "--base-frame (or a pose topic)")
         tree.remove_child(camera_frame)
         edge = Edge(base_frame, camera_frame, static=True, source="--extrinsic")
-        from ipmap.transforms import matrix_to_translation_quat
-
         t, q = matrix_to_translation_quat(extrinsic)
         edge.stamps.append(0.0)
         edge.values.append((*t, *q))
