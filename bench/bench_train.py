@@ -2,11 +2,11 @@
 
 1. Steps/s and samples/s at 96x160 and 360x640 (ResNet-18 width 64), and the share of the
    step time spent waiting for the data loader (2 worker processes).
-2. Train on a two-environment synthetic dataset with goals sampled on the map for a fixed
+2. Train on a synthetic dataset of ``--envs`` garages with goals sampled on the map for a fixed
    time budget, then report on the validation split the fraction of predicted paths that
    enter obstacles (cost above the collision threshold) next to straight lines to the goal.
 
-    python bench/bench_train.py [--budget-s 600] [--workdir /tmp/ipmap-bench-train]
+    python bench/bench_train.py [--budget-s 600] [--envs 2] [--workdir /tmp/ipmap-bench-train]
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def make_dataset(work: Path, frames: int) -> Path:
+def make_dataset(work: Path, frames: int, envs: int) -> Path:
     from ipmap.config import ExportConfig
     from ipmap.cost_models import CostConfig
     from ipmap.dataset import export_dataset
@@ -32,7 +32,7 @@ def make_dataset(work: Path, frames: int) -> Path:
     from ipmap.synth import write_demo_scene
 
     ds = work / "ds"
-    for seed in (0, 1):
+    for seed in range(envs):
         scene = write_demo_scene(work / f"scene{seed}", seed=seed, n_frames=frames)
         build_map(scene, work / f"map{seed}", map_cfg=MapConfig(cost=CostConfig(
             resolution_m=0.1)))
@@ -78,11 +78,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget-s", type=float, default=600.0)
     ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--envs", type=int, default=2, help="Synthetic garages (seeds 0..N-1).")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench-train"))
     args = ap.parse_args()
     shutil.rmtree(args.workdir, ignore_errors=True)
     args.workdir.mkdir(parents=True)
-    ds = make_dataset(args.workdir, args.frames)
+    ds = make_dataset(args.workdir, args.frames, args.envs)
     print("throughput (ResNet-18 width 64, CPU, 2 loader workers):")
     for size, batch, steps in (((96, 160), 16, 10), ((360, 640), 4, 3)):
         r = throughput(ds, size, batch, steps)
