@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ipmap import __version__
+from ipmap.atomic import temp_path
 from ipmap.errors import ConfigError, InputError
 
 #: Occupancy codes.
@@ -104,6 +105,10 @@ class CostMap:
     def resolution_m(self) -> float:
         return self.grid.resolution_m
 
+    def setting(self, section: str, name: str, default=None):
+        """A value of the map config that built this map (``terrain`` or ``cost`` section)."""
+        return self.metadata.get("map_config", {}).get(section, {}).get(name, default)
+
     def layer(self, name: str) -> np.ndarray:
         if name not in self.layers:
             raise ConfigError(f"map has no layer {name!r} (layers: {', '.join(self.layers)})")
@@ -145,7 +150,7 @@ class CostMap:
         import h5py
 
         path = Path(path)
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+        tmp = temp_path(path)
         with h5py.File(tmp, "w") as f:
             self.write_h5(f)
         os.replace(tmp, path)

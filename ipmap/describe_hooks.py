@@ -58,8 +58,8 @@ def describe(path: Path) -> dict | None:
             else None,
             "unknown_fraction": round(float((occ == UNKNOWN).mean()), 4) if occ is not None
             else None,
-            "cost_model": cm.metadata.get("map_config", {}).get("cost", {}).get("model"),
-            "terrain": cm.metadata.get("map_config", {}).get("terrain", {}).get("mode"),
+            "cost_model": cm.setting("cost", "model"),
+            "terrain": cm.setting("terrain", "mode"),
             "esdf_3d": None if cm.esdf3d is None else f"{cm.esdf3d.shape} at {cm.esdf3d_voxel_m} m",
             "source": (cm.metadata.get("source") or {}).get("path"),
         }

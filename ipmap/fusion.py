@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from ipmap.atomic import temp_path
 from ipmap.camera import Camera
 from ipmap.config import FusionConfig
 from ipmap.errors import DataError
@@ -400,7 +401,7 @@ def write_ply(path, points: np.ndarray) -> None:
     path = Path(path)
     if len(points) == 0:
         raise DataError(f"{path}: no points to write (all depth invalid or out of range?)")
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.ply")
+    tmp = temp_path(path, keep_suffix=True)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
     if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
         tmp.unlink(missing_ok=True)

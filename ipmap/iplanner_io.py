@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ipmap.atomic import temp_path
 from ipmap.errors import FormatError, InputError
 
 _NUMBER = re.compile(r"^[+-]?((\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|inf|infinity|nan)$", re.IGNORECASE)
@@ -81,7 +82,7 @@ def format_list_line(values) -> str:
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = temp_path(path)
     tmp.write_text(text)
     os.replace(tmp, path)
 
@@ -106,6 +107,27 @@ def depth_as_millimetres(depth: np.ndarray, camera) -> np.ndarray:
     return np.where(ok, mm, 0).astype(np.uint16)
 
 
+def write_pose_files(folder: Path, T_world_base: np.ndarray, T_base_cam: np.ndarray, camera,
+                     intrinsic_numbers: int = 16) -> None:
+    """The text files of an iPlanner environment folder: ``odom_ground_truth.txt`` (one base
+    pose per frame), ``camera_extrinsic.txt`` and ``depth_intrinsic.txt`` (12 numbers: ROS
+    CameraInfo.P; 16: 4x4, as iPlanner's TrainingData has it)."""
+    from ipmap.transforms import matrix_to_translation_quat
+
+    folder = Path(folder)
+    odom = []
+    for T in T_world_base:
+        t, q = matrix_to_translation_quat(T)
+        odom.append(format_list_line([*t, *q]))
+    write_text_atomic(folder / "odom_ground_truth.txt", "".join(odom))
+    t, q = matrix_to_translation_quat(T_base_cam)
+    write_text_atomic(folder / "camera_extrinsic.txt", format_list_line([*q, *t]))
+    K = [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    if intrinsic_numbers == 16:
+        K += [0.0, 0.0, 0.0, 1.0]
+    write_text_atomic(folder / "depth_intrinsic.txt", format_list_line(K))
+
+
 def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
     """Write ``seq`` as the frame part of an iPlanner environment folder: ``depth/<i>.png``
     (mm), ``odom_ground_truth.txt``, ``camera_extrinsic.txt``, ``depth_intrinsic.txt`` (4x4).
@@ -115,7 +137,6 @@ def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
     import cv2
 
     from ipmap.frames import ordered_map
-    from ipmap.transforms import matrix_to_translation_quat
 
     folder = Path(folder)
     (folder / "depth").mkdir(parents=True, exist_ok=True)
@@ -132,17 +153,7 @@ def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
     for _ in ordered_map(write, enumerate(seq.iter_depth()), workers, 2 * workers):
         if progress is not None:
             progress.update(1)
-    odom = []
-    for T in T_base:
-        t, q = matrix_to_translation_quat(T)
-        odom.append(format_list_line([*t, *q]))
-    (folder / "odom_ground_truth.txt").write_text("".join(odom))
-    t, q = matrix_to_translation_quat(T_ext)
-    (folder / "camera_extrinsic.txt").write_text(format_list_line([*q, *t]))
-    cam = seq.camera
-    K4 = [cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0,
-          0.0, 0.0, 0.0, 1.0]
-    (folder / "depth_intrinsic.txt").write_text(format_list_line(K4))
+    write_pose_files(folder, T_base, T_ext, seq.camera, intrinsic_numbers=16)
     return {"frames": len(seq), "base_poses": "base" if with_base else
             "camera poses (identity extrinsic): the source has no base frame"}
 
@@ -154,7 +165,7 @@ class AtomicFolder:
     def __init__(self, out: Path, overwrite: bool = True):
         self.out = Path(out)
         self.overwrite = overwrite
-        self.tmp = self.out.with_name(f".{self.out.name}.tmp{os.getpid()}")
+        self.tmp = temp_path(self.out)
 
     def __enter__(self) -> Path:
         import shutil

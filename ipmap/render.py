@@ -9,6 +9,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ipmap.atomic import temp_path
 from ipmap.costmap import OBSTACLE, UNKNOWN, CostMap
 from ipmap.errors import ConfigError
 
@@ -203,7 +204,7 @@ def write_png(path: Path | str, img: np.ndarray) -> None:
     """Write a PNG atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.png")
+    tmp = temp_path(path, keep_suffix=True)
     if not cv2.imwrite(str(tmp), img):
         raise ConfigError(f"{path}: cannot write the image")
     os.replace(tmp, path)

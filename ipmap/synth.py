@@ -17,8 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ipmap.camera import Camera
-from ipmap.iplanner_io import format_list_line, write_text_atomic
-from ipmap.transforms import matrix_to_translation_quat
+from ipmap.iplanner_io import write_pose_files, write_text_atomic
 
 #: iPlanner's simulated camera: 640x360, fx = fy = 205.47.
 DEMO_CAMERA = Camera(640, 360, 205.4696, 205.4696, 320.5, 180.5, 0.001)
@@ -319,21 +318,14 @@ def write_demo_scene(out_dir: Path | str, seed: int = 0, n_frames: int = 300, ra
     scene = build_raycasting_scene(spec)
     T_wb = spec.base_poses(n_frames)
     T_bc = spec.T_base_cam()
-    lines = []
     for i in range(n_frames):
         depth = render_depth(scene, camera, T_wb[i] @ T_bc)
         mm = np.round(depth * 1000.0)
         mm[(mm > 65535) | (mm < 0)] = 0
         cv2.imwrite(str(out / "depth" / f"{i}.png"), mm.astype(np.uint16))
-        t, q = matrix_to_translation_quat(T_wb[i])
-        lines.append(format_list_line([*t, *q]))
         if progress is not None:
             progress.update(1)
-    t, q = matrix_to_translation_quat(T_bc)
-    write_text_atomic(out / "odom_ground_truth.txt", "".join(lines))
-    write_text_atomic(out / "camera_extrinsic.txt", format_list_line([*q, *t]))
-    P = [camera.fx, 0.0, camera.cx, 0.0, 0.0, camera.fy, camera.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
-    write_text_atomic(out / "depth_intrinsic.txt", format_list_line(P))
+    write_pose_files(out, T_wb, T_bc, camera, intrinsic_numbers=12)
     write_text_atomic(out / "scene.json", json.dumps({"seed": seed, "frames": n_frames,
                                             "spec": spec.to_json()}, indent=1))
     return out

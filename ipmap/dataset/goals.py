@@ -123,8 +123,7 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
 def collision_cost(cm: CostMap) -> float:
     """The cost above which a point counts as a collision on this map: 1.0 for esdf maps
     (the cost at the robot radius), 0.5 for iplanner maps (iPlanner's own threshold)."""
-    model = cm.metadata.get("map_config", {}).get("cost", {}).get("model", "esdf")
-    return 0.5 if model == "iplanner" else 1.0
+    return 0.5 if cm.setting("cost", "model", "esdf") == "iplanner" else 1.0
 
 
 __all__ = ["Goals", "collision_cost", "costmap_goals", "heading_frames", "in_frame",

@@ -35,7 +35,7 @@ def export_iplanner(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str
     points = read_ply(cloud_file)
     map_points = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1),
                                 (FREE, OBSTACLE))]
-    clear = float(cm.metadata.get("map_config", {}).get("cost", {}).get("clear_distance_m", 1.0))
+    clear = float(cm.setting("cost", "clear_distance_m", 1.0))
     out_dir.mkdir(parents=True, exist_ok=True)
     bar = progress_factory(len(seq), f"iplanner {name}") if progress_factory else None
     try:

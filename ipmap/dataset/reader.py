@@ -149,13 +149,18 @@ class DatasetReader:
         z[bad] = self.invalid_value
         return z
 
-    def __getitem__(self, i: int) -> Sample:
+    def locate(self, i: int) -> tuple[int, int, int]:
+        """(environment id, sample row in it, start frame) of sample ``i``, without reading
+        any image."""
         if not -len(self) <= i < len(self):
             raise IndexError(i)
         k = int(self.sample_env[i])
         r = int(self.sample_row[i])
+        return k, r, int(self.envs[k].start_frame[r])
+
+    def __getitem__(self, i: int) -> Sample:
+        k, r, f = self.locate(i)
         env = self.envs[k]
-        f = int(env.start_frame[r])
         return Sample(
             depth_m=self.depth_m(k, f), goal=env.goal_start[r].astype(np.float32),
             T_world_base=env.T_world_base[f], T_world_cam=env.T_world_cam[f], env_id=k,

@@ -26,27 +26,6 @@ ENV_FILE = "env.h5"
 DEPTH_SCALE_M = 0.001
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 
-#: Datasets of a shard: name -> (dtype, per-frame shape; None = image shape).
-SHARD_ARRAYS = {
-    "depth": ("uint16", None),
-    "timestamp_s": ("float64", ()),
-    "T_world_cam": ("float64", (4, 4)),
-    "T_world_base": ("float64", (4, 4)),
-    "source_index": ("int64", ()),
-    "frame_index": ("int64", ()),
-}
-#: Per-frame index in env.h5 (group ``frames``).
-FRAME_ARRAYS = {
-    "shard": "int32", "row": "int32", "timestamp_s": "float64", "T_world_cam": "float64",
-    "T_world_base": "float64", "source_index": "int64", "segment": "int64", "split": "int8",
-}
-#: Per-sample arrays in env.h5 (group ``samples``).
-SAMPLE_ARRAYS = {
-    "start_frame": "int64", "goal_frame": "int64", "goal_start": "float64",
-    "goal_world": "float64", "split": "int8",
-}
-
-
 #: Depth compressions: name -> how to build the h5py filter arguments. ``zstd`` and ``lz4``
 #: are standard registered HDF5 filters (32015, 32004) from hdf5plugin; a reader outside
 #: ipmap needs ``import hdf5plugin`` before h5py can decompress them.
@@ -106,6 +85,6 @@ def read_manifest(root: Path) -> dict:
     return data
 
 
-__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "FRAME_ARRAYS", "MANIFEST",
-           "SAMPLE_ARRAYS", "SCHEMA", "SCHEMA_VERSION", "SHARD_ARRAYS", "check_env_name",
-           "compression_args", "h5py_filters", "read_manifest", "shard_name"]
+__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "MANIFEST", "SCHEMA",
+           "SCHEMA_VERSION", "check_env_name", "compression_args", "h5py_filters",
+           "read_manifest", "shard_name"]

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ipmap import __version__
+from ipmap.atomic import is_temp_name
 from ipmap.config import ExportConfig, SourceConfig, to_dict
 from ipmap.costmap import CostMap
 from ipmap.dataset import schema
@@ -81,8 +82,7 @@ def plan_environment(seq: Sequence, cm: CostMap, cfg: ExportConfig) -> Plan:
     if cfg.goals == "iplanner":
         goals = iplanner_goals(T_plan, cfg.lookahead_frames)
     else:
-        radius = float(cm.metadata.get("map_config", {}).get("cost", {})
-                       .get("robot_radius_m", 0.3))
+        radius = float(cm.setting("cost", "robot_radius_m", 0.3))
         goals = costmap_goals(T_plan, cm, radius, cfg.goal_distance_m, cfg.goals_per_frame,
                               cfg.goal_max_bearing_deg, np.random.default_rng(cfg.seed + 1),
                               max_cost=collision_cost(cm))
@@ -208,7 +208,7 @@ def _clean_stale(envs_dir: Path) -> None:
     """Folders of exports that were killed (never renamed into place) are not data."""
     if envs_dir.is_dir():
         for p in envs_dir.iterdir():
-            if p.name.startswith(".") and ".tmp" in p.name:
+            if is_temp_name(p.name):
                 shutil.rmtree(p, ignore_errors=True)
 
 

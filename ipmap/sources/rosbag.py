@@ -346,7 +346,7 @@ def gather(reader, topics: dict[str, TopicInfo], depth: TopicInfo | None,
             rec = g.poses.setdefault(t.name, {"parent": clean_frame(msg.header.frame_id),
                                               "child": clean_frame(getattr(msg, "child_frame_id",
                                                                            "")),
-                                              "stamps": [], "rows": [], "msgtype": t.msgtype})
+                                              "stamps": [], "rows": []})
             stamp = log_ns if use_log_time else _stamp_ns(msg.header)
             rec["stamps"].append((stamp - ref_ns) * 1e-9)
             rec["rows"].append((p.position.x, p.position.y, p.position.z, p.orientation.x,

@@ -14,6 +14,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from ipmap import __version__
+from ipmap.atomic import temp_path
 from ipmap.dataset import validate
 from ipmap.errors import ConfigError, DataError
 from ipmap.iplanner_io import write_text_atomic
@@ -76,7 +77,7 @@ def _loader(ds: PlannerDataset, cfg: TrainConfig, shuffle: bool, epoch: int) -> 
 
 
 def _save(path: Path, state: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp = temp_path(path)
     torch.save(state, tmp)
     os.replace(tmp, path)
 

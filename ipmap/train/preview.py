@@ -46,8 +46,10 @@ def draw_prediction(planner, ds, index: int) -> np.ndarray:
     p = path[0].cpu().numpy().astype(np.float64)
     world = p @ T_wb[:3, :3].T + T_wb[:3, 3]
     goal_w = T_wb[:3, :3] @ item["goal"].numpy() + T_wb[:3, 3]
-    s = ds.reader[index]
-    cm = ds.reader.cost_map(s.env_id)
+    # The sample's metadata from the reader's index; its image is already in ``item``.
+    env_id, _, frame = ds.reader.locate(index)
+    env = ds.reader.envs[env_id]
+    cm = ds.reader.cost_map(env_id)
     # Crop the map to the neighbourhood of the sample so the path is visible.
     lo = np.minimum(world[:, :2].min(0), goal_w[:2]) - 3.0
     hi = np.maximum(world[:, :2].max(0), goal_w[:2]) + 3.0
@@ -55,11 +57,11 @@ def draw_prediction(planner, ds, index: int) -> np.ndarray:
     pairs = np.array([[world[0], goal_w]])
     m = render_layer(sub, "cost", world, pairs, max_px=ROW_HEIGHT, min_px=ROW_HEIGHT)
     h, w = ds.image_size or item["depth"].shape[1:]
-    camera = ds.reader.envs[s.env_id].camera.with_size(w, h)
-    d = _depth_panel(item["depth"][0].numpy(), world, s.T_world_cam, camera,
+    camera = env.camera.with_size(w, h)
+    d = _depth_panel(item["depth"][0].numpy(), world, env.T_world_cam[frame], camera,
                      planner.cfg.max_depth_m)
     row = np.hstack([_fit(m, ROW_HEIGHT), _fit(d, ROW_HEIGHT)])
-    text = (f"{s.env} frame {s.frame}: fear {float(fear[0]):.2f}, max cost "
+    text = (f"{env.name} frame {frame}: fear {float(fear[0]):.2f}, max cost "
             f"{float(c.point_cost.max()):.2f}{' COLLIDES' if bool(c.collides[0]) else ''}")
     cv2.putText(row, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255),
                 2, cv2.LINE_AA)
