@@ -22,6 +22,9 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(PY) bench/bench_fusion.py
 	$(PY) bench/bench_bags.py
+	$(PY) bench/bench_costmap.py
+	$(PY) bench/bench_dataset.py
+	$(PY) bench/bench_project.py
 
 clean:
 	rm -rf demo_out .pytest_cache

@@ -2,53 +2,32 @@
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
 import click
 
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
-from ipmap.config import FusionConfig, apply_overrides, load_config_file
-from ipmap.cost_models import CostConfig
+from ipmap.config import FusionConfig, load_config_file
+from ipmap.errors import ConfigError
 from ipmap.mapping import MapConfig
-from ipmap.pipeline import build_map, default_fusion_config
-from ipmap.terrain import TerrainConfig
-
-#: CLI option -> (config section, field). Options left unset keep the config file's value.
-MAP_OPTIONS = {
-    "resolution": ("cost", "resolution_m"),
-    "robot_radius": ("cost", "robot_radius_m"),
-    "clear_distance": ("cost", "clear_distance_m"),
-    "cost_model": ("cost", "model"),
-    "robot_height": ("terrain", "robot_height_m"),
-    "obstacle_height": ("terrain", "obstacle_height_m"),
-    "terrain": ("terrain", "mode"),
-}
+from ipmap.pipeline import MAP_SHORTHANDS, build_map, map_configs, map_sections
 
 
 def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, FusionConfig | None]:
     """Defaults <- config file (sections terrain / cost / fusion / top level) <- options."""
     data = load_config_file(config_file) if config_file else {}
     origin = str(config_file)
-    terrain = apply_overrides(TerrainConfig(), data.pop("terrain", {}) or {}, f"{origin}: terrain")
-    cost = apply_overrides(CostConfig(), data.pop("cost", {}) or {}, f"{origin}: cost")
-    fusion_data = data.pop("fusion", None)
-    cfg = apply_overrides(MapConfig(terrain=terrain, cost=cost), data, origin)
-    for opt, (section, name) in MAP_OPTIONS.items():
+    sections, rest = map_sections(data, origin)
+    if rest:
+        raise ConfigError(f"{origin}: unknown option {next(iter(rest))!r}")
+    for opt, (section, name) in MAP_SHORTHANDS.items():
         value = kw.pop(opt)
         if value is not None:
-            setattr(getattr(cfg, section), name, value)
+            sections[section][name] = value
     if kw.pop("esdf_3d"):
-        cfg.esdf_3d = True
-    fusion_options = {k: v for k, v in (("voxel_size_m", kw.pop("voxel_size")),
-                                         ("min_depth_m", kw.pop("min_depth")),
-                                         ("max_depth_m", kw.pop("max_depth"))) if v is not None}
-    fus = None
-    if fusion_data or fusion_options:
-        fus = apply_overrides(default_fusion_config(cfg), fusion_data or {}, f"{origin}: fusion")
-        fus = dataclasses.replace(fus, **fusion_options)
-    return cfg, fus
+        sections["map"]["esdf_3d"] = True
+    return map_configs(sections, origin)
 
 
 @click.command("build-cost-map")

@@ -15,6 +15,7 @@ def cli() -> None:
 
 def _register() -> None:
     from cli.bags import extract_cmd, inspect_cmd
+    from cli.build import build_cmd
     from cli.build_cost_map import build_cost_map_cmd
     from cli.dataset import export_dataset_cmd, validate_cmd
     from cli.demo import demo_cmd
@@ -23,7 +24,7 @@ def _register() -> None:
     from cli.render import render_cmd
     from cli.train import predict_cmd, train_cmd
 
-    for cmd in (build_cost_map_cmd, demo_cmd, export_dataset_cmd, extract_cmd, fuse_cmd,
+    for cmd in (build_cmd, build_cost_map_cmd, demo_cmd, export_dataset_cmd, extract_cmd, fuse_cmd,
                 info_cmd, inspect_cmd, predict_cmd, render_cmd, train_cmd, validate_cmd):
         cli.add_command(cmd)
 

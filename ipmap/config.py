@@ -181,16 +181,44 @@ def load_config_file(path: Path) -> dict:
     return data
 
 
+_SCALARS = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,),
+            "None": (type(None),), "tuple": (tuple, list), "dict": (dict,)}
+
+
+def _accepts(annotation: str, value: Any) -> bool:
+    """Does ``value`` fit a field annotated ``annotation`` (e.g. ``float | None``)?"""
+    for part in annotation.split("|"):
+        head = part.strip().split("[")[0]
+        kinds = _SCALARS.get(head)
+        if kinds is None:
+            return True  # a nested config or anything else: its own validate() decides
+        if isinstance(value, bool) and head != "bool":
+            continue
+        if isinstance(value, kinds):
+            return True
+    return False
+
+
 def apply_overrides(cfg: Any, values: dict, origin: str) -> Any:
-    """Return a copy of dataclass ``cfg`` with ``values`` set; unknown keys are an error."""
+    """Return a copy of dataclass ``cfg`` with ``values`` set; unknown keys and values of the
+    wrong type are an error naming ``origin``."""
+    if not isinstance(values, dict):
+        raise ConfigError(f"{origin}: expected a mapping of option names to values, got "
+                          f"{type(values).__name__}")
     names = {f.name: f for f in dataclasses.fields(cfg)}
     changes = {}
     for key, value in values.items():
-        name = key.replace("-", "_")
+        name = str(key).replace("-", "_")
         if name not in names:
-            raise ConfigError(f"{origin}: unknown option {key!r}")
+            raise ConfigError(f"{origin}: unknown option {key!r} (known: "
+                              f"{', '.join(sorted(names))})")
+        annotation = names[name].type if isinstance(names[name].type, str) else ""
+        if annotation and not _accepts(annotation, value):
+            raise ConfigError(f"{origin}: option {key!r} must be {annotation}, got {value!r}")
         if isinstance(value, list):
             value = tuple(value)
+        elif annotation.startswith("float") and isinstance(value, int):
+            value = float(value)
         changes[name] = value
     return dataclasses.replace(cfg, **changes)
 

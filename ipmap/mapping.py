@@ -134,7 +134,8 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
         "terrain": cfg.terrain.mode,
         "stage_seconds": tm.seconds,
     }
-    cm.metadata["summary"] = summary
+    # Timings stay out of the file: the same input and config give a byte-identical map.
+    cm.metadata["summary"] = {k: v for k, v in summary.items() if k != "stage_seconds"}
     return cm, summary
 
 

@@ -73,6 +73,72 @@ def default_fusion_config(map_cfg) -> FusionConfig:
     return FusionConfig(voxel_size_m=round(scale * map_cfg.cost.resolution_m, 6))
 
 
+#: Short names (the command-line options) -> (section, field) of the map settings.
+MAP_SHORTHANDS = {
+    "resolution": ("cost", "resolution_m"),
+    "robot_radius": ("cost", "robot_radius_m"),
+    "clear_distance": ("cost", "clear_distance_m"),
+    "cost_model": ("cost", "model"),
+    "robot_height": ("terrain", "robot_height_m"),
+    "obstacle_height": ("terrain", "obstacle_height_m"),
+    "terrain": ("terrain", "mode"),
+    "voxel_size": ("fusion", "voxel_size_m"),
+    "min_depth": ("fusion", "min_depth_m"),
+    "max_depth": ("fusion", "max_depth_m"),
+}
+MAP_SECTIONS = ("terrain", "cost", "fusion", "map")
+
+
+def map_sections(data: dict, origin: str) -> tuple[dict[str, dict], dict]:
+    """Sort map settings into sections: ``terrain:``, ``cost:``, ``fusion:`` mappings,
+    MapConfig's own fields (``esdf_3d``, ...) and the short names of :data:`MAP_SHORTHANDS`
+    (``resolution: 0.1``, ``terrain: absolute``). Returns (sections, keys left over)."""
+    import dataclasses
+
+    from ipmap.errors import ConfigError
+    from ipmap.mapping import MapConfig
+
+    own = {f.name for f in dataclasses.fields(MapConfig)} - {"terrain", "cost"}
+    sections: dict[str, dict] = {name: {} for name in MAP_SECTIONS}
+    rest = {}
+    for key, value in data.items():
+        if key in ("terrain", "cost", "fusion") and (isinstance(value, dict) or value is None):
+            sections[key].update(value or {})
+        elif key == "map" and isinstance(value, dict):
+            sections["map"].update(value)
+        elif key in MAP_SHORTHANDS:
+            section, name = MAP_SHORTHANDS[key]
+            sections[section][name] = value
+        elif key in own:
+            sections["map"][key] = value
+        elif key in ("cost", "fusion", "map"):
+            raise ConfigError(f"{origin}: {key!r} must be a mapping of settings")
+        else:
+            rest[key] = value
+    return sections, rest
+
+
+def map_configs(sections: dict[str, dict], origin: str):
+    """(MapConfig, FusionConfig or None) from :func:`map_sections`' sections. Fusion stays
+    None (build_map's default, which follows the resolution) unless a setting is given."""
+    from ipmap.config import apply_overrides
+    from ipmap.cost_models import CostConfig
+    from ipmap.mapping import MapConfig
+    from ipmap.terrain import TerrainConfig
+
+    terrain = apply_overrides(TerrainConfig(), sections.get("terrain") or {},
+                              f"{origin}: terrain")
+    cost = apply_overrides(CostConfig(), sections.get("cost") or {}, f"{origin}: cost")
+    cfg = apply_overrides(MapConfig(terrain=terrain, cost=cost), sections.get("map") or {},
+                          origin)
+    fus = None
+    if sections.get("fusion"):
+        fus = apply_overrides(default_fusion_config(cfg), sections["fusion"],
+                              f"{origin}: fusion")
+        fus.validate()
+    return cfg, fus
+
+
 def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
               fus_cfg: FusionConfig | None = None, map_cfg=None,
               iplanner_out: Path | None = None, name: str = "tsdf1",

@@ -17,7 +17,10 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$PYTHON" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-"$VENV/bin/python" -m pip install -q -e ".[dev]"
+EXTRAS=dev
+# Ray for `ipmap build --backend ray` and its tests (IPMAP_RAY=0 leaves it out).
+[ "${IPMAP_RAY:-1}" = "1" ] && EXTRAS="dev,ray"
+"$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
 if [ "${IPMAP_TRAIN:-1}" = "1" ] && [ -f ipmap/train/__init__.py ]; then
     # The CPU build of torch; a bare 'torch' requirement would pull a multi-GB CUDA build.
     "$VENV/bin/python" -m pip install -q "torch==2.13.0" || echo "setup: torch not installed (trainer tests will skip)"

@@ -212,44 +212,34 @@ def _clean_stale(envs_dir: Path) -> None:
                 shutil.rmtree(p, ignore_errors=True)
 
 
-def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig | None = None,
-                   cfg: ExportConfig | None = None, progress_factory=None,
-                   frame_hook=None) -> dict:
-    """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``."""
+def export_environment(source, map_dir: Path, env_dir: Path, name: str,
+                       src_cfg: SourceConfig | None = None, cfg: ExportConfig | None = None,
+                       progress_factory=None, frame_hook=None) -> tuple[dict, dict]:
+    """Write environment ``name`` (its shards and ``env.h5``) as the folder ``env_dir``,
+    assembled under a temporary name and renamed into place. The manifest is the caller's:
+    returns (manifest entry, summary); the entry's paths are those under ``envs/<name>/``."""
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     cfg = cfg or ExportConfig()
     cfg.validate()
-    out_dir = Path(out_dir)
-    name = schema.check_env_name(cfg.env_name or default_env_name(source))
+    name = schema.check_env_name(name)
+    env_dir = Path(env_dir)
     cm = CostMap.load(map_dir)
-    if cfg.format == "iplanner":
-        from ipmap.dataset.iplanner_export import export_iplanner
-
-        return export_iplanner(source, map_dir, cm, out_dir, name, src_cfg, cfg,
-                               progress_factory)
-    manifest = (schema.read_manifest(out_dir) if (out_dir / schema.MANIFEST).exists()
-                else _new_manifest())
-    if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-        raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite to "
-                         f"replace it, or --env-name for another)")
     seq = open_source(source, src_cfg)
     plan = plan_environment(seq, cm, cfg)
-    envs_dir = out_dir / schema.ENVS
-    envs_dir.mkdir(parents=True, exist_ok=True)
-    _clean_stale(envs_dir)
+    env_dir.parent.mkdir(parents=True, exist_ok=True)
     meta = {"ipmap_version": __version__, "source": seq.describe(),
             "source_config": to_dict(src_cfg), "export_config": to_dict(cfg),
             "map": str(Path(map_dir)), "map_metadata": cm.metadata}
     bar = progress_factory(len(seq), f"export {name}") if progress_factory else None
     try:
-        with AtomicFolder(envs_dir / name, overwrite=True) as tmp:
+        with AtomicFolder(env_dir, overwrite=True) as tmp:
             shards = _write_shards(tmp, seq, plan, cfg, name, bar, frame_hook)
             _write_env_file(tmp / schema.ENV_FILE, seq, cm, plan, cfg, name, meta)
     finally:
         if bar is not None:
             bar.close()
-    env_path = envs_dir / name / schema.ENV_FILE
+    env_path = env_dir / schema.ENV_FILE
     n_train = int((plan.sample_split == TRAIN).sum())
     n_val = int((plan.sample_split == VAL).sum())
     dropped = {**seq.dropped, **{f"samples: {k}": v for k, v in plan.dropped.items()}}
@@ -271,18 +261,58 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
         "dropped": dropped,
         "ipmap_version": __version__,
     }
-    manifest["environments"] = [e for e in manifest["environments"] if e["name"] != name]
-    manifest["environments"].append(entry)
-    _write_manifest(out_dir, manifest)
     seconds = time.perf_counter() - t0
-    return {
-        "dataset": str(out_dir), "environment": name, "frames": len(seq),
+    summary = {
+        "environment": name, "frames": len(seq),
         "shards": len(shards), "samples_train": n_train, "samples_val": n_val,
         "image_size": f"{plan.camera.height}x{plan.camera.width}", "goals": cfg.goals,
         "planning_frame": plan.base_kind, "dropped": dropped,
         "megabytes": round(entry["bytes"] / 1e6, 2), "seconds": round(seconds, 3),
         "frames_per_s": round(len(seq) / seconds, 1) if seconds > 0 else None,
     }
+    return entry, summary
 
 
-__all__ = ["default_env_name", "export_dataset", "file_sha256", "plan_environment"]
+def load_manifest(out_dir: Path) -> dict:
+    """The dataset's manifest, or a new empty one when there is no dataset yet."""
+    out_dir = Path(out_dir)
+    return (schema.read_manifest(out_dir) if (out_dir / schema.MANIFEST).exists()
+            else _new_manifest())
+
+
+def write_manifest(out_dir: Path, environments: list[dict], extra: dict | None = None) -> None:
+    """Write the manifest of ``environments`` (entries of :func:`export_environment`) with
+    totals, atomically: the one step that makes a set of environment folders a dataset."""
+    manifest = {**_new_manifest(), **(extra or {}), "environments": list(environments)}
+    _write_manifest(Path(out_dir), manifest)
+
+
+def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig | None = None,
+                   cfg: ExportConfig | None = None, progress_factory=None,
+                   frame_hook=None) -> dict:
+    """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``."""
+    src_cfg = src_cfg or SourceConfig()
+    cfg = cfg or ExportConfig()
+    cfg.validate()
+    out_dir = Path(out_dir)
+    name = schema.check_env_name(cfg.env_name or default_env_name(source))
+    if cfg.format == "iplanner":
+        from ipmap.dataset.iplanner_export import export_iplanner
+
+        return export_iplanner(source, map_dir, CostMap.load(map_dir), out_dir, name, src_cfg,
+                               cfg, progress_factory)
+    manifest = load_manifest(out_dir)
+    if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
+        raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite to "
+                         f"replace it, or --env-name for another)")
+    _clean_stale(out_dir / schema.ENVS)
+    entry, summary = export_environment(source, map_dir, out_dir / schema.ENVS / name, name,
+                                        src_cfg, cfg, progress_factory, frame_hook)
+    manifest["environments"] = [e for e in manifest["environments"] if e["name"] != name]
+    manifest["environments"].append(entry)
+    _write_manifest(out_dir, manifest)
+    return {"dataset": str(out_dir), **summary}
+
+
+__all__ = ["default_env_name", "export_dataset", "export_environment", "file_sha256",
+           "load_manifest", "plan_environment", "write_manifest"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 
 from ipmap.config import SourceConfig
@@ -61,6 +62,30 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
     return _thin(seq, cfg)
 
 
+def input_files(path: Path | str | list, cfg: SourceConfig | None = None) -> list[Path]:
+    """Every file a source reads, sorted: bag files, or all (non-hidden) files under a source
+    folder, a 7-Scenes intrinsics file in the parent, and an ``extrinsic`` file. What a build
+    hashes to know whether its input changed."""
+    cfg = cfg or SourceConfig()
+    paths = [Path(p) for p in path] if isinstance(path, list | tuple) else [Path(path)]
+    files: set[Path] = set()
+    for p in paths:
+        if not p.exists():
+            raise InputError(f"{p}: no such file or folder")
+        if p.is_file():
+            files.add(p)
+            continue
+        for root, dirs, names in os.walk(p):
+            dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+            files.update(Path(root) / n for n in names if not n.startswith("."))
+        parent_intr = p.parent / sevenscenes.INTRINSICS
+        if not (p / sevenscenes.INTRINSICS).exists() and parent_intr.is_file():
+            files.add(parent_intr)
+    if isinstance(cfg.extrinsic, str | Path) and Path(cfg.extrinsic).is_file():
+        files.add(Path(cfg.extrinsic))
+    return sorted(f for f in files if f.is_file())
+
+
 def _thin(seq: Sequence, cfg: SourceConfig) -> Sequence:
     return seq.thin(
         stride=cfg.stride, max_frames=cfg.max_frames,
@@ -69,4 +94,4 @@ def _thin(seq: Sequence, cfg: SourceConfig) -> Sequence:
     )
 
 
-__all__ = ["KINDS", "detect", "is_bag", "open_source"]
+__all__ = ["KINDS", "detect", "input_files", "is_bag", "open_source"]

@@ -1,0 +1,118 @@
+"""``ipmap build PROJECT``: every environment of a project file, in parallel, into one
+dataset."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import click
+
+from cli.common import handle_errors
+from ipmap.project import FAILED, EnvResult, build_project, load_project
+from ipmap.project.backends import BACKENDS
+
+
+def default_jobs() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+class ProjectProgress:
+    """One progress bar per running environment, showing its current stage."""
+
+    def __init__(self) -> None:
+        from tqdm import tqdm
+
+        self._tqdm = tqdm
+        self.bars: dict[str, tuple[str, object]] = {}
+        self.slots: dict[str, int] = {}
+
+    def __call__(self, env: str, stage: str, done: int, total: int, finished: bool) -> None:
+        if env not in self.slots:
+            used = set(self.slots.values())
+            self.slots[env] = next(i for i in range(len(used) + 1) if i not in used)
+        current = self.bars.get(env)
+        if current is None or current[0] != stage:
+            if current is not None:
+                current[1].close()
+            bar = self._tqdm(total=total, desc=f"{env}: {stage}", unit="item", file=sys.stderr,
+                             position=self.slots[env], leave=False, disable=None,
+                             dynamic_ncols=True)
+            self.bars[env] = (stage, bar)
+            current = self.bars[env]
+        bar = current[1]
+        bar.n = done
+        bar.refresh()
+
+    def release(self, env: str) -> None:
+        if env in self.bars:
+            self.bars.pop(env)[1].close()
+        self.slots.pop(env, None)
+
+
+def _line(r: EnvResult) -> str:
+    text = f"  {r.name:<24} {r.status:<9} {r.seconds:7.1f} s"
+    if r.status == FAILED:
+        return f"{text}  {r.error}"
+    m, e = r.summary.get("map"), r.summary.get("export")
+    parts = []
+    if m:
+        parts.append(f"map {m.get('grid_cells', '?')} cells")
+    if e:
+        parts.append(f"{e['frames']} frames, {e['samples_train']}+{e['samples_val']} samples")
+    return f"{text}  {'; '.join(parts)}" if parts else text
+
+
+@click.command("build")
+@click.argument("project_file", type=click.Path(path_type=Path, dir_okay=False))
+@click.option("-j", "--jobs", type=int, default=None,
+              help="Environments built at once (default: the number of cores).")
+@click.option("--only", multiple=True, metavar="NAME",
+              help="Build only these environments (repeat, or separate with commas); the "
+                   "others keep their place in the dataset.")
+@click.option("--backend", type=click.Choice(BACKENDS), default="local", show_default=True,
+              help="local: worker processes; inline: this process, one at a time; ray: Ray "
+                   "tasks (pip install 'ipmap[ray]').")
+@click.option("--address", help="Ray cluster address (default: start a local Ray instance).")
+@click.option("--force", is_flag=True, help="Rebuild even what is up to date.")
+@click.option("--json", "as_json", is_flag=True, help="Print the build report as JSON.")
+@handle_errors
+def build_cmd(project_file, jobs, only, backend, address, force, as_json):
+    """Build every environment of PROJECT_FILE (YAML) and export them into one dataset,
+    skipping environments whose inputs and settings did not change. Exit status 1 when any
+    environment failed."""
+    project = load_project(project_file)
+    names = [n.strip() for item in only for n in item.split(",") if n.strip()]
+    for n in names:
+        project.env(n)  # an unknown name fails before anything starts
+    jobs = jobs or default_jobs()
+    bars = ProjectProgress()
+
+    def on_result(r: EnvResult) -> None:
+        bars.release(r.name)
+        if not as_json:
+            click.echo(_line(r))
+
+    if not as_json:
+        n = len(names) or len(project.environments)
+        click.echo(f"{project.path.name}: {n} environment(s), backend {backend}, jobs {jobs}")
+    report = build_project(project, jobs=jobs, only=names or None, backend=backend,
+                           address=address, force=force, on_progress=bars, on_result=on_result)
+    if as_json:
+        click.echo(json.dumps(report.as_dict(), indent=1, default=str))
+    else:
+        counts = ", ".join(f"{v} {k}" for k, v in sorted(report.counts().items()))
+        click.echo(f"{counts} in {report.seconds:.1f} s")
+        if report.dataset:
+            click.echo(f"dataset: {report.dataset} ({len(report.dataset_environments)} "
+                       f"environment(s): {', '.join(report.dataset_environments)})")
+        elif project.dataset_dir is not None:
+            click.echo("dataset: not written (no environment succeeded)")
+        click.echo(f"maps: {project.maps_dir}; report: {project.report_path}")
+    if not report.ok:
+        sys.exit(1)

@@ -1,0 +1,168 @@
+"""``ipmap build PROJECT``: every environment's map, then one dataset of all of them.
+
+The coordinator decides what is out of date, hands the rest to a backend, and is the only
+writer of the dataset's manifest: workers write their environment's folder under
+``<dataset>/.staging/``; once all are done the new folders are moved into ``envs/`` and the
+manifest is written once, atomically. Environments that failed are left out of the dataset
+(their inputs changed and the new ones are unusable); the report says why.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ipmap import __version__
+from ipmap.dataset import schema
+from ipmap.errors import InputError
+from ipmap.iplanner_io import write_text_atomic
+from ipmap.project.backends import run_tasks
+from ipmap.project.spec import Project
+from ipmap.project.tasks import FAILED, EnvResult, EnvTask, Report, quick_check
+
+STAGING = ".staging"
+
+
+@dataclass
+class BuildReport:
+    project: str
+    backend: str
+    jobs: int
+    results: list[EnvResult] = field(default_factory=list)
+    dataset: str | None = None
+    dataset_environments: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return all(r.ok for r in self.results)
+
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for r in self.results:
+            out[r.status] = out.get(r.status, 0) + 1
+        return out
+
+    def as_dict(self) -> dict:
+        return {
+            "format": "ipmap.build-report", "ipmap_version": __version__,
+            "project": self.project, "backend": self.backend, "jobs": self.jobs,
+            "ok": self.ok, "counts": self.counts(), "seconds": round(self.seconds, 3),
+            "dataset": self.dataset, "dataset_environments": self.dataset_environments,
+            "environments": [
+                {"name": r.name, "status": r.status, "seconds": round(r.seconds, 3),
+                 "map_key": r.map_key, "export_key": r.export_key, "error": r.error,
+                 "traceback": r.traceback, "summary": r.summary}
+                for r in self.results
+            ],
+        }
+
+
+def _previous_manifest(dataset_dir: Path | None) -> dict:
+    if dataset_dir is None or not (dataset_dir / schema.MANIFEST).is_file():
+        return {}
+    try:
+        return schema.read_manifest(dataset_dir)
+    except InputError:
+        return {}  # an unreadable manifest: everything is exported again
+
+
+def _previous_entries(dataset_dir: Path | None, manifest: dict) -> dict[str, dict]:
+    """The existing dataset's environments whose files are all still in place."""
+    out = {}
+    for e in manifest.get("environments", []):
+        files = [e.get("env_file", ""), *(s.get("file", "") for s in e.get("shards", []))]
+        if all(f and (dataset_dir / f).is_file() for f in files):
+            out[e["name"]] = e
+    return out
+
+
+def _commit_dataset(dataset_dir: Path, project: Project, entries: list[dict],
+                    fresh: set[str]) -> None:
+    """Move freshly exported folders into place, write the manifest, drop what it no longer
+    lists."""
+    from ipmap.dataset.writer import write_manifest
+
+    envs = dataset_dir / schema.ENVS
+    staging = dataset_dir / STAGING
+    envs.mkdir(parents=True, exist_ok=True)
+    for name in sorted(fresh):
+        dst = envs / name
+        if dst.exists():
+            shutil.rmtree(dst)
+        (staging / name).rename(dst)
+    write_manifest(dataset_dir, entries, {"project": {"path": str(project.path),
+                                                      "sha256": project.sha256}})
+    keep = {e["name"] for e in entries}
+    for p in envs.iterdir():
+        if p.is_dir() and p.name not in keep:
+            shutil.rmtree(p, ignore_errors=True)
+    shutil.rmtree(staging, ignore_errors=True)
+
+
+def build_project(project: Project, jobs: int = 1, only: list[str] | None = None,
+                  backend: str = "local", address: str | None = None, force: bool = False,
+                  on_progress: Report | None = None, on_result=None) -> BuildReport:
+    """Bring every (or every ``only``) environment's map and export up to date and write
+    the dataset and ``build-report.json``. Returns the report; check ``report.ok``."""
+    t0 = time.perf_counter()
+    selected = [project.env(n) for n in only] if only else list(project.environments)
+    chosen = {e.name for e in selected}
+    ds = project.dataset_dir
+    old_manifest = _previous_manifest(ds)
+    previous = _previous_entries(ds, old_manifest)
+    report = BuildReport(str(project.path), backend, jobs)
+    results: dict[str, EnvResult] = {}
+
+    def done(result: EnvResult) -> None:
+        results[result.name] = result
+        if on_result is not None:
+            on_result(result)
+
+    if ds is not None:
+        shutil.rmtree(ds / STAGING, ignore_errors=True)
+    tasks = []
+    for spec in selected:
+        prev = previous.get(spec.name)
+        task = EnvTask(spec, project.maps_dir / spec.name,
+                       ds / STAGING if ds is not None else None,
+                       (prev or {}).get("build", {}).get("export_key"), force)
+        quick = quick_check(task)
+        if quick is not None:
+            done(quick)
+        else:
+            tasks.append(task)
+    project.maps_dir.mkdir(parents=True, exist_ok=True)
+    run_tasks(tasks, backend, jobs, on_progress or (lambda *a: None), done, address)
+    report.results = [results[e.name] for e in selected]
+
+    if ds is not None:
+        entries, fresh = [], set()
+        for spec in project.environments:
+            r = results.get(spec.name)
+            if r is not None and r.status == FAILED:
+                continue
+            if r is not None and r.entry is not None:
+                entries.append(r.entry)
+                fresh.add(spec.name)
+            elif spec.name in previous and (r is not None or spec.name not in chosen):
+                entries.append(previous[spec.name])
+        unchanged = (not fresh and entries == old_manifest.get("environments")
+                     and old_manifest.get("project", {}).get("sha256") == project.sha256)
+        if entries:
+            if not unchanged:
+                _commit_dataset(ds, project, entries, fresh)
+            report.dataset = str(ds)
+        else:  # nothing to export: an existing dataset is left as it was
+            shutil.rmtree(ds / STAGING, ignore_errors=True)
+        report.dataset_environments = [e["name"] for e in entries]
+    report.seconds = time.perf_counter() - t0
+    project.report_path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(project.report_path, json.dumps(report.as_dict(), indent=1, default=str))
+    return report
+
+
+__all__ = ["BuildReport", "build_project"]

@@ -1,0 +1,215 @@
+"""One environment's work: hash its inputs, build its map, export its shards.
+
+:func:`run_environment` is what every backend runs, in this process, in a worker process
+or as a Ray task; it never touches the dataset's manifest (the coordinator writes that
+once, at the end) and reports failure as a result, not an exception, so one bad
+environment never stops the others.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ipmap import __version__
+from ipmap.config import to_dict
+from ipmap.errors import IpmapError
+from ipmap.project import stamps
+from ipmap.project.spec import EnvSpec
+
+BUILT, EXPORTED, UNCHANGED, FAILED = "built", "exported", "unchanged", "failed"
+
+#: ``report(env, stage, done, total, finished)``: progress of one stage of one environment.
+Report = Callable[[str, str, int, int, bool], None]
+
+
+@dataclass
+class EnvTask:
+    spec: EnvSpec
+    map_dir: Path
+    staging_dir: Path | None
+    """Where the environment's dataset folder is written (None: no dataset)."""
+    previous_export_key: str | None = None
+    """Of this environment's entry in the existing dataset."""
+    force: bool = False
+
+
+@dataclass
+class EnvResult:
+    name: str
+    status: str
+    seconds: float = 0.0
+    map_key: str | None = None
+    export_key: str | None = None
+    entry: dict | None = None
+    """The manifest entry of a new export (None: keep the previous one, or failed)."""
+    summary: dict = field(default_factory=dict)
+    error: str | None = None
+    traceback: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.status != FAILED
+
+
+class ReportBar:
+    """A progress bar (``update`` / ``close``) that forwards to a :data:`Report`, at most a
+    few times a second so that a queue to another process stays cheap."""
+
+    def __init__(self, report: Report, env: str, stage: str, total: int, every_s: float = 0.2):
+        self.report, self.env, self.stage, self.total = report, env, stage, total
+        self.done, self.every_s, self._last = 0, every_s, 0.0
+        report(env, stage, 0, total, False)
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        now = time.monotonic()
+        if now - self._last >= self.every_s:
+            self._last = now
+            self.report(self.env, self.stage, self.done, self.total, False)
+
+    def close(self) -> None:
+        self.report(self.env, self.stage, self.done, self.total, True)
+
+
+def _no_report(*_args) -> None:
+    return None
+
+
+def env_keys(spec: EnvSpec, table: dict) -> tuple[str, str]:
+    digest = stamps.inputs_digest(table, spec.inputs)
+    mk = stamps.map_key(digest, spec.map_config_dict())
+    return mk, stamps.export_key(mk, to_dict(spec.export))
+
+
+def quick_check(task: EnvTask) -> EnvResult | None:
+    """An UNCHANGED result when, by ``stat`` alone, nothing this environment depends on
+    changed since its last build and its export is in the dataset; else None (the task
+    must run, and may still find the contents unchanged)."""
+    from ipmap.sources import input_files
+
+    if task.force:
+        return None
+    stamp = stamps.read_stamp(task.map_dir)
+    if stamp is None:
+        return None
+    try:
+        files = input_files(task.spec.source_arg, task.spec.source)
+        table = stamps.file_table(files, stamp["inputs"]["files"], hash_changed=False)
+    except (OSError, IpmapError, KeyError, TypeError):
+        return None
+    if table is None:
+        return None
+    mk, ek = env_keys(task.spec, table)
+    if mk != stamp.get("map_key") or not _map_complete(task.map_dir):
+        return None
+    if task.staging_dir is not None and ek != task.previous_export_key:
+        return None
+    return EnvResult(task.spec.name, UNCHANGED, map_key=mk, export_key=ek)
+
+
+def _map_complete(map_dir: Path) -> bool:
+    return all((map_dir / n).is_file() for n in ("map.h5", "cloud.ply", stamps.STAMP))
+
+
+def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
+    """Build into a temporary folder and rename it over the old map only when complete, so
+    a failed build leaves the previous map (and its stamp) as they were."""
+    from ipmap.iplanner_io import AtomicFolder, write_text_atomic
+    from ipmap.pipeline import build_map
+
+    spec = task.spec
+    with AtomicFolder(task.map_dir) as tmp:
+        for name in ("cloud.ply", "cloud.ply.json"):  # build_map reuses a cloud still valid
+            old = task.map_dir / name
+            if old.is_file() and not task.force:
+                try:
+                    os.link(old, tmp / name)
+                except OSError:
+                    shutil.copyfile(old, tmp / name)
+        summary = build_map(spec.source_arg, tmp, spec.source, spec.fusion, spec.map,
+                            progress_factory=progress_factory)
+        summary["map"] = str(task.map_dir / "map.h5")
+        stamp = {"format": stamps.STAMP_FORMAT, "ipmap_version": __version__,
+                 "environment": spec.name, "map_key": mk,
+                 "inputs": {"paths": [str(p) for p in spec.inputs], "files": table},
+                 "settings": spec.map_config_dict(), "summary": summary}
+        write_text_atomic(tmp / stamps.STAMP, json.dumps(stamp, indent=1, default=str))
+    return summary
+
+
+def _refresh_stamp(map_dir: Path, table: dict) -> None:
+    """Same contents, new file times: record them so the next check is ``stat``-only."""
+    from ipmap.iplanner_io import write_text_atomic
+
+    stamp = stamps.read_stamp(map_dir)
+    if stamp is not None and stamp["inputs"]["files"] != table:
+        stamp["inputs"]["files"] = table
+        write_text_atomic(map_dir / stamps.STAMP, json.dumps(stamp, indent=1, default=str))
+
+
+def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
+    """Bring one environment's map and export up to date; never raises."""
+    from ipmap.dataset.writer import export_environment
+    from ipmap.sources import input_files
+
+    t0 = time.perf_counter()
+    spec = task.spec
+    report = report or _no_report
+
+    def bar(total: int, desc: str) -> ReportBar:
+        return ReportBar(report, spec.name, desc, total)
+
+    status = UNCHANGED
+    summary: dict = {}
+    mk = ek = None
+    try:
+        files = input_files(spec.source_arg, spec.source)
+        stamp = stamps.read_stamp(task.map_dir)
+        previous = stamp["inputs"]["files"] if stamp else None
+        hashing = bar(len(files), "hash inputs")
+        table = {}
+        for f in files:  # one at a time, for the progress bar
+            table.update(stamps.file_table([f], previous))
+            hashing.update(1)
+        hashing.close()
+        mk, ek = env_keys(spec, table)
+        map_ok = (not task.force and stamp is not None and stamp.get("map_key") == mk
+                  and _map_complete(task.map_dir))
+        if map_ok:
+            _refresh_stamp(task.map_dir, table)
+        else:
+            summary["map"] = _build_map(task, table, mk, bar)
+            status = BUILT
+        entry = None
+        if task.staging_dir is not None and (status == BUILT or task.force
+                                             or ek != task.previous_export_key):
+            entry, summary["export"] = export_environment(
+                spec.source_arg, task.map_dir, task.staging_dir / spec.name, spec.name,
+                spec.source, spec.export, progress_factory=bar)
+            entry["build"] = {"map_key": mk, "export_key": ek}
+            if status == UNCHANGED:
+                status = EXPORTED
+        return EnvResult(spec.name, status, time.perf_counter() - t0, mk, ek, entry, summary)
+    except IpmapError as exc:
+        error, tb = str(exc), None
+    except OSError as exc:
+        error = f"{exc.filename}: {exc.strerror or exc}" if exc.filename else str(exc)
+        tb = None
+    except MemoryError:
+        error, tb = "out of memory (try a coarser resolution or fewer frames)", None
+    except Exception as exc:  # a bug: keep the traceback for the report, go on with the rest
+        error = f"internal error: {exc.__class__.__name__}: {exc}"
+        tb = traceback.format_exc()
+    return EnvResult(spec.name, FAILED, time.perf_counter() - t0, mk, ek, None, summary,
+                     error, tb)
+
+
+__all__ = ["BUILT", "EXPORTED", "FAILED", "UNCHANGED", "EnvResult", "EnvTask", "ReportBar",
+           "quick_check", "run_environment"]
