@@ -13,6 +13,7 @@ import click
 from cli.common import handle_errors
 from ipmap.project import FAILED, EnvResult, build_project, load_project
 from ipmap.project.backends import BACKENDS
+from ipmap.project.build import plan_project
 
 
 def default_jobs() -> int:
@@ -80,9 +81,11 @@ def _line(r: EnvResult) -> str:
                    "tasks (pip install 'ipmap[ray]').")
 @click.option("--address", help="Ray cluster address (default: start a local Ray instance).")
 @click.option("--force", is_flag=True, help="Rebuild even what is up to date.")
+@click.option("--dry-run", is_flag=True,
+              help="Only say which environments are out of date and why (exit 1 if any).")
 @click.option("--json", "as_json", is_flag=True, help="Print the build report as JSON.")
 @handle_errors
-def build_cmd(project_file, jobs, only, backend, address, force, as_json):
+def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_json):
     """Build every environment of PROJECT_FILE (YAML) and export them into one dataset,
     skipping environments whose inputs and settings did not change. Exit status 1 when any
     environment failed."""
@@ -90,6 +93,14 @@ def build_cmd(project_file, jobs, only, backend, address, force, as_json):
     names = [n.strip() for item in only for n in item.split(",") if n.strip()]
     for n in names:
         project.env(n)  # an unknown name fails before anything starts
+    if dry_run:
+        plan = plan_project(project, names or None, force)
+        if as_json:
+            click.echo(json.dumps({"out_of_date": plan}, indent=1))
+        else:
+            for name, why in plan.items():
+                click.echo(f"  {name:<24} {why or 'up to date'}")
+        sys.exit(1 if any(plan.values()) else 0)
     jobs = jobs or default_jobs()
     bars = ProjectProgress()
 
@@ -108,6 +119,9 @@ def build_cmd(project_file, jobs, only, backend, address, force, as_json):
     else:
         counts = ", ".join(f"{v} {k}" for k, v in sorted(report.counts().items()))
         click.echo(f"{counts} in {report.seconds:.1f} s")
+        for r in report.results:
+            if not r.ok:
+                click.echo(f"failed: {r.name}: {r.error}")
         if report.dataset:
             click.echo(f"dataset: {report.dataset} ({len(report.dataset_environments)} "
                        f"environment(s): {', '.join(report.dataset_environments)})")

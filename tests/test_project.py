@@ -88,6 +88,11 @@ def test_project_builds_reports_failure_and_skips_what_did_not_change(tmp_path, 
 
     # Only garage2's resolution changes: only garage2 is rebuilt (in this process).
     write_project(tmp_path / "p", scenes, garage2={"resolution": 0.2})
+    dry = run_cli("build", path, "--dry-run", "--json")
+    assert dry.exit_code == 1
+    assert json.loads(dry.output)["out_of_date"] == {
+        "garage1": None, "garage2": "fusion and map settings changed",
+        "broken": "never built"}
     result, envs, _ = build(path, "--backend", "inline")
     assert envs["garage1"]["status"] == "unchanged"
     assert envs["garage2"]["status"] == "built"

@@ -21,7 +21,7 @@ from ipmap.errors import InputError
 from ipmap.iplanner_io import write_text_atomic
 from ipmap.project.backends import run_tasks
 from ipmap.project.spec import Project
-from ipmap.project.tasks import FAILED, EnvResult, EnvTask, Report, quick_check
+from ipmap.project.tasks import FAILED, EnvResult, EnvTask, Report, out_of_date
 
 STAGING = ".staging"
 
@@ -103,6 +103,23 @@ def _commit_dataset(dataset_dir: Path, project: Project, entries: list[dict],
     shutil.rmtree(staging, ignore_errors=True)
 
 
+def _tasks(project: Project, selected: list, previous: dict, force: bool) -> list[EnvTask]:
+    ds = project.dataset_dir
+    return [EnvTask(spec, project.maps_dir / spec.name,
+                    ds / STAGING if ds is not None else None,
+                    (previous.get(spec.name) or {}).get("build", {}).get("export_key"), force)
+            for spec in selected]
+
+
+def plan_project(project: Project, only: list[str] | None = None,
+                 force: bool = False) -> dict[str, str | None]:
+    """What a build would do, without doing it: environment -> why it is out of date (None:
+    up to date)."""
+    selected = [project.env(n) for n in only] if only else list(project.environments)
+    previous = _previous_entries(project.dataset_dir, _previous_manifest(project.dataset_dir))
+    return {t.spec.name: out_of_date(t)[0] for t in _tasks(project, selected, previous, force)}
+
+
 def build_project(project: Project, jobs: int = 1, only: list[str] | None = None,
                   backend: str = "local", address: str | None = None, force: bool = False,
                   on_progress: Report | None = None, on_result=None) -> BuildReport:
@@ -125,14 +142,10 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
     if ds is not None:
         shutil.rmtree(ds / STAGING, ignore_errors=True)
     tasks = []
-    for spec in selected:
-        prev = previous.get(spec.name)
-        task = EnvTask(spec, project.maps_dir / spec.name,
-                       ds / STAGING if ds is not None else None,
-                       (prev or {}).get("build", {}).get("export_key"), force)
-        quick = quick_check(task)
-        if quick is not None:
-            done(quick)
+    for task in _tasks(project, selected, previous, force):
+        _why, unchanged = out_of_date(task)
+        if unchanged is not None:
+            done(unchanged)
         else:
             tasks.append(task)
     project.maps_dir.mkdir(parents=True, exist_ok=True)
@@ -165,4 +178,4 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
     return report
 
 
-__all__ = ["BuildReport", "build_project"]
+__all__ = ["BuildReport", "build_project", "plan_project"]

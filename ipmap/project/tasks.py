@@ -88,30 +88,38 @@ def env_keys(spec: EnvSpec, table: dict) -> tuple[str, str]:
     return mk, stamps.export_key(mk, to_dict(spec.export))
 
 
-def quick_check(task: EnvTask) -> EnvResult | None:
-    """An UNCHANGED result when, by ``stat`` alone, nothing this environment depends on
-    changed since its last build and its export is in the dataset; else None (the task
-    must run, and may still find the contents unchanged)."""
+def out_of_date(task: EnvTask) -> tuple[str | None, EnvResult | None]:
+    """Why this environment must be worked on (by ``stat`` calls alone), or (None, an
+    UNCHANGED result) when nothing it depends on changed since its last build and its export
+    is in the dataset. A task that runs may still find touched files' contents unchanged."""
     from ipmap.sources import input_files
 
     if task.force:
-        return None
+        return "forced", None
     stamp = stamps.read_stamp(task.map_dir)
     if stamp is None:
-        return None
+        return "never built", None
+    if not _map_complete(task.map_dir):
+        return "map folder incomplete", None
     try:
         files = input_files(task.spec.source_arg, task.spec.source)
         table = stamps.file_table(files, stamp["inputs"]["files"], hash_changed=False)
-    except (OSError, IpmapError, KeyError, TypeError):
-        return None
+    except (OSError, IpmapError, KeyError, TypeError) as exc:
+        return f"inputs unreadable ({exc})", None
     if table is None:
-        return None
+        return "input files changed (size, time or set of files)", None
     mk, ek = env_keys(task.spec, table)
-    if mk != stamp.get("map_key") or not _map_complete(task.map_dir):
-        return None
+    if mk != stamp.get("map_key"):
+        settings = task.spec.map_config_dict()
+        if stamp.get("settings") != settings:
+            changed = sorted(k for k in settings if settings[k] != stamp.get("settings",
+                                                                              {}).get(k))
+            return f"{' and '.join(changed) or 'map'} settings changed", None
+        return "ipmap version changed", None
     if task.staging_dir is not None and ek != task.previous_export_key:
-        return None
-    return EnvResult(task.spec.name, UNCHANGED, map_key=mk, export_key=ek)
+        return ("not in the dataset" if task.previous_export_key is None
+                else "export settings changed"), None
+    return None, EnvResult(task.spec.name, UNCHANGED, map_key=mk, export_key=ek)
 
 
 def _map_complete(map_dir: Path) -> bool:
@@ -212,4 +220,4 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
 
 
 __all__ = ["BUILT", "EXPORTED", "FAILED", "UNCHANGED", "EnvResult", "EnvTask", "ReportBar",
-           "quick_check", "run_environment"]
+           "out_of_date", "run_environment"]
