@@ -17,6 +17,17 @@ from cli.dataset import parse_size
 @click.option("--epochs", type=int, default=10, show_default=True)
 @click.option("--batch-size", type=int, default=16, show_default=True)
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="AdamW learning rate.")
+@click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant",
+              show_default=True, help="cosine: decay to --lr-min-ratio x lr over the run.")
+@click.option("--lr-min-ratio", type=float, default=0.05, show_default=True,
+              help="cosine: final learning rate / --lr.")
+@click.option("--warmup-steps", type=int, default=0, show_default=True,
+              help="Linear learning-rate warm-up steps.")
+@click.option("--hard-weight", type=float, default=1.0, show_default=True,
+              help="Draw samples whose straight line to the goal crosses cost this many times "
+                   "as often.")
+@click.option("--mirror/--no-mirror", default=False, show_default=True,
+              help="Augment with left-right mirrored samples (image and goal).")
 @click.option("--image-size", default="360x640", show_default=True, metavar="HxW",
               help="Network input size.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from ipmap.costmap import Grid2D, grid_around
+from ipmap.costmap import Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
 
 
@@ -87,7 +87,7 @@ class IPlannerMap:
 def iplanner_grid(obstacle_xy: np.ndarray, cfg: CostConfig) -> Grid2D:
     """iPlanner's grid: obstacle bounds grown by the clear distance, cell counts rounded up to
     multiples of 10, centred on the obstacles."""
-    return grid_around(obstacle_xy.min(axis=0), obstacle_xy.max(axis=0), cfg.resolution_m,
+    return grid_around(*column_bounds(obstacle_xy, 2), cfg.resolution_m,
                        cfg.clear_distance_m, multiple=10)
 
 

@@ -27,6 +27,14 @@ SCHEMA_VERSION = 1
 MAX_GRID_BYTES = 2 * 1024**3
 
 
+def column_bounds(points: np.ndarray, columns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-column (min, max) of an (N, D) array; column by column, because numpy's axis-0
+    reduction of a tall array is about ten times slower."""
+    cols = range(points.shape[1] if columns is None else columns)
+    return (np.array([points[:, k].min() for k in cols]),
+            np.array([points[:, k].max() for k in cols]))
+
+
 @dataclass
 class Grid2D:
     """Geometry of a 2-D grid."""
@@ -39,11 +47,14 @@ class Grid2D:
 
     def world_to_cell(self, xy: np.ndarray) -> np.ndarray:
         """Continuous cell coordinates (cell centres at integers)."""
-        return (np.asarray(xy, dtype=np.float64)[..., :2] - self.origin_xy) / self.resolution_m
+        c = np.asarray(xy, dtype=np.float64)[..., :2] - self.origin_xy
+        c /= self.resolution_m
+        return c
 
     def cell_of(self, xy: np.ndarray) -> np.ndarray:
         """Integer cell index (rounding), may be outside the grid."""
-        return np.round(self.world_to_cell(xy)).astype(np.int64)
+        c = self.world_to_cell(xy)
+        return np.rint(c, out=c).astype(np.int64)
 
     def cell_to_world(self, ij: np.ndarray) -> np.ndarray:
         return self.origin_xy + np.asarray(ij, dtype=np.float64) * self.resolution_m

@@ -242,7 +242,9 @@ class FusionResult:
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         if len(self.points) == 0:
             return np.zeros(3), np.zeros(3)
-        return self.points.min(axis=0), self.points.max(axis=0)
+        from ipmap.costmap import column_bounds
+
+        return column_bounds(self.points)
 
     def summary(self) -> dict:
         lo, hi = self.bounds

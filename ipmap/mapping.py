@@ -10,7 +10,7 @@ import numpy as np
 from ipmap import __version__
 from ipmap.config import to_dict
 from ipmap.cost_models import CostConfig, esdf_cost, iplanner_cost, iplanner_prepare_obstacles
-from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, grid_around
+from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
 from ipmap.esdf import esdf_3d, signed_distance
 from ipmap.terrain import TerrainConfig, classify
@@ -32,15 +32,17 @@ class MapConfig:
 
 
 def occupancy_grid(grid: Grid2D, obstacle_pts: np.ndarray, ground_pts: np.ndarray,
-                   min_obstacle_points: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """(occupancy int8, obstacle point count per cell)."""
-    counts = np.zeros(grid.shape, dtype=np.int32)
-    ij = grid.cell_of(obstacle_pts[:, :2])
+                   min_obstacle_points: int = 1, obstacle_cells: np.ndarray | None = None,
+                   ground_cells: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(occupancy int8, obstacle point count per cell); ``*_cells``: the points' cells in
+    ``grid`` when already known."""
+    ij = grid.cell_of(obstacle_pts[:, :2]) if obstacle_cells is None else obstacle_cells
     ij = ij[grid.inside(ij)]
-    counts += np.bincount(ij[:, 0] * grid.shape[1] + ij[:, 1],
-                          minlength=counts.size).reshape(grid.shape).astype(np.int32)
+    counts = np.bincount(ij[:, 0] * grid.shape[1] + ij[:, 1],
+                         minlength=grid.shape[0] * grid.shape[1]
+                         ).reshape(grid.shape).astype(np.int32)
     occ = np.full(grid.shape, UNKNOWN, dtype=np.int8)
-    gij = grid.cell_of(ground_pts[:, :2])
+    gij = grid.cell_of(ground_pts[:, :2]) if ground_cells is None else ground_cells
     gij = gij[grid.inside(gij)]
     occ[gij[:, 0], gij[:, 1]] = FREE
     occ[counts >= min_obstacle_points] = OBSTACLE
@@ -66,13 +68,15 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     cfg = cfg or MapConfig()
     cc = cfg.cost
     pts = np.asarray(points, dtype=np.float64)
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    finite = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # one pass, not a row reduction
+    if not finite.all():
+        pts = pts[finite]
     if len(pts) == 0:
         raise DataError("the point cloud is empty (or all points are invalid)")
     tm = MapTimings()
     t = time.perf_counter()
     # Terrain analysis runs on a grid over all the data.
-    data_grid = grid_around(pts[:, :2].min(0), pts[:, :2].max(0), cc.resolution_m,
+    data_grid = grid_around(*column_bounds(pts, 2), cc.resolution_m,
                             cc.clear_distance_m)
     terr = classify(pts, data_grid, cfg.terrain, base_heights)
     obstacle_pts, ground_pts = pts[terr.obstacle], pts[terr.ground]
@@ -99,7 +103,10 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
         raise DataError(f"unknown cost model {cc.model!r} (iplanner or esdf)")
     if cc.model == "iplanner":
         t = tm.lap("iplanner_cost", t)
-    occ, counts = occupancy_grid(grid, obstacle_pts, ground_pts, cc.min_obstacle_points)
+    same = grid is data_grid  # then the terrain's cells are this grid's cells
+    occ, counts = occupancy_grid(
+        grid, obstacle_pts, ground_pts, cc.min_obstacle_points,
+        terr.cells[terr.obstacle] if same else None, terr.cells[terr.ground] if same else None)
     t = tm.lap("occupancy", t)
     sdf = signed_distance(occ == OBSTACLE, grid.resolution_m)
     t = tm.lap("esdf_2d", t)
@@ -114,8 +121,8 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
             voxel_coords = np.unique(np.floor(pts / vm).astype(np.int64), axis=0)
             voxel_m = vm
         margin = cfg.esdf_3d_margin_m
-        cm.esdf3d, cm.esdf3d_origin = esdf_3d(voxel_coords, voxel_m, pts.min(0) - margin,
-                                              pts.max(0) + margin)
+        lo, hi = column_bounds(pts)
+        cm.esdf3d, cm.esdf3d_origin = esdf_3d(voxel_coords, voxel_m, lo - margin, hi + margin)
         cm.esdf3d_voxel_m = voxel_m
         t = tm.lap("esdf_3d", t)
     cm.trajectory_xyz = trajectory_xyz

@@ -58,6 +58,8 @@ class TerrainResult:
     """Grid-shaped ground elevation, metres (zeros in absolute mode)."""
     height_above_ground: np.ndarray
     """(N,) per point."""
+    cells: np.ndarray | None = None
+    """(N, 2) each point's cell in the grid (may lie outside it)."""
 
 
 def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
@@ -71,7 +73,12 @@ def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
     z0 = float(z.min())
     zq = np.round((z - z0) * 1000.0).astype(np.int64)
     bits = max(1, int(zq.max()).bit_length())
-    keys = np.sort((lin << bits) | zq)
+    keys = (lin << bits) | zq
+    # A fused cloud comes out in voxel order, so its keys are nearly sorted already: then
+    # numpy's stable sort (timsort, which merges existing runs) is ~15x faster than quicksort;
+    # on an unordered cloud quicksort is the faster one.
+    nearly_sorted = len(keys) > 1 and np.count_nonzero(keys[1:] >= keys[:-1]) > 0.9 * len(keys)
+    keys = np.sort(keys, kind="stable" if nearly_sorted else "quicksort")
     cell = keys >> bits
     starts = np.flatnonzero(np.concatenate(([True], cell[1:] != cell[:-1])))
     counts = np.diff(np.append(starts, len(cell)))
@@ -96,9 +103,11 @@ def _window_min(a: np.ndarray, window_cells: float, block: int = 4) -> np.ndarra
     return np.repeat(np.repeat(coarse, block, axis=0), block, axis=1)[:nx, :ny]
 
 
-def estimate_ground(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig) -> np.ndarray:
-    """Ground elevation per cell (metres), from all points of a cloud."""
-    ij = grid.cell_of(points[:, :2])
+def estimate_ground(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig,
+                    cells: np.ndarray | None = None) -> np.ndarray:
+    """Ground elevation per cell (metres), from all points of a cloud (``cells``: their
+    cells, when already known)."""
+    ij = grid.cell_of(points[:, :2]) if cells is None else cells
     ok = grid.inside(ij)
     low = _cell_low_quantile(ij[ok], points[ok, 2], grid.shape, cfg.ground_quantile)
     seen = np.isfinite(low)
@@ -122,6 +131,7 @@ def classify(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig,
     if len(points) == 0:
         raise DataError("the point cloud is empty: nothing to classify")
     z = points[:, 2]
+    cells = grid.cell_of(points)
     if cfg.mode == "absolute":
         h = cfg.base_height_m
         if h is None:
@@ -133,13 +143,12 @@ def classify(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig,
         ground_height = np.zeros(grid.shape)
         hag = z.copy()
     elif cfg.mode == "relative":
-        ground_height = estimate_ground(points, grid, cfg)
-        ij = grid.cell_of(points[:, :2])
-        ij[:, 0] = np.clip(ij[:, 0], 0, grid.shape[0] - 1)
-        ij[:, 1] = np.clip(ij[:, 1], 0, grid.shape[1] - 1)
-        hag = z - ground_height[ij[:, 0], ij[:, 1]]
+        ground_height = estimate_ground(points, grid, cfg, cells)
+        ix = np.clip(cells[:, 0], 0, grid.shape[0] - 1)
+        iy = np.clip(cells[:, 1], 0, grid.shape[1] - 1)
+        hag = z - ground_height[ix, iy]
         obstacle = (hag > cfg.obstacle_height_m) & (hag < cfg.robot_height_m)
         ground = np.abs(hag) <= cfg.obstacle_height_m
     else:
         raise DataError(f"unknown terrain mode {cfg.mode!r} (absolute or relative)")
-    return TerrainResult(obstacle, ground, ground_height.astype(np.float32), hag)
+    return TerrainResult(obstacle, ground, ground_height.astype(np.float32), hag, cells)

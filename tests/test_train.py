@@ -102,12 +102,73 @@ def test_loss_decreases_when_fitting_a_batch(train_dataset):
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
 
 
+def test_mirrored_input_gives_the_mirrored_path(train_dataset):
+    from torch.utils.data import DataLoader
+
+    from ipmap.train.cost import CostField
+    from ipmap.train.data import PlannerDataset
+    from ipmap.train.loop import Planner
+
+    torch.manual_seed(0)
+    ds = PlannerDataset(train_dataset, "train", (32, 48))
+    planner = Planner(replace(TINY, collision_cost=1.0), torch.device("cpu"),
+                      [CostField(ds.reader.cost_map(0), "cpu")])
+    planner.net.eval()
+    batch = next(iter(DataLoader(ds, batch_size=6, shuffle=False)))
+    mirrored = dict(batch, depth=batch["depth"].flip(-1),
+                    goal=batch["goal"] * torch.tensor([1.0, -1.0, 1.0]))
+    mask = torch.tensor([True, False, True, False, True, True])
+    with torch.no_grad():
+        plain, _, _ = planner.run(batch)
+        # Mirroring the mirrored samples back: the network sees the original input, and the
+        # path comes out mirrored, i.e. the plain path with y negated.
+        both = {k: torch.where(mask.view(-1, *[1] * (v.dim() - 1)), mirrored[k], v)
+                if k in ("depth", "goal") else v for k, v in batch.items()}
+        path, _, _ = planner.run(both, mask)
+    expect = torch.where(mask[:, None, None], plain * torch.tensor([1.0, -1.0, 1.0]), plain)
+    assert torch.allclose(path, expect, atol=1e-5)
+    assert not torch.allclose(plain[mask][..., 1], 0 * plain[mask][..., 1], atol=1e-3)
+
+
+def test_straight_line_costs_from_the_index_match_the_scored_lines(train_dataset):
+    from torch.utils.data import DataLoader
+
+    from ipmap.train.cost import CostField
+    from ipmap.train.data import PlannerDataset
+    from ipmap.train.loop import straight_line_cost
+    from ipmap.train.loss import path_cost
+
+    ds = PlannerDataset(train_dataset, "train", (32, 48))
+    cfg = replace(TINY, collision_cost=1.0)
+    fields = [CostField(ds.reader.cost_map(0), "cpu")]
+    fast = straight_line_cost(ds, fields, cfg)
+    batch = next(iter(DataLoader(ds, batch_size=len(ds), shuffle=False)))
+    n = cfg.keypoints * cfg.points_per_segment + 1
+    line = torch.linspace(0, 1, n)[None, :, None] * batch["goal"][:, None, :]
+    ref = path_cost(line, torch.full((len(ds),), 0.5), batch["goal"], batch["T_world_base"],
+                    batch["env_id"], fields, cfg).obstacle
+    assert torch.allclose(fast, ref, rtol=1e-5, atol=1e-5)
+    assert 0 < int((fast > 0).sum()) < len(ds)  # some lines cross cost, not all
+
+
+def test_lr_schedule_warms_up_and_decays_to_the_floor():
+    from ipmap.train.loop import lr_factor
+
+    cfg = replace(TINY, lr_schedule="cosine", warmup_steps=10, lr_min_ratio=0.1)
+    assert lr_factor(cfg, 0, 0.0) == pytest.approx(0.1)
+    assert lr_factor(cfg, 9, 0.0) == pytest.approx(1.0)
+    assert lr_factor(cfg, 50, 0.5) == pytest.approx(0.55)
+    assert lr_factor(cfg, 99, 1.0) == pytest.approx(0.1)
+    assert lr_factor(replace(TINY), 5, 0.7) == 1.0
+
+
 def test_tiny_run_writes_checkpoints_metrics_previews_and_reloads(train_dataset, tmp_path):
     from ipmap.train.loop import load_checkpoint, load_planner, train
     from ipmap.train.preview import draw_prediction
 
     run = tmp_path / "run"
-    summary = train(train_dataset, run, TINY, log=None)
+    summary = train(train_dataset, run, replace(TINY, mirror=True, lr_schedule="cosine",
+                                                warmup_steps=2, hard_weight=3.0), log=None)
     assert summary["steps"] == 6
     for name in ("best.pt", "last.pt", "config.json", "metrics.jsonl"):
         assert (run / name).is_file(), name

@@ -16,6 +16,21 @@ class TrainConfig:
     """AdamW learning rate."""
     weight_decay: float = 1e-4
     """AdamW weight decay."""
+    lr_schedule: str = "constant"
+    """``constant``, or ``cosine``: decay to ``lr_min_ratio`` x lr over the run (its length
+    given by epochs, ``max_steps`` or ``max_seconds``, whichever ends it first)."""
+    lr_min_ratio: float = 0.05
+    """cosine: the final learning rate as a fraction of ``lr``."""
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up from 0 over this many steps."""
+    hard_weight: float = 1.0
+    """Draw samples whose straight line to the goal passes through cost (near or into an
+    obstacle) this many times as often as the others (1 = uniform): the rest mostly teach
+    "go straight", which the straight-line prior already knows."""
+    mirror: bool = False
+    """Augment: for a random half of each batch, mirror the depth image left-right and the
+    goal's y, and mirror the predicted path back before it is scored (a planner that is
+    right on the mirrored world is right on this one)."""
     image_size: tuple[int, int] = (360, 640)
     """Network input (height, width); depth is resized with nearest neighbour."""
     device: str = "auto"
@@ -62,6 +77,10 @@ class TrainConfig:
             (self.epochs >= 1, "epochs must be >= 1"),
             (self.batch_size >= 1, "batch size must be >= 1"),
             (self.lr > 0, "learning rate must be positive"),
+            (self.lr_schedule in ("constant", "cosine"), "lr schedule: constant or cosine"),
+            (0 <= self.lr_min_ratio <= 1, "lr min ratio must be in [0, 1]"),
+            (self.warmup_steps >= 0, "warm-up steps must be >= 0"),
+            (self.hard_weight >= 1, "hard-sample weight must be >= 1"),
             (len(self.image_size) == 2 and min(self.image_size) >= 32,
              f"image size must be at least 32x32, got {self.image_size}"),
             (self.device in ("auto", "cpu", "cuda"), f"device {self.device!r}: auto, cpu or cuda"),

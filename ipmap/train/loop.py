@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader
+from torch.utils.data import DataLoader, WeightedRandomSampler
 
 from ipmap import __version__
 from ipmap.atomic import temp_path
@@ -19,9 +19,9 @@ from ipmap.dataset import validate
 from ipmap.errors import ConfigError, DataError
 from ipmap.iplanner_io import write_text_atomic
 from ipmap.train.config import TrainConfig
-from ipmap.train.cost import CostField
+from ipmap.train.cost import CostField, to_world
 from ipmap.train.data import PlannerDataset
-from ipmap.train.loss import PathCost, path_cost
+from ipmap.train.loss import PathCost, path_cost, sample_costs
 from ipmap.train.model import PlannerNet
 from ipmap.train.spline import Spline
 
@@ -60,20 +60,70 @@ class Planner:
                               cfg.straight_prior, tuple(cfg.image_size)).to(device)
         self.spline = Spline(cfg.keypoints, cfg.points_per_segment)
 
-    def run(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor, PathCost]:
+    def run(self, batch: dict, mirror: torch.Tensor | None = None
+            ) -> tuple[torch.Tensor, torch.Tensor, PathCost]:
+        """Predict and score a batch; ``mirror`` (bool per sample) flips those samples' input
+        left-right and their predicted key points back, so the cost is the real world's."""
         b = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        kp, fear = self.net(b["depth"], b["goal"])
+        depth, goal = b["depth"], b["goal"]
+        if mirror is not None:
+            m = mirror.to(self.device)
+            depth = torch.where(m[:, None, None, None], depth.flip(-1), depth)
+            flip = torch.ones(len(m), 1, 3, device=self.device)
+            flip[m, :, 1] = -1.0  # y (left) changes sign in the planning frame
+            goal = goal * flip[:, 0]
+        kp, fear = self.net(depth, goal)
+        if mirror is not None:
+            kp = kp * flip
         path = self.spline(kp)
         cost = path_cost(path, fear, b["goal"], b["T_world_base"], b["env_id"], self.fields,
                          self.cfg)
         return path, fear, cost
 
 
-def _loader(ds: PlannerDataset, cfg: TrainConfig, shuffle: bool, epoch: int) -> DataLoader:
+def straight_line_cost(ds: PlannerDataset, fields: list[CostField],
+                       cfg: TrainConfig) -> torch.Tensor:
+    """(N,) obstacle cost of the straight line from start to goal of every sample, from the
+    dataset's index alone (no image is read)."""
+    r = ds.reader
+    goals, poses = np.zeros((len(r), 3), np.float32), np.zeros((len(r), 4, 4), np.float32)
+    for k, env in enumerate(r.envs):
+        sel = r.sample_env == k
+        rows = r.sample_row[sel]
+        goals[sel] = env.goal_start[rows]
+        poses[sel] = env.T_world_base[env.start_frame[rows]]
+    device = fields[0].tensor.device if fields else torch.device("cpu")
+    n_points = cfg.keypoints * cfg.points_per_segment + 1
+    frac = torch.linspace(0, 1, n_points, device=device)[None, :, None]
+    out = torch.zeros(len(r))
+    for lo in range(0, len(r), 4096):
+        g = torch.from_numpy(goals[lo:lo + 4096]).to(device)
+        T = torch.from_numpy(poses[lo:lo + 4096]).to(device)
+        env_id = torch.from_numpy(r.sample_env[lo:lo + 4096].astype(np.int64)).to(device)
+        world = to_world(T, frac * g[:, None, :])
+        out[lo:lo + 4096] = sample_costs(fields, env_id, world[..., :2]).sum(1).cpu()
+    return out
+
+
+def _loader(ds: PlannerDataset, cfg: TrainConfig, shuffle: bool, epoch: int,
+            weights: torch.Tensor | None = None) -> DataLoader:
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
+    sampler = None
+    if shuffle and weights is not None:
+        sampler = WeightedRandomSampler(weights, len(ds), replacement=True, generator=gen)
+        shuffle = False
     return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle, generator=gen,
-                      num_workers=cfg.workers, drop_last=False,
+                      sampler=sampler, num_workers=cfg.workers, drop_last=False,
                       persistent_workers=False, pin_memory=False)
+
+
+def lr_factor(cfg: TrainConfig, step: int, progress: float) -> float:
+    """Learning-rate multiplier at ``step``, with ``progress`` in [0, 1] of the run done."""
+    warm = min(1.0, (step + 1) / cfg.warmup_steps) if cfg.warmup_steps else 1.0
+    if cfg.lr_schedule == "constant":
+        return warm
+    lo = cfg.lr_min_ratio
+    return warm * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
 def _save(path: Path, state: dict) -> None:
@@ -144,6 +194,13 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
               for k in range(len(train_ds.reader.envs))]
     planner = Planner(cfg, device, fields)
     opt = torch.optim.AdamW(planner.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    weights = None
+    if cfg.hard_weight > 1:
+        hard = straight_line_cost(train_ds, fields, cfg) > 0
+        weights = 1.0 + (cfg.hard_weight - 1.0) * hard.double()
+        if log is not None:
+            log(f"hard samples (straight line through cost): {float(hard.double().mean()):.1%}"
+                f", drawn {cfg.hard_weight:g}x as often")
     run_dir.mkdir(parents=True, exist_ok=True)
     metrics_path = run_dir / "metrics.jsonl"
     start_epoch, step, best = 0, 0, math.inf
@@ -165,19 +222,29 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
     write_text_atomic(run_dir / "config.json", json.dumps(run_config, indent=1, default=str))
     t0 = time.perf_counter()
     load_s = 0.0
+    aug_gen = torch.Generator().manual_seed(cfg.seed + 7919 * start_epoch)
     epoch = start_epoch - 1
     done = False
     for epoch in range(start_epoch, cfg.epochs):
         planner.net.train()
         sums = dict.fromkeys(TERMS, 0.0)
         seen = 0
-        loader = _loader(train_ds, cfg, True, epoch)
+        loader = _loader(train_ds, cfg, True, epoch, weights)
         bar = progress_factory(len(loader), f"epoch {epoch + 1}/{cfg.epochs}", "step") \
             if progress_factory else None
         t_wait = time.perf_counter()
-        for batch in loader:
+        for i, batch in enumerate(loader):
             load_s += time.perf_counter() - t_wait
-            _, _, c = planner.run(batch)
+            fractions = [(epoch + i / len(loader)) / cfg.epochs]
+            if cfg.max_steps is not None:
+                fractions.append(step / cfg.max_steps)
+            if cfg.max_seconds is not None:
+                fractions.append((time.perf_counter() - t0) / cfg.max_seconds)
+            for group in opt.param_groups:
+                group["lr"] = cfg.lr * lr_factor(cfg, step, max(fractions))
+            mirror = (torch.rand(len(batch["goal"]), generator=aug_gen) < 0.5
+                      if cfg.mirror else None)
+            _, _, c = planner.run(batch, mirror)
             loss = c.total.mean()
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -258,4 +325,4 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
     return planner, ds, cfg
 
 
-__all__ = ["Planner", "evaluate", "load_checkpoint", "load_planner", "train"]
+__all__ = ["Planner", "evaluate", "load_checkpoint", "load_planner", "lr_factor", "train"]
