@@ -26,6 +26,8 @@ from cli.dataset import parse_size
 @click.option("--hard-weight", type=float, default=1.0, show_default=True,
               help="Draw samples whose straight line to the goal crosses cost this many times "
                    "as often.")
+@click.option("--goal-channel/--no-goal-channel", default=False, show_default=True,
+              help="Second input channel: each pixel's horizontal angle to the goal.")
 @click.option("--mirror/--no-mirror", default=False, show_default=True,
               help="Augment with left-right mirrored samples (image and goal).")
 @click.option("--image-size", default="360x640", show_default=True, metavar="HxW",

@@ -11,7 +11,6 @@ import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from ipmap.atomic import temp_path
@@ -61,7 +60,7 @@ def _group(keys: np.ndarray, columns: list[np.ndarray]) -> tuple[np.ndarray, np.
     is_start = np.empty(keys.size, dtype=bool)
     is_start[0] = True
     np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
-    run_of_point = np.cumsum(is_start) - 1
+    run_of_point = np.cumsum(is_start, dtype=np.int32) - 1  # int32: half the memory traffic
     run_keys = keys[is_start]
     order = np.argsort(run_keys, kind="stable")
     sorted_keys = run_keys[order]
@@ -168,7 +167,9 @@ class FrameIntegrator:
         self.camera = camera
         self.cfg = cfg
         rx, ry = camera.ray_grid()
-        self._rays = np.dstack([rx, ry, np.ones_like(rx)])  # (H, W, 3) camera ray per pixel
+        # Camera ray (rx, ry, 1) per pixel, flattened: gathered at the valid pixels only.
+        self._rx = np.ascontiguousarray(rx, dtype=np.float32).reshape(-1)
+        self._ry = np.ascontiguousarray(ry, dtype=np.float32).reshape(-1)
         span = 2 * cfg.max_depth_m / cfg.voxel_size_m + 4
         self._bits = max(1, int(np.ceil(np.log2(span))))
         self._local_offset = 1 << (self._bits - 1)
@@ -194,15 +195,22 @@ class FrameIntegrator:
                                   np.empty(0, np.int64), 0)
         z = z.reshape(-1)[flat_idx]
         M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
-        # Per pixel: world = z * (R @ ray) + t. R @ ray is one OpenCV pass over the ray image;
-        # the rest is a few 1-D operations on the valid pixels only.
-        rot_rays = cv2.split(cv2.transform(self._rays, M[:, :3].astype(np.float32)))
+        # Only the valid pixels are touched: camera-frame x = z rx, y = z ry, then
+        # world = R (x, y, z) + t, a few 1-D float32 passes per axis with no temporaries
+        # the size of the image.
+        xc = self._rx[flat_idx]
+        xc *= z
+        yc = self._ry[flat_idx]
+        yc *= z
+        R = M[:, :3].astype(np.float32)
         origin = np.floor(M[:, 3] / cfg.voxel_size_m)
         inv = np.float32(1.0 / cfg.voxel_size_m)
         world, vox = [], []
+        tmp = np.empty_like(z)
         for k in range(3):
-            w = rot_rays[k].reshape(-1)[flat_idx]
-            w *= z
+            w = np.multiply(xc, R[k, 0])
+            w += np.multiply(yc, R[k, 1], out=tmp)
+            w += np.multiply(z, R[k, 2], out=tmp)
             w += np.float32(M[k, 3])
             world.append(w)
             # Local voxel coordinate (camera voxel + offset): positive, so truncation = floor.

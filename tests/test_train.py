@@ -15,6 +15,7 @@ torch = pytest.importorskip("torch", reason="torch is optional (pip install 'ipm
 
 from ipmap.config import ExportConfig  # noqa: E402
 from ipmap.dataset import export_dataset  # noqa: E402
+from ipmap.errors import ConfigError  # noqa: E402
 from ipmap.train.config import TrainConfig  # noqa: E402
 from tests.conftest import ROOT, assert_clean_error, run_cli  # noqa: E402
 
@@ -151,6 +152,29 @@ def test_straight_line_costs_from_the_index_match_the_scored_lines(train_dataset
     assert 0 < int((fast > 0).sum()) < len(ds)  # some lines cross cost, not all
 
 
+def test_goal_angle_channel_is_zero_where_the_goal_projects(train_dataset):
+    from ipmap.train.data import PlannerDataset
+
+    ds = PlannerDataset(train_dataset, "train", (45, 80), goal_channel=True)
+    env = ds.reader.envs[0]
+    cam = env.camera.with_size(80, 45)
+    checked = 0
+    for i in range(0, len(ds), 7):
+        item, s = ds[i], ds.reader[i]
+        # A point far along the goal's horizontal direction (no parallax from the camera's
+        # offset on the robot): its pixel's ray has angle 0 to the goal direction.
+        far = np.array([s.goal[0], s.goal[1], 0.0]) / np.linalg.norm(s.goal[:2]) * 1e4
+        p = np.linalg.inv(s.T_world_cam) @ s.T_world_base @ np.append(far, 1.0)
+        u, v = cam.fx * p[0] / p[2] + cam.cx, cam.fy * p[1] / p[2] + cam.cy
+        if p[2] <= 0 or not 2 <= u <= 77 or not 0 <= round(v) < 45:
+            continue
+        row = item["goal_angle"][0, round(v)].numpy()
+        crossing = np.flatnonzero(np.diff(np.sign(row)) != 0)
+        assert len(crossing) == 1 and abs(crossing[0] + 0.5 - u) <= 0.6, (i, u, row)
+        checked += 1
+    assert checked >= 5
+
+
 def test_lr_schedule_warms_up_and_decays_to_the_floor():
     from ipmap.train.loop import lr_factor
 
@@ -167,8 +191,9 @@ def test_tiny_run_writes_checkpoints_metrics_previews_and_reloads(train_dataset,
     from ipmap.train.preview import draw_prediction
 
     run = tmp_path / "run"
-    summary = train(train_dataset, run, replace(TINY, mirror=True, lr_schedule="cosine",
-                                                warmup_steps=2, hard_weight=3.0), log=None)
+    cfg = replace(TINY, mirror=True, lr_schedule="cosine", warmup_steps=2, hard_weight=3.0,
+                  goal_channel=True)
+    summary = train(train_dataset, run, cfg, log=None)
     assert summary["steps"] == 6
     for name in ("best.pt", "last.pt", "config.json", "metrics.jsonl"):
         assert (run / name).is_file(), name
@@ -188,7 +213,9 @@ def test_tiny_run_writes_checkpoints_metrics_previews_and_reloads(train_dataset,
     assert torch.equal(a, b) and torch.equal(fa, fb)
     assert draw_prediction(p1, ds, 0).ndim == 3
     # Resume continues the step count and appends to the metrics.
-    more = train(train_dataset, run, replace(TINY, resume=True, max_steps=9), log=None)
+    with pytest.raises(ConfigError, match="goal_channel"):
+        train(train_dataset, run, replace(TINY, resume=True, max_steps=9), log=None)
+    more = train(train_dataset, run, replace(cfg, resume=True, max_steps=9), log=None)
     assert more["steps"] == 9
     assert len((run / "metrics.jsonl").read_text().splitlines()) == len(rec) + 1
 

@@ -27,6 +27,10 @@ class TrainConfig:
     """Draw samples whose straight line to the goal passes through cost (near or into an
     obstacle) this many times as often as the others (1 = uniform): the rest mostly teach
     "go straight", which the straight-line prior already knows."""
+    goal_channel: bool = False
+    """Give the network a second input channel: per pixel, the horizontal angle (radians)
+    between that pixel's ray and the goal's direction in the planning frame, so it need not
+    learn from data which image columns lie towards the goal (not in iPlanner's network)."""
     mirror: bool = False
     """Augment: for a random half of each batch, mirror the depth image left-right and the
     goal's y, and mirror the predicted path back before it is scored (a planner that is

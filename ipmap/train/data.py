@@ -15,9 +15,29 @@ class PlannerDataset(Dataset):
     T_world_cam (4, 4), env_id, index. Depth is resized to ``image_size`` (nearest)."""
 
     def __init__(self, root, split: str | None = "train", image_size: tuple[int, int] | None
-                 = None, max_depth_m: float = 10.0):
+                 = None, max_depth_m: float = 10.0, goal_channel: bool = False):
         self.reader = DatasetReader(root, split=split, max_depth_m=max_depth_m)
         self.image_size = image_size
+        self.goal_channel = goal_channel
+        self._rays: dict[int, np.ndarray] = {}
+
+    def _camera_rays(self, env_id: int, shape: tuple[int, int]) -> np.ndarray:
+        """(H, W, 3) unit rays of the network input's pixels in the camera frame."""
+        if env_id not in self._rays:
+            cam = self.reader.envs[env_id].camera.with_size(shape[1], shape[0])
+            rx, ry = cam.ray_grid()
+            rays = np.dstack([rx, ry, np.ones_like(rx)])
+            self._rays[env_id] = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
+        return self._rays[env_id]
+
+    def goal_angle(self, env_id: int, shape: tuple[int, int], goal: np.ndarray,
+                   T_world_base: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+        """(H, W) horizontal angle from the goal's direction to each pixel's ray, radians
+        in (-pi, pi], both in the planning frame (x forward, y left)."""
+        R = (np.linalg.inv(T_world_base) @ T_world_cam)[:3, :3]
+        rays = self._camera_rays(env_id, shape) @ R.T
+        angle = np.arctan2(rays[..., 1], rays[..., 0]) - np.arctan2(goal[1], goal[0])
+        return np.angle(np.exp(1j * angle)).astype(np.float32)
 
     def __len__(self) -> int:
         return len(self.reader)
@@ -28,7 +48,11 @@ class PlannerDataset(Dataset):
         if self.image_size is not None and depth.shape != tuple(self.image_size):
             h, w = self.image_size
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
-        return {
+        out = {}
+        if self.goal_channel:
+            out["goal_angle"] = torch.from_numpy(self.goal_angle(
+                s.env_id, depth.shape, s.goal, s.T_world_base, s.T_world_cam))[None]
+        return out | {
             "depth": torch.from_numpy(np.ascontiguousarray(depth))[None],
             "goal": torch.from_numpy(s.goal.astype(np.float32)),
             "T_world_base": torch.from_numpy(s.T_world_base.astype(np.float32)),

@@ -26,6 +26,8 @@ from ipmap.train.model import PlannerNet
 from ipmap.train.spline import Spline
 
 TERMS = ("total", "obstacle", "goal", "motion", "fear")
+#: TrainConfig fields that shape the network: a resumed run must keep them.
+ARCHITECTURE = ("keypoints", "encoder_width", "straight_prior", "goal_channel", "image_size")
 
 
 def pick_device(name: str) -> torch.device:
@@ -57,7 +59,8 @@ class Planner:
     def __init__(self, cfg: TrainConfig, device: torch.device, fields: list[CostField]):
         self.cfg, self.device, self.fields = cfg, device, fields
         self.net = PlannerNet(cfg.keypoints, cfg.encoder_width, cfg.max_depth_m,
-                              cfg.straight_prior, tuple(cfg.image_size)).to(device)
+                              cfg.straight_prior, tuple(cfg.image_size),
+                              cfg.goal_channel).to(device)
         self.spline = Spline(cfg.keypoints, cfg.points_per_segment)
 
     def run(self, batch: dict, mirror: torch.Tensor | None = None
@@ -65,14 +68,16 @@ class Planner:
         """Predict and score a batch; ``mirror`` (bool per sample) flips those samples' input
         left-right and their predicted key points back, so the cost is the real world's."""
         b = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        depth, goal = b["depth"], b["goal"]
+        depth, goal, angle = b["depth"], b["goal"], b.get("goal_angle")
         if mirror is not None:
-            m = mirror.to(self.device)
-            depth = torch.where(m[:, None, None, None], depth.flip(-1), depth)
+            m = mirror.to(self.device)[:, None, None, None]
+            depth = torch.where(m, depth.flip(-1), depth)
+            if angle is not None:  # mirrored world: angles change sign, columns swap
+                angle = torch.where(m, -angle.flip(-1), angle)
             flip = torch.ones(len(m), 1, 3, device=self.device)
-            flip[m, :, 1] = -1.0  # y (left) changes sign in the planning frame
+            flip[m[:, 0, 0, 0], :, 1] = -1.0  # y (left) changes sign in the planning frame
             goal = goal * flip[:, 0]
-        kp, fear = self.net(depth, goal)
+        kp, fear = self.net(depth, goal, angle)
         if mirror is not None:
             kp = kp * flip
         path = self.spline(kp)
@@ -184,8 +189,10 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)
     device = pick_device(cfg.device)
-    train_ds = PlannerDataset(dataset_dir, "train", cfg.image_size, cfg.max_depth_m)
-    val_ds = PlannerDataset(dataset_dir, "val", cfg.image_size, cfg.max_depth_m)
+    train_ds = PlannerDataset(dataset_dir, "train", cfg.image_size, cfg.max_depth_m,
+                              cfg.goal_channel)
+    val_ds = PlannerDataset(dataset_dir, "val", cfg.image_size, cfg.max_depth_m,
+                            cfg.goal_channel)
     if len(train_ds) == 0:
         raise DataError(f"{dataset_dir}: the training split is empty")
     if cfg.collision_cost is None:
@@ -209,6 +216,12 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
         if not last.is_file():
             raise ConfigError(f"{run_dir}: --resume but there is no last.pt")
         state = load_checkpoint(last, device)
+        saved = json.loads(state.get("config", "{}"))
+        for name in ARCHITECTURE:
+            mine = json.loads(json.dumps(getattr(cfg, name)))
+            if name in saved and saved[name] != mine:
+                raise ConfigError(f"{run_dir}: --resume with {name}={mine}, but the run was "
+                                  f"trained with {saved[name]}; give the same option")
         planner.net.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         start_epoch, step, best = int(state["epoch"]) + 1, int(state["step"]), float(
@@ -316,7 +329,7 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
         path = run_dir / "last.pt"
     state = load_checkpoint(path, dev)
     check_dataset(Path(dataset_dir))
-    ds = PlannerDataset(dataset_dir, split, cfg.image_size, cfg.max_depth_m)
+    ds = PlannerDataset(dataset_dir, split, cfg.image_size, cfg.max_depth_m, cfg.goal_channel)
     fields = [CostField(ds.reader.cost_map(k), dev, cfg.sampling)
               for k in range(len(ds.reader.envs))]
     planner = Planner(cfg, dev, fields)

@@ -28,10 +28,11 @@ class BasicBlock(nn.Module):
 class DepthEncoder(nn.Module):
     """ResNet-18 layout (stem, 4 stages of 2 basic blocks) on a 1-channel depth image."""
 
-    def __init__(self, width: int = 64):
+    def __init__(self, width: int = 64, in_channels: int = 1):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(nn.Conv2d(1, w, 7, 2, 3, bias=False), nn.BatchNorm2d(w),
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, w, 7, 2, 3, bias=False),
+                                  nn.BatchNorm2d(w),
                                   nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
         stages, cin = [], w
         for k, stride in enumerate((1, 2, 2, 2)):
@@ -46,21 +47,25 @@ class DepthEncoder(nn.Module):
 
 
 class PlannerNet(nn.Module):
-    """(depth (B, 1, H, W) in metres, goal (B, 3)) -> (key points (B, n, 3), fear (B,))."""
+    """(depth (B, 1, H, W) in metres, goal (B, 3)[, goal angle]) -> (key points (B, n, 3),
+    fear (B,))."""
 
     def __init__(self, n_keypoints: int = 5, width: int = 64, max_depth_m: float = 10.0,
-                 straight_prior: bool = True, image_size: tuple[int, int] = (360, 640)):
+                 straight_prior: bool = True, image_size: tuple[int, int] = (360, 640),
+                 goal_channel: bool = False):
         super().__init__()
         self.n = n_keypoints
         self.max_depth_m = max_depth_m
         self.straight_prior = straight_prior
-        self.encoder = DepthEncoder(width)
+        self.goal_channel = goal_channel
+        self.encoder = DepthEncoder(width, 2 if goal_channel else 1)
         c = self.encoder.out_channels
         g = max(16, c // 8)
         self.goal_embed = nn.Sequential(nn.Linear(3, g), nn.ReLU(inplace=True))
         # Flattened, not pooled: where an obstacle is in the image decides where to go.
         with torch.no_grad():
-            fh, fw = self.encoder(torch.zeros(1, 1, *image_size)).shape[2:]
+            fh, fw = self.encoder(torch.zeros(1, 2 if goal_channel else 1,
+                                              *image_size)).shape[2:]
         k = 64
         self.fuse = nn.Sequential(nn.Conv2d(c + g, c // 2, 3, 1, 1), nn.ReLU(inplace=True),
                                   nn.Conv2d(c // 2, k, 3, 1, 1), nn.ReLU(inplace=True),
@@ -72,8 +77,13 @@ class PlannerNet(nn.Module):
             nn.init.zeros_(self.keypoint_head.weight)
             nn.init.zeros_(self.keypoint_head.bias)
 
-    def forward(self, depth: torch.Tensor, goal: torch.Tensor):
-        f = self.encoder(depth / self.max_depth_m)
+    def forward(self, depth: torch.Tensor, goal: torch.Tensor,
+                goal_angle: torch.Tensor | None = None):
+        """``goal_angle`` (B, 1, H, W), radians: required with ``goal_channel``."""
+        x = depth / self.max_depth_m
+        if self.goal_channel:
+            x = torch.cat([x, goal_angle / torch.pi], dim=1)
+        f = self.encoder(x)
         e = self.goal_embed(goal)[:, :, None, None].expand(-1, -1, f.shape[2], f.shape[3])
         h = self.mlp(self.fuse(torch.cat([f, e], dim=1)))
         kp = self.keypoint_head(h).view(-1, self.n, 3)
