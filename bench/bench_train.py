@@ -7,6 +7,8 @@
    enter obstacles (cost above the collision threshold) next to straight lines to the goal.
 
     python bench/bench_train.py [--budget-s 600] [--envs 2] [--workdir /tmp/ipmap-bench-train]
+        [--lr 1e-3] [--lr-schedule constant|cosine] [--hard-weight W] [--mirror]
+        [--goal-channel] [--skip-throughput]
 """
 
 from __future__ import annotations
@@ -80,12 +82,20 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--envs", type=int, default=2, help="Synthetic garages (seeds 0..N-1).")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench-train"))
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-schedule", choices=["constant", "cosine"], default="constant")
+    ap.add_argument("--hard-weight", type=float, default=1.0)
+    ap.add_argument("--mirror", action="store_true")
+    ap.add_argument("--goal-channel", action="store_true")
+    ap.add_argument("--skip-throughput", action="store_true")
     args = ap.parse_args()
     shutil.rmtree(args.workdir, ignore_errors=True)
     args.workdir.mkdir(parents=True)
     ds = make_dataset(args.workdir, args.frames, args.envs)
-    print("throughput (ResNet-18 width 64, CPU, 2 loader workers):")
-    for size, batch, steps in (((96, 160), 16, 10), ((360, 640), 4, 3)):
+    if not args.skip_throughput:
+        print("throughput (ResNet-18 width 64, CPU, 2 loader workers):")
+    for size, batch, steps in (() if args.skip_throughput else
+                               (((96, 160), 16, 10), ((360, 640), 4, 3))):
         r = throughput(ds, size, batch, steps)
         print(f"  {r['size']:>8} batch {r['batch']:>2}: {r['steps_per_s']:.2f} steps/s, "
               f"{r['samples_per_s']:.1f} samples/s, loader {r['loader_share']:.1%} of step time")
@@ -93,8 +103,11 @@ def main() -> None:
     from ipmap.train.config import TrainConfig
     from ipmap.train.loop import train
 
-    cfg = TrainConfig(image_size=(96, 160), batch_size=16, lr=1e-3, workers=2, epochs=1000,
-                      encoder_width=32, preview_samples=4)
+    cfg = TrainConfig(image_size=(96, 160), batch_size=16, lr=args.lr, workers=2, epochs=1000,
+                      encoder_width=32, preview_samples=4, lr_schedule=args.lr_schedule,
+                      warmup_steps=100 if args.lr_schedule == "cosine" else 0,
+                      hard_weight=args.hard_weight, mirror=args.mirror,
+                      goal_channel=args.goal_channel)
     t0 = time.perf_counter()
     summary = train(ds, args.workdir / "run", replace(cfg, max_seconds=args.budget_s), log=print)
     rec = [json.loads(x) for x in (args.workdir / "run" / "metrics.jsonl").read_text().split(

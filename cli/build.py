@@ -41,7 +41,8 @@ class ProjectProgress:
         if current is None or current[0] != stage:
             if current is not None:
                 current[1].close()
-            bar = self._tqdm(total=total, desc=f"{env}: {stage}", unit="item", file=sys.stderr,
+            unit = "file" if stage.startswith("hash") else "frame"
+            bar = self._tqdm(total=total, desc=f"{env}: {stage}", unit=unit, file=sys.stderr,
                              position=self.slots[env], leave=False, disable=None,
                              dynamic_ncols=True)
             self.bars[env] = (stage, bar)
