@@ -13,7 +13,7 @@ import click
 from cli.common import handle_errors
 from ipmap.project import FAILED, EnvResult, build_project, load_project
 from ipmap.project.backends import BACKENDS
-from ipmap.project.build import plan_project
+from ipmap.project.build import check_dataset_owner, plan_project
 
 
 def default_jobs() -> int:
@@ -94,6 +94,7 @@ def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_jso
     names = [n.strip() for item in only for n in item.split(",") if n.strip()]
     for n in names:
         project.env(n)  # an unknown name fails before anything starts
+    check_dataset_owner(project)
     if dry_run:
         plan = plan_project(project, names or None, force)
         if as_json:

@@ -233,6 +233,16 @@ def test_bad_project_files_are_one_line_errors(tmp_path, project, fragment):
     assert_clean_error(run_cli("build", path), str(path), fragment)
 
 
+def test_a_dataset_made_by_export_dataset_is_not_taken_over(tmp_path, scenes, demo_scene):
+    ds = tmp_path / "build" / "dataset"
+    run_cli("build-cost-map", demo_scene, "-o", tmp_path / "m", "--resolution", "0.1")
+    assert run_cli("export-dataset", demo_scene, "--map", tmp_path / "m", "-o", ds,
+                   "--image-size", "36x64").exit_code == 0
+    path = tmp_path / "p.yaml"
+    path.write_text(yaml.safe_dump({"environments": [{"name": "a", "input": str(scenes / "s1")}]}))
+    assert_clean_error(run_cli("build", path), str(ds), "not made by a project build")
+
+
 def test_unknown_only_name_and_missing_input(tmp_path, scenes):
     path = write_project(tmp_path, scenes)
     assert_clean_error(run_cli("build", path, "--only", "nope"), "no environment named 'nope'")

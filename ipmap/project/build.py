@@ -17,7 +17,7 @@ from pathlib import Path
 
 from ipmap import __version__
 from ipmap.dataset import schema
-from ipmap.errors import InputError
+from ipmap.errors import ConfigError, InputError
 from ipmap.iplanner_io import write_text_atomic
 from ipmap.project.backends import run_tasks
 from ipmap.project.spec import Project
@@ -103,6 +103,18 @@ def _commit_dataset(dataset_dir: Path, project: Project, entries: list[dict],
     shutil.rmtree(staging, ignore_errors=True)
 
 
+def check_dataset_owner(project: Project) -> dict:
+    """The existing manifest of the project's dataset ({} when none). A dataset assembled
+    with ``export-dataset`` is refused: a project build keeps exactly its own environments
+    and would drop the others."""
+    manifest = _previous_manifest(project.dataset_dir)
+    if manifest.get("environments") and "project" not in manifest:
+        raise ConfigError(f"{project.dataset_dir}: this dataset was not made by a project "
+                          f"build, which keeps only its own environments; set another "
+                          f"'dataset:' in {project.path.name}")
+    return manifest
+
+
 def _tasks(project: Project, selected: list, previous: dict, force: bool) -> list[EnvTask]:
     ds = project.dataset_dir
     return [EnvTask(spec, project.maps_dir / spec.name,
@@ -129,7 +141,7 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
     selected = [project.env(n) for n in only] if only else list(project.environments)
     chosen = {e.name for e in selected}
     ds = project.dataset_dir
-    old_manifest = _previous_manifest(ds)
+    old_manifest = check_dataset_owner(project)
     previous = _previous_entries(ds, old_manifest)
     report = BuildReport(str(project.path), backend, jobs)
     results: dict[str, EnvResult] = {}
@@ -178,4 +190,4 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
     return report
 
 
-__all__ = ["BuildReport", "build_project", "plan_project"]
+__all__ = ["BuildReport", "build_project", "check_dataset_owner", "plan_project"]
