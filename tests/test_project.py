@@ -148,8 +148,11 @@ def test_ray_backend_gives_the_same_maps_and_an_equivalent_manifest(tmp_path, sc
     local = write_project(tmp_path / "local", scenes)
     distributed = write_project(tmp_path / "ray", scenes)
     assert build(local, "--jobs", "2")[0].exit_code == 1
-    result, envs, _ = build(distributed, "--backend", "ray", "--jobs", "2")
+    result = run_cli("build", distributed, "--json", "--backend", "ray", "--jobs", "2")
+    if result.exit_code == 2 and "ray: cannot connect" in result.output:
+        pytest.skip(f"Ray cannot start a local instance on this machine: {result.output}")
     assert result.exit_code == 1
+    envs = {e["name"]: e for e in json.loads(result.output)["environments"]}
     assert envs["broken"]["status"] == "failed"
     assert "odom_ground_truth.txt:1" in envs["broken"]["error"]
     for env in ("garage1", "garage2"):

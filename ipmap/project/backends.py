@@ -125,9 +125,10 @@ def run_ray(tasks: list[EnvTask], on_progress: Report, on_result: OnResult, jobs
         try:
             ray.init(include_dashboard=False, log_to_driver=False,
                      logging_level=logging.WARNING, **kwargs)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
+        except Exception as exc:  # Ray raises many types for a cluster it cannot reach
+            msg = str(exc).strip().splitlines()
             raise ConfigError(f"ray: cannot connect to {address or 'a local instance'}: "
-                              f"{exc}") from None
+                              f"{msg[0] if msg else exc.__class__.__name__}") from None
     try:
         events = Queue()
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
