@@ -10,7 +10,7 @@ from collections.abc import Callable
 import click
 
 from ipmap.config import FusionConfig, SourceConfig
-from ipmap.errors import IpmapError
+from ipmap.errors import IpmapError, user_message
 
 
 def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float, ...] | None:
@@ -145,15 +145,8 @@ def handle_errors(f: Callable) -> Callable:
     def wrapper(*args, **kwargs):
         try:
             return f(*args, **kwargs)
-        except IpmapError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(2)
-        except OSError as exc:
-            name = f"{exc.filename}: " if exc.filename else ""
-            click.echo(f"error: {name}{exc.strerror or exc}", err=True)
-            sys.exit(2)
-        except MemoryError:
-            click.echo("error: out of memory (try a coarser resolution or fewer frames)", err=True)
+        except (IpmapError, OSError, MemoryError) as exc:
+            click.echo(f"error: {user_message(exc)}", err=True)
             sys.exit(2)
 
     return wrapper

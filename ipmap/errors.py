@@ -34,3 +34,16 @@ class DataError(IpmapError):
 def where(path: object, line: int | None = None) -> str:
     """Format a location as ``path`` or ``path:line`` for error messages."""
     return f"{path}:{line}" if line is not None else f"{path}"
+
+
+def user_message(exc: BaseException) -> str | None:
+    """The one-line message for an error the user can act on (ipmap's own, the file system's,
+    memory), or None for anything else (a bug, which deserves its traceback)."""
+    if isinstance(exc, IpmapError):
+        return str(exc)
+    if isinstance(exc, OSError):
+        name = f"{exc.filename}: " if exc.filename else ""
+        return f"{name}{exc.strerror or exc}"
+    if isinstance(exc, MemoryError):
+        return "out of memory (try a coarser resolution or fewer frames)"
+    return None

@@ -115,6 +115,10 @@ def check_dataset_owner(project: Project) -> dict:
     return manifest
 
 
+def _selected(project: Project, only: list[str] | None) -> list:
+    return [project.env(n) for n in only] if only else list(project.environments)
+
+
 def _tasks(project: Project, selected: list, previous: dict, force: bool) -> list[EnvTask]:
     ds = project.dataset_dir
     return [EnvTask(spec, project.maps_dir / spec.name,
@@ -127,7 +131,7 @@ def plan_project(project: Project, only: list[str] | None = None,
                  force: bool = False) -> dict[str, str | None]:
     """What a build would do, without doing it: environment -> why it is out of date (None:
     up to date)."""
-    selected = [project.env(n) for n in only] if only else list(project.environments)
+    selected = _selected(project, only)
     previous = _previous_entries(project.dataset_dir, _previous_manifest(project.dataset_dir))
     return {t.spec.name: out_of_date(t)[0] for t in _tasks(project, selected, previous, force)}
 
@@ -138,7 +142,7 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
     """Bring every (or every ``only``) environment's map and export up to date and write
     the dataset and ``build-report.json``. Returns the report; check ``report.ok``."""
     t0 = time.perf_counter()
-    selected = [project.env(n) for n in only] if only else list(project.environments)
+    selected = _selected(project, only)
     chosen = {e.name for e in selected}
     ds = project.dataset_dir
     old_manifest = check_dataset_owner(project)

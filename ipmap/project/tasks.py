@@ -19,7 +19,7 @@ from pathlib import Path
 
 from ipmap import __version__
 from ipmap.config import to_dict
-from ipmap.errors import IpmapError
+from ipmap.errors import IpmapError, user_message
 from ipmap.project import stamps
 from ipmap.project.spec import EnvSpec
 
@@ -110,10 +110,9 @@ def out_of_date(task: EnvTask) -> tuple[str | None, EnvResult | None]:
         return "input files changed (size, time or set of files)", None
     mk, ek = env_keys(task.spec, table)
     if mk != stamp.get("map_key"):
-        settings = task.spec.map_config_dict()
-        if stamp.get("settings") != settings:
-            changed = sorted(k for k in settings if settings[k] != stamp.get("settings",
-                                                                              {}).get(k))
+        settings, recorded = task.spec.map_config_dict(), stamp.get("settings") or {}
+        if recorded != settings:
+            changed = sorted(k for k in settings if settings[k] != recorded.get(k))
             return f"{' and '.join(changed) or 'map'} settings changed", None
         return "ipmap version changed", None
     if task.staging_dir is not None and ek != task.previous_export_key:
@@ -152,12 +151,11 @@ def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
     return summary
 
 
-def _refresh_stamp(map_dir: Path, table: dict) -> None:
+def _refresh_stamp(map_dir: Path, stamp: dict, table: dict) -> None:
     """Same contents, new file times: record them so the next check is ``stat``-only."""
     from ipmap.iplanner_io import write_text_atomic
 
-    stamp = stamps.read_stamp(map_dir)
-    if stamp is not None and stamp["inputs"]["files"] != table:
+    if stamp["inputs"]["files"] != table:
         stamp["inputs"]["files"] = table
         write_text_atomic(map_dir / stamps.STAMP, json.dumps(stamp, indent=1, default=str))
 
@@ -191,7 +189,7 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
         map_ok = (not task.force and stamp is not None and stamp.get("map_key") == mk
                   and _map_complete(task.map_dir))
         if map_ok:
-            _refresh_stamp(task.map_dir, table)
+            _refresh_stamp(task.map_dir, stamp, table)
         else:
             summary["map"] = _build_map(task, table, mk, bar)
             status = BUILT
@@ -205,16 +203,11 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
             if status == UNCHANGED:
                 status = EXPORTED
         return EnvResult(spec.name, status, time.perf_counter() - t0, mk, ek, entry, summary)
-    except IpmapError as exc:
-        error, tb = str(exc), None
-    except OSError as exc:
-        error = f"{exc.filename}: {exc.strerror or exc}" if exc.filename else str(exc)
-        tb = None
-    except MemoryError:
-        error, tb = "out of memory (try a coarser resolution or fewer frames)", None
-    except Exception as exc:  # a bug: keep the traceback for the report, go on with the rest
-        error = f"internal error: {exc.__class__.__name__}: {exc}"
-        tb = traceback.format_exc()
+    except Exception as exc:  # reported, never raised: the other environments go on
+        error, tb = user_message(exc), None
+        if error is None:  # a bug: keep the traceback for the report
+            error = f"internal error: {exc.__class__.__name__}: {exc}"
+            tb = traceback.format_exc()
     return EnvResult(spec.name, FAILED, time.perf_counter() - t0, mk, ek, None, summary,
                      error, tb)
 

@@ -86,6 +86,13 @@ class Planner:
         return path, fear, cost
 
 
+def straight_line(goal: torch.Tensor, n_points: int) -> torch.Tensor:
+    """(B, n_points, 3) evenly spaced points from the start (origin) to each goal (B, 3): the
+    baseline every path is compared with."""
+    frac = torch.linspace(0, 1, n_points, device=goal.device, dtype=goal.dtype)
+    return frac[None, :, None] * goal[:, None, :]
+
+
 def straight_line_cost(ds: PlannerDataset, fields: list[CostField],
                        cfg: TrainConfig) -> torch.Tensor:
     """(N,) obstacle cost of the straight line from start to goal of every sample, from the
@@ -99,13 +106,12 @@ def straight_line_cost(ds: PlannerDataset, fields: list[CostField],
         poses[sel] = env.T_world_base[env.start_frame[rows]]
     device = fields[0].tensor.device if fields else torch.device("cpu")
     n_points = cfg.keypoints * cfg.points_per_segment + 1
-    frac = torch.linspace(0, 1, n_points, device=device)[None, :, None]
     out = torch.zeros(len(r))
     for lo in range(0, len(r), 4096):
         g = torch.from_numpy(goals[lo:lo + 4096]).to(device)
         T = torch.from_numpy(poses[lo:lo + 4096]).to(device)
         env_id = torch.from_numpy(r.sample_env[lo:lo + 4096].astype(np.int64)).to(device)
-        world = to_world(T, frac * g[:, None, :])
+        world = to_world(T, straight_line(g, n_points))
         out[lo:lo + 4096] = sample_costs(fields, env_id, world[..., :2]).sum(1).cpu()
     return out
 
@@ -161,8 +167,7 @@ def evaluate(planner: Planner, loader: DataLoader) -> dict:
         correct += int(((fear > 0.5).float() == c.fear_label).sum())
         collide += int(c.collides.sum())
         # The straight line from start to goal, sampled like the path, as the baseline.
-        frac = torch.linspace(0, 1, path.shape[1], device=path.device)[None, :, None]
-        line = frac * batch["goal"].to(path.device)[:, None, :]
+        line = straight_line(batch["goal"].to(path.device), path.shape[1])
         lc = path_cost(line, fear, batch["goal"].to(path.device),
                        batch["T_world_base"].to(path.device), batch["env_id"].to(path.device),
                        planner.fields, planner.cfg)
