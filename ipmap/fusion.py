@@ -42,100 +42,151 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FrameReduction:
-    """One frame's contribution: unique sorted voxel keys with point sums and counts."""
+    """One frame's (or batch's) contribution: unique sorted voxel keys with per-voxel sums.
+
+    ``values`` holds one row per accumulated quantity: the x, y, z sums of the points (world
+    frame, metres) and the point count, so that merging is one pass per row.
+    """
 
     keys: np.ndarray
-    sums: np.ndarray
-    counts: np.ndarray
+    values: np.ndarray
+    """(4, M) float64: sum x, sum y, sum z, count."""
     n_points: int
 
+    @property
+    def sums(self) -> np.ndarray:
+        """(M, 3) point sums."""
+        return self.values[:3].T
 
-def _group(keys: np.ndarray, columns: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, list]:
-    """Unique sorted ``keys`` with per-key counts and per-key sums of each of ``columns``.
+    @property
+    def counts(self) -> np.ndarray:
+        return self.values[3].astype(np.int64)
+
+
+def _empty_reduction() -> FrameReduction:
+    return FrameReduction(np.empty(0, np.int64), np.empty((4, 0)), 0)
+
+
+def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted unique keys, index of each key's unique entry). The stable sort exploits
+    the sorted runs that concatenated reductions consist of."""
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    first = np.empty(sorted_keys.size, dtype=bool)
+    first[0] = True
+    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
+    inverse = np.empty(keys.size, dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return sorted_keys[first], inverse
+
+
+def _sum_by(inverse: np.ndarray, n_unique: int, rows, out: np.ndarray | None = None
+            ) -> np.ndarray:
+    """(len(rows), n_unique) float64 sums of each row grouped by ``inverse``; a row of None
+    counts the entries."""
+    out = np.empty((len(rows), n_unique)) if out is None else out
+    for r, row in enumerate(rows):
+        out[r] = np.bincount(inverse, weights=row, minlength=n_unique)
+    return out
+
+
+def _group_runs(keys: np.ndarray, rows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Unique sorted ``keys`` with per-key sums of ``rows`` and counts, as a (4, M) table.
 
     Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs first,
-    in linear time; only the much shorter run list is sorted (stable sort: runs are partly
-    ordered, which timsort exploits). Sums use ``bincount``, one linear pass per column.
+    in linear time, and summed per run; only the much shorter run list is sorted and
+    summed per key.
     """
     is_start = np.empty(keys.size, dtype=bool)
     is_start[0] = True
     np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
-    run_of_point = np.cumsum(is_start, dtype=np.int32) - 1  # int32: half the memory traffic
-    run_keys = keys[is_start]
-    order = np.argsort(run_keys, kind="stable")
-    sorted_keys = run_keys[order]
-    first = np.empty(sorted_keys.size, dtype=bool)
-    first[0] = True
-    np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
-    uid_sorted = np.cumsum(first) - 1
-    uid_of_run = np.empty(run_keys.size, dtype=np.int64)
-    uid_of_run[order] = uid_sorted
-    uid = uid_of_run[run_of_point]
-    n_unique = int(uid_sorted[-1]) + 1
-    counts = np.bincount(uid, minlength=n_unique)
-    sums = [np.bincount(uid, weights=c, minlength=n_unique) for c in columns]
-    return sorted_keys[first], counts, sums
+    starts = np.flatnonzero(is_start)
+    run_of_point = np.cumsum(is_start)
+    run_of_point -= 1
+    n_runs = starts.size
+    run_sums = _sum_by(run_of_point, n_runs, rows, out=np.empty((len(rows) + 1, n_runs)))
+    run_sums[-1, :-1] = np.diff(starts)
+    run_sums[-1, -1] = keys.size - starts[-1]
+    unique, inverse_of_run = _unique_inverse(keys[starts])
+    return unique, _sum_by(inverse_of_run, unique.size, list(run_sums))
 
 
 def reduce_points(voxel_coords: np.ndarray, points: np.ndarray) -> FrameReduction:
     """Group (N, 3) points by their (N, 3) integer voxel coordinates (any order)."""
     n = len(points)
     if n == 0:
-        return FrameReduction(np.empty(0, np.int64), np.empty((0, 3)), np.empty(0, np.int64), 0)
-    keys, counts, sums = _group(pack_keys(voxel_coords), [points[:, k] for k in range(3)])
-    return FrameReduction(keys, np.stack(sums, axis=1), counts, n)
+        return _empty_reduction()
+    keys, inverse = _unique_inverse(pack_keys(voxel_coords))
+    return FrameReduction(keys, _sum_by(inverse, keys.size, [*points.T, None]), n)
+
+
+def merge_reductions(reds: list[FrameReduction]) -> FrameReduction:
+    """One reduction holding the voxel sums of several."""
+    reds = [r for r in reds if len(r.keys)]
+    n_points = sum(r.n_points for r in reds)
+    if len(reds) <= 1:
+        return reds[0] if reds else _empty_reduction()
+    keys, inverse = _unique_inverse(np.concatenate([r.keys for r in reds]))
+    values = np.concatenate([r.values for r in reds], axis=1)
+    return FrameReduction(keys, _sum_by(inverse, keys.size, list(values)), n_points)
 
 
 class VoxelAccumulator:
     """A sorted table of occupied voxels with running point sums and counts.
 
-    New voxels are buffered and merged in batches, so adding a frame costs a binary search
-    of its (few thousand) voxels, not a rebuild of the table.
+    Frames arrive in batches: consecutive frames see mostly the same voxels, so merging a
+    batch first and looking the merged voxels up in the table once costs far less than a
+    table look-up per frame. Voxels new to the table are buffered and merged in bulk.
+    Memory is the table plus one batch and the buffer, both bounded by the map.
     """
 
-    def __init__(self, voxel_size_m: float, merge_every: int = 200_000) -> None:
+    def __init__(self, voxel_size_m: float, merge_every: int = 200_000,
+                 batch_frames: int = 16) -> None:
         self.voxel_size_m = float(voxel_size_m)
         self.keys = np.empty(0, np.int64)
-        self.sums = np.empty((0, 3), np.float64)
-        self.counts = np.empty(0, np.int64)
+        self.values = np.empty((4, 0))
+        self._batch: list[FrameReduction] = []
         self._pending: list[FrameReduction] = []
         self._pending_n = 0
         self.merge_every = merge_every
+        self.batch_frames = batch_frames
         self.points_added = 0
 
     def add_reduction(self, red: FrameReduction) -> None:
         self.points_added += red.n_points
+        if len(red.keys):
+            self._batch.append(red)
+            if len(self._batch) >= self.batch_frames:
+                self._flush_batch()
+
+    def _flush_batch(self) -> None:
+        red = merge_reductions(self._batch)
+        self._batch = []
         if len(red.keys) == 0:
             return
         if len(self.keys):
             pos = np.searchsorted(self.keys, red.keys)
-            pos_c = np.minimum(pos, len(self.keys) - 1)
-            found = self.keys[pos_c] == red.keys
-            idx = pos_c[found]
-            self.sums[idx] += red.sums[found]  # keys are unique within a reduction
-            self.counts[idx] += red.counts[found]
+            np.minimum(pos, len(self.keys) - 1, out=pos)
+            found = self.keys[pos] == red.keys
+            idx = pos[found]
+            for row, add in zip(self.values, red.values):
+                row[idx] += add[found]  # keys are unique within a reduction
             new = ~found
-            if not np.any(new):
+            if not new.any():
                 return
-            red = FrameReduction(red.keys[new], red.sums[new], red.counts[new], 0)
+            red = FrameReduction(red.keys[new], red.values[:, new], 0)
         self._pending.append(red)
         self._pending_n += len(red.keys)
         if self._pending_n >= max(self.merge_every, len(self.keys) // 4):
             self._merge()
 
     def _merge(self) -> None:
+        self._flush_batch()
         if not self._pending:
             return
-        keys = np.concatenate([self.keys, *(r.keys for r in self._pending)])
-        sums = np.concatenate([self.sums, *(r.sums for r in self._pending)])
-        counts = np.concatenate([self.counts, *(r.counts for r in self._pending)])
+        table = merge_reductions([FrameReduction(self.keys, self.values, 0), *self._pending])
         self._pending, self._pending_n = [], 0
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        first = np.flatnonzero(np.concatenate(([True], keys[1:] != keys[:-1])))
-        self.keys = keys[first]
-        self.sums = np.add.reduceat(sums[order], first, axis=0)
-        self.counts = np.add.reduceat(counts[order], first)
+        self.keys, self.values = table.keys, table.values
 
     @property
     def n_voxels(self) -> int:
@@ -143,24 +194,28 @@ class VoxelAccumulator:
         return len(self.keys)
 
     def nbytes(self) -> int:
-        return self.keys.nbytes + self.sums.nbytes + self.counts.nbytes
+        return (self.keys.nbytes + self.values.nbytes
+                + sum(r.keys.nbytes + r.values.nbytes for r in self._batch + self._pending))
 
     def centroids(self, min_points: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(points (M, 3) float64, counts (M,), voxel coords (M, 3)) of voxels with at least
         ``min_points`` points."""
         self._merge()
-        keep = self.counts >= min_points
-        pts = self.sums[keep] / self.counts[keep, None]
-        return pts, self.counts[keep], unpack_keys(self.keys[keep])
+        counts = self.values[3]
+        keep = counts >= min_points
+        pts = (self.values[:3, keep] / counts[keep]).T
+        return np.ascontiguousarray(pts), counts[keep].astype(np.int64), \
+            unpack_keys(self.keys[keep])
 
 
 class FrameIntegrator:
-    """Back-projects a frame and reduces it to voxels, with the heavy per-pixel work done
-    as whole-image OpenCV passes.
+    """Back-projects a frame and reduces it to voxels, touching only the valid pixels.
 
     Voxel coordinates are computed relative to the camera's own voxel, where they span only
     +-max_depth/voxel, so they fit a few bits per axis (int32 keys, exact float32) whatever
-    the map size; they are shifted back to global keys after the per-frame reduction.
+    the map size; they are shifted back to global keys after the per-frame reduction. Points
+    are summed per voxel in the camera frame and the sums moved to the world afterwards
+    (sum(R p + t) = R sum(p) + n t), so no per-point world coordinates are ever formed.
     """
 
     def __init__(self, camera: Camera, cfg: FusionConfig) -> None:
@@ -170,62 +225,85 @@ class FrameIntegrator:
         # Camera ray (rx, ry, 1) per pixel, flattened: gathered at the valid pixels only.
         self._rx = np.ascontiguousarray(rx, dtype=np.float32).reshape(-1)
         self._ry = np.ascontiguousarray(ry, dtype=np.float32).reshape(-1)
-        span = 2 * cfg.max_depth_m / cfg.voxel_size_m + 4
+        # Local coordinates must hold the farthest point: the depth limit along the most
+        # oblique ray (an image corner), not just along the optical axis.
+        max_range_m = cfg.max_depth_m * float(np.sqrt(1.0 + rx**2 + ry**2).max())
+        span = 2 * max_range_m / cfg.voxel_size_m + 4
         self._bits = max(1, int(np.ceil(np.log2(span))))
         self._local_offset = 1 << (self._bits - 1)
         self._key_dtype = np.int32 if 3 * self._bits <= 31 else np.int64
-        # Depth range in raw units, to test uint16 images before any conversion.
-        self._raw_lo = cfg.min_depth_m / camera.depth_scale_m
-        self._raw_hi = cfg.max_depth_m / camera.depth_scale_m
+        # Depth range in raw integer units, so that a uint16 image is tested with one
+        # wrapping subtraction and one comparison: d - lo <= hi - lo (mod 2^16) <=> lo <= d <= hi.
+        lo = max(1, int(np.ceil(round(cfg.min_depth_m / camera.depth_scale_m, 6))))
+        hi = min(65535, int(np.floor(round(cfg.max_depth_m / camera.depth_scale_m, 6))))
+        self._raw_lo = np.uint16(min(lo, 65535))
+        self._raw_span = np.uint16(hi - lo) if hi >= lo else None
 
-    def reduce(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameReduction:
+    def _valid_pixels(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(flat indices of the in-range pixels, their depth in metres as float32)."""
         cam, cfg = self.camera, self.cfg
         if depth.dtype == np.uint16:
-            with np.errstate(invalid="ignore"):
-                valid = (depth >= self._raw_lo) & (depth <= self._raw_hi) & (depth > 0)
-            z = depth.astype(np.float32)
+            if self._raw_span is None:
+                return np.empty(0, np.intp), np.empty(0, np.float32)
+            shifted = np.subtract(depth, self._raw_lo, dtype=np.uint16)
+            flat_idx = np.flatnonzero(shifted.reshape(-1) <= self._raw_span)
+            z = depth.reshape(-1)[flat_idx].astype(np.float32)
             z *= np.float32(cam.depth_scale_m)
-        else:
-            z = cam.depth_to_metres(depth)
-            with np.errstate(invalid="ignore"):
-                valid = (z >= cfg.min_depth_m) & (z <= cfg.max_depth_m)
-        flat_idx = np.flatnonzero(valid.reshape(-1))
+            return flat_idx, z
+        z = cam.depth_to_metres(depth).reshape(-1)
+        with np.errstate(invalid="ignore"):
+            flat_idx = np.flatnonzero((z >= cfg.min_depth_m) & (z <= cfg.max_depth_m))
+        return flat_idx, z[flat_idx]
+
+    def reduce(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameReduction:
+        flat_idx, z = self._valid_pixels(depth)
         if flat_idx.size == 0:
-            return FrameReduction(np.empty(0, np.int64), np.empty((0, 3)),
-                                  np.empty(0, np.int64), 0)
-        z = z.reshape(-1)[flat_idx]
-        M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
-        # Only the valid pixels are touched: camera-frame x = z rx, y = z ry, then
-        # world = R (x, y, z) + t, a few 1-D float32 passes per axis with no temporaries
-        # the size of the image.
+            return _empty_reduction()
         xc = self._rx[flat_idx]
         xc *= z
         yc = self._ry[flat_idx]
         yc *= z
-        R = M[:, :3].astype(np.float32)
-        origin = np.floor(M[:, 3] / cfg.voxel_size_m)
-        inv = np.float32(1.0 / cfg.voxel_size_m)
-        world, vox = [], []
-        tmp = np.empty_like(z)
-        for k in range(3):
-            w = np.multiply(xc, R[k, 0])
-            w += np.multiply(yc, R[k, 1], out=tmp)
-            w += np.multiply(z, R[k, 2], out=tmp)
-            w += np.float32(M[k, 3])
-            world.append(w)
-            # Local voxel coordinate (camera voxel + offset): positive, so truncation = floor.
-            v = w - np.float32(origin[k] * cfg.voxel_size_m)
-            v *= inv
-            v += np.float32(self._local_offset)
-            vox.append(v.astype(self._key_dtype))
+        M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
+        s = self.cfg.voxel_size_m
+        origin = np.floor(M[:, 3] / s)
+        # Local voxel coordinate = (R p + t) / s - origin + offset, with 1/s folded into
+        # the matrix; it is positive, so truncation is floor.
+        A = (M[:, :3] / s).astype(np.float32)
+        c = (M[:, 3] / s - origin + self._local_offset).astype(np.float32)
         b = self._bits
-        local = (vox[0] << (2 * b)) | (vox[1] << b) | vox[2]
-        keys, counts, sums = _group(local, world)
+        tmp = np.empty_like(z)
+        local = None
+        for k in range(3):
+            v = np.multiply(xc, A[k, 0])
+            v += np.multiply(yc, A[k, 1], out=tmp)
+            v += np.multiply(z, A[k, 2], out=tmp)
+            v += c[k]
+            vk = v.astype(self._key_dtype)
+            if local is None:
+                local = vk
+            else:
+                local <<= b
+                local |= vk
+        keys, values = _group_runs(local, [xc, yc, z])
+        # Camera-frame sums to world-frame sums: R S + n t, row by row (no BLAS threads).
+        cam_sums = values[:3].copy()
+        for k in range(3):
+            row = values[k]
+            np.multiply(values[3], M[k, 3], out=row)
+            for j in range(3):
+                row += M[k, j] * cam_sums[j]
+        # Local to global keys, one axis field at a time: global field = local field +
+        # (camera voxel - local offset + global offset), which stays in range.
         mask = (1 << b) - 1
-        lv = np.stack([(keys >> (2 * b)) & mask, (keys >> b) & mask, keys & mask], axis=1)
-        gv = lv.astype(np.int64) + (origin.astype(np.int64) - self._local_offset)
+        shift = origin.astype(np.int64) - self._local_offset + _OFFSET
+        gkeys = (keys >> (2 * b)).astype(np.int64)
+        gkeys += shift[0]
+        gkeys <<= _BITS
+        gkeys += ((keys >> b) & mask) + shift[1]
+        gkeys <<= _BITS
+        gkeys += (keys & mask) + shift[2]
         # Local key order is the lexicographic (x, y, z) order, as is the global packing.
-        return FrameReduction(pack_keys(gv), np.stack(sums, axis=1), counts, int(flat_idx.size))
+        return FrameReduction(gkeys, values, int(flat_idx.size))
 
 
 @dataclass

@@ -28,24 +28,37 @@ def naive_voxels(seq, cfg):
     return uk, cent, counts
 
 
-def test_fusion_matches_naive_reference():
-    seq = open_source(shared("3dmatch"))
+@pytest.mark.parametrize("scene", ["3dmatch", "demo"])
+def test_fusion_matches_naive_reference(scene, demo_scene):
+    """Same voxels, counts and centroids as a float64 reference. The demo scene's wide
+    field of view and 10 m range put points far out along oblique rays, where a too-narrow
+    per-frame key field once wrapped around and merged distant voxels."""
+    if scene == "3dmatch":
+        seq = open_source(shared("3dmatch"))
+    else:
+        seq = open_source(demo_scene, SourceConfig(max_frames=12))
     cfg = FusionConfig(voxel_size_m=0.05)
     res = fuse(seq, cfg)
     uk, cent, counts = naive_voxels(seq, cfg)
     assert res.points_integrated == counts.sum()
     got = pack_keys(res.voxel_coords)
     assert len(np.unique(got)) == len(got)
+    # Every centroid lies in its own voxel (up to float32 rounding at the faces).
+    lo = res.voxel_coords * cfg.voxel_size_m
+    assert np.all(res.points >= lo - 1e-4) and np.all(res.points <= lo + cfg.voxel_size_m + 1e-4)
     # A point exactly on a voxel face may land on either side in float32: allow a sliver.
     common = np.intersect1d(got, uk)
     assert len(common) >= 0.995 * len(uk)
     assert abs(len(res.points) - len(uk)) <= 0.005 * len(uk)
     order = np.argsort(uk)
     idx = np.searchsorted(uk[order], common)
-    ref_c = cent[order][idx]
+    ref_c, ref_n = cent[order][idx], counts[order][idx]
     sel = np.isin(got, common)
-    mine = res.points[sel][np.argsort(got[sel])]
-    assert np.median(np.abs(mine - ref_c)) < 1e-4
+    by_key = np.argsort(got[sel])
+    mine, mine_n = res.points[sel][by_key], res.counts[sel][by_key]
+    assert np.mean(mine_n == ref_n) > 0.995
+    same = mine_n == ref_n
+    assert np.abs(mine[same] - ref_c[same]).max() < 1e-4
 
 
 def test_key_packing_round_trip():
