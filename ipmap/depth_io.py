@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -32,6 +33,28 @@ def read_depth_image(path: Path, size: tuple[int, int] | None = None) -> np.ndar
             f"{path}: image is {data.shape[1]}x{data.shape[0]}, expected {size[0]}x{size[1]}"
         )
     return data
+
+
+@dataclass(frozen=True)
+class DepthFileReader:
+    """Reads source frame ``i``'s depth image from its own file, checking its size.
+
+    A plain picklable object (not a closure), so that worker processes can be handed the
+    reader of a folder source and decode its frames themselves.
+    """
+
+    files: tuple[str, ...]
+    """Depth image path of each source frame."""
+    size: tuple[int, int]
+    """Expected (width, height)."""
+    invalid_value: int | None = None
+    """A raw value that marks missing depth (7-Scenes: 65535); read as 0."""
+
+    def __call__(self, i: int) -> np.ndarray:
+        depth = read_depth_image(Path(self.files[i]), self.size)
+        if self.invalid_value is not None and depth.dtype == np.uint16:
+            depth[depth == self.invalid_value] = 0
+        return depth
 
 
 def write_depth_png(path: Path, depth: np.ndarray) -> None:

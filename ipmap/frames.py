@@ -176,9 +176,13 @@ def ordered_map(fn: Callable, items, workers: int, prefetch: int) -> Iterator:
         return
     with ThreadPoolExecutor(max_workers=workers) as pool:
         pending: deque = deque()
-        for item in items:
-            pending.append(pool.submit(fn, item))
-            if len(pending) > prefetch:
+        try:
+            for item in items:
+                pending.append(pool.submit(fn, item))
+                if len(pending) > prefetch:
+                    yield pending.popleft().result()
+            while pending:
                 yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
+        finally:
+            for future in pending:  # an error or an abandoned generator: drop queued work
+                future.cancel()

@@ -8,7 +8,7 @@ volume (occupied voxels), never with the number of frames or raw points.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,10 +67,19 @@ def _empty_reduction() -> FrameReduction:
     return FrameReduction(np.empty(0, np.int64), np.empty((4, 0)), 0)
 
 
+def _argsort_radix32(keys: np.ndarray) -> np.ndarray:
+    """Stable argsort of non-negative int32 keys as two 16-bit passes: numpy sorts 16-bit
+    integers with a radix sort, about twice as fast as its comparison sort on 32 bits."""
+    order = np.argsort(keys.astype(np.uint16), kind="stable")
+    high = (keys >> 16).astype(np.uint16)
+    return order[np.argsort(high[order], kind="stable")]
+
+
 def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(sorted unique keys, index of each key's unique entry). The stable sort exploits
-    the sorted runs that concatenated reductions consist of."""
-    order = np.argsort(keys, kind="stable")
+    """(sorted unique keys, index of each key's unique entry). For int64 keys the stable
+    sort exploits the sorted runs that concatenated reductions consist of."""
+    order = (_argsort_radix32(keys) if keys.dtype == np.int32
+             else np.argsort(keys, kind="stable"))
     sorted_keys = keys[order]
     first = np.empty(sorted_keys.size, dtype=bool)
     first[0] = True
@@ -134,34 +143,23 @@ def merge_reductions(reds: list[FrameReduction]) -> FrameReduction:
 class VoxelAccumulator:
     """A sorted table of occupied voxels with running point sums and counts.
 
-    Frames arrive in batches: consecutive frames see mostly the same voxels, so merging a
-    batch first and looking the merged voxels up in the table once costs far less than a
-    table look-up per frame. Voxels new to the table are buffered and merged in bulk.
-    Memory is the table plus one batch and the buffer, both bounded by the map.
+    Adding a reduction costs a binary search of its voxels in the table, so callers add
+    chunks of consecutive frames merged beforehand (they see mostly the same voxels: one
+    look-up per chunk instead of one per frame). Voxels new to the table are buffered and
+    merged in bulk. Memory is the table plus the buffer, both bounded by the map.
     """
 
-    def __init__(self, voxel_size_m: float, merge_every: int = 200_000,
-                 batch_frames: int = 16) -> None:
+    def __init__(self, voxel_size_m: float, merge_every: int = 200_000) -> None:
         self.voxel_size_m = float(voxel_size_m)
         self.keys = np.empty(0, np.int64)
         self.values = np.empty((4, 0))
-        self._batch: list[FrameReduction] = []
         self._pending: list[FrameReduction] = []
         self._pending_n = 0
         self.merge_every = merge_every
-        self.batch_frames = batch_frames
         self.points_added = 0
 
     def add_reduction(self, red: FrameReduction) -> None:
         self.points_added += red.n_points
-        if len(red.keys):
-            self._batch.append(red)
-            if len(self._batch) >= self.batch_frames:
-                self._flush_batch()
-
-    def _flush_batch(self) -> None:
-        red = merge_reductions(self._batch)
-        self._batch = []
         if len(red.keys) == 0:
             return
         if len(self.keys):
@@ -169,7 +167,7 @@ class VoxelAccumulator:
             np.minimum(pos, len(self.keys) - 1, out=pos)
             found = self.keys[pos] == red.keys
             idx = pos[found]
-            for row, add in zip(self.values, red.values):
+            for row, add in zip(self.values, red.values, strict=True):
                 row[idx] += add[found]  # keys are unique within a reduction
             new = ~found
             if not new.any():
@@ -181,7 +179,6 @@ class VoxelAccumulator:
             self._merge()
 
     def _merge(self) -> None:
-        self._flush_batch()
         if not self._pending:
             return
         table = merge_reductions([FrameReduction(self.keys, self.values, 0), *self._pending])
@@ -195,7 +192,7 @@ class VoxelAccumulator:
 
     def nbytes(self) -> int:
         return (self.keys.nbytes + self.values.nbytes
-                + sum(r.keys.nbytes + r.values.nbytes for r in self._batch + self._pending))
+                + sum(r.keys.nbytes + r.values.nbytes for r in self._pending))
 
     def centroids(self, min_points: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(points (M, 3) float64, counts (M,), voxel coords (M, 3)) of voxels with at least
@@ -358,30 +355,71 @@ class Progress:
     def close(self) -> None: ...
 
 
-def _reduce_stream(seq: Sequence, integ: FrameIntegrator, workers: int,
-                   prefetch: int) -> Iterable[tuple[int, FrameReduction]]:
-    """Decode + reduce frames in worker threads (OpenCV and numpy release the GIL), yielding
-    results in frame order with a bounded look-ahead."""
+#: Frames reduced and merged together before they meet the voxel table. Fixed, so the
+#: summation order (and so every output bit) is the same for any number of workers.
+CHUNK_FRAMES = 16
+
+@dataclass
+class ChunkReduction:
+    """Consecutive frames merged into one reduction, with how many had no valid depth."""
+
+    reduction: FrameReduction
+    n_frames: int
+    n_empty: int
+
+
+def _reduce_chunk(integ: FrameIntegrator, frames: Iterable[tuple[np.ndarray, np.ndarray]]
+                  ) -> ChunkReduction:
+    reds = [integ.reduce(depth, T) for depth, T in frames]
+    return ChunkReduction(merge_reductions(reds), len(reds),
+                          sum(1 for r in reds if r.n_points == 0))
+
+
+def _merge_chunk(reds: list[FrameReduction]) -> ChunkReduction:
+    return ChunkReduction(merge_reductions(reds), len(reds),
+                          sum(1 for r in reds if r.n_points == 0))
+
+
+def _chunk_stream(seq: Sequence, integ: FrameIntegrator, workers: int
+                  ) -> Iterator[ChunkReduction]:
+    """Chunks of consecutive frames, decoded, reduced and merged, in frame order, in
+    worker threads (OpenCV and most numpy passes release the GIL). Folder sources run
+    whole chunks per thread; bags are read in one sequential pass by their own reader
+    threads and reduced frame by frame here.
+    """
+    n = len(seq)
+    starts = range(0, n, CHUNK_FRAMES)
     if seq.stream_depth is not None:
-        # Sequential sources (bags) decode in their own reader threads; reduce here.
-        def reduce(item: tuple[int, np.ndarray]) -> tuple[int, FrameReduction]:
+        def reduce(item: tuple[int, np.ndarray]) -> FrameReduction:
             i, depth = item
-            return i, integ.reduce(depth, seq.T_world_cam[i])
+            return integ.reduce(depth, seq.T_world_cam[i])
 
-        depths = enumerate(seq.iter_depth(prefetch, workers))
-        yield from ordered_map(reduce, depths, workers, prefetch)
+        prefetch = 2 * workers + 2
+        reds = ordered_map(reduce, enumerate(seq.iter_depth(prefetch, workers)), workers,
+                           prefetch)
+        chunk: list[FrameReduction] = []
+        for red in reds:
+            chunk.append(red)
+            if len(chunk) == CHUNK_FRAMES:
+                yield _merge_chunk(chunk)
+                chunk = []
+        if chunk:
+            yield _merge_chunk(chunk)
         return
+    def job(s: int) -> ChunkReduction:
+        idx = range(s, min(s + CHUNK_FRAMES, n))
+        return _reduce_chunk(integ, ((seq.read_depth(int(seq.source_indices[i])),
+                                      seq.T_world_cam[i]) for i in idx))
 
-    def job(i: int) -> tuple[int, FrameReduction]:
-        depth = seq.read_depth(int(seq.source_indices[i]))
-        return i, integ.reduce(depth, seq.T_world_cam[i])
-
-    yield from ordered_map(job, range(len(seq)), workers, prefetch)
+    yield from ordered_map(job, starts, workers, workers + 1)
 
 
 def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | None = None,
          workers: int = 2) -> FusionResult:
-    """Fuse every valid pixel of every frame into a voxel-centroid cloud (streaming)."""
+    """Fuse every valid pixel of every frame into a voxel-centroid cloud (streaming).
+
+    ``workers`` threads decode and reduce frames; the result does not depend on how many.
+    """
     cfg = cfg or FusionConfig()
     cfg.validate()
     if cfg.tsdf:
@@ -392,15 +430,15 @@ def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | No
     dropped = dict(seq.dropped)
     used = 0
     peak = 0
-    for _, red in _reduce_stream(seq, integ, workers, prefetch=2 * workers + 2):
-        if red.n_points == 0:
-            dropped["no valid depth in range"] = dropped.get("no valid depth in range", 0) + 1
-        else:
-            acc.add_reduction(red)
-            used += 1
+    for chunk in _chunk_stream(seq, integ, workers):
+        if chunk.n_empty:
+            key = "no valid depth in range"
+            dropped[key] = dropped.get(key, 0) + chunk.n_empty
+        used += chunk.n_frames - chunk.n_empty
+        acc.add_reduction(chunk.reduction)
         peak = max(peak, acc.nbytes())
         if progress is not None:
-            progress.update(1)
+            progress.update(chunk.n_frames)
     pts, counts, vox = acc.centroids(cfg.min_points_per_voxel)
     n_before = len(pts)
     if cfg.outlier_nb_neighbors > 0 and len(pts) > cfg.outlier_nb_neighbors:

@@ -156,10 +156,33 @@ def test_tsdf_mode_surface(demo_scene, tmp_path):
 
 
 def test_fusion_is_deterministic(demo_scene):
-    seq = open_source(demo_scene, SourceConfig(max_frames=6))
-    a = fuse(seq, workers=2)
+    """Bit-identical for any number of workers, over several chunks and a partial one."""
+    from ipmap.fusion import CHUNK_FRAMES
+
+    seq = open_source(demo_scene, SourceConfig(max_frames=2 * CHUNK_FRAMES + 3))
+    a = fuse(seq, workers=3)
     b = fuse(seq, workers=1)
     np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.counts, b.counts)
+    assert a.frames_used == b.frames_used == len(seq)
+
+
+def test_radix_argsort_is_a_stable_argsort():
+    from ipmap.fusion import _argsort_radix32
+
+    rng = np.random.default_rng(0)
+    for high in (1 << 12, 1 << 20, (1 << 31) - 1):  # many ties, some, almost none
+        keys = rng.integers(0, high, 5000).astype(np.int32)
+        np.testing.assert_array_equal(_argsort_radix32(keys), np.argsort(keys, kind="stable"))
+
+
+def test_folder_readers_pickle(demo_scene):
+    """Folder sources read depth through a plain object, not a closure."""
+    import pickle
+
+    seq = open_source(demo_scene)
+    reader = pickle.loads(pickle.dumps(seq.read_depth))
+    np.testing.assert_array_equal(reader(3), seq.read_depth(3))
 
 
 def test_outlier_removal_drops_isolated_points():

@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ipmap.camera import Camera
-from ipmap.depth_io import read_depth_image
+from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import FormatError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_single_line
@@ -104,9 +104,7 @@ def open_folder(path: Path, *, iplanner_compat: bool = False,
     if extra > 0:
         notes.append(f"{extra} depth images beyond the {n} poses were ignored")
 
-    def read(i: int) -> np.ndarray:
-        return read_depth_image(path / "depth" / f"{i}.png", (w, h))
-
+    read = DepthFileReader(tuple(str(path / "depth" / f"{i}.png") for i in range(n)), (w, h))
     return Sequence(
         kind=KIND, path=str(path), camera=camera, timestamps_s=np.arange(n, dtype=np.float64),
         T_world_cam=T_world_cam, read_depth=read, source_indices=np.arange(n),

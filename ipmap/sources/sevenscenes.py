@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.camera import Camera
-from ipmap.depth_io import read_depth_image
+from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import FormatError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines
@@ -81,11 +81,8 @@ def open_folder(path: Path) -> Sequence:
     h, w = first.shape
     camera = Camera(w, h, fx, fy, cx, cy, 0.001)
 
-    def read(i: int) -> np.ndarray:
-        depth = read_depth_image(files[i], (w, h))
-        if depth.dtype == np.uint16:
-            depth[depth == 65535] = 0  # 7-Scenes marks invalid pixels with 65535
-        return depth
+    # 7-Scenes marks invalid pixels with 65535.
+    read = DepthFileReader(tuple(str(f) for f in files), (w, h), invalid_value=65535)
 
     notes = [f"intrinsics: {intr}", f"timestamps: frame number / {NOMINAL_RATE_HZ:g} Hz"]
     if len(seqs) > 1:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.camera import Camera
-from ipmap.depth_io import read_depth_image
+from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import ConfigError, FormatError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_text
@@ -109,8 +109,7 @@ def open_folder(path: Path, *, intrinsics: tuple[float, ...] | None = None,
     scale = 1.0 / 5000.0 if first.dtype == np.uint16 else 1.0
     camera = Camera(w, h, fx, fy, cx, cy, scale)
 
-    def read(i: int) -> np.ndarray:
-        return read_depth_image(path / names[i], (w, h))
+    read = DepthFileReader(tuple(str(path / name) for name in names), (w, h))
 
     dropped = {}
     if len(keep) < len(stamps):
