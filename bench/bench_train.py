@@ -8,7 +8,7 @@
 
     python bench/bench_train.py [--budget-s 600] [--envs 2] [--workdir /tmp/ipmap-bench-train]
         [--lr 1e-3] [--lr-schedule constant|cosine] [--hard-weight W] [--mirror]
-        [--goal-channel] [--skip-throughput]
+        [--goal-channel] [--input depth|bev] [--width W] [--skip-throughput]
 """
 
 from __future__ import annotations
@@ -87,6 +87,8 @@ def main() -> None:
     ap.add_argument("--hard-weight", type=float, default=1.0)
     ap.add_argument("--mirror", action="store_true")
     ap.add_argument("--goal-channel", action="store_true")
+    ap.add_argument("--input", choices=["depth", "bev"], default="depth")
+    ap.add_argument("--width", type=int, default=32, help="Encoder width.")
     ap.add_argument("--skip-throughput", action="store_true")
     args = ap.parse_args()
     shutil.rmtree(args.workdir, ignore_errors=True)
@@ -104,7 +106,8 @@ def main() -> None:
     from ipmap.train.loop import train
 
     cfg = TrainConfig(image_size=(96, 160), batch_size=16, lr=args.lr, workers=2, epochs=1000,
-                      encoder_width=32, preview_samples=4, lr_schedule=args.lr_schedule,
+                      encoder_width=args.width, preview_samples=4,
+                      lr_schedule=args.lr_schedule, input=args.input,
                       warmup_steps=100 if args.lr_schedule == "cosine" else 0,
                       hard_weight=args.hard_weight, mirror=args.mirror,
                       goal_channel=args.goal_channel)

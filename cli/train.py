@@ -30,6 +30,16 @@ from cli.dataset import parse_size
               help="Second input channel: each pixel's horizontal angle to the goal.")
 @click.option("--mirror/--no-mirror", default=False, show_default=True,
               help="Augment with left-right mirrored samples (image and goal).")
+@click.option("--input", "input", type=click.Choice(["depth", "bev"]), default="depth",
+              show_default=True,
+              help="Network input: the depth image (iPlanner), or its points as a bird's-eye "
+                   "grid in the planning frame with the goal line (bev).")
+@click.option("--bev-cell", "bev_cell_m", type=float, default=0.2, show_default=True,
+              help="bev: cell size, metres.")
+@click.option("--bev-forward", "bev_forward_m", type=float, default=9.6, show_default=True,
+              help="bev: grid length ahead of the start, metres.")
+@click.option("--bev-lateral", "bev_lateral_m", type=float, default=9.6, show_default=True,
+              help="bev: grid width, metres.")
 @click.option("--image-size", default="360x640", show_default=True, metavar="HxW",
               help="Network input size.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
@@ -41,7 +51,7 @@ from cli.dataset import parse_size
 @click.option("--resume", is_flag=True, help="Continue from OUTPUT/last.pt.")
 @click.option("--keypoints", type=int, default=5, show_default=True, help="Path key points.")
 @click.option("--encoder-width", type=int, default=64, show_default=True,
-              help="First-stage channels of the ResNet-18 encoder.")
+              help="First-stage channels of the encoder (ResNet-18, or the bev CNN).")
 @click.option("--alpha", type=float, default=0.5, show_default=True, help="Obstacle weight.")
 @click.option("--delta", type=float, default=5.0, show_default=True, help="Goal weight.")
 @click.option("--gamma", type=float, default=2.0, show_default=True, help="Motion weight.")

@@ -103,7 +103,8 @@ def test_loss_decreases_when_fitting_a_batch(train_dataset):
     assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5]), losses
 
 
-def test_mirrored_input_gives_the_mirrored_path(train_dataset):
+@pytest.mark.parametrize("net_input", ["depth", "bev"])
+def test_mirrored_input_gives_the_mirrored_path(train_dataset, net_input):
     from torch.utils.data import DataLoader
 
     from ipmap.train.cost import CostField
@@ -111,12 +112,13 @@ def test_mirrored_input_gives_the_mirrored_path(train_dataset):
     from ipmap.train.loop import Planner
 
     torch.manual_seed(0)
-    ds = PlannerDataset(train_dataset, "train", (32, 48))
-    planner = Planner(replace(TINY, collision_cost=1.0), torch.device("cpu"),
-                      [CostField(ds.reader.cost_map(0), "cpu")])
+    cfg = replace(TINY, collision_cost=1.0, input=net_input)
+    ds = PlannerDataset(train_dataset, "train", (32, 48), bev=cfg.bev_grid())
+    planner = Planner(cfg, torch.device("cpu"), [CostField(ds.reader.cost_map(0), "cpu")])
     planner.net.eval()
     batch = next(iter(DataLoader(ds, batch_size=6, shuffle=False)))
-    mirrored = dict(batch, depth=batch["depth"].flip(-1),
+    image = "bev" if net_input == "bev" else "depth"
+    mirrored = dict(batch, **{image: batch[image].flip(-1)},
                     goal=batch["goal"] * torch.tensor([1.0, -1.0, 1.0]))
     mask = torch.tensor([True, False, True, False, True, True])
     with torch.no_grad():
@@ -124,7 +126,7 @@ def test_mirrored_input_gives_the_mirrored_path(train_dataset):
         # Mirroring the mirrored samples back: the network sees the original input, and the
         # path comes out mirrored, i.e. the plain path with y negated.
         both = {k: torch.where(mask.view(-1, *[1] * (v.dim() - 1)), mirrored[k], v)
-                if k in ("depth", "goal") else v for k, v in batch.items()}
+                if k in (image, "goal") else v for k, v in batch.items()}
         path, _, _ = planner.run(both, mask)
     expect = torch.where(mask[:, None, None], plain * torch.tensor([1.0, -1.0, 1.0]), plain)
     assert torch.allclose(path, expect, atol=1e-5)
@@ -175,6 +177,43 @@ def test_goal_angle_channel_is_zero_where_the_goal_projects(train_dataset):
     assert checked >= 5
 
 
+def test_bev_counts_points_where_they_are_and_mirrors_with_y():
+    """A level camera 0.5 m above the base origin, facing a wall 3 m ahead: every point
+    lands in the wall's row, in the height band of its own height, and a mirrored depth
+    image with a mirrored goal gives the mirrored grid."""
+    from ipmap.camera import Camera
+    from ipmap.train.bev import BevGrid, bev_image
+
+    grid = BevGrid(cell_m=0.25, forward_m=6.0, lateral_m=8.0)
+    cam = Camera(40, 30, 20.0, 20.0, 19.5, 14.5, 1.0)
+    T_base_cam = np.eye(4)
+    T_base_cam[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # optical z fwd, x right, y down
+    T_base_cam[2, 3] = 0.5
+    depth = np.full((30, 40), 3.0, np.float32)
+    depth[:, :5] = 0.0  # no return: no point
+    goal = np.array([4.0, 1.0, 0.0])
+    bev = bev_image(grid, depth, cam, T_base_cam, goal)
+    h, w = grid.shape
+    assert bev.shape == (grid.channels, h, w) == (15, 24, 32)
+    counts = np.expm1(bev[:-1])
+    rx, ry = cam.ray_grid()
+    y = -rx[:, 5:] * 3.0
+    z = 0.5 - ry[:, 5:] * 3.0
+    inside = (np.abs(y) < 4.0) & (z >= grid.band_edges_m[0]) & (z < grid.band_edges_m[-1])
+    assert 0 < inside.sum() < inside.size  # some points fall outside the grid's bands
+    assert np.isclose(counts.sum(), inside.sum(), atol=1e-3)
+    assert np.isclose(counts[:, 12].sum(), counts.sum(), atol=1e-3)  # x = 3 m: row 12
+    band = np.searchsorted(grid.band_edges_m, z[inside], side="right") - 1
+    np.testing.assert_allclose(counts.sum(axis=(1, 2)),
+                               np.bincount(band, minlength=14)[:14], atol=1e-3)
+    # The goal line channel peaks on the segment and fades away from it.
+    line = bev[-1]
+    assert line[int(2.0 / 0.25), int((0.5 + 4.0) / 0.25)] > 0.9
+    assert line[int(2.0 / 0.25), int((-1.5 + 4.0) / 0.25)] < 0.01
+    mirrored = bev_image(grid, depth[:, ::-1].copy(), cam, T_base_cam, goal * [1, -1, 1])
+    np.testing.assert_allclose(mirrored, bev[:, :, ::-1], atol=1e-5)
+
+
 def test_lr_schedule_warms_up_and_decays_to_the_floor():
     from ipmap.train.loop import lr_factor
 
@@ -218,6 +257,28 @@ def test_tiny_run_writes_checkpoints_metrics_previews_and_reloads(train_dataset,
     more = train(train_dataset, run, replace(cfg, resume=True, max_steps=9), log=None)
     assert more["steps"] == 9
     assert len((run / "metrics.jsonl").read_text().splitlines()) == len(rec) + 1
+
+
+def test_bev_run_reloads_and_predicts(train_dataset, tmp_path):
+    """--input bev end to end: trains, reloads with the same grid, and draws a prediction;
+    resuming with another grid is refused."""
+    from ipmap.train.loop import load_planner, train
+    from ipmap.train.preview import draw_prediction
+
+    run = tmp_path / "bev"
+    cfg = replace(TINY, input="bev", bev_cell_m=0.4, max_steps=3, epochs=1, mirror=True)
+    assert train(train_dataset, run, cfg, log=None)["steps"] == 3
+    planner, ds, loaded = load_planner(run, train_dataset, "last")
+    assert loaded.input == "bev" and ds[0]["bev"].shape == (15, 24, 24)
+    batch = {k: v[None] for k, v in ds[0].items()}
+    with torch.no_grad():
+        path, _, _ = planner.run(batch)
+    assert path.shape[-1] == 3 and torch.isfinite(path).all()
+    assert draw_prediction(planner, ds, 0).ndim == 3
+    with pytest.raises(ConfigError, match="bev_cell_m"):
+        train(train_dataset, run, replace(cfg, resume=True, bev_cell_m=0.2), log=None)
+    with pytest.raises(ConfigError, match="goal channel"):
+        replace(cfg, goal_channel=True).validate()
 
 
 def test_cli_train_predict_and_refusals(train_dataset, tmp_path):

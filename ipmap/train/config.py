@@ -35,6 +35,16 @@ class TrainConfig:
     """Augment: for a random half of each batch, mirror the depth image left-right and the
     goal's y, and mirror the predicted path back before it is scored (a planner that is
     right on the mirrored world is right on this one)."""
+    input: str = "depth"
+    """Network input: ``depth``, the depth image as in iPlanner; or ``bev``, the same depth
+    points as a bird's-eye grid in the planning frame (counts per cell and height band, plus
+    the straight line to the goal) read by a small CNN (see :mod:`ipmap.train.bev`)."""
+    bev_cell_m: float = 0.2
+    """bev: grid cell size."""
+    bev_forward_m: float = 9.6
+    """bev: the grid covers this far ahead of the start."""
+    bev_lateral_m: float = 9.6
+    """bev: the grid's width, centred on the start."""
     image_size: tuple[int, int] = (360, 640)
     """Network input (height, width); depth is resized with nearest neighbour."""
     device: str = "auto"
@@ -76,6 +86,14 @@ class TrainConfig:
     preview_samples: int = 4
     """Validation samples drawn in each epoch's preview image."""
 
+    def bev_grid(self):
+        """The :class:`~ipmap.train.bev.BevGrid` of ``input = bev`` (None otherwise)."""
+        if self.input != "bev":
+            return None
+        from ipmap.train.bev import BevGrid
+
+        return BevGrid(self.bev_cell_m, self.bev_forward_m, self.bev_lateral_m)
+
     def validate(self) -> None:
         checks = [
             (self.epochs >= 1, "epochs must be >= 1"),
@@ -95,6 +113,12 @@ class TrainConfig:
              "need at least one key point and one point per segment"),
             (self.encoder_width >= 4, "encoder width must be >= 4"),
             (self.sampling in ("bilinear", "bicubic"), "sampling: bilinear or bicubic"),
+            (self.input in ("depth", "bev"), f"input {self.input!r}: depth or bev"),
+            (self.input != "bev" or not self.goal_channel,
+             "the goal channel is for depth input (bev input draws the goal line itself)"),
+            (self.bev_cell_m > 0 and self.bev_forward_m >= 8 * self.bev_cell_m
+             and self.bev_lateral_m >= 8 * self.bev_cell_m,
+             "bev grid: cell > 0 and at least 8 cells each way"),
         ]
         for ok, msg in checks:
             if not ok:

@@ -7,25 +7,38 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from ipmap.camera import Camera
 from ipmap.dataset import DatasetReader
+from ipmap.train.bev import BevGrid, bev_image
 
 
 class PlannerDataset(Dataset):
     """Samples as tensors: depth (1, H, W) metres (0 = no return), goal (3,), T_world_base and
-    T_world_cam (4, 4), env_id, index. Depth is resized to ``image_size`` (nearest)."""
+    T_world_cam (4, 4), env_id, index; goal_angle (1, H, W) with ``goal_channel``, and the
+    bird's-eye view bev (C, H', W') with ``bev``. Depth is resized to ``image_size``
+    (nearest) first."""
 
     def __init__(self, root, split: str | None = "train", image_size: tuple[int, int] | None
-                 = None, max_depth_m: float = 10.0, goal_channel: bool = False):
+                 = None, max_depth_m: float = 10.0, goal_channel: bool = False,
+                 bev: BevGrid | None = None):
         self.reader = DatasetReader(root, split=split, max_depth_m=max_depth_m)
         self.image_size = image_size
         self.goal_channel = goal_channel
+        self.bev = bev
         self._rays: dict[int, np.ndarray] = {}
+        self._cameras: dict[tuple[int, tuple[int, int]], Camera] = {}
+
+    def camera(self, env_id: int, shape: tuple[int, int]) -> Camera:
+        """Environment ``env_id``'s camera resampled to the (H, W) ``shape``."""
+        key = (env_id, tuple(shape))
+        if key not in self._cameras:
+            self._cameras[key] = self.reader.envs[env_id].camera.with_size(shape[1], shape[0])
+        return self._cameras[key]
 
     def _camera_rays(self, env_id: int, shape: tuple[int, int]) -> np.ndarray:
         """(H, W, 3) unit rays of the network input's pixels in the camera frame."""
         if env_id not in self._rays:
-            cam = self.reader.envs[env_id].camera.with_size(shape[1], shape[0])
-            rx, ry = cam.ray_grid()
+            rx, ry = self.camera(env_id, shape).ray_grid()
             rays = np.dstack([rx, ry, np.ones_like(rx)])
             self._rays[env_id] = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
         return self._rays[env_id]
@@ -52,6 +65,10 @@ class PlannerDataset(Dataset):
         if self.goal_channel:
             out["goal_angle"] = torch.from_numpy(self.goal_angle(
                 s.env_id, depth.shape, s.goal, s.T_world_base, s.T_world_cam))[None]
+        if self.bev is not None:
+            T_base_cam = np.linalg.inv(s.T_world_base) @ s.T_world_cam
+            out["bev"] = torch.from_numpy(bev_image(
+                self.bev, depth, self.camera(s.env_id, depth.shape), T_base_cam, s.goal))
         return out | {
             "depth": torch.from_numpy(np.ascontiguousarray(depth))[None],
             "goal": torch.from_numpy(s.goal.astype(np.float32)),

@@ -27,7 +27,8 @@ from ipmap.train.spline import Spline
 
 TERMS = ("total", "obstacle", "goal", "motion", "fear")
 #: TrainConfig fields that shape the network: a resumed run must keep them.
-ARCHITECTURE = ("keypoints", "encoder_width", "straight_prior", "goal_channel", "image_size")
+ARCHITECTURE = ("keypoints", "encoder_width", "straight_prior", "goal_channel", "image_size",
+                "input", "bev_cell_m", "bev_forward_m", "bev_lateral_m")
 
 
 def pick_device(name: str) -> torch.device:
@@ -58,9 +59,11 @@ class Planner:
 
     def __init__(self, cfg: TrainConfig, device: torch.device, fields: list[CostField]):
         self.cfg, self.device, self.fields = cfg, device, fields
+        grid = cfg.bev_grid()
         self.net = PlannerNet(cfg.keypoints, cfg.encoder_width, cfg.max_depth_m,
-                              cfg.straight_prior, tuple(cfg.image_size),
-                              cfg.goal_channel).to(device)
+                              cfg.straight_prior, tuple(cfg.image_size), cfg.goal_channel,
+                              None if grid is None else (grid.channels, *grid.shape)
+                              ).to(device)
         self.spline = Spline(cfg.keypoints, cfg.points_per_segment)
 
     def run(self, batch: dict, mirror: torch.Tensor | None = None
@@ -68,16 +71,18 @@ class Planner:
         """Predict and score a batch; ``mirror`` (bool per sample) flips those samples' input
         left-right and their predicted key points back, so the cost is the real world's."""
         b = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        depth, goal, angle = b["depth"], b["goal"], b.get("goal_angle")
+        depth, goal, angle, bev = b["depth"], b["goal"], b.get("goal_angle"), b.get("bev")
         if mirror is not None:
             m = mirror.to(self.device)[:, None, None, None]
             depth = torch.where(m, depth.flip(-1), depth)
             if angle is not None:  # mirrored world: angles change sign, columns swap
                 angle = torch.where(m, -angle.flip(-1), angle)
+            if bev is not None:  # the grid's columns run along y
+                bev = torch.where(m, bev.flip(-1), bev)
             flip = torch.ones(len(m), 1, 3, device=self.device)
             flip[m[:, 0, 0, 0], :, 1] = -1.0  # y (left) changes sign in the planning frame
             goal = goal * flip[:, 0]
-        kp, fear = self.net(depth, goal, angle)
+        kp, fear = self.net(depth, goal, angle, bev)
         if mirror is not None:
             kp = kp * flip
         path = self.spline(kp)
@@ -195,9 +200,9 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
     np.random.seed(cfg.seed)
     device = pick_device(cfg.device)
     train_ds = PlannerDataset(dataset_dir, "train", cfg.image_size, cfg.max_depth_m,
-                              cfg.goal_channel)
+                              cfg.goal_channel, cfg.bev_grid())
     val_ds = PlannerDataset(dataset_dir, "val", cfg.image_size, cfg.max_depth_m,
-                            cfg.goal_channel)
+                            cfg.goal_channel, cfg.bev_grid())
     if len(train_ds) == 0:
         raise DataError(f"{dataset_dir}: the training split is empty")
     if cfg.collision_cost is None:
@@ -334,7 +339,8 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
         path = run_dir / "last.pt"
     state = load_checkpoint(path, dev)
     check_dataset(Path(dataset_dir))
-    ds = PlannerDataset(dataset_dir, split, cfg.image_size, cfg.max_depth_m, cfg.goal_channel)
+    ds = PlannerDataset(dataset_dir, split, cfg.image_size, cfg.max_depth_m, cfg.goal_channel,
+                        cfg.bev_grid())
     fields = [CostField(ds.reader.cost_map(k), dev, cfg.sampling)
               for k in range(len(ds.reader.envs))]
     planner = Planner(cfg, dev, fields)

@@ -46,26 +46,50 @@ class DepthEncoder(nn.Module):
         return self.stages(self.stem(x))
 
 
+class BevEncoder(nn.Module):
+    """A small residual CNN over the bird's-eye grid (stem at full resolution, then stages
+    at 1/2 and 1/4): the grid is already in the path's coordinates, so shallow is enough."""
+
+    def __init__(self, width: int = 32, in_channels: int = 15):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(nn.Conv2d(in_channels, w, 3, 1, 1, bias=False),
+                                  nn.BatchNorm2d(w), nn.ReLU(inplace=True))
+        self.stages = nn.Sequential(BasicBlock(w, w, 1), BasicBlock(w, 2 * w, 2),
+                                    BasicBlock(2 * w, 2 * w, 1), BasicBlock(2 * w, 4 * w, 2),
+                                    BasicBlock(4 * w, 4 * w, 1))
+        self.out_channels = 4 * w
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.stages(self.stem(x))
+
+
 class PlannerNet(nn.Module):
-    """(depth (B, 1, H, W) in metres, goal (B, 3)[, goal angle]) -> (key points (B, n, 3),
-    fear (B,))."""
+    """(depth (B, 1, H, W) in metres, goal (B, 3)[, goal angle][, bev]) -> (key points
+    (B, n, 3), fear (B,)). With ``bev_shape`` (channels, H, W) the network reads the
+    bird's-eye grid instead of the depth image."""
 
     def __init__(self, n_keypoints: int = 5, width: int = 64, max_depth_m: float = 10.0,
                  straight_prior: bool = True, image_size: tuple[int, int] = (360, 640),
-                 goal_channel: bool = False):
+                 goal_channel: bool = False, bev_shape: tuple[int, int, int] | None = None):
         super().__init__()
         self.n = n_keypoints
         self.max_depth_m = max_depth_m
         self.straight_prior = straight_prior
         self.goal_channel = goal_channel
-        self.encoder = DepthEncoder(width, 2 if goal_channel else 1)
+        self.bev = bev_shape is not None
+        if self.bev:
+            self.encoder = BevEncoder(width, bev_shape[0])
+            probe = torch.zeros(1, *bev_shape)
+        else:
+            self.encoder = DepthEncoder(width, 2 if goal_channel else 1)
+            probe = torch.zeros(1, 2 if goal_channel else 1, *image_size)
         c = self.encoder.out_channels
         g = max(16, c // 8)
         self.goal_embed = nn.Sequential(nn.Linear(3, g), nn.ReLU(inplace=True))
         # Flattened, not pooled: where an obstacle is in the image decides where to go.
         with torch.no_grad():
-            fh, fw = self.encoder(torch.zeros(1, 2 if goal_channel else 1,
-                                              *image_size)).shape[2:]
+            fh, fw = self.encoder(probe).shape[2:]
         k = 64
         self.fuse = nn.Sequential(nn.Conv2d(c + g, c // 2, 3, 1, 1), nn.ReLU(inplace=True),
                                   nn.Conv2d(c // 2, k, 3, 1, 1), nn.ReLU(inplace=True),
@@ -78,11 +102,15 @@ class PlannerNet(nn.Module):
             nn.init.zeros_(self.keypoint_head.bias)
 
     def forward(self, depth: torch.Tensor, goal: torch.Tensor,
-                goal_angle: torch.Tensor | None = None):
-        """``goal_angle`` (B, 1, H, W), radians: required with ``goal_channel``."""
-        x = depth / self.max_depth_m
-        if self.goal_channel:
-            x = torch.cat([x, goal_angle / torch.pi], dim=1)
+                goal_angle: torch.Tensor | None = None, bev: torch.Tensor | None = None):
+        """``goal_angle`` (B, 1, H, W), radians: required with ``goal_channel``; ``bev``
+        (B, C, H', W'): required with ``bev_shape``."""
+        if self.bev:
+            x = bev
+        else:
+            x = depth / self.max_depth_m
+            if self.goal_channel:
+                x = torch.cat([x, goal_angle / torch.pi], dim=1)
         f = self.encoder(x)
         e = self.goal_embed(goal)[:, :, None, None].expand(-1, -1, f.shape[2], f.shape[3])
         h = self.mlp(self.fuse(torch.cat([f, e], dim=1)))
@@ -94,4 +122,4 @@ class PlannerNet(nn.Module):
         return kp, fear
 
 
-__all__ = ["DepthEncoder", "PlannerNet"]
+__all__ = ["BevEncoder", "DepthEncoder", "PlannerNet"]
