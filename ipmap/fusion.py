@@ -85,8 +85,19 @@ def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     first[0] = True
     np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
     inverse = np.empty(keys.size, dtype=np.int64)
-    inverse[order] = np.cumsum(first) - 1
+    inverse[order] = _group_numbers(first)
     return sorted_keys[first], inverse
+
+
+def _group_numbers(is_first: np.ndarray) -> np.ndarray:
+    """0-based group number of each entry, given where groups start. Same as
+    ``np.cumsum(is_first) - 1``, but numpy's cumsum of a bool array re-takes the GIL for
+    every buffer it casts, and with two fusion threads that ran several times slower than
+    with one; the cast and the integer cumsum release it."""
+    numbers = is_first.astype(np.int64)
+    np.cumsum(numbers, out=numbers)
+    numbers -= 1
+    return numbers
 
 
 def _sum_by(inverse: np.ndarray, n_unique: int, rows, out: np.ndarray | None = None
@@ -95,29 +106,12 @@ def _sum_by(inverse: np.ndarray, n_unique: int, rows, out: np.ndarray | None = N
     counts the entries."""
     out = np.empty((len(rows), n_unique)) if out is None else out
     for r, row in enumerate(rows):
+        if row is not None and row.dtype != np.float64:
+            # bincount converts other weights itself while holding the GIL, which stalls
+            # the other fusion threads; astype releases it.
+            row = row.astype(np.float64)
         out[r] = np.bincount(inverse, weights=row, minlength=n_unique)
     return out
-
-
-def _group_runs(keys: np.ndarray, rows: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Unique sorted ``keys`` with per-key sums of ``rows`` and counts, as a (4, M) table.
-
-    Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs first,
-    in linear time, and summed per run; only the much shorter run list is sorted and
-    summed per key.
-    """
-    is_start = np.empty(keys.size, dtype=bool)
-    is_start[0] = True
-    np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
-    starts = np.flatnonzero(is_start)
-    run_of_point = np.cumsum(is_start)
-    run_of_point -= 1
-    n_runs = starts.size
-    run_sums = _sum_by(run_of_point, n_runs, rows, out=np.empty((len(rows) + 1, n_runs)))
-    run_sums[-1, :-1] = np.diff(starts)
-    run_sums[-1, -1] = keys.size - starts[-1]
-    unique, inverse_of_run = _unique_inverse(keys[starts])
-    return unique, _sum_by(inverse_of_run, unique.size, list(run_sums))
 
 
 def reduce_points(voxel_coords: np.ndarray, points: np.ndarray) -> FrameReduction:
@@ -222,6 +216,7 @@ class FrameIntegrator:
         # Camera ray (rx, ry, 1) per pixel, flattened: gathered at the valid pixels only.
         self._rx = np.ascontiguousarray(rx, dtype=np.float32).reshape(-1)
         self._ry = np.ascontiguousarray(ry, dtype=np.float32).reshape(-1)
+        self._row_offsets = np.arange(camera.height, dtype=np.int64) * camera.width
         # Local coordinates must hold the farthest point: the depth limit along the most
         # oblique ray (an image corner), not just along the optical axis.
         max_range_m = cfg.max_depth_m * float(np.sqrt(1.0 + rx**2 + ry**2).max())
@@ -252,6 +247,32 @@ class FrameIntegrator:
             flat_idx = np.flatnonzero((z >= cfg.min_depth_m) & (z <= cfg.max_depth_m))
         return flat_idx, z[flat_idx]
 
+    def _group_pixels(self, keys: np.ndarray, flat_idx: np.ndarray, z: np.ndarray,
+                      xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unique sorted voxel ``keys`` of the valid pixels ``flat_idx`` with per-voxel
+        camera-frame point sums and counts, as a (4, M) table.
+
+        Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs in
+        linear time and summed per run; only the much shorter run list is sorted and summed
+        per voxel. Runs are also cut at image rows, so that a run's rays share one y/z and
+        its y sum is that times its z sum: one weighted sum fewer over all the points.
+        """
+        n = keys.size
+        is_start = np.empty(n, dtype=bool)
+        is_start[0] = True
+        np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
+        row_firsts = np.searchsorted(flat_idx, self._row_offsets)
+        is_start[row_firsts[row_firsts < n]] = True
+        starts = np.flatnonzero(is_start)
+        run_of_point = _group_numbers(is_start)
+        run_sums = np.empty((4, starts.size))
+        _sum_by(run_of_point, starts.size, [xc, z], out=run_sums[0:3:2])
+        np.multiply(run_sums[2], self._ry[flat_idx[starts]], out=run_sums[1])
+        run_sums[3, :-1] = np.diff(starts)
+        run_sums[3, -1] = n - starts[-1]
+        unique, inverse_of_run = _unique_inverse(keys[starts])
+        return unique, _sum_by(inverse_of_run, unique.size, list(run_sums))
+
     def reduce(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameReduction:
         flat_idx, z = self._valid_pixels(depth)
         if flat_idx.size == 0:
@@ -281,7 +302,7 @@ class FrameIntegrator:
             else:
                 local <<= b
                 local |= vk
-        keys, values = _group_runs(local, [xc, yc, z])
+        keys, values = self._group_pixels(local, flat_idx, z, xc)
         # Camera-frame sums to world-frame sums: R S + n t, row by row (no BLAS threads).
         cam_sums = values[:3].copy()
         for k in range(3):
