@@ -8,7 +8,7 @@ volume (occupied voxels), never with the number of frames or raw points.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -42,7 +42,7 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 
 @dataclass
 class FrameReduction:
-    """One frame's (or batch's) contribution: unique sorted voxel keys with per-voxel sums.
+    """One frame's (or chunk's) contribution: unique sorted voxel keys with per-voxel sums.
 
     ``values`` holds one row per accumulated quantity: the x, y, z sums of the points (world
     frame, metres) and the point count, so that merging is one pass per row.
@@ -389,13 +389,6 @@ class ChunkReduction:
     n_empty: int
 
 
-def _reduce_chunk(integ: FrameIntegrator, frames: Iterable[tuple[np.ndarray, np.ndarray]]
-                  ) -> ChunkReduction:
-    reds = [integ.reduce(depth, T) for depth, T in frames]
-    return ChunkReduction(merge_reductions(reds), len(reds),
-                          sum(1 for r in reds if r.n_points == 0))
-
-
 def _merge_chunk(reds: list[FrameReduction]) -> ChunkReduction:
     return ChunkReduction(merge_reductions(reds), len(reds),
                           sum(1 for r in reds if r.n_points == 0))
@@ -409,7 +402,6 @@ def _chunk_stream(seq: Sequence, integ: FrameIntegrator, workers: int
     threads and reduced frame by frame here.
     """
     n = len(seq)
-    starts = range(0, n, CHUNK_FRAMES)
     if seq.stream_depth is not None:
         def reduce(item: tuple[int, np.ndarray]) -> FrameReduction:
             i, depth = item
@@ -427,12 +419,13 @@ def _chunk_stream(seq: Sequence, integ: FrameIntegrator, workers: int
         if chunk:
             yield _merge_chunk(chunk)
         return
-    def job(s: int) -> ChunkReduction:
-        idx = range(s, min(s + CHUNK_FRAMES, n))
-        return _reduce_chunk(integ, ((seq.read_depth(int(seq.source_indices[i])),
-                                      seq.T_world_cam[i]) for i in idx))
 
-    yield from ordered_map(job, starts, workers, workers + 1)
+    def job(start: int) -> ChunkReduction:
+        return _merge_chunk([integ.reduce(seq.read_depth(int(seq.source_indices[i])),
+                                          seq.T_world_cam[i])
+                             for i in range(start, min(start + CHUNK_FRAMES, n))])
+
+    yield from ordered_map(job, range(0, n, CHUNK_FRAMES), workers, workers + 1)
 
 
 def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | None = None,
