@@ -1,4 +1,5 @@
-"""Pictures of predictions: the path on the cost map and projected into the depth image."""
+"""Pictures of predictions: the path on the cost map, projected into the depth image, and
+on the bird's-eye input when the network reads one."""
 
 from __future__ import annotations
 
@@ -30,6 +31,23 @@ def _depth_panel(depth_m: np.ndarray, path_world: np.ndarray, T_world_cam: np.nd
     return img
 
 
+def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, scale: int = 6) -> np.ndarray:
+    """The bird's-eye input as the network sees it (points per cell, all height bands, in
+    grey; the goal line in blue) with the predicted path (red); forward is up, left is
+    left."""
+    h, w = grid.shape
+    occ = np.log1p(np.expm1(bev[:-1]).sum(0))
+    grey = (255 * occ / max(float(occ.max()), 1e-6)).astype(np.uint8)
+    img = np.dstack([np.maximum(grey, (200 * bev[-1]).astype(np.uint8)), grey, grey])
+    img = cv2.resize(img[::-1, ::-1], (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
+    # Rows run forward in x, columns in y from the right: flip both for display.
+    u = (w - (path_base[:, 1] + grid.lateral_m / 2) / grid.cell_m) * scale
+    v = (h - path_base[:, 0] / grid.cell_m) * scale
+    pts = np.round(np.stack([u, v], 1)).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(img, [pts], False, (0, 0, 255), 2, cv2.LINE_AA)
+    return img
+
+
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
     return cv2.resize(img, (max(1, round(img.shape[1] * h / img.shape[0])), h),
                       interpolation=cv2.INTER_AREA)
@@ -38,7 +56,7 @@ def _fit(img: np.ndarray, h: int) -> np.ndarray:
 @torch.no_grad()
 def draw_prediction(planner, ds, index: int) -> np.ndarray:
     """One row: [cost map with the predicted path (blue) and start->goal arrow | depth image
-    with the path projected]."""
+    with the path projected | with bev input, the bird's-eye grid with the path]."""
     item = ds[index]
     batch = {k: v[None] for k, v in item.items()}
     path, fear, c = planner.run(batch)
@@ -60,7 +78,10 @@ def draw_prediction(planner, ds, index: int) -> np.ndarray:
     camera = env.camera.with_size(w, h)
     d = _depth_panel(item["depth"][0].numpy(), world, env.T_world_cam[frame], camera,
                      planner.cfg.max_depth_m)
-    row = np.hstack([_fit(m, ROW_HEIGHT), _fit(d, ROW_HEIGHT)])
+    panels = [_fit(m, ROW_HEIGHT), _fit(d, ROW_HEIGHT)]
+    if "bev" in item:
+        panels.append(_fit(_bev_panel(item["bev"].numpy(), ds.bev, p), ROW_HEIGHT))
+    row = np.hstack(panels)
     text = (f"{env.name} frame {frame}: fear {float(fear[0]):.2f}, max cost "
             f"{float(c.point_cost.max()):.2f}{' COLLIDES' if bool(c.collides[0]) else ''}")
     cv2.putText(row, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255),
