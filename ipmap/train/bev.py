@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ipmap.camera import Camera
+from ipmap.camera import Camera, transform_points
 
 
 @dataclass(frozen=True)
@@ -39,8 +39,13 @@ class BevGrid:
         return (int(round(self.forward_m / self.cell_m)), int(round(self.lateral_m / self.cell_m)))
 
     @property
+    def n_bands(self) -> int:
+        return len(self.band_edges_m) - 1
+
+    @property
     def channels(self) -> int:
-        return len(self.band_edges_m) - 1 + 1
+        """The height bands and the goal line."""
+        return self.n_bands + 1
 
     def cell_centres(self) -> tuple[np.ndarray, np.ndarray]:
         """(H, W) x and y of every cell centre."""
@@ -56,12 +61,10 @@ def bev_image(grid: BevGrid, depth_m: np.ndarray, camera: Camera, T_base_cam: np
     line. ``depth_m`` is (h, w) metres (0 = no return) for ``camera`` at that size;
     ``T_base_cam`` the camera pose in the planning frame; ``goal`` (3,) in that frame."""
     h, w = grid.shape
-    n_bands = len(grid.band_edges_m) - 1
-    rx, ry = camera.ray_grid()
-    ok = depth_m > 0
-    z = depth_m[ok].astype(np.float64)
-    p_cam = np.stack([rx[ok] * z, ry[ok] * z, z], axis=1)
-    p = p_cam @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
+    n_bands = grid.n_bands
+    # Depth 0 is no return: back-project the strictly positive pixels only.
+    p_cam = camera.backproject(depth_m, min_depth_m=float(np.finfo(np.float32).tiny))
+    p = transform_points(T_base_cam, p_cam.astype(np.float64))
     row = np.floor(p[:, 0] / grid.cell_m).astype(np.int64)
     col = np.floor((p[:, 1] + grid.lateral_m / 2) / grid.cell_m).astype(np.int64)
     band = np.searchsorted(np.asarray(grid.band_edges_m), p[:, 2], side="right") - 1
