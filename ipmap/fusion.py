@@ -53,15 +53,6 @@ class FrameReduction:
     """(4, M) float64: sum x, sum y, sum z, count."""
     n_points: int
 
-    @property
-    def sums(self) -> np.ndarray:
-        """(M, 3) point sums."""
-        return self.values[:3].T
-
-    @property
-    def counts(self) -> np.ndarray:
-        return self.values[3].astype(np.int64)
-
 
 def _empty_reduction() -> FrameReduction:
     return FrameReduction(np.empty(0, np.int64), np.empty((4, 0)), 0)
@@ -243,8 +234,7 @@ class FrameIntegrator:
             z *= np.float32(cam.depth_scale_m)
             return flat_idx, z
         z = cam.depth_to_metres(depth).reshape(-1)
-        with np.errstate(invalid="ignore"):
-            flat_idx = np.flatnonzero((z >= cfg.min_depth_m) & (z <= cfg.max_depth_m))
+        flat_idx = np.flatnonzero(cam.valid_mask(z, cfg.min_depth_m, cfg.max_depth_m))
         return flat_idx, z[flat_idx]
 
     def _group_pixels(self, keys: np.ndarray, flat_idx: np.ndarray, z: np.ndarray,
@@ -494,8 +484,7 @@ def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None
     used, n_points = 0, 0
     for frame in seq.frames():
         z = frame.depth_m()
-        with np.errstate(invalid="ignore"):
-            valid = (z >= cfg.min_depth_m) & (z <= cfg.max_depth_m)
+        valid = seq.camera.valid_mask(z, cfg.min_depth_m, cfg.max_depth_m)
         if not valid.any():
             dropped["no valid depth in range"] = dropped.get("no valid depth in range", 0) + 1
             if progress is not None:
