@@ -44,11 +44,10 @@ class PlannerDataset(Dataset):
         return self._rays[env_id]
 
     def goal_angle(self, env_id: int, shape: tuple[int, int], goal: np.ndarray,
-                   T_world_base: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+                   T_base_cam: np.ndarray) -> np.ndarray:
         """(H, W) horizontal angle from the goal's direction to each pixel's ray, radians
         in (-pi, pi], both in the planning frame (x forward, y left)."""
-        R = (np.linalg.inv(T_world_base) @ T_world_cam)[:3, :3]
-        rays = self._camera_rays(env_id, shape) @ R.T
+        rays = self._camera_rays(env_id, shape) @ T_base_cam[:3, :3].T
         angle = np.arctan2(rays[..., 1], rays[..., 0]) - np.arctan2(goal[1], goal[0])
         return np.angle(np.exp(1j * angle)).astype(np.float32)
 
@@ -62,11 +61,12 @@ class PlannerDataset(Dataset):
             h, w = self.image_size
             depth = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
         out = {}
+        if self.goal_channel or self.bev is not None:
+            T_base_cam = np.linalg.inv(s.T_world_base) @ s.T_world_cam
         if self.goal_channel:
             out["goal_angle"] = torch.from_numpy(self.goal_angle(
-                s.env_id, depth.shape, s.goal, s.T_world_base, s.T_world_cam))[None]
+                s.env_id, depth.shape, s.goal, T_base_cam))[None]
         if self.bev is not None:
-            T_base_cam = np.linalg.inv(s.T_world_base) @ s.T_world_cam
             out["bev"] = torch.from_numpy(bev_image(
                 self.bev, depth, self.camera(s.env_id, depth.shape), T_base_cam, s.goal))
         return out | {
