@@ -208,6 +208,10 @@ class FrameIntegrator:
         self._rx = np.ascontiguousarray(rx, dtype=np.float32).reshape(-1)
         self._ry = np.ascontiguousarray(ry, dtype=np.float32).reshape(-1)
         self._row_offsets = np.arange(camera.height, dtype=np.int64) * camera.width
+        self._ry_of_row = (np.arange(camera.height) - camera.cy) / camera.fy
+        # Integer prefix sums of flat index * raw depth must not overflow int64.
+        n_pixels = camera.width * camera.height
+        self._exact_sums = n_pixels * n_pixels * 65535 < 2**62
         # Local coordinates must hold the farthest point: the depth limit along the most
         # oblique ray (an image corner), not just along the optical axis.
         max_range_m = cfg.max_depth_m * float(np.sqrt(1.0 + rx**2 + ry**2).max())
@@ -222,49 +226,79 @@ class FrameIntegrator:
         self._raw_lo = np.uint16(min(lo, 65535))
         self._raw_span = np.uint16(hi - lo) if hi >= lo else None
 
-    def _valid_pixels(self, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(flat indices of the in-range pixels, their depth in metres as float32)."""
+    def _valid_pixels(self, depth: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """(flat indices of the in-range pixels, their depth in metres as float32, and
+        their raw integer depth, or None for float images)."""
         cam, cfg = self.camera, self.cfg
         if depth.dtype == np.uint16:
             if self._raw_span is None:
-                return np.empty(0, np.intp), np.empty(0, np.float32)
+                return np.empty(0, np.intp), np.empty(0, np.float32), None
             shifted = np.subtract(depth, self._raw_lo, dtype=np.uint16)
             flat_idx = np.flatnonzero(shifted.reshape(-1) <= self._raw_span)
-            z = depth.reshape(-1)[flat_idx].astype(np.float32)
+            raw = depth.reshape(-1)[flat_idx]
+            z = raw.astype(np.float32)
             z *= np.float32(cam.depth_scale_m)
-            return flat_idx, z
+            return flat_idx, z, raw
         z = cam.depth_to_metres(depth).reshape(-1)
         flat_idx = np.flatnonzero(cam.valid_mask(z, cfg.min_depth_m, cfg.max_depth_m))
-        return flat_idx, z[flat_idx]
+        return flat_idx, z[flat_idx], None
 
-    def _group_pixels(self, keys: np.ndarray, flat_idx: np.ndarray, z: np.ndarray,
-                      xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Unique sorted voxel ``keys`` of the valid pixels ``flat_idx`` with per-voxel
-        camera-frame point sums and counts, as a (4, M) table.
-
-        Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs in
-        linear time and summed per run; only the much shorter run list is sorted and summed
-        per voxel. Runs are also cut at image rows, so that a run's rays share one y/z and
-        its y sum is that times its z sum: one weighted sum fewer over all the points.
-        """
+    def _run_starts(self, keys: np.ndarray, flat_idx: np.ndarray) -> np.ndarray:
+        """Where runs of equal consecutive keys start, also cut at image rows, so that a
+        run's rays share one y/z: its y sum is that times its z sum."""
         n = keys.size
         is_start = np.empty(n, dtype=bool)
         is_start[0] = True
         np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
         row_firsts = np.searchsorted(flat_idx, self._row_offsets)
         is_start[row_firsts[row_firsts < n]] = True
-        starts = np.flatnonzero(is_start)
-        run_of_point = _group_numbers(is_start)
+        return is_start
+
+    def _run_sums_raw(self, raw: np.ndarray, flat_idx: np.ndarray, starts: np.ndarray
+                      ) -> np.ndarray:
+        """(4, runs) camera-frame point sums and counts of the runs of integer depth
+        ``raw`` (gathered at ``flat_idx``), exactly, from integer prefix sums.
+
+        With pixel column u, x = (u - cx) / fx * z, so a run's x sum needs only its sums
+        of d and u * d; u * d = flat index * d - row * width * d keeps it to prefix sums
+        over the points (an integer cumsum is about 3x faster than a weighted bincount)
+        and arithmetic per run.
+        """
+        cam = self.camera
+        d = raw.astype(np.int64)
+        bounds = np.append(starts, d.size)
+        prefix = np.empty(d.size + 1, dtype=np.int64)
+        prefix[0] = 0
+        np.cumsum(d, out=prefix[1:])
+        sum_d = np.diff(prefix[bounds])
+        d *= flat_idx
+        np.cumsum(d, out=prefix[1:])
+        sum_fd = np.diff(prefix[bounds])
+        row = flat_idx[starts] // cam.width
+        sum_fd -= row * cam.width * sum_d  # now the sum of u * d
+        sums = np.empty((4, starts.size))
+        scale = cam.depth_scale_m
+        np.multiply(sum_d, scale, out=sums[2])
+        np.multiply(sum_d, -cam.cx, out=sums[0])
+        sums[0] += sum_fd
+        sums[0] *= scale / cam.fx
+        np.multiply(sums[2], self._ry_of_row[row], out=sums[1])
+        sums[3] = np.diff(bounds)
+        return sums
+
+    def _run_sums_float(self, z: np.ndarray, xc: np.ndarray, flat_idx: np.ndarray,
+                        is_start: np.ndarray, starts: np.ndarray) -> np.ndarray:
+        """As :meth:`_run_sums_raw` for float depth: weighted sums per run."""
         run_sums = np.empty((4, starts.size))
-        _sum_by(run_of_point, starts.size, [xc, z], out=run_sums[0:3:2])
+        _sum_by(_group_numbers(is_start), starts.size, [xc, z], out=run_sums[0:3:2])
         np.multiply(run_sums[2], self._ry[flat_idx[starts]], out=run_sums[1])
         run_sums[3, :-1] = np.diff(starts)
-        run_sums[3, -1] = n - starts[-1]
-        unique, inverse_of_run = _unique_inverse(keys[starts])
-        return unique, _sum_by(inverse_of_run, unique.size, list(run_sums))
+        run_sums[3, -1] = z.size - starts[-1]
+        return run_sums
 
     def reduce(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameReduction:
-        flat_idx, z = self._valid_pixels(depth)
+        flat_idx, z, raw = self._valid_pixels(depth)
         if flat_idx.size == 0:
             return _empty_reduction()
         xc = self._rx[flat_idx]
@@ -292,7 +326,16 @@ class FrameIntegrator:
             else:
                 local <<= b
                 local |= vk
-        keys, values = self._group_pixels(local, flat_idx, z, xc)
+        # Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs
+        # in linear time and summed per run; only the much shorter run list is sorted and
+        # summed per voxel.
+        is_start = self._run_starts(local, flat_idx)
+        starts = np.flatnonzero(is_start)
+        run_sums = (self._run_sums_raw(raw, flat_idx, starts)
+                    if raw is not None and self._exact_sums
+                    else self._run_sums_float(z, xc, flat_idx, is_start, starts))
+        keys, inverse_of_run = _unique_inverse(local[starts])
+        values = _sum_by(inverse_of_run, keys.size, list(run_sums))
         # Camera-frame sums to world-frame sums: R S + n t, row by row (no BLAS threads).
         cam_sums = values[:3].copy()
         for k in range(3):

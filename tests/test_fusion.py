@@ -28,7 +28,21 @@ def naive_voxels(seq, cfg):
     return uk, cent, counts
 
 
-@pytest.mark.parametrize("scene", ["3dmatch", "demo"])
+class FloatDepthReader:
+    """A source's depth as float32 images with NaN holes, as 32FC1 images arrive: fusion
+    sums those with weighted float sums instead of the integer prefix sums it uses for
+    16-bit depth."""
+
+    def __init__(self, seq):
+        self.read = seq.read_depth
+
+    def __call__(self, i):
+        z = self.read(i).astype(np.float32)
+        z[z == 0] = np.nan
+        return z
+
+
+@pytest.mark.parametrize("scene", ["3dmatch", "demo", "demo-float"])
 def test_fusion_matches_naive_reference(scene, demo_scene):
     """Same voxels, counts and centroids as a float64 reference. The demo scene's wide
     field of view and 10 m range put points far out along oblique rays, where a too-narrow
@@ -37,6 +51,10 @@ def test_fusion_matches_naive_reference(scene, demo_scene):
         seq = open_source(shared("3dmatch"))
     else:
         seq = open_source(demo_scene, SourceConfig(max_frames=12))
+    if scene == "demo-float":
+        import dataclasses
+
+        seq = dataclasses.replace(seq, read_depth=FloatDepthReader(seq))
     cfg = FusionConfig(voxel_size_m=0.05)
     res = fuse(seq, cfg)
     uk, cent, counts = naive_voxels(seq, cfg)
