@@ -2,9 +2,11 @@
 
 Prints, in one run: time to merely decode the PNGs with OpenCV, time to fuse the same
 frames, their ratio, and peak RSS of fusion runs over 250 and 1000 frames (each in a fresh
-process, so the peaks are comparable).
+process, so the peaks are comparable). With ``--repeats N`` decoding and fusing alternate N
+times and the median ratio is printed too: on a shared machine single timings drift by
+10 % or more.
 
-    python bench/bench_fusion.py [--frames 1000] [--workdir /tmp/ipmap-bench]
+    python bench/bench_fusion.py [--frames 1000] [--repeats 1] [--workdir /tmp/ipmap-bench]
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -24,6 +27,16 @@ def decode_only(folder: Path, n: int) -> float:
     t0 = time.perf_counter()
     for i in range(n):
         cv2.imread(str(folder / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
+    return time.perf_counter() - t0
+
+
+def decode_reusing_buffer(folder: Path, n: int) -> float:
+    """The fastest plain decode: into one preallocated image (OpenCV >= 4.10). A fresh
+    image per call costs page faults that the allocator only sometimes avoids."""
+    first = cv2.imread(str(folder / "depth" / "0.png"), cv2.IMREAD_UNCHANGED)
+    t0 = time.perf_counter()
+    for i in range(n):
+        cv2.imread(str(folder / "depth" / f"{i}.png"), first, cv2.IMREAD_UNCHANGED)
     return time.perf_counter() - t0
 
 
@@ -51,6 +64,7 @@ def run_child(folder: Path, n: int) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1000)
+    ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
     ap.add_argument("--child", nargs=2)
     args = ap.parse_args()
@@ -64,16 +78,28 @@ def main() -> None:
         print(f"rendering {args.frames} frames into {folder} ...", flush=True)
         write_demo_scene(folder, seed=0, n_frames=args.frames)
     decode_only(folder, min(50, args.frames))  # warm the page cache
-    t_decode = decode_only(folder, args.frames)
-    full = run_child(folder, args.frames)
-    quarter = run_child(folder, args.frames // 4)
     n = args.frames
+    ratios = []
+    for rep in range(args.repeats):
+        t_decode = decode_only(folder, n)
+        full = run_child(folder, n)
+        ratios.append(full["seconds"] / t_decode)
+        if args.repeats > 1:
+            print(f"run {rep + 1}: decode {t_decode:.2f} s, fuse {full['seconds']:.2f} s, "
+                  f"ratio {ratios[-1]:.2f}", flush=True)
+    quarter = run_child(folder, n // 4)
+    t_reuse = decode_reusing_buffer(folder, n)
     print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s "
           f"({t_decode / n * 1e3:.2f} ms/frame)")
     print(f"fuse (decode + back-project + voxelise): {full['seconds']:.2f} s "
           f"({full['seconds'] / n * 1e3:.2f} ms/frame), {full['points'] / 1e6:.0f} M points -> "
           f"{full['voxels'] / 1e6:.2f} M voxels")
-    print(f"ratio fuse / decode: {full['seconds'] / t_decode:.2f}")
+    print(f"ratio fuse / decode: {ratios[-1]:.2f}")
+    print(f"  stricter: decoding into one reused image takes {t_reuse:.2f} s "
+          f"({t_reuse / n * 1e3:.2f} ms/frame); fuse / that: {full['seconds'] / t_reuse:.2f}")
+    if args.repeats > 1:
+        print(f"median ratio over {args.repeats} runs: {statistics.median(ratios):.2f} "
+              f"(min {min(ratios):.2f}, max {max(ratios):.2f})")
     print(f"peak RSS: {quarter['frames']} frames {quarter['peak_rss_mb']:.0f} MB, "
           f"{full['frames']} frames {full['peak_rss_mb']:.0f} MB "
           f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB)")

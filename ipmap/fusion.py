@@ -7,6 +7,7 @@ volume (occupied voxels), never with the number of frames or raw points.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -191,13 +192,15 @@ class VoxelAccumulator:
 
 
 class FrameIntegrator:
-    """Back-projects a frame and reduces it to voxels, touching only the valid pixels.
+    """Back-projects frames and reduces them to voxels, touching only the valid pixels.
 
-    Voxel coordinates are computed relative to the camera's own voxel, where they span only
-    +-max_depth/voxel, so they fit a few bits per axis (int32 keys, exact float32) whatever
-    the map size; they are shifted back to global keys after the per-frame reduction. Points
-    are summed per voxel in the camera frame and the sums moved to the world afterwards
-    (sum(R p + t) = R sum(p) + n t), so no per-point world coordinates are ever formed.
+    A group of consecutive frames is reduced together: voxel coordinates are computed
+    relative to the voxel of the group's first camera, where they span only the sensor
+    range plus the group's motion, so they fit a few bits per axis (int32 keys, exact
+    float32) whatever the map size; they are shifted back to global keys once per group.
+    Points are summed per run of pixels in the camera frame and the run sums moved to the
+    world (sum(R p + t) = R sum(p) + n t), so no per-point world coordinates are formed,
+    and the runs of all the group's frames are sorted and summed per voxel at once.
     """
 
     def __init__(self, camera: Camera, cfg: FusionConfig) -> None:
@@ -212,12 +215,16 @@ class FrameIntegrator:
         # Integer prefix sums of flat index * raw depth must not overflow int64.
         n_pixels = camera.width * camera.height
         self._exact_sums = n_pixels * n_pixels * 65535 < 2**62
-        # Local coordinates must hold the farthest point: the depth limit along the most
-        # oblique ray (an image corner), not just along the optical axis.
-        max_range_m = cfg.max_depth_m * float(np.sqrt(1.0 + rx**2 + ry**2).max())
-        span = 2 * max_range_m / cfg.voxel_size_m + 4
-        self._bits = max(1, int(np.ceil(np.log2(span))))
+        # Local coordinates must hold the farthest point, the depth limit along the most
+        # oblique ray (an image corner, not just the optical axis), seen from any camera of
+        # a group: up to ``motion_budget_vox`` voxels from the group's origin on each axis.
+        range_vox = cfg.max_depth_m * float(np.sqrt(1.0 + rx**2 + ry**2).max()) \
+            / cfg.voxel_size_m
+        self._bits = max(2, int(np.ceil(np.log2(2 * (range_vox + 4)))))
+        if (1 << (self._bits - 1)) - range_vox - 4 < min(64.0, range_vox / 4):
+            self._bits += 1  # too little room left for motion: one more bit per axis
         self._local_offset = 1 << (self._bits - 1)
+        self.motion_budget_vox = self._local_offset - range_vox - 4
         self._key_dtype = np.int32 if 3 * self._bits <= 31 else np.int64
         # Depth range in raw integer units, so that a uint16 image is tested with one
         # wrapping subtraction and one comparison: d - lo <= hi - lo (mod 2^16) <=> lo <= d <= hi.
@@ -297,17 +304,19 @@ class FrameIntegrator:
         run_sums[3, -1] = z.size - starts[-1]
         return run_sums
 
-    def reduce(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameReduction:
+    def _runs(self, depth: np.ndarray, T_world_cam: np.ndarray, origin: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """(local key of each run, its (4, runs) world-frame sums and count, points) of one
+        frame, with keys relative to voxel ``origin``; None when no pixel is valid."""
         flat_idx, z, raw = self._valid_pixels(depth)
         if flat_idx.size == 0:
-            return _empty_reduction()
+            return None
         xc = self._rx[flat_idx]
         xc *= z
         yc = self._ry[flat_idx]
         yc *= z
         M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
         s = self.cfg.voxel_size_m
-        origin = np.floor(M[:, 3] / s)
         # Local voxel coordinate = (R p + t) / s - origin + offset, with 1/s folded into
         # the matrix; it is positive, so truncation is floor.
         A = (M[:, :3] / s).astype(np.float32)
@@ -327,24 +336,41 @@ class FrameIntegrator:
                 local <<= b
                 local |= vk
         # Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs
-        # in linear time and summed per run; only the much shorter run list is sorted and
-        # summed per voxel.
+        # in linear time and summed per run; only the much shorter run list is sorted.
         is_start = self._run_starts(local, flat_idx)
         starts = np.flatnonzero(is_start)
-        run_sums = (self._run_sums_raw(raw, flat_idx, starts)
-                    if raw is not None and self._exact_sums
-                    else self._run_sums_float(z, xc, flat_idx, is_start, starts))
-        keys, inverse_of_run = _unique_inverse(local[starts])
-        values = _sum_by(inverse_of_run, keys.size, list(run_sums))
+        sums = (self._run_sums_raw(raw, flat_idx, starts)
+                if raw is not None and self._exact_sums
+                else self._run_sums_float(z, xc, flat_idx, is_start, starts))
         # Camera-frame sums to world-frame sums: R S + n t, row by row (no BLAS threads).
-        cam_sums = values[:3].copy()
+        cam_sums = sums[:3].copy()
         for k in range(3):
-            row = values[k]
-            np.multiply(values[3], M[k, 3], out=row)
+            row = sums[k]
+            np.multiply(sums[3], M[k, 3], out=row)
             for j in range(3):
                 row += M[k, j] * cam_sums[j]
+        return local[starts], sums, int(flat_idx.size)
+
+    def reduce_group(self, frames: list[tuple[np.ndarray, np.ndarray]]
+                     ) -> tuple[FrameReduction, int]:
+        """(one reduction of several frames' (depth, T_world_cam), how many of them had no
+        valid depth). The cameras must lie within ``motion_budget_vox`` voxels of the
+        first on every axis (see :func:`group_frames`)."""
+        s = self.cfg.voxel_size_m
+        origin = np.floor(np.asarray(frames[0][1], dtype=np.float64)[:3, 3] / s)
+        parts = [self._runs(depth, T, origin) for depth, T in frames]
+        parts = [p for p in parts if p is not None]
+        n_empty = len(frames) - len(parts)
+        if not parts:
+            return _empty_reduction(), n_empty
+        run_keys = np.concatenate([p[0] for p in parts]) if len(parts) > 1 else parts[0][0]
+        run_sums = (np.concatenate([p[1] for p in parts], axis=1) if len(parts) > 1
+                    else parts[0][1])
+        keys, inverse_of_run = _unique_inverse(run_keys)
+        values = _sum_by(inverse_of_run, keys.size, list(run_sums))
         # Local to global keys, one axis field at a time: global field = local field +
-        # (camera voxel - local offset + global offset), which stays in range.
+        # (group origin - local offset + global offset), which stays in range.
+        b = self._bits
         mask = (1 << b) - 1
         shift = origin.astype(np.int64) - self._local_offset + _OFFSET
         gkeys = (keys >> (2 * b)).astype(np.int64)
@@ -354,7 +380,11 @@ class FrameIntegrator:
         gkeys <<= _BITS
         gkeys += (keys & mask) + shift[2]
         # Local key order is the lexicographic (x, y, z) order, as is the global packing.
-        return FrameReduction(gkeys, values, int(flat_idx.size))
+        return FrameReduction(gkeys, values, sum(p[2] for p in parts)), n_empty
+
+    def reduce(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameReduction:
+        """One frame's reduction."""
+        return self.reduce_group([(depth, T_world_cam)])[0]
 
 
 @dataclass
@@ -412,6 +442,31 @@ class Progress:
 #: Frames reduced and merged together before they meet the voxel table. Fixed, so the
 #: summation order (and so every output bit) is the same for any number of workers.
 CHUNK_FRAMES = 16
+#: At most this many consecutive frames of a chunk share a local origin and have their runs
+#: sorted together: fewer, larger reductions to merge per chunk, from sorts that still fit
+#: the cache (4 and 8 measured alike, 9 % faster than one frame at a time; 16 was slower).
+GROUP_FRAMES = 4
+
+
+def group_frames(T_world_cam: np.ndarray, voxel_size_m: float, motion_budget_vox: float
+                 ) -> list[tuple[int, int]]:
+    """[start, stop) of each group of consecutive frames reduced together: at most
+    GROUP_FRAMES, never across a chunk boundary, with every camera within
+    ``motion_budget_vox`` voxels of the first one's voxel on each axis. Depends on the
+    poses alone, so it is the same for any number of workers."""
+    pos = np.asarray(T_world_cam, dtype=np.float64)[:, :3, 3] / voxel_size_m
+    groups: list[tuple[int, int]] = []
+    start, origin = 0, None
+    for i in range(len(pos) + 1):
+        if origin is not None and (
+                i == len(pos) or i - start == GROUP_FRAMES or i % CHUNK_FRAMES == 0
+                or np.abs(pos[i] - origin).max() > motion_budget_vox):
+            groups.append((start, i))
+            origin = None
+        if origin is None and i < len(pos):
+            start, origin = i, np.floor(pos[i])
+    return groups
+
 
 @dataclass
 class ChunkReduction:
@@ -422,9 +477,10 @@ class ChunkReduction:
     n_empty: int
 
 
-def _merge_chunk(reds: list[FrameReduction]) -> ChunkReduction:
-    return ChunkReduction(merge_reductions(reds), len(reds),
-                          sum(1 for r in reds if r.n_points == 0))
+def _merge_chunk(parts: list[tuple[FrameReduction, int, int]]) -> ChunkReduction:
+    """Groups' (reduction, frames, frames without valid depth) as one chunk."""
+    return ChunkReduction(merge_reductions([p[0] for p in parts]),
+                          sum(p[1] for p in parts), sum(p[2] for p in parts))
 
 
 def _chunk_stream(seq: Sequence, integ: FrameIntegrator, workers: int
@@ -432,33 +488,44 @@ def _chunk_stream(seq: Sequence, integ: FrameIntegrator, workers: int
     """Chunks of consecutive frames, decoded, reduced and merged, in frame order, in
     worker threads (OpenCV and most numpy passes release the GIL). Folder sources run
     whole chunks per thread; bags are read in one sequential pass by their own reader
-    threads and reduced frame by frame here.
+    threads and reduced group by group here.
     """
-    n = len(seq)
-    if seq.stream_depth is not None:
-        def reduce(item: tuple[int, np.ndarray]) -> FrameReduction:
-            i, depth = item
-            return integ.reduce(depth, seq.T_world_cam[i])
+    groups = group_frames(seq.T_world_cam, integ.cfg.voxel_size_m, integ.motion_budget_vox)
+    chunks: list[list[tuple[int, int]]] = []
+    for g in groups:
+        if not chunks or g[0] // CHUNK_FRAMES != chunks[-1][0][0] // CHUNK_FRAMES:
+            chunks.append([])
+        chunks[-1].append(g)
 
+    def reduce(group: tuple[int, int], depths: list[np.ndarray]
+               ) -> tuple[FrameReduction, int, int]:
+        red, n_empty = integ.reduce_group(
+            [(d, seq.T_world_cam[i]) for i, d in zip(range(*group), depths, strict=True)])
+        return red, group[1] - group[0], n_empty
+
+    if seq.stream_depth is not None:
         prefetch = 2 * workers + 2
-        reds = ordered_map(reduce, enumerate(seq.iter_depth(prefetch, workers)), workers,
-                           prefetch)
-        chunk: list[FrameReduction] = []
-        for red in reds:
-            chunk.append(red)
-            if len(chunk) == CHUNK_FRAMES:
-                yield _merge_chunk(chunk)
-                chunk = []
-        if chunk:
-            yield _merge_chunk(chunk)
+        stream = seq.iter_depth(prefetch, workers)
+
+        def batches() -> Iterator[tuple[tuple[int, int], list[np.ndarray]]]:
+            for g in groups:
+                depths = list(itertools.islice(stream, g[1] - g[0]))
+                if len(depths) != g[1] - g[0]:
+                    raise DataError(f"{seq.path}: the depth stream ended early")
+                yield g, depths
+
+        parts = ordered_map(lambda item: reduce(*item), batches(), workers,
+                            max(1, prefetch // GROUP_FRAMES))
+        for chunk in chunks:
+            yield _merge_chunk([next(parts) for _ in chunk])
         return
 
-    def job(start: int) -> ChunkReduction:
-        return _merge_chunk([integ.reduce(seq.read_depth(int(seq.source_indices[i])),
-                                          seq.T_world_cam[i])
-                             for i in range(start, min(start + CHUNK_FRAMES, n))])
+    def job(chunk: list[tuple[int, int]]) -> ChunkReduction:
+        return _merge_chunk([
+            reduce(g, [seq.read_depth(int(seq.source_indices[i])) for i in range(*g)])
+            for g in chunk])
 
-    yield from ordered_map(job, range(0, n, CHUNK_FRAMES), workers, workers + 1)
+    yield from ordered_map(job, chunks, workers, workers + 1)
 
 
 def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | None = None,

@@ -185,6 +185,43 @@ def test_fusion_is_deterministic(demo_scene):
     assert a.frames_used == b.frames_used == len(seq)
 
 
+def test_groups_respect_size_chunks_and_motion():
+    from ipmap.fusion import CHUNK_FRAMES, GROUP_FRAMES, group_frames
+
+    n = 3 * CHUNK_FRAMES + 5
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = np.arange(n) * 0.01  # 1 cm per frame
+    T[30:, 1, 3] += 5.0  # a 5 m jump at frame 30
+    groups = group_frames(T, 0.05, motion_budget_vox=20)
+    assert groups[0][0] == 0 and groups[-1][1] == n
+    assert all(a[1] == b[0] for a, b in zip(groups, groups[1:], strict=False))
+    for start, stop in groups:
+        assert 0 < stop - start <= GROUP_FRAMES
+        assert start // CHUNK_FRAMES == (stop - 1) // CHUNK_FRAMES
+        offsets = T[start:stop, :3, 3] / 0.05 - np.floor(T[start, :3, 3] / 0.05)
+        assert np.abs(offsets).max() <= 20
+    assert any(start == 30 for start, _ in groups)
+    assert len(group_frames(T, 0.05, motion_budget_vox=1e9)) == 3 * CHUNK_FRAMES // GROUP_FRAMES + 2
+
+
+def test_fusion_with_jumping_cameras_matches_reference(demo_scene):
+    """Frames far apart are never reduced with one local origin (their keys would wrap)."""
+    import dataclasses
+
+    seq = open_source(demo_scene, SourceConfig(max_frames=8))
+    T = seq.T_world_cam.copy()
+    T[1::2, 1, 3] -= 40.0  # every other camera 40 m away: far beyond any group's budget
+    T[1::2, 2, 3] += 40.0
+    seq = dataclasses.replace(seq, T_world_cam=T)
+    cfg = FusionConfig(voxel_size_m=0.05)
+    res = fuse(seq, cfg)
+    uk, _, counts = naive_voxels(seq, cfg)
+    got = pack_keys(res.voxel_coords)
+    assert abs(len(got) - len(uk)) <= 0.005 * len(uk)
+    assert len(np.intersect1d(got, uk)) >= 0.995 * len(uk)
+    assert res.points_integrated == counts.sum()
+
+
 def test_radix_argsort_is_a_stable_argsort():
     from ipmap.fusion import _argsort_radix32
 
