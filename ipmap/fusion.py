@@ -212,6 +212,7 @@ class FrameIntegrator:
         self._ry = np.ascontiguousarray(ry, dtype=np.float32).reshape(-1)
         self._row_offsets = np.arange(camera.height, dtype=np.int64) * camera.width
         self._ry_of_row = (np.arange(camera.height) - camera.cy) / camera.fy
+        self._ry_of_row_f32 = np.ascontiguousarray(ry[:, 0], dtype=np.float32)
         # Integer prefix sums of flat index * raw depth must not overflow int64.
         n_pixels = camera.width * camera.height
         self._exact_sums = n_pixels * n_pixels * 65535 < 2**62
@@ -251,14 +252,14 @@ class FrameIntegrator:
         flat_idx = np.flatnonzero(cam.valid_mask(z, cfg.min_depth_m, cfg.max_depth_m))
         return flat_idx, z[flat_idx], None
 
-    def _run_starts(self, keys: np.ndarray, flat_idx: np.ndarray) -> np.ndarray:
-        """Where runs of equal consecutive keys start, also cut at image rows, so that a
-        run's rays share one y/z: its y sum is that times its z sum."""
+    def _run_starts(self, keys: np.ndarray, row_firsts: np.ndarray) -> np.ndarray:
+        """Where runs of equal consecutive keys start, also cut at image rows (each row's
+        first valid pixel is ``row_firsts``), so that a run's rays share one y/z: its y sum
+        is that times its z sum."""
         n = keys.size
         is_start = np.empty(n, dtype=bool)
         is_start[0] = True
         np.not_equal(keys[1:], keys[:-1], out=is_start[1:])
-        row_firsts = np.searchsorted(flat_idx, self._row_offsets)
         is_start[row_firsts[row_firsts < n]] = True
         return is_start
 
@@ -313,7 +314,10 @@ class FrameIntegrator:
             return None
         xc = self._rx[flat_idx]
         xc *= z
-        yc = self._ry[flat_idx]
+        # The valid pixels are in row-major order and y/z is one value per row, so their
+        # y/z is a repeat of the rows' values: several times cheaper than a gather.
+        row_firsts = np.searchsorted(flat_idx, self._row_offsets)
+        yc = np.repeat(self._ry_of_row_f32, np.diff(row_firsts, append=flat_idx.size))
         yc *= z
         M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
         s = self.cfg.voxel_size_m
@@ -337,7 +341,7 @@ class FrameIntegrator:
                 local |= vk
         # Consecutive equal keys (neighbouring pixels in one voxel) are collapsed into runs
         # in linear time and summed per run; only the much shorter run list is sorted.
-        is_start = self._run_starts(local, flat_idx)
+        is_start = self._run_starts(local, row_firsts)
         starts = np.flatnonzero(is_start)
         sums = (self._run_sums_raw(raw, flat_idx, starts)
                 if raw is not None and self._exact_sums
