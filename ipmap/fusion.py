@@ -61,10 +61,11 @@ def _empty_reduction() -> FrameReduction:
 
 def _argsort_radix32(keys: np.ndarray) -> np.ndarray:
     """Stable argsort of non-negative int32 keys as two 16-bit passes: numpy sorts 16-bit
-    integers with a radix sort, about twice as fast as its comparison sort on 32 bits."""
+    integers with a radix sort, about twice as fast as its comparison sort on 32 bits.
+    (Gathers in this module use ``take``, a third faster than fancy indexing for 1-D.)"""
     order = np.argsort(keys.astype(np.uint16), kind="stable")
     high = (keys >> 16).astype(np.uint16)
-    return order[np.argsort(high[order], kind="stable")]
+    return order.take(np.argsort(high.take(order), kind="stable"))
 
 
 def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -72,7 +73,7 @@ def _unique_inverse(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     sort exploits the sorted runs that concatenated reductions consist of."""
     order = (_argsort_radix32(keys) if keys.dtype == np.int32
              else np.argsort(keys, kind="stable"))
-    sorted_keys = keys[order]
+    sorted_keys = keys.take(order)
     first = np.empty(sorted_keys.size, dtype=bool)
     first[0] = True
     np.not_equal(sorted_keys[1:], sorted_keys[:-1], out=first[1:])
@@ -151,7 +152,7 @@ class VoxelAccumulator:
         if len(self.keys):
             pos = np.searchsorted(self.keys, red.keys)
             np.minimum(pos, len(self.keys) - 1, out=pos)
-            found = self.keys[pos] == red.keys
+            found = self.keys.take(pos) == red.keys
             idx = pos[found]
             for row, add in zip(self.values, red.values, strict=True):
                 row[idx] += add[found]  # keys are unique within a reduction
@@ -244,7 +245,7 @@ class FrameIntegrator:
                 return np.empty(0, np.intp), np.empty(0, np.float32), None
             shifted = np.subtract(depth, self._raw_lo, dtype=np.uint16)
             flat_idx = np.flatnonzero(shifted.reshape(-1) <= self._raw_span)
-            raw = depth.reshape(-1)[flat_idx]
+            raw = depth.reshape(-1).take(flat_idx)
             z = raw.astype(np.float32)
             z *= np.float32(cam.depth_scale_m)
             return flat_idx, z, raw
@@ -279,11 +280,11 @@ class FrameIntegrator:
         prefix = np.empty(d.size + 1, dtype=np.int64)
         prefix[0] = 0
         np.cumsum(d, out=prefix[1:])
-        sum_d = np.diff(prefix[bounds])
+        sum_d = np.diff(prefix.take(bounds))
         d *= flat_idx
         np.cumsum(d, out=prefix[1:])
-        sum_fd = np.diff(prefix[bounds])
-        row = flat_idx[starts] // cam.width
+        sum_fd = np.diff(prefix.take(bounds))
+        row = flat_idx.take(starts) // cam.width
         sum_fd -= row * cam.width * sum_d  # now the sum of u * d
         sums = np.empty((4, starts.size))
         scale = cam.depth_scale_m
@@ -291,7 +292,7 @@ class FrameIntegrator:
         np.multiply(sum_d, -cam.cx, out=sums[0])
         sums[0] += sum_fd
         sums[0] *= scale / cam.fx
-        np.multiply(sums[2], self._ry_of_row[row], out=sums[1])
+        np.multiply(sums[2], self._ry_of_row.take(row), out=sums[1])
         sums[3] = np.diff(bounds)
         return sums
 
@@ -312,7 +313,7 @@ class FrameIntegrator:
         flat_idx, z, raw = self._valid_pixels(depth)
         if flat_idx.size == 0:
             return None
-        xc = self._rx[flat_idx]
+        xc = self._rx.take(flat_idx)
         xc *= z
         # The valid pixels are in row-major order and y/z is one value per row, so their
         # y/z is a repeat of the rows' values: several times cheaper than a gather.
@@ -353,7 +354,7 @@ class FrameIntegrator:
             np.multiply(sums[3], M[k, 3], out=row)
             for j in range(3):
                 row += M[k, j] * cam_sums[j]
-        return local[starts], sums, int(flat_idx.size)
+        return local.take(starts), sums, int(flat_idx.size)
 
     def reduce_group(self, frames: list[tuple[np.ndarray, np.ndarray]]
                      ) -> tuple[FrameReduction, int]:
