@@ -20,7 +20,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check ipmap cli tests bench examples
 
 bench: $(STAMP)
-	$(PY) bench/bench_fusion.py
+	$(PY) bench/bench_fusion.py --repeats 3
 	$(PY) bench/bench_bags.py
 	$(PY) bench/bench_costmap.py
 	$(PY) bench/bench_dataset.py
