@@ -1,8 +1,8 @@
 """Streaming fusion of depth frames into a voxel map.
 
-Each frame is reduced on its own to (voxel key, point sum, point count) triples, which are
-merged into one sorted table of occupied voxels. Memory therefore grows with the mapped
-volume (occupied voxels), never with the number of frames or raw points.
+A few consecutive frames at a time are reduced to (voxel key, point sum, point count)
+triples, which are merged into one sorted table of occupied voxels. Memory therefore grows
+with the mapped volume (occupied voxels), never with the number of frames or raw points.
 """
 
 from __future__ import annotations
@@ -449,7 +449,8 @@ class Progress:
 CHUNK_FRAMES = 16
 #: At most this many consecutive frames of a chunk share a local origin and have their runs
 #: sorted together: fewer, larger reductions to merge per chunk, from sorts that still fit
-#: the cache (4 and 8 measured alike, 9 % faster than one frame at a time; 16 was slower).
+#: the cache. Measured fuse/decode on the 1000-frame benchmark: 1.92 with 1 frame per group,
+#: 1.71 with 2, 1.69 with 4, 1.81 with 8.
 GROUP_FRAMES = 4
 
 
