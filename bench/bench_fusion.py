@@ -2,9 +2,10 @@
 
 Prints, in one run: time to merely decode the PNGs with OpenCV, time to fuse the same
 frames, their ratio, and peak RSS of fusion runs over 250 and 1000 frames (each in a fresh
-process, so the peaks are comparable). With ``--repeats N`` decoding and fusing alternate N
-times and the median ratio is printed too: on a shared machine single timings drift by
-10 % or more.
+process, so the peaks are comparable), and of the first 250 frames fused four times over:
+1000 frames of one map, which must take no more memory than 250 of it. With
+``--repeats N`` decoding and fusing alternate N times and the median ratio is printed too:
+on a shared machine single timings drift by 10 % or more.
 
     python bench/bench_fusion.py [--frames 1000] [--repeats 1] [--workdir /tmp/ipmap-bench]
 """
@@ -40,12 +41,23 @@ def decode_reusing_buffer(folder: Path, n: int) -> float:
     return time.perf_counter() - t0
 
 
-def fuse_child(folder: str, n: int) -> None:
+def fuse_child(folder: str, n: int, laps: int = 1) -> None:
+    """Fuse the first n frames, ``laps`` times over (the same map seen again)."""
+    import dataclasses
+
+    import numpy as np
+
     from ipmap.config import FusionConfig, SourceConfig
     from ipmap.fusion import fuse
     from ipmap.sources import open_source
 
     seq = open_source(folder, SourceConfig(max_frames=n))
+    if laps > 1:
+        seq = dataclasses.replace(
+            seq, timestamps_s=np.tile(seq.timestamps_s, laps),
+            T_world_cam=np.tile(seq.T_world_cam, (laps, 1, 1)),
+            source_indices=np.tile(seq.source_indices, laps), T_world_base=None)
+    n *= laps
     t0 = time.perf_counter()
     res = fuse(seq, FusionConfig())
     dt = time.perf_counter() - t0
@@ -55,8 +67,8 @@ def fuse_child(folder: str, n: int) -> None:
                       "table_mb": res.peak_table_bytes / 1e6}))
 
 
-def run_child(folder: Path, n: int) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", str(folder), str(n)],
+def run_child(folder: Path, n: int, laps: int = 1) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", str(folder), str(n), str(laps)],
                          check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -66,10 +78,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
-    ap.add_argument("--child", nargs=2)
+    ap.add_argument("--child", nargs=3)
     args = ap.parse_args()
     if args.child:
-        fuse_child(args.child[0], int(args.child[1]))
+        fuse_child(args.child[0], int(args.child[1]), int(args.child[2]))
         return
     from ipmap.synth import write_demo_scene
 
@@ -88,6 +100,7 @@ def main() -> None:
             print(f"run {rep + 1}: decode {t_decode:.2f} s, fuse {full['seconds']:.2f} s, "
                   f"ratio {ratios[-1]:.2f}", flush=True)
     quarter = run_child(folder, n // 4)
+    laps = run_child(folder, n // 4, laps=4)
     t_reuse = decode_reusing_buffer(folder, n)
     print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s "
           f"({t_decode / n * 1e3:.2f} ms/frame)")
@@ -102,7 +115,9 @@ def main() -> None:
               f"(min {min(ratios):.2f}, max {max(ratios):.2f})")
     print(f"peak RSS: {quarter['frames']} frames {quarter['peak_rss_mb']:.0f} MB, "
           f"{full['frames']} frames {full['peak_rss_mb']:.0f} MB "
-          f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB)")
+          f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB); "
+          f"the first {quarter['frames']} frames 4 times over: {laps['peak_rss_mb']:.0f} MB "
+          f"(table {laps['table_mb']:.0f} MB)")
 
 
 if __name__ == "__main__":
