@@ -161,7 +161,8 @@ def render_layer(cm: CostMap, layer: str = "cost", trajectory: np.ndarray | None
     return np.hstack([img, _legend(img.shape[0], vrange, units, cmap, layer)])
 
 
-def _titled(img: np.ndarray, title: str) -> np.ndarray:
+def titled(img: np.ndarray, title: str) -> np.ndarray:
+    """``img`` under a white bar with ``title``, so that no title covers the image."""
     bar = np.full((30, img.shape[1], 3), 255, np.uint8)
     cv2.putText(bar, title, (8, 21), FONT, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
     return np.vstack([bar, img])
@@ -170,7 +171,7 @@ def _titled(img: np.ndarray, title: str) -> np.ndarray:
 def render_panel(cm: CostMap, trajectory: np.ndarray | None = None, pairs=None,
                  max_px: int = 800) -> np.ndarray:
     """Every layer in a labelled 2x2 panel."""
-    tiles = [_titled(render_layer(cm, name, trajectory, pairs, max_px=max_px), name)
+    tiles = [titled(render_layer(cm, name, trajectory, pairs, max_px=max_px), name)
              for name in LAYERS]
     h = max(t.shape[0] for t in tiles)
     w = max(t.shape[1] for t in tiles)
@@ -195,7 +196,7 @@ def render_esdf3d_slices(cm: CostMap, heights_m: list[float] | None = None,
     tiles = []
     for k in ks:
         sub = CostMap(Grid2D(origin[:2], vm, sdf.shape[:2]), {"esdf": sdf[:, :, k]})
-        tiles.append(_titled(render_layer(sub, "esdf", max_px=max_px),
+        tiles.append(titled(render_layer(sub, "esdf", max_px=max_px),
                              f"3-D ESDF at z = {origin[2] + k * vm:.2f} m"))
     return np.hstack(tiles)
 

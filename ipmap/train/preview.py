@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from ipmap.render import render_layer, write_png
+from ipmap.render import render_layer, titled, write_png
 
 ROW_HEIGHT = 360
 
@@ -81,14 +81,9 @@ def draw_prediction(planner, ds, index: int) -> np.ndarray:
     panels = [_fit(m, ROW_HEIGHT), _fit(d, ROW_HEIGHT)]
     if "bev" in item:
         panels.append(_fit(_bev_panel(item["bev"].numpy(), ds.bev, p), ROW_HEIGHT))
-    row = np.hstack(panels)
     text = (f"{env.name} frame {frame}: fear {float(fear[0]):.2f}, max cost "
             f"{float(c.point_cost.max()):.2f}{' COLLIDES' if bool(c.collides[0]) else ''}")
-    cv2.putText(row, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255),
-                2, cv2.LINE_AA)
-    cv2.putText(row, text, (8, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1,
-                cv2.LINE_AA)
-    return row
+    return titled(np.hstack(panels), text)
 
 
 def _crop(cm, lo: np.ndarray, hi: np.ndarray):
