@@ -213,7 +213,6 @@ class FrameIntegrator:
         self._ry = np.ascontiguousarray(ry, dtype=np.float32).reshape(-1)
         self._row_offsets = np.arange(camera.height, dtype=np.int64) * camera.width
         self._ry_of_row = (np.arange(camera.height) - camera.cy) / camera.fy
-        self._ry_of_row_f32 = np.ascontiguousarray(ry[:, 0], dtype=np.float32)
         # Integer prefix sums of flat index * raw depth must not overflow int64.
         n_pixels = camera.width * camera.height
         self._exact_sums = n_pixels * n_pixels * 65535 < 2**62
@@ -313,26 +312,25 @@ class FrameIntegrator:
         flat_idx, z, raw = self._valid_pixels(depth)
         if flat_idx.size == 0:
             return None
-        xc = self._rx.take(flat_idx)
-        xc *= z
-        # The valid pixels are in row-major order and y/z is one value per row, so their
-        # y/z is a repeat of the rows' values: several times cheaper than a gather.
+        rx = self._rx.take(flat_idx)
         row_firsts = np.searchsorted(flat_idx, self._row_offsets)
-        yc = np.repeat(self._ry_of_row_f32, np.diff(row_firsts, append=flat_idx.size))
-        yc *= z
+        row_counts = np.diff(row_firsts, append=flat_idx.size)
         M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
         s = self.cfg.voxel_size_m
-        # Local voxel coordinate = (R p + t) / s - origin + offset, with 1/s folded into
-        # the matrix; it is positive, so truncation is floor.
-        A = (M[:, :3] / s).astype(np.float32)
+        # Local voxel coordinate = (R p + t) / s - origin + offset with p = z (x/z, y/z, 1):
+        # z (a x/z + d) + c per axis, where d = b y/z + (R/s)[k, 2] is one value per image
+        # row (the valid pixels are in row-major order, so it is a cheap repeat, not a
+        # gather). It is positive, so truncation is floor.
+        A = M[:, :3] / s
         c = (M[:, 3] / s - origin + self._local_offset).astype(np.float32)
         b = self._bits
-        tmp = np.empty_like(z)
+        v = np.empty_like(z)
         local = None
         for k in range(3):
-            v = np.multiply(xc, A[k, 0])
-            v += np.multiply(yc, A[k, 1], out=tmp)
-            v += np.multiply(z, A[k, 2], out=tmp)
+            per_row = (A[k, 1] * self._ry_of_row + A[k, 2]).astype(np.float32)
+            np.multiply(rx, np.float32(A[k, 0]), out=v)
+            v += np.repeat(per_row, row_counts)
+            v *= z
             v += c[k]
             vk = v.astype(self._key_dtype)
             if local is None:
@@ -346,7 +344,7 @@ class FrameIntegrator:
         starts = np.flatnonzero(is_start)
         sums = (self._run_sums_raw(raw, flat_idx, starts)
                 if raw is not None and self._exact_sums
-                else self._run_sums_float(z, xc, flat_idx, is_start, starts))
+                else self._run_sums_float(z, rx * z, flat_idx, is_start, starts))
         # Camera-frame sums to world-frame sums: R S + n t, row by row (no BLAS threads).
         cam_sums = sums[:3].copy()
         for k in range(3):
