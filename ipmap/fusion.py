@@ -263,15 +263,17 @@ class FrameIntegrator:
         is_start[row_firsts[row_firsts < n]] = True
         return is_start
 
-    def _run_sums_raw(self, raw: np.ndarray, flat_idx: np.ndarray, starts: np.ndarray
-                      ) -> np.ndarray:
-        """(4, runs) camera-frame point sums and counts of the runs of integer depth
-        ``raw`` (gathered at ``flat_idx``), exactly, from integer prefix sums.
+    def _run_sums_raw(self, raw: np.ndarray, flat_idx: np.ndarray, starts: np.ndarray,
+                      M: np.ndarray) -> np.ndarray:
+        """(4, runs) world-frame point sums and counts of the runs of integer depth ``raw``
+        (gathered at ``flat_idx``) seen from pose ``M`` (3x4), from exact integer prefix
+        sums.
 
-        With pixel column u, x = (u - cx) / fx * z, so a run's x sum needs only its sums
-        of d and u * d; u * d = flat index * d - row * width * d keeps it to prefix sums
-        over the points (an integer cumsum is about 3x faster than a weighted bincount)
-        and arithmetic per run.
+        With pixel column u and row v, a point is d * scale * ((u - cx) / fx, ry(v), 1),
+        so a run's world sum along axis k is a_k * sum(u d) + g_k(v) * sum(d) + t_k * n,
+        with a_k = M[k, 0] scale / fx and g_k(v) one value per image row. sum(u d) =
+        sum(flat index * d) - row * width * sum(d) keeps it to two prefix sums over the
+        points (an integer cumsum is about 3x faster than a weighted bincount).
         """
         cam = self.camera
         d = raw.astype(np.int64)
@@ -282,27 +284,40 @@ class FrameIntegrator:
         sum_d = np.diff(prefix.take(bounds))
         d *= flat_idx
         np.cumsum(d, out=prefix[1:])
-        sum_fd = np.diff(prefix.take(bounds))
+        sum_ud = np.diff(prefix.take(bounds))
         row = flat_idx.take(starts) // cam.width
-        sum_fd -= row * cam.width * sum_d  # now the sum of u * d
+        sum_ud -= row * cam.width * sum_d
         sums = np.empty((4, starts.size))
-        scale = cam.depth_scale_m
-        np.multiply(sum_d, scale, out=sums[2])
-        np.multiply(sum_d, -cam.cx, out=sums[0])
-        sums[0] += sum_fd
-        sums[0] *= scale / cam.fx
-        np.multiply(sums[2], self._ry_of_row.take(row), out=sums[1])
         sums[3] = np.diff(bounds)
+        term = np.empty(starts.size)
+        per_x = cam.depth_scale_m / cam.fx
+        for k in range(3):
+            out = sums[k]
+            np.multiply(sum_ud, M[k, 0] * per_x, out=out)
+            per_row = (M[k, 1] * self._ry_of_row + M[k, 2]) * cam.depth_scale_m \
+                - M[k, 0] * cam.cx * per_x
+            np.multiply(sum_d, per_row.take(row), out=term)
+            out += term
+            np.multiply(sums[3], M[k, 3], out=term)
+            out += term
         return sums
 
     def _run_sums_float(self, z: np.ndarray, xc: np.ndarray, flat_idx: np.ndarray,
-                        is_start: np.ndarray, starts: np.ndarray) -> np.ndarray:
-        """As :meth:`_run_sums_raw` for float depth: weighted sums per run."""
+                        is_start: np.ndarray, starts: np.ndarray, M: np.ndarray
+                        ) -> np.ndarray:
+        """As :meth:`_run_sums_raw` for float depth: weighted sums per run, in the camera
+        frame and then moved to the world (sum(R p + t) = R sum(p) + n t)."""
         run_sums = np.empty((4, starts.size))
         _sum_by(_group_numbers(is_start), starts.size, [xc, z], out=run_sums[0:3:2])
         np.multiply(run_sums[2], self._ry[flat_idx[starts]], out=run_sums[1])
         run_sums[3, :-1] = np.diff(starts)
         run_sums[3, -1] = z.size - starts[-1]
+        cam_sums = run_sums[:3].copy()
+        for k in range(3):  # row by row: no BLAS threads
+            row = run_sums[k]
+            np.multiply(run_sums[3], M[k, 3], out=row)
+            for j in range(3):
+                row += M[k, j] * cam_sums[j]
         return run_sums
 
     def _runs(self, depth: np.ndarray, T_world_cam: np.ndarray, origin: np.ndarray
@@ -342,16 +357,9 @@ class FrameIntegrator:
         # in linear time and summed per run; only the much shorter run list is sorted.
         is_start = self._run_starts(local, row_firsts)
         starts = np.flatnonzero(is_start)
-        sums = (self._run_sums_raw(raw, flat_idx, starts)
+        sums = (self._run_sums_raw(raw, flat_idx, starts, M)
                 if raw is not None and self._exact_sums
-                else self._run_sums_float(z, rx * z, flat_idx, is_start, starts))
-        # Camera-frame sums to world-frame sums: R S + n t, row by row (no BLAS threads).
-        cam_sums = sums[:3].copy()
-        for k in range(3):
-            row = sums[k]
-            np.multiply(sums[3], M[k, 3], out=row)
-            for j in range(3):
-                row += M[k, j] * cam_sums[j]
+                else self._run_sums_float(z, rx * z, flat_idx, is_start, starts, M))
         return local.take(starts), sums, int(flat_idx.size)
 
     def reduce_group(self, frames: list[tuple[np.ndarray, np.ndarray]]
