@@ -333,9 +333,9 @@ class FrameIntegrator:
         M = np.asarray(T_world_cam, dtype=np.float64)[:3, :]
         s = self.cfg.voxel_size_m
         # Local voxel coordinate = (R p + t) / s - origin + offset with p = z (x/z, y/z, 1):
-        # z (a x/z + d) + c per axis, where d = b y/z + (R/s)[k, 2] is one value per image
-        # row (the valid pixels are in row-major order, so it is a cheap repeat, not a
-        # gather). It is positive, so truncation is floor.
+        # z (a x/z + d) + c on axis k, with a = (R/s)[k, 0] and d = (R/s)[k, 1] y/z +
+        # (R/s)[k, 2] one value per image row (the valid pixels are in row-major order, so
+        # it is a cheap repeat, not a gather). It is positive, so truncation is floor.
         A = M[:, :3] / s
         c = (M[:, 3] / s - origin + self._local_offset).astype(np.float32)
         b = self._bits
