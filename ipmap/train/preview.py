@@ -75,7 +75,7 @@ def draw_prediction(planner, ds, index: int) -> np.ndarray:
     pairs = np.array([[world[0], goal_w]])
     m = render_layer(sub, "cost", world, pairs, max_px=ROW_HEIGHT, min_px=ROW_HEIGHT)
     h, w = ds.image_size or item["depth"].shape[1:]
-    camera = env.camera.with_size(w, h)
+    camera = ds.camera(env_id, (h, w))
     d = _depth_panel(item["depth"][0].numpy(), world, env.T_world_cam[frame], camera,
                      planner.cfg.max_depth_m)
     panels = [_fit(m, ROW_HEIGHT), _fit(d, ROW_HEIGHT)]
