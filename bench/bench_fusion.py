@@ -24,20 +24,19 @@ from pathlib import Path
 import cv2
 
 
-def decode_only(folder: Path, n: int) -> float:
+def decode_only(folder: Path, n: int, reuse_buffer: bool = False) -> float:
+    """Seconds to decode the first n PNGs with OpenCV. ``reuse_buffer``: into one
+    preallocated image (OpenCV >= 4.10), the fastest plain decode; a fresh image per call
+    costs page faults that the allocator only sometimes avoids."""
+    dst = cv2.imread(str(folder / "depth" / "0.png"), cv2.IMREAD_UNCHANGED) \
+        if reuse_buffer else None
     t0 = time.perf_counter()
     for i in range(n):
-        cv2.imread(str(folder / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
-    return time.perf_counter() - t0
-
-
-def decode_reusing_buffer(folder: Path, n: int) -> float:
-    """The fastest plain decode: into one preallocated image (OpenCV >= 4.10). A fresh
-    image per call costs page faults that the allocator only sometimes avoids."""
-    first = cv2.imread(str(folder / "depth" / "0.png"), cv2.IMREAD_UNCHANGED)
-    t0 = time.perf_counter()
-    for i in range(n):
-        cv2.imread(str(folder / "depth" / f"{i}.png"), first, cv2.IMREAD_UNCHANGED)
+        path = str(folder / "depth" / f"{i}.png")
+        if dst is None:
+            cv2.imread(path, cv2.IMREAD_UNCHANGED)
+        else:
+            cv2.imread(path, dst, cv2.IMREAD_UNCHANGED)
     return time.perf_counter() - t0
 
 
@@ -101,7 +100,7 @@ def main() -> None:
                   f"ratio {ratios[-1]:.2f}", flush=True)
     quarter = run_child(folder, n // 4)
     laps = run_child(folder, n // 4, laps=4)
-    t_reuse = decode_reusing_buffer(folder, n)
+    t_reuse = decode_only(folder, n, reuse_buffer=True)
     print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s "
           f"({t_decode / n * 1e3:.2f} ms/frame)")
     print(f"fuse (decode + back-project + voxelise): {full['seconds']:.2f} s "
