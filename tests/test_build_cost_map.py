@@ -101,13 +101,15 @@ def test_from_ply_and_render(built, tmp_path):
 
 
 def test_render_is_north_up():
-    from ipmap.render import render_layer
+    from ipmap.render import LEFT_PX, TITLE_PX, render_layer
 
     layers = {"occupancy": np.zeros((100, 60), np.int8)}
     layers["occupancy"][90:, 50:] = 1  # obstacle in the north-east corner (+x, +y)
     cm = CostMap(Grid2D(np.zeros(2), 0.1, (100, 60)), layers)
     img = render_layer(cm, "occupancy", min_px=100)
-    # the map part is 100 px wide and 60 px high (scale 1), legend to the right
+    # the map part is 100 px wide and 60 px high (scale 1), below the title line and right
+    # of the y ticks, legend to the right
+    img = img[TITLE_PX:TITLE_PX + 60, LEFT_PX:LEFT_PX + 100]
     top_right = img[2:8, 92:98]
     bottom_left = img[52:58, 2:8]
     assert top_right.mean() < 60 and bottom_left.mean() > 200

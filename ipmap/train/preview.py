@@ -9,16 +9,41 @@ import cv2
 import numpy as np
 import torch
 
-from ipmap.render import render_layer, titled, write_png
+from ipmap.render import (
+    LEGEND_PX,
+    TITLE_PX,
+    LayerStyle,
+    LinearNorm,
+    Scale,
+    crop_window,
+    layer_scale,
+    legend,
+    pad_to,
+    render_layer,
+    titled,
+    titled_line,
+    write_png,
+)
 
-ROW_HEIGHT = 360
+MAP_PX = 340
+"""Side of the map crop in every row, pixels: with one crop size per figure, every row has
+the same metres per pixel."""
+MARGIN_M = 2.0
+DEPTH_STYLE = LayerStyle("depth", "m", cv2.COLORMAP_VIRIDIS, reverse=True, range="fixed")
+NO_DEPTH_BGR = (40, 40, 40)
 
 
 def _depth_panel(depth_m: np.ndarray, path_world: np.ndarray, T_world_cam: np.ndarray,
-                 camera, max_depth_m: float) -> np.ndarray:
-    z = np.clip(depth_m / max_depth_m, 0, 1)
-    img = cv2.applyColorMap((255 * (1 - z)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
-    img[depth_m <= 0] = (40, 40, 40)
+                 camera, max_depth_m: float, height: int) -> np.ndarray:
+    """The depth image (near yellow, far purple) with the path projected, under a title, with
+    a colour bar in metres beside it."""
+    valid = depth_m > 0
+    sc = Scale(DEPTH_STYLE, LinearNorm(0.0, max_depth_m),
+               swatches=[("no depth", NO_DEPTH_BGR)] if (~valid).any() else [])
+    if valid.any():
+        sc.data_min, sc.data_max = float(depth_m[valid].min()), float(depth_m[valid].max())
+    img = sc.bgr(depth_m)
+    img[~valid] = NO_DEPTH_BGR
     T = np.linalg.inv(T_world_cam)
     p = path_world @ T[:3, :3].T + T[:3, 3]
     front = p[:, 2] > 0.1
@@ -28,10 +53,16 @@ def _depth_panel(depth_m: np.ndarray, path_world: np.ndarray, T_world_cam: np.nd
         pts = np.round(np.stack([u, v], 1)).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(img, [pts], False, (255, 255, 255), 3, cv2.LINE_AA)
         cv2.polylines(img, [pts], False, (0, 0, 255), 1, cv2.LINE_AA)
-    return img
+    img = _fit(img, MAP_PX)
+    out = np.full((height, img.shape[1] + LEGEND_PX, 3), 255, np.uint8)
+    out[TITLE_PX:TITLE_PX + img.shape[0], :img.shape[1]] = img
+    out[TITLE_PX:, img.shape[1]:] = legend(height - TITLE_PX, sc, "depth", north=False)
+    titled_line(out, "depth image, predicted path (red)")
+    return out
 
 
-def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, scale: int = 6) -> np.ndarray:
+def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, height: int,
+               scale: int = 6) -> np.ndarray:
     """The bird's-eye input as the network sees it (points per cell, all height bands, in
     grey; the goal line in blue) with the predicted path (red); forward is up, left is
     left."""
@@ -45,7 +76,11 @@ def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, scale: int = 6) -> 
     v = (h - path_base[:, 0] / grid.cell_m) * scale
     pts = np.round(np.stack([u, v], 1)).astype(np.int32).reshape(-1, 1, 2)
     cv2.polylines(img, [pts], False, (0, 0, 255), 2, cv2.LINE_AA)
-    return img
+    img = _fit(img, MAP_PX)
+    out = np.full((height, img.shape[1] + 10, 3), 255, np.uint8)
+    out[TITLE_PX:TITLE_PX + img.shape[0], :img.shape[1]] = img
+    titled_line(out, f"bird's-eye input, {grid.cell_m:g} m cells, forward up")
+    return out
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
@@ -54,64 +89,87 @@ def _fit(img: np.ndarray, h: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def draw_prediction(planner, ds, index: int) -> np.ndarray:
-    """One row: [cost map with the predicted path (blue) and start->goal arrow | depth image
-    with the path projected | with bev input, the bird's-eye grid with the path]."""
+def _predict(planner, ds, index: int) -> dict:
+    """Runs the planner on one sample; the path and goal in the world, and what the row
+    shows."""
     item = ds[index]
     batch = {k: v[None] for k, v in item.items()}
     path, fear, c = planner.run(batch)
     T_wb = item["T_world_base"].numpy().astype(np.float64)
     p = path[0].cpu().numpy().astype(np.float64)
-    world = p @ T_wb[:3, :3].T + T_wb[:3, 3]
-    goal_w = T_wb[:3, :3] @ item["goal"].numpy() + T_wb[:3, 3]
-    # The sample's metadata from the reader's index; its image is already in ``item``.
     env_id, _, frame = ds.reader.locate(index)
-    env = ds.reader.envs[env_id]
-    cm = ds.reader.cost_map(env_id)
-    # Crop the map to the neighbourhood of the sample so the path is visible.
-    lo = np.minimum(world[:, :2].min(0), goal_w[:2]) - 3.0
-    hi = np.maximum(world[:, :2].max(0), goal_w[:2]) + 3.0
-    sub = _crop(cm, lo, hi)
-    pairs = np.array([[world[0], goal_w]])
-    m = render_layer(sub, "cost", world, pairs, max_px=ROW_HEIGHT, min_px=ROW_HEIGHT)
+    return {"item": item, "path_base": p, "world": p @ T_wb[:3, :3].T + T_wb[:3, 3],
+            "goal": T_wb[:3, :3] @ item["goal"].numpy() + T_wb[:3, 3], "env_id": env_id,
+            "frame": frame, "fear": float(fear[0]), "max_cost": float(c.point_cost.max()),
+            "collides": bool(c.collides[0])}
+
+
+def _extent(smp: dict) -> tuple[np.ndarray, float]:
+    """Centre of a sample's path and goal, and the half side of the square that holds them."""
+    pts = np.vstack([smp["world"][:, :2], smp["goal"][None, :2]])
+    lo, hi = pts.min(0), pts.max(0)
+    return (lo + hi) / 2, float((hi - lo).max()) / 2
+
+
+def _cost_limits(ds, env_ids) -> tuple[float, float]:
+    """One cost colour range for a figure: the widest of the environments' own."""
+    return 0.0, max(layer_scale(ds.reader.cost_map(k), "cost").hi for k in set(env_ids))
+
+
+def _row(planner, ds, smp: dict, half_m: float, limits: tuple[float, float]) -> np.ndarray:
+    """[cost map crop with the predicted path and the start->goal pair | depth image with the
+    path projected | with bev input, the bird's-eye grid with the path]."""
+    env = ds.reader.envs[smp["env_id"]]
+    cm = ds.reader.cost_map(smp["env_id"])
+    centre, _ = _extent(smp)
+    sub = crop_window(cm, centre, half_m)
+    world, goal_w = smp["world"], smp["goal"]
+    threshold = getattr(planner.cfg, "collision_cost", None)
+    m = render_layer(sub, "cost", world, np.array([[world[0], goal_w]]), max_px=MAP_PX,
+                     min_px=MAP_PX, title=f"cost map, {2 * half_m:.0f} m square",
+                     limits=limits, threshold=threshold, path_ends=False)
+    item = smp["item"]
     h, w = ds.image_size or item["depth"].shape[1:]
-    camera = ds.camera(env_id, (h, w))
-    d = _depth_panel(item["depth"][0].numpy(), world, env.T_world_cam[frame], camera,
-                     planner.cfg.max_depth_m)
-    panels = [_fit(m, ROW_HEIGHT), _fit(d, ROW_HEIGHT)]
+    camera = ds.camera(smp["env_id"], (h, w))
+    panels = [m, _depth_panel(item["depth"][0].numpy(), world, env.T_world_cam[smp["frame"]],
+                              camera, planner.cfg.max_depth_m, m.shape[0])]
     if "bev" in item:
-        panels.append(_fit(_bev_panel(item["bev"].numpy(), ds.bev, p), ROW_HEIGHT))
-    text = (f"{env.name} frame {frame}: fear {float(fear[0]):.2f}, max cost "
-            f"{float(c.point_cost.max()):.2f}{' COLLIDES' if bool(c.collides[0]) else ''}")
-    return titled(np.hstack(panels), text)
+        panels.append(_bev_panel(item["bev"].numpy(), ds.bev, smp["path_base"], m.shape[0]))
+    height = max(p.shape[0] for p in panels)
+    thr = "" if threshold is None else f" (collision > {threshold:g})"
+    text = (f"{env.name} frame {smp['frame']}: fear {smp['fear']:.2f}, max cost on the path "
+            f"{smp['max_cost']:.2f}{thr}{' COLLIDES' if smp['collides'] else ''}")
+    return titled(np.hstack([pad_to(p, height, p.shape[1]) for p in panels]), text)
 
 
-def _crop(cm, lo: np.ndarray, hi: np.ndarray):
-    from ipmap.costmap import CostMap, Grid2D
+def _figure(planner, ds, samples: list[dict]) -> np.ndarray:
+    """Rows with one map scale, one cost colour range and one width."""
+    half = max(_extent(s)[1] for s in samples) + MARGIN_M
+    limits = _cost_limits(ds, [s["env_id"] for s in samples])
+    rows = [_row(planner, ds, s, half, limits) for s in samples]
+    w = max(r.shape[1] for r in rows)
+    return np.vstack([pad_to(r, r.shape[0], w) for r in rows])
 
-    g = cm.grid
-    i0 = np.clip(np.floor(g.world_to_cell(lo)).astype(int), 0, np.array(g.shape) - 1)
-    i1 = np.clip(np.ceil(g.world_to_cell(hi)).astype(int) + 1, i0 + 1, np.array(g.shape))
-    layers = {k: v[i0[0]:i1[0], i0[1]:i1[1]] for k, v in cm.layers.items()}
-    grid = Grid2D(g.origin_xy + i0 * g.resolution_m, g.resolution_m, tuple(int(v) for v in
-                                                                         (i1 - i0)))
-    return CostMap(grid, layers, frame=cm.frame)
+
+def draw_prediction(planner, ds, index: int) -> np.ndarray:
+    """One row: [cost map with the predicted path (blue) and start->goal pair | depth image
+    with the path projected (and its colour bar) | with bev input, the bird's-eye grid with
+    the path]."""
+    return _figure(planner, ds, [_predict(planner, ds, index)])
 
 
 def write_previews(planner, ds, out: Path, n: int) -> None:
-    """Rows for ``n`` evenly spaced samples of ``ds`` stacked into one PNG."""
+    """Rows for ``n`` evenly spaced samples of ``ds`` stacked into one PNG, all at one map
+    scale and one cost colour range."""
     picks = np.unique(np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(int))
     was_training = planner.net.training
     planner.net.eval()
     try:
-        rows = [draw_prediction(planner, ds, int(i)) for i in picks]
+        samples = [_predict(planner, ds, int(i)) for i in picks]
     finally:
         planner.net.train(was_training)
-    w = max(r.shape[1] for r in rows)
-    rows = [cv2.copyMakeBorder(r, 0, 0, 0, w - r.shape[1], cv2.BORDER_CONSTANT,
-                               value=(255, 255, 255)) for r in rows]
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_png(out, np.vstack(rows))
+    write_png(out, _figure(planner, ds, samples))
 
 
 __all__ = ["draw_prediction", "write_previews"]
