@@ -69,7 +69,8 @@ class LinearNorm:
     hi: float
 
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        return np.clip((np.asarray(v, np.float64) - self.lo) / (self.hi - self.lo), 0.0, 1.0)
+        v = _floats(v)
+        return np.clip((v - v.dtype.type(self.lo)) / v.dtype.type(self.hi - self.lo), 0, 1)
 
     def ticks(self) -> np.ndarray:
         """The ends, then round values between them (labels too close to an end are
@@ -91,17 +92,24 @@ class ThresholdNorm:
     gap: float = 0.08
 
     def __call__(self, v: np.ndarray) -> np.ndarray:
-        v = np.asarray(v, np.float64)
-        t = self.threshold
-        below = self.band * np.clip(v / t, 0.0, 1.0)
-        lv = np.log(np.clip(v, t, self.hi) / t) / math.log(self.hi / t)
-        return np.where(v <= t, below, self.band + self.gap + (1 - self.band - self.gap) * lv)
+        v = _floats(v)
+        f = v.dtype.type
+        t = f(self.threshold)
+        below = f(self.band) * np.clip(v / t, 0, 1)
+        lv = np.log(np.clip(v, t, f(self.hi)) / t) * f(1 / math.log(self.hi / self.threshold))
+        return np.where(v <= t, below, f(self.band + self.gap) + f(1 - self.band - self.gap) * lv)
 
     def ticks(self) -> np.ndarray:
         t = self.threshold
         above = [m * 10.0 ** e for e in range(-3, 6) for m in (1, 2, 5)]
         return np.array([0.0, t / 2, t] + [v for v in above if t * 1.5 < v < self.hi * 0.9]
                         + [self.hi])
+
+
+def _floats(v) -> np.ndarray:
+    """float32 arrays stay float32 (a map layer: half the memory traffic), others float64."""
+    v = np.asarray(v)
+    return v if v.dtype == np.float32 else v.astype(np.float64)
 
 
 @cache
@@ -114,8 +122,12 @@ def lut(cmap: int, reverse: bool = False) -> np.ndarray:
 
 
 def colours(lut_bgr: np.ndarray, frac: np.ndarray) -> np.ndarray:
-    """BGR colours of fractions in [0, 1] (one table look-up, no loop)."""
-    idx = np.clip(np.rint(np.asarray(frac) * 255), 0, 255).astype(np.intp)
+    """BGR colours of fractions in [0, 1] (NaN: undefined) by one table look-up."""
+    frac = np.asarray(frac)
+    idx = np.nan_to_num(np.clip(frac * frac.dtype.type(255) + frac.dtype.type(0.5), 0, 255))
+    idx = idx.astype(np.uint8)
+    if idx.ndim == 2:  # OpenCV's own look-up is much faster than numpy's gather on images
+        return cv2.applyColorMap(idx, np.ascontiguousarray(lut_bgr[:, None, :]))
     return lut_bgr[idx]
 
 
@@ -243,6 +255,7 @@ def layer_scale(cm: CostMap, layer: str, limits: tuple[float, float] | None = No
     sc.marks = list(style.marks(cm)) if style.marks else []
     if style.range == "threshold":
         t = threshold if threshold is not None else (sc.marks[0][0] if sc.marks else 1.0)
+        t = max(float(t), 1e-6)
         sc.marks = [(t, sc.marks[0][1] if sc.marks else "threshold")] + sc.marks[1:]
         if limits is not None:
             hi = limits[1]
@@ -294,10 +307,11 @@ def colorize(cm: CostMap, layer: str, scale: Scale) -> np.ndarray:
         for code, _, bgr in style.classes:
             img[arr == code] = bgr
         return img
-    a = arr.astype(np.float64)
+    a = arr if arr.dtype == np.float32 else arr.astype(np.float64)
     finite = np.isfinite(a)
-    img[:] = scale.bgr(np.where(finite, a, 0.0))
-    img[~finite] = OFF_MAP_BGR
+    img[:] = scale.bgr(a)
+    if not finite.all():
+        img[~finite] = OFF_MAP_BGR
     if style.ground_only and "occupancy" in cm.layers:
         occ = _to_image(cm.layer("occupancy"))
         img[occ == UNKNOWN] = UNKNOWN_BGR
@@ -366,15 +380,16 @@ def _fit_text(s: str, width: int, size: float) -> float:
     return size if w <= width else max(0.3, size * width / w)
 
 
-def describe(cm: CostMap) -> str:
-    """Title line: where the map comes from, its cell size and size."""
+def describe(cm: CostMap, short: bool = False) -> str:
+    """Title line: where the map comes from, its cell size and size (``short``: without the
+    source's path)."""
     src = cm.metadata.get("source") or {}
     where = src.get("path") or src.get("name") or ""
     if where:
         parts = Path(str(where)).parts
         where = os.path.join(*parts[-2:]) if len(parts) > 2 else str(where)
     kind = src.get("kind", "")
-    source = " ".join(s for s in (kind, where) if s) or "unknown source"
+    source = " ".join(s for s in (kind, "" if short else where) if s) or "unknown source"
     model = cm.setting("cost", "model")
     nx, ny = cm.grid.shape
     ex, ey = cm.grid.extent_m
@@ -529,8 +544,7 @@ def legend(height: int, scale: Scale, layer: str, north: bool = True) -> np.ndar
     x0, x1 = 10, 32
     top = y + (18 if scale.clipped_high else 0)
     bot = height - 12 - 26 * len(scale.swatches) - (18 if scale.clipped_low else 0)
-    if bot - top < 40:
-        bot = top + 40
+    bot = min(max(bot, top + 40), height - 2)  # a short column: the swatches may overlap
     n = bot - top
     frac = np.linspace(1.0, 0.0, n)
     if isinstance(scale.norm, ThresholdNorm):
@@ -611,7 +625,11 @@ def render_layer(cm: CostMap, layer: str = "cost", trajectory: np.ndarray | None
     canvas = np.full((H + 54, W, 3), 255, np.uint8)
     canvas[TITLE_PX:TITLE_PX + view.h, LEFT_PX:LEFT_PX + view.w] = img
     _axes(canvas, view, LEFT_PX, TITLE_PX)
-    titled_line(canvas, title if title is not None else f"{layer}: {describe(cm)}")
+    if title is None:
+        title = f"{layer}: {describe(cm)}"
+        if _fit_text(title, W - 16, 0.5) < 0.42:
+            title = f"{layer}: {describe(cm, short=True)}"
+    titled_line(canvas, title)
     yb = TITLE_PX + view.h + 50
     right = _scale_bar(canvas, view.px_per_m, LEFT_PX, yb, view.w)
     if drawn:
