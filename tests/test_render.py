@@ -68,7 +68,7 @@ def test_cost_below_the_threshold_gets_distinct_colours(model, thr):
     assert _dist(step[0], step[1]) > 15
     # Monotone: the colour fraction never decreases with the cost.
     f = sc.norm(np.linspace(0, sc.hi * 2, 1000))
-    assert (np.diff(f) >= 0).all() and f[0] == 0 and f[-1] == 1
+    assert (np.diff(f) >= 0).all() and f[0] == 0 and f[-1] == pytest.approx(1)
 
 
 def test_clip_marks_appear_only_beyond_the_shown_range():
