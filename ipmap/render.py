@@ -238,7 +238,7 @@ def layer_scale(cm: CostMap, layer: str, limits: tuple[float, float] | None = No
     sc = Scale(style)
     if style.classes is not None:
         return sc
-    arr = np.asarray(layer_array(cm, layer), np.float64)
+    arr = _floats(layer_array(cm, layer))
     ok = np.isfinite(arr)
     if style.ground_only and "occupancy" in cm.layers:
         occ = cm.layer("occupancy")
