@@ -182,3 +182,35 @@ def test_pairs_are_spread_along_the_trajectory():
     assert len(rows) >= arc[-1] / (1.5 * chord) - 2
     # Samples sharing a start: the look-ahead drawn varies (a random one of the five).
     assert len(np.unique(goal_frame[rows] - start[rows])) > 1
+
+
+def test_preview_rows_share_one_map_scale_and_width(demo_scene, tmp_path):
+    pytest.importorskip("torch", reason="torch is optional (pip install 'ipmap[train]')")
+    from types import SimpleNamespace
+
+    from ipmap.config import ExportConfig
+    from ipmap.cost_models import CostConfig
+    from ipmap.dataset import export_dataset
+    from ipmap.mapping import MapConfig
+    from ipmap.pipeline import build_map
+    from ipmap.train.config import TrainConfig
+    from ipmap.train.data import PlannerDataset
+    from ipmap.train.preview import _extent, _figure, _row, _sample
+
+    build_map(demo_scene, tmp_path / "map", map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
+    export_dataset(demo_scene, tmp_path / "map", tmp_path / "ds",
+                   cfg=ExportConfig(image_size=(45, 80)))
+    ds = PlannerDataset(tmp_path / "ds", split=None, image_size=(45, 80))
+    planner = SimpleNamespace(cfg=TrainConfig(collision_cost=1.0))
+    # A short and a long path (0.5 m and 6 m ahead): the old previews drew each row at its
+    # own scale and width.
+    samples = []
+    for i, length in ((0, 0.5), (len(ds) - 1, 6.0)):
+        path = np.column_stack([np.linspace(0, length, 20), np.zeros(20), np.zeros(20)])
+        samples.append(_sample(ds, i, ds[i], path, 0.1, 0.0, False))
+    half = max(_extent(s)[1] for s in samples) + 2.0
+    rows = [_row(planner, ds, s, half, (0.0, 30.0)) for s in samples]
+    assert rows[0].shape == rows[1].shape
+    assert half >= 2.0 + 6.0 / (2 * np.sqrt(2))  # the long path sets the square for both rows
+    fig = _figure(planner, ds, samples)
+    assert fig.shape == (2 * rows[0].shape[0], rows[0].shape[1], 3)

@@ -95,13 +95,19 @@ def _predict(planner, ds, index: int) -> dict:
     item = ds[index]
     batch = {k: v[None] for k, v in item.items()}
     path, fear, c = planner.run(batch)
+    return _sample(ds, index, item, path[0].cpu().numpy(), float(fear[0]),
+                   float(c.point_cost.max()), bool(c.collides[0]))
+
+
+def _sample(ds, index: int, item: dict, path_base: np.ndarray, fear: float, max_cost: float,
+            collides: bool) -> dict:
+    """What a row shows of sample ``index`` and a path (N, 3) in its planning frame."""
     T_wb = item["T_world_base"].numpy().astype(np.float64)
-    p = path[0].cpu().numpy().astype(np.float64)
+    p = np.asarray(path_base, np.float64)
     env_id, _, frame = ds.reader.locate(index)
     return {"item": item, "path_base": p, "world": p @ T_wb[:3, :3].T + T_wb[:3, 3],
             "goal": T_wb[:3, :3] @ item["goal"].numpy() + T_wb[:3, 3], "env_id": env_id,
-            "frame": frame, "fear": float(fear[0]), "max_cost": float(c.point_cost.max()),
-            "collides": bool(c.collides[0])}
+            "frame": frame, "fear": fear, "max_cost": max_cost, "collides": collides}
 
 
 def _extent(smp: dict) -> tuple[np.ndarray, float]:
