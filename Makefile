@@ -1,25 +1,36 @@
-# Two commands on a fresh machine: `make demo` and `make test`. Each sets up what it needs.
+# Two commands on a fresh machine: `make demo` and `make test`. Each sets up what it needs:
+# the demo only ipmap's core (quick), the tests everything (test tools, Ray, CPU torch).
 VENV ?= .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.ipmap-installed
+CORE := $(VENV)/.ipmap-core
+FULL := $(VENV)/.ipmap-full
 
-.PHONY: setup demo test lint bench clean
+.PHONY: setup setup-full demo test lint bench clean
 
-$(STAMP): pyproject.toml scripts/setup.sh
-	VENV=$(VENV) bash scripts/setup.sh
+$(CORE): pyproject.toml scripts/setup.sh
+	@VENV=$(VENV) bash scripts/setup.sh core
 
-setup: $(STAMP)
+$(FULL): pyproject.toml scripts/setup.sh
+	@VENV=$(VENV) bash scripts/setup.sh full
 
-demo: $(STAMP)
+setup: $(CORE)
+
+setup-full: $(FULL)
+
+demo: $(CORE)
 	$(VENV)/bin/ipmap demo -o demo_out
+	@echo
+	@echo "ipmap is installed in $(VENV). To type 'ipmap ...' as the README does, first run:"
+	@echo "    source $(VENV)/bin/activate"
+	@echo "(or call $(VENV)/bin/ipmap directly). Then, for example: ipmap --help"
 
-test: $(STAMP)
+test: $(FULL)
 	$(PY) -m pytest tests -p no:cacheprovider --durations=5
 
-lint: $(STAMP)
+lint: $(FULL)
 	$(VENV)/bin/ruff check ipmap cli tests bench examples
 
-bench: $(STAMP)
+bench: $(FULL)
 	$(PY) bench/bench_fusion.py --repeats 3
 	$(PY) bench/bench_bags.py
 	$(PY) bench/bench_costmap.py
@@ -27,4 +38,4 @@ bench: $(STAMP)
 	$(PY) bench/bench_project.py
 
 clean:
-	rm -rf demo_out .pytest_cache
+	rm -rf demo_out out .pytest_cache

@@ -1,12 +1,19 @@
 #!/usr/bin/env bash
-# Prepare a fresh machine: the system library open3d needs, a venv, ipmap and its test tools.
+# Prepare a fresh machine.  Usage: scripts/setup.sh core|full
+#   core: the system library open3d needs, a venv and ipmap with its core dependencies (what
+#         `make demo` and every command but train / predict / build --backend ray need)
+#   full: core, plus the test tools, Ray (IPMAP_RAY=0 leaves it out) and the CPU build of torch
+#         (IPMAP_TRAIN=0 leaves it out): what `make test` and CI need
+# pip's own output goes to $VENV/setup.log (its tail is printed when a step fails).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+LEVEL=${1:-core}
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
+case "$LEVEL" in core|full) ;; *) echo "usage: $0 core|full" >&2; exit 2 ;; esac
 
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
-    echo "setup: installing libusb-1.0-0 (needed to import open3d)"
+    echo "setup: installing libusb-1.0-0 (the system library open3d needs)"
     SUDO=""
     [ "$(id -u)" -ne 0 ] && SUDO="sudo"
     $SUDO apt-get update -qq
@@ -14,16 +21,45 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
 fi
 
 if [ ! -x "$VENV/bin/python" ]; then
+    echo "setup: creating the virtual environment $VENV"
     "$PYTHON" -m venv "$VENV"
 fi
-"$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-EXTRAS=dev
-# Ray for `ipmap build --backend ray` and its tests (IPMAP_RAY=0 leaves it out).
-[ "${IPMAP_RAY:-1}" = "1" ] && EXTRAS="dev,ray"
-"$VENV/bin/python" -m pip install -q -e ".[$EXTRAS]"
-if [ "${IPMAP_TRAIN:-1}" = "1" ] && [ -f ipmap/train/__init__.py ]; then
-    # The CPU build of torch; a bare 'torch' requirement would pull a multi-GB CUDA build.
-    "$VENV/bin/python" -m pip install -q "torch==2.13.0" || echo "setup: torch not installed (trainer tests will skip)"
+LOG="$VENV/setup.log"
+: >"$LOG"
+
+# Runs pip quietly, timing it; on failure shows what pip said.
+pip_step() {
+    local what=$1
+    shift
+    local t0=$SECONDS
+    echo "setup: $what"
+    if ! "$VENV/bin/python" -m pip install --no-input --progress-bar off "$@" >>"$LOG" 2>&1; then
+        echo "setup: failed: $what; the end of $LOG:" >&2
+        tail -n 25 "$LOG" >&2
+        return 1
+    fi
+    echo "setup:   done in $((SECONDS - t0)) s"
+}
+
+EXTRAS=""
+if [ "$LEVEL" = full ]; then
+    EXTRAS="dev"
+    # Ray for `ipmap build --backend ray` and its tests.
+    [ "${IPMAP_RAY:-1}" = "1" ] && EXTRAS="dev,ray"
 fi
-"$VENV/bin/python" -c "import open3d, cv2, h5py, rosbags" 
-touch "$VENV/.ipmap-installed"
+if [ -n "$EXTRAS" ]; then
+    pip_step "installing ipmap with [$EXTRAS] (editable)" -e ".[$EXTRAS]"
+else
+    pip_step "installing ipmap and its core dependencies (editable; numpy, scipy, open3d, \
+OpenCV, h5py, rosbags, ...)" -e .
+fi
+if [ "$LEVEL" = full ] && [ "${IPMAP_TRAIN:-1}" = "1" ] && [ -f ipmap/train/__init__.py ]; then
+    # The CPU build of torch; a bare 'torch' requirement would pull a multi-GB CUDA build.
+    pip_step "installing torch 2.13.0 (CPU) for ipmap train" "torch==2.13.0" \
+        || echo "setup: torch not installed (trainer tests will skip)"
+fi
+"$VENV/bin/python" -c "import open3d, cv2, h5py, rosbags"
+touch "$VENV/.ipmap-core"
+[ "$LEVEL" = full ] && touch "$VENV/.ipmap-full"
+echo "setup: $LEVEL set-up ready in $VENV (run commands as $VENV/bin/ipmap, or first: \
+source $VENV/bin/activate)"
