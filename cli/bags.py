@@ -12,9 +12,11 @@ from ipmap.extract import extract
 from ipmap.sources.rosbag import format_inspect, inspect_bag
 
 
-@click.command("inspect")
+@click.command("inspect", short_help="A bag's topics, TF tree and depth source.")
 @click.argument("bag", nargs=-1, required=True, type=click.Path(path_type=Path))
-@source_options
+# Only the options that choose what is read from a bag.
+@source_options(skip=("source_type", "iplanner_compat", "no_flat_ground", "stride", "max_frames",
+                      "min_translation", "min_rotation"))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @handle_errors
 def inspect_cmd(bag, as_json, **kw):
@@ -27,7 +29,7 @@ def inspect_cmd(bag, as_json, **kw):
         click.echo("\n".join(format_inspect(report)))
 
 
-@click.command("extract")
+@click.command("extract", short_help="Any source to an iPlanner CollectedData folder.")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
               help="iPlanner CollectedData folder to write.")

@@ -70,7 +70,7 @@ def _line(r: EnvResult) -> str:
     return f"{text}  {'; '.join(parts)}" if parts else text
 
 
-@click.command("build")
+@click.command("build", short_help="Every environment of a project file, in parallel.")
 @click.argument("project_file", type=click.Path(path_type=Path, dir_okay=False))
 @click.option("-j", "--jobs", type=int, default=None,
               help="Environments built at once (default: the number of cores).")

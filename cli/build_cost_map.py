@@ -9,9 +9,11 @@ import click
 
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
 from ipmap.config import FusionConfig, load_config_file
+from ipmap.cost_models import CostConfig
 from ipmap.errors import ConfigError
 from ipmap.mapping import MapConfig
 from ipmap.pipeline import MAP_SHORTHANDS, build_map, map_configs, map_sections
+from ipmap.terrain import TerrainConfig
 
 
 def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, FusionConfig | None]:
@@ -30,28 +32,46 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
     return map_configs(sections, origin)
 
 
-@click.command("build-cost-map")
+# The options default to None so that a config file can set them; their help shows the
+# defaults of the config classes, so the two cannot drift apart.
+_COST, _TER, _FUS = CostConfig(), TerrainConfig(), FusionConfig()
+
+
+def _D(value) -> str:  # noqa: N802 (reads like click's own "[default: ...]" suffix)
+    return f"  [default: {value}]"
+
+
+@click.command("build-cost-map", short_help="A recording or cloud to a cost map directory.")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
               help="Map directory (map.h5, cloud.ply, preview.png).")
 @click.option("--config", "config_file", type=click.Path(path_type=Path),
-              help="YAML/JSON config (sections terrain, cost, fusion); options override it.")
-@click.option("--resolution", type=float, help="Cell size, m (default 0.05).")
-@click.option("--robot-radius", type=float, help="Robot radius, m (default 0.3).")
-@click.option("--robot-height", type=float, help="Robot height, m (default 0.7).")
-@click.option("--obstacle-height", type=float, help="relative terrain: obstacle threshold, m.")
-@click.option("--clear-distance", type=float, help="Grid margin around the data, m (default 1).")
+              help="YAML/JSON config (sections terrain, cost, fusion; `ipmap config show map` "
+                   "prints them all); options override it.")
+@click.option("--resolution", type=float, help=f"Cell size, m.{_D(_COST.resolution_m)}")
+@click.option("--robot-radius", type=float, help=f"Robot radius, m.{_D(_COST.robot_radius_m)}")
+@click.option("--robot-height", type=float,
+              help=f"Points higher above ground are not obstacles, m.{_D(_TER.robot_height_m)}")
+@click.option("--obstacle-height", type=float,
+              help="relative terrain: points higher above ground are obstacles, m."
+                   f"{_D(_TER.obstacle_height_m)}")
+@click.option("--clear-distance", type=float,
+              help=f"Grid margin around the data, m.{_D(_COST.clear_distance_m)}")
 @click.option("--terrain", type=click.Choice(["absolute", "relative"]),
-              help="Terrain analysis (default relative).")
-@click.option("--cost-model", type=click.Choice(["iplanner", "esdf"]), help="Default esdf.")
+              help=f"Terrain analysis.{_D(_TER.mode)}")
+@click.option("--cost-model", type=click.Choice(["iplanner", "esdf"]),
+              help=f"esdf: smooth in the signed distance; iplanner: iPlanner's recipe."
+                   f"{_D(_COST.model)}")
 @click.option("--esdf-3d", is_flag=True, help="Also store the 3-D ESDF of the voxel grid.")
 @click.option("--iplanner-out", type=click.Path(path_type=Path),
               help="Also write an iPlanner TrainingData environment folder here.")
 @click.option("--name", default="tsdf1", show_default=True, help="iPlanner map name.")
 @click.option("--voxel-size", type=float,
-              help="Fusion voxel, m (default: resolution; 0.9 x resolution for iplanner).")
-@click.option("--min-depth", type=float, help="Fusion: discard depth below, m (default 0.2).")
-@click.option("--max-depth", type=float, help="Fusion: discard depth beyond, m (default 10).")
+              help="Fusion voxel, m.  [default: the resolution; 0.9 x it for iplanner]")
+@click.option("--min-depth", type=float,
+              help=f"Fusion: discard depth below, m.{_D(_FUS.min_depth_m)}")
+@click.option("--max-depth", type=float,
+              help=f"Fusion: discard depth beyond, m.{_D(_FUS.max_depth_m)}")
 @source_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors

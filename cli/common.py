@@ -41,13 +41,16 @@ def parse_extrinsic_option(text: str | None) -> tuple[float, ...] | str | None:
     return vals
 
 
-def source_options(f: Callable) -> Callable:
-    """Options every command that reads a SOURCE takes; they fill a SourceConfig."""
+def source_options(f: Callable | None = None, *, skip: tuple[str, ...] = ()) -> Callable:
+    """Options every command that reads a SOURCE takes; they fill a SourceConfig. ``skip``:
+    the parameter names of options that do not apply to a command (``source_config`` fills
+    in their defaults)."""
     opts = [
         click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes", "rosbag"]),
                      help="Force the source kind instead of auto-detecting it."),
         click.option("--intrinsics", metavar="FX,FY,CX,CY",
-                     help="Intrinsics for sources without them (TUM)."),
+                     help="Intrinsics for sources without them (TUM); overrides a bag's "
+                          "CameraInfo."),
         click.option("--iplanner-compat", is_flag=True,
                      help="iPlanner's own pose approximation (unrotated extrinsic, flat ground)."),
         click.option("--no-flat-ground", is_flag=True,
@@ -73,18 +76,32 @@ def source_options(f: Callable) -> Callable:
                      show_default=True,
                      help="Bags: match images to poses by header stamps or log times."),
         click.option("--max-frames", type=int, help="Use at most N frames."),
-        click.option("--min-translation", type=float, default=0.0,
+        click.option("--min-translation", type=float, default=0.0, show_default=True,
                      help="Keyframes: minimum camera motion, metres."),
-        click.option("--min-rotation", type=float, default=0.0,
+        click.option("--min-rotation", type=float, default=0.0, show_default=True,
                      help="Keyframes: minimum camera rotation, degrees."),
     ]
-    for opt in reversed(opts):
-        f = opt(f)
-    return f
+
+    def apply(g: Callable) -> Callable:
+        for opt in reversed(opts):
+            g = opt(g)
+        if skip:
+            g.__click_params__ = [p for p in g.__click_params__ if p.name not in skip]
+        return g
+
+    return apply if f is None else apply(f)
+
+
+def _source_option_defaults() -> dict:
+    """What a command given none of the source options receives for them."""
+    cmd = click.Command("defaults", params=source_options(lambda: None).__click_params__)
+    return dict(cmd.make_context("defaults", []).params)
 
 
 def source_config(kw: dict) -> SourceConfig:
     """Pop the source options out of a command's keyword arguments."""
+    for name, default in _source_option_defaults().items():
+        kw.setdefault(name, default)
     return SourceConfig(
         source_type=kw.pop("source_type"),
         intrinsics=parse_floats(kw.pop("intrinsics"), (4,), "--intrinsics"),

@@ -13,7 +13,7 @@ from ipmap.pipeline import fuse_source
 from ipmap.synth import write_demo_scene
 
 
-@click.command("demo")
+@click.command("demo", short_help="Synthetic garage through every pipeline stage.")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=Path("demo_out"),
               show_default=True, help="Output folder.")
 @click.option("--frames", type=int, default=300, show_default=True, help="Frames to render.")

@@ -19,7 +19,7 @@ from cli.common import (
 from ipmap.pipeline import fuse_source
 
 
-@click.command("fuse")
+@click.command("fuse", short_help="Depth frames to a fused world point cloud.")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
               help="Output PLY file.")

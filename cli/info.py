@@ -11,13 +11,17 @@ from cli.common import echo_summary, handle_errors, source_config, source_option
 from ipmap.info import describe
 
 
-@click.command("info")
+@click.command("info", short_help="What a recording, cloud, map or dataset holds.")
 @click.argument("path", type=click.Path(path_type=Path))
-@source_options
+# Frame selection is left out: info describes the whole recording.
+@source_options(skip=("stride", "max_frames", "min_translation", "min_rotation"))
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @handle_errors
 def info_cmd(path, as_json, **kw):
-    """Describe PATH: a source folder, a PLY cloud or a map directory."""
+    """Describe PATH: a recording (a source folder or a bag), a PLY cloud, a map directory or
+    a dataset (environments, frames, samples per split, image sizes, shards).
+
+    The source options apply when PATH is a recording."""
     cfg = source_config(kw)
     out = describe(path, cfg)
     if as_json:

@@ -17,6 +17,7 @@ def _register() -> None:
     from cli.bags import extract_cmd, inspect_cmd
     from cli.build import build_cmd
     from cli.build_cost_map import build_cost_map_cmd
+    from cli.config import config_cmd
     from cli.dataset import export_dataset_cmd, validate_cmd
     from cli.demo import demo_cmd
     from cli.fuse import fuse_cmd
@@ -24,8 +25,9 @@ def _register() -> None:
     from cli.render import render_cmd
     from cli.train import predict_cmd, train_cmd
 
-    for cmd in (build_cmd, build_cost_map_cmd, demo_cmd, export_dataset_cmd, extract_cmd, fuse_cmd,
-                info_cmd, inspect_cmd, predict_cmd, render_cmd, train_cmd, validate_cmd):
+    for cmd in (build_cmd, build_cost_map_cmd, config_cmd, demo_cmd, export_dataset_cmd,
+                extract_cmd, fuse_cmd, info_cmd, inspect_cmd, predict_cmd, render_cmd, train_cmd,
+                validate_cmd):
         cli.add_command(cmd)
 
 

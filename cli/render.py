@@ -11,14 +11,15 @@ from ipmap.costmap import CostMap
 from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write_png
 
 
-@click.command("render")
+@click.command("render", short_help="A map or dataset environment as a PNG.")
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="PNG file.")
 @click.option("--layer", type=click.Choice(["cost", "esdf", "occupancy", "height", "all",
                                             "esdf3d"]),
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
-@click.option("--max-px", type=int, default=1400, show_default=True, help="Largest image side.")
+@click.option("--max-px", type=int, default=1400, show_default=True,
+              help="Largest image side, pixels (single layers; the map is scaled to fit).")
 @click.option("--env", "env_name", help="Dataset: the environment to draw (with its trajectory "
                                         "and a sample of start/goal pairs).")
 @click.option("--pairs", "n_pairs", type=int, default=40, show_default=True,

@@ -10,12 +10,14 @@ from cli.common import echo_summary, handle_errors, progress
 from cli.dataset import parse_size
 
 
-@click.command("train")
+@click.command("train", short_help="Train a planner on a dataset (needs torch).")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
               help="Run directory (checkpoints, config, metrics.jsonl, previews/).")
-@click.option("--epochs", type=int, default=10, show_default=True)
-@click.option("--batch-size", type=int, default=16, show_default=True)
+@click.option("--epochs", type=int, default=10, show_default=True,
+              help="Passes over the training split.")
+@click.option("--batch-size", type=int, default=16, show_default=True,
+              help="Samples per optimisation step.")
 @click.option("--lr", type=float, default=1e-4, show_default=True, help="AdamW learning rate.")
 @click.option("--lr-schedule", type=click.Choice(["constant", "cosine"]), default="constant",
               show_default=True, help="cosine: decay to --lr-min-ratio x lr over the run.")
@@ -43,11 +45,12 @@ from cli.dataset import parse_size
 @click.option("--image-size", default="360x640", show_default=True, metavar="HxW",
               help="Network input size.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
-              show_default=True)
+              show_default=True, help="auto: CUDA when available, else the CPU.")
 @click.option("--workers", type=int, default=2, show_default=True, help="Loader processes.")
 @click.option("--max-steps", type=int, help="Stop after N optimisation steps.")
 @click.option("--max-seconds", type=float, help="Stop after this much training time.")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of the weights' initialisation, the sample order and augmentation.")
 @click.option("--resume", is_flag=True, help="Continue from OUTPUT/last.pt.")
 @click.option("--keypoints", type=int, default=5, show_default=True, help="Path key points.")
 @click.option("--encoder-width", type=int, default=64, show_default=True,
@@ -72,18 +75,18 @@ def train_cmd(dataset, output, image_size, **kw):
     echo_summary(f"trained: {output}", summary)
 
 
-@click.command("predict")
+@click.command("predict", short_help="Draw a trained planner's path on a sample.")
 @click.argument("run", type=click.Path(path_type=Path))
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--sample", "index", type=int, default=0, show_default=True,
               help="Sample index in the split.")
 @click.option("--split", type=click.Choice(["val", "train", "all"]), default="val",
-              show_default=True)
+              show_default=True, help="The split --sample counts in (all: both).")
 @click.option("--checkpoint", type=click.Choice(["best", "last"]), default="best",
-              show_default=True)
+              show_default=True, help="best: lowest validation loss; last: the latest epoch.")
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="PNG.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu",
-              show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True, help="auto: CUDA when available, else the CPU.")
 @handle_errors
 def predict_cmd(run, dataset, index, split, checkpoint, output, device):
     """Draw the planner of RUN on one sample of DATASET (map and depth views)."""

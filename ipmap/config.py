@@ -142,6 +142,8 @@ class ExportConfig:
             (0 < self.goal_distance_m[0] <= self.goal_distance_m[1],
              f"goal distances must be 0 < min <= max, got {self.goal_distance_m}"),
             (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
+            (0 < self.goal_max_bearing_deg <= 180,
+             f"goal max bearing must be in (0, 180] degrees, got {self.goal_max_bearing_deg}"),
             (self.format in ("hdf5", "iplanner"), f"format must be hdf5 or iplanner, got "
                                                   f"{self.format!r}"),
             (self.image_size is None or (len(self.image_size) == 2

@@ -41,6 +41,7 @@ class CostConfig:
     iplanner_outlier_neighbors: int = 50
     """iplanner: statistical outlier removal on the obstacle points."""
     iplanner_outlier_std: float = 2.0
+    """iplanner: the outlier removal's distance threshold, in standard deviations."""
     min_obstacle_points: int = 1
     """esdf: points an obstacle cell needs (raise on noisy data)."""
 

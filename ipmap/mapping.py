@@ -29,6 +29,7 @@ class MapConfig:
     esdf_3d_margin_m: float = 0.5
     """3-D ESDF volume = cloud bounds grown by this."""
     frame: str = "world"
+    """Name of the frame the map is expressed in (recorded in map.h5)."""
 
 
 def occupancy_grid(grid: Grid2D, obstacle_pts: np.ndarray, ground_pts: np.ndarray,

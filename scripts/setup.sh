@@ -12,7 +12,9 @@ VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 case "$LEVEL" in core|full) ;; *) echo "usage: $0 core|full" >&2; exit 2 ;; esac
 
-if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
+# Not grep -q: it would stop reading early, ldconfig would die of SIGPIPE, and pipefail would
+# then report the library missing when it is there.
+if ! ldconfig -p 2>/dev/null | grep 'libusb-1.0.so.0' >/dev/null; then
     echo "setup: installing libusb-1.0-0 (the system library open3d needs)"
     SUDO=""
     [ "$(id -u)" -ne 0 ] && SUDO="sudo"

@@ -12,6 +12,7 @@ class TrainConfig:
     epochs: int = 10
     """Passes over the training split."""
     batch_size: int = 16
+    """Samples per optimisation step."""
     lr: float = 1e-4
     """AdamW learning rate."""
     weight_decay: float = 1e-4
@@ -56,6 +57,7 @@ class TrainConfig:
     max_seconds: float | None = None
     """Stop after this much training time (a fixed compute budget)."""
     seed: int = 0
+    """Seed of the weights' initialisation, the sample order and augmentation."""
     resume: bool = False
     """Continue from RUN_DIR/last.pt."""
     keypoints: int = 5

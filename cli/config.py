@@ -1,0 +1,163 @@
+"""``ipmap config show``: every setting with its default and meaning, as a config file; and the
+``--config FILE`` merge (defaults <- file <- options given on the command line)."""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import re
+import textwrap
+from pathlib import Path
+from typing import Any
+
+import click
+
+from ipmap.config import ExportConfig, FusionConfig, apply_overrides, load_config_file
+
+WIDTH = 96
+
+
+@functools.cache
+def field_docs(cls: type) -> dict[str, str]:
+    """The attribute docstrings of a dataclass (the string literal after each field), read from
+    its source, so the documentation lives in one place: the config classes themselves."""
+    docs: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        try:
+            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        except (OSError, TypeError):  # no source (e.g. a frozen build): values without comments
+            continue
+        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
+        for stmt, nxt in zip(body, body[1:] + [None], strict=True):
+            if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[stmt.target.id] = nxt.value.value
+    return docs
+
+
+def _plain(doc: str) -> str:
+    """A docstring as one line of plain text (reST markup removed)."""
+    doc = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", doc)
+    return " ".join(doc.replace("``", "").split())
+
+
+def _value_line(name: str, value: Any) -> str:
+    import yaml
+
+    if isinstance(value, tuple):
+        value = list(value)
+    text = yaml.safe_dump(value, default_flow_style=True, width=10_000).strip()
+    if text.endswith("\n..."):  # how PyYAML ends a document holding one scalar
+        text = text[:-4].strip()
+    return f"{name}: {text}"
+
+
+def _fields_yaml(cfg: Any, indent: str = "", skip: tuple[str, ...] = (),
+                 commented: dict[str, str] | None = None) -> list[str]:
+    """One ``name: value`` line per field of ``cfg``, each after its docstring as comments.
+    ``commented``: fields written as a comment (left to the program), with the reason."""
+    docs = field_docs(type(cfg))
+    lines = []
+    for f in dataclasses.fields(cfg):
+        if f.name in skip:
+            continue
+        doc = _plain(docs.get(f.name, ""))
+        if commented and f.name in commented:
+            doc = f"{doc} {commented[f.name]}".strip()
+        lines += textwrap.wrap(doc, WIDTH - len(indent) - 2, initial_indent=f"{indent}# ",
+                               subsequent_indent=f"{indent}# ")
+        line = _value_line(f.name, getattr(cfg, f.name))
+        lines.append(f"{indent}# {line}" if commented and f.name in commented
+                     else f"{indent}{line}")
+    return lines
+
+
+def map_yaml() -> str:
+    from ipmap.mapping import MapConfig
+
+    cfg = MapConfig()
+    lines = ["# ipmap build-cost-map SOURCE -o MAP --config FILE: every map setting, with its",
+             "# default. Options given on the command line override the file; keep only what",
+             "# you change. The same sections go in a project file's defaults or environments.",
+             ""]
+    for name in ("terrain", "cost"):
+        sub = getattr(cfg, name)
+        lines += [f"{name}:", *_fields_yaml(sub, "  "), ""]
+    lines.append("fusion:")
+    lines += _fields_yaml(FusionConfig(), "  ", commented={
+        "voxel_size_m": "Left out, it follows the map: the cost resolution (0.9 x the "
+                        "resolution for the iplanner cost model)."})
+    lines += ["", "# The map itself:"]
+    lines += _fields_yaml(cfg, "", skip=("terrain", "cost"))
+    return "\n".join(lines) + "\n"
+
+
+def export_yaml() -> str:
+    lines = ["# ipmap export-dataset SOURCE --map MAP -o DATASET --config FILE: every export",
+             "# setting, with its default. Options given on the command line override the file;",
+             "# keep only what you change. A project file takes the same fields under export:.",
+             ""]
+    return "\n".join(lines + _fields_yaml(ExportConfig())) + "\n"
+
+
+def train_yaml() -> str:
+    from ipmap.train.config import TrainConfig
+
+    lines = ["# ipmap train: every training setting (the options of ipmap train, and what a run",
+             "# directory's config.json records), with its default.",
+             ""]
+    return "\n".join(lines + _fields_yaml(TrainConfig())) + "\n"
+
+
+SHOW = {"map": map_yaml, "export": export_yaml, "train": train_yaml}
+
+
+@click.group("config", short_help="Every setting with its default, as a config file.")
+def config_cmd() -> None:
+    """Settings files: 'ipmap config show [map|export|train]' prints every setting with its
+    default and meaning, in the form --config FILE reads."""
+
+
+@config_cmd.command("show", short_help="Print the default settings as commented YAML.")
+@click.argument("which", required=False, type=click.Choice(sorted(SHOW)))
+def show_cmd(which: str | None) -> None:
+    """Print every setting of WHICH (map: build-cost-map --config; export: export-dataset
+    --config; train) with its default, as YAML with each field's meaning as a comment. Without
+    WHICH, all three, as separate YAML documents.
+
+    \b
+    ipmap config show map > map.yaml       # edit, then: ipmap build-cost-map ... --config map.yaml
+    """
+    names = [which] if which else ["map", "export", "train"]
+    click.echo("---\n".join(SHOW[n]() for n in names), nl=False)
+
+
+def explicit_options(values: dict[str, Any], params: dict[str, str] | None = None
+                     ) -> dict[str, Any]:
+    """The entries of ``values`` (config field -> value) whose command-line option the user
+    actually gave; ``params`` maps a field to its option's parameter name where they differ."""
+    ctx = click.get_current_context()
+    params = params or {}
+    out = {}
+    for name, value in values.items():
+        source = ctx.get_parameter_source(params.get(name, name))
+        if source is not None and source != click.core.ParameterSource.DEFAULT:
+            out[name] = value
+    return out
+
+
+def config_from_file(cls: type, config_file: Path | None, given: dict[str, Any]) -> Any:
+    """``cls()`` <- the file's fields <- ``given`` (the options given on the command line)."""
+    cfg = cls()
+    if config_file is not None:
+        cfg = apply_overrides(cfg, load_config_file(config_file), str(config_file))
+    return dataclasses.replace(cfg, **given)
+
+
+__all__ = ["config_cmd", "config_from_file", "explicit_options", "export_yaml", "field_docs",
+           "map_yaml", "train_yaml"]
