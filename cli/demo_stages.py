@@ -12,6 +12,12 @@ from ipmap.pipeline import build_map
 from ipmap.render import render_layer, write_png
 
 
+#: The demo's second training set: goals drawn on the cost map 2-8 m ahead within 45 degrees
+#: of the heading (many behind obstacles), depth stored small so that training on a CPU is quick.
+TRAIN_EXPORT = ExportConfig(env_name="garage", goals="costmap", goal_distance_m=(2.0, 8.0),
+                            image_size=(96, 160), overwrite=True)
+
+
 def run_later_stages(output: Path, scene_dir: Path) -> None:
     summary = build_map(scene_dir, output / "map", iplanner_out=output / "iplanner_env",
                         progress_factory=progress)
@@ -28,3 +34,12 @@ def run_later_stages(output: Path, scene_dir: Path) -> None:
     write_png(output / "dataset_garage.png", render_layer(cm, "cost", traj, pairs))
     echo_summary(f"training set: {dataset} (start/goal pairs drawn in "
                  f"{output / 'dataset_garage.png'})", summary)
+    # Look-ahead goals lie on the driven path, so their straight lines are already free: a
+    # planner learns nothing from them. Goals sampled on the map often lie behind obstacles.
+    train_set = output / "dataset_costmap"
+    summary = export_dataset(scene_dir, output / "map", train_set, cfg=TRAIN_EXPORT,
+                             progress_factory=progress)
+    problems, _ = validate(train_set)
+    summary["validate"] = "ok" if not problems else "; ".join(problems)
+    echo_summary(f"training set with goals sampled on the map, for ipmap train: {train_set}",
+                 summary)
