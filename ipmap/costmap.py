@@ -116,6 +116,23 @@ class CostMap:
     def resolution_m(self) -> float:
         return self.grid.resolution_m
 
+    def __repr__(self) -> str:
+        # The dataclass default would print every array in full (millions of cells).
+        nx, ny = self.grid.shape
+        ex, ey = self.grid.extent_m
+        ox, oy = (float(v) for v in self.grid.origin_xy)
+        parts = [f"{nx}x{ny} cells at {self.grid.resolution_m:g} m ({ex:g} m x {ey:g} m)",
+                 f"origin ({ox:g}, {oy:g})", f"frame {self.frame!r}",
+                 f"layers [{', '.join(self.layers)}]"]
+        if self.esdf3d is not None:
+            parts.append(f"esdf3d {'x'.join(map(str, self.esdf3d.shape))}")
+        if self.trajectory_xyz is not None:
+            parts.append(f"trajectory {len(self.trajectory_xyz)} poses")
+        version = self.metadata.get("ipmap_version")
+        if version:
+            parts.append(f"ipmap {version}")
+        return f"CostMap({', '.join(parts)})"
+
     def setting(self, section: str, name: str, default=None):
         """A value of the map config that built this map (``terrain`` or ``cost`` section)."""
         return self.metadata.get("map_config", {}).get(section, {}).get(name, default)

@@ -415,6 +415,8 @@ class FusionResult:
     voxels_before_filter: int = 0
     seconds: float = 0.0
     peak_table_bytes: int = 0
+    tsdf: bool = False
+    """The points are a TSDF's extracted surface (one per voxel), not voxel centroids."""
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -426,12 +428,16 @@ class FusionResult:
 
     def summary(self) -> dict:
         lo, hi = self.bounds
+        if self.tsdf:
+            cloud = {"surface_points": int(len(self.points))}
+        else:
+            cloud = {"voxels": int(len(self.points)),
+                     "voxels_before_filter": int(self.voxels_before_filter)}
         return {
             "frames_used": self.frames_used,
             "frames_dropped": dict(self.dropped),
             "points_integrated": int(self.points_integrated),
-            "voxels": int(len(self.points)),
-            "voxels_before_filter": int(self.voxels_before_filter),
+            **cloud,
             "voxel_size_m": self.voxel_size_m,
             "bounds_min_m": [round(float(v), 4) for v in lo],
             "bounds_max_m": [round(float(v), 4) for v in hi],
@@ -637,7 +643,7 @@ def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None
         points=pts, counts=counts, voxel_size_m=cfg.voxel_size_m, voxel_coords=vox,
         frames_used=used,
         dropped=dropped, points_integrated=n_points, voxels_before_filter=len(pts),
-        seconds=time.perf_counter() - t0,
+        seconds=time.perf_counter() - t0, tsdf=True,
     )
 
 

@@ -153,6 +153,51 @@ def test_tum_needs_intrinsics(demo_scene, tmp_path):
     assert run_cli("info", d, "--intrinsics", "205.4696,205.4696,320.5,180.5").exit_code == 0
 
 
+# TUM's published calibrations (https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats),
+# typed from the page rather than taken from ipmap's table.
+TUM_PUBLISHED = {"freiburg1": (517.3, 516.5, 318.6, 255.3),
+                 "freiburg2": (520.9, 521.0, 325.1, 249.7),
+                 "freiburg3": (535.4, 539.2, 320.1, 247.6)}
+
+
+@pytest.mark.parametrize("name,camera", [("rgbd_dataset_freiburg1_xyz", "freiburg1"),
+                                         ("rgbd_dataset_freiburg2_desk", "freiburg2"),
+                                         ("fr3_long_office", "freiburg3")])
+def test_tum_published_calibration_from_the_folder_name(demo_scene, tmp_path, name, camera):
+    d = make_tum(demo_scene, tmp_path / name)
+    seq = open_source(d)
+    cam = seq.camera
+    assert (cam.fx, cam.fy, cam.cx, cam.cy) == pytest.approx(TUM_PUBLISHED[camera])
+    assert cam.depth_scale_m == pytest.approx(1 / 5000)
+    # the summary says which calibration was used
+    r = run_cli("info", d)
+    assert r.exit_code == 0, r.output
+    assert f"published {camera} calibration" in r.output
+    assert f"fx {TUM_PUBLISHED[camera][0]}" in r.output
+
+
+def test_tum_calibration_from_a_parent_folder(demo_scene, tmp_path):
+    d = make_tum(demo_scene, tmp_path / "freiburg2" / "desk")
+    assert open_source(d).camera.fx == pytest.approx(520.9)
+
+
+def test_tum_intrinsics_file_and_option_win_over_the_folder_name(demo_scene, tmp_path):
+    d = make_tum(demo_scene, tmp_path / "rgbd_dataset_freiburg1_room")
+    (d / "intrinsics.txt").write_text("600 601 320 240\n")
+    seq = open_source(d)
+    assert (seq.camera.fx, seq.camera.fy) == (600.0, 601.0)
+    assert any("intrinsics.txt" in n for n in seq.notes)
+    seq = open_source(d, SourceConfig(intrinsics=(500.0, 500.0, 300.0, 200.0)))
+    assert seq.camera.fx == 500.0 and "intrinsics: given" in seq.notes
+
+
+def test_tum_folder_names_that_name_no_camera(demo_scene, tmp_path):
+    from ipmap.sources.tum import freiburg_camera
+
+    for name in ("xfr1", "fr12", "freiburg4_x", "rgbd_freiburg1_fr2"):
+        assert freiburg_camera(tmp_path / name) is None, name
+
+
 # --- bad input: one line, non-zero exit, no output ----------------------------------------
 
 def _fuse_fails(src: Path, tmp_path: Path, *fragments: str):

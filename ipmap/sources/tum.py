@@ -66,6 +66,21 @@ def read_groundtruth(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return rows[:, 0], pose_matrix(rows[:, 1:4], q)
 
 
+#: ``freiburg1`` / ``fr1`` (TUM's long and short sequence names) as a word of a folder name.
+_FREIBURG = re.compile(r"(?:^|[^a-z0-9])(?:freiburg|fr)([123])(?![0-9])", re.IGNORECASE)
+
+
+def freiburg_camera(path: Path) -> str | None:
+    """``freiburgN`` when the folder's name (or, for a folder inside one, its parent's) names
+    one of TUM's three Kinects, as ``rgbd_dataset_freiburg1_xyz`` or ``fr2_desk`` do."""
+    path = path.resolve()
+    for name in (path.name, path.parent.name):
+        found = {m.group(1) for m in _FREIBURG.finditer(name)}
+        if len(found) == 1:
+            return f"freiburg{found.pop()}"
+    return None
+
+
 def resolve_intrinsics(path: Path, intrinsics: tuple[float, ...] | None) -> tuple[tuple, str]:
     if intrinsics is not None:
         if len(intrinsics) != 4:
@@ -81,9 +96,11 @@ def resolve_intrinsics(path: Path, intrinsics: tuple[float, ...] | None) -> tupl
             if flat.size in (9, 12, 16):
                 return intrinsics_from_numbers(flat), str(f)
             raise FormatError(f"{f}: expected fx fy cx cy or a 3x3 / 3x4 / 4x4 matrix")
-    match = re.search(r"freiburg[123]", path.resolve().name)
-    if match:
-        return FREIBURG_INTRINSICS[match.group(0)], f"published {match.group(0)} calibration"
+    camera = freiburg_camera(path)
+    if camera is not None:
+        k = FREIBURG_INTRINSICS[camera]
+        return k, (f"TUM's published {camera} calibration (fx {k[0]}, fy {k[1]}, cx {k[2]}, "
+                   f"cy {k[3]}; the folder name says {camera}; --intrinsics overrides it)")
     raise ConfigError(
         f"{path}: no intrinsics: pass --intrinsics fx,fy,cx,cy or add intrinsics.txt "
         f"(ROS default for a Kinect would be {','.join(map(str, ROS_DEFAULT_INTRINSICS))})"
