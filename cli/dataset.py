@@ -94,9 +94,15 @@ def export_dataset_cmd(source, map_dir, output, config_file, env_name, shard_fra
 @click.option("--json", "as_json", is_flag=True, help="Print the result as JSON.")
 @handle_errors
 def validate_cmd(path, as_json):
-    """Check a dataset (manifest, checksums, schema, shapes, indices, maps) or a map;
-    exit status 1 when anything is wrong."""
-    problems, summary = validate(path)
+    """Check a dataset (manifest, checksums, schema, shapes, indices, maps), a map, or an
+    iPlanner TrainingData folder (what its trainer reads); exit status 1 when anything is
+    wrong."""
+    from ipmap.dataset.validate_iplanner import looks_like_iplanner, validate_iplanner
+
+    if looks_like_iplanner(path) and not (path / "manifest.json").is_file():
+        problems, summary = validate_iplanner(path)
+    else:
+        problems, summary = validate(path)
     if as_json:
         click.echo(json.dumps({"ok": not problems, "problems": problems, **summary}, indent=1))
     elif problems:
