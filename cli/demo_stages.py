@@ -11,7 +11,6 @@ from ipmap.dataset.render import environment_overlay
 from ipmap.pipeline import build_map
 from ipmap.render import render_layer, write_png
 
-
 #: The demo's second training set: goals drawn on the cost map 2-8 m ahead within 45 degrees
 #: of the heading (many behind obstacles), depth stored small so that training on a CPU is quick.
 TRAIN_EXPORT = ExportConfig(env_name="garage", goals="costmap", goal_distance_m=(2.0, 8.0),
