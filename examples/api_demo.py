@@ -1,6 +1,6 @@
 """The Python API on the built-in synthetic scene: source -> cloud -> cost map -> image.
 
-    python examples/api_demo.py [OUT_DIR]
+    python examples/api_demo.py [OUT_DIR]      (default: out/api_demo)
 """
 
 from __future__ import annotations
@@ -41,4 +41,4 @@ def main(out: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]) if len(sys.argv) > 1 else Path("example_out"))
+    main(Path(sys.argv[1]) if len(sys.argv) > 1 else Path("out") / "api_demo")
