@@ -112,17 +112,36 @@ def test_invalid_depth_never_becomes_a_point(demo_scene):
 def test_memory_is_bounded_by_the_map(demo_scene):
     """Integrating the same frames again leaves the voxel table the same size."""
     seq = open_source(demo_scene, SourceConfig(max_frames=10))
-    cfg = FusionConfig()
-    integ = FrameIntegrator(seq.camera, cfg)
-    from ipmap.fusion import VoxelAccumulator
-
-    acc = VoxelAccumulator(cfg.voxel_size_m)
+    integ = FrameIntegrator(seq.camera, FusionConfig())
+    table = integ.new_table()
     sizes = []
     for _ in range(3):
         for f in seq.frames():
-            acc.add_reduction(integ.reduce(f.depth, f.T_world_cam))
-        sizes.append((acc.n_voxels, acc.nbytes()))
+            integ.integrate(table, f.depth, f.T_world_cam)
+        sizes.append((table.n_voxels, table.nbytes()))
     assert sizes[0] == sizes[1] == sizes[2]
+
+
+def test_voxel_table_grows_and_matches_unique():
+    """Points added in many small batches through several rehashes: the same voxels,
+    counts and sums as np.unique over all of them."""
+    from ipmap.fusion import VoxelTable
+
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-3.0, 3.0, (60_000, 3))
+    pts[::3] = pts[1::3][: len(pts[::3])]  # many voxels hit more than once
+    table = VoxelTable(0.05, reserve=500)
+    start_slots = table.keys.size
+    for batch in np.array_split(pts, 40):
+        table.add_points(batch)
+    assert table.keys.size > 4 * start_slots  # it did grow
+    got, counts, vox = table.centroids()
+    keys = pack_keys(np.floor(pts / 0.05).astype(np.int64))
+    uk, inv, ref_counts = np.unique(keys, return_inverse=True, return_counts=True)
+    np.testing.assert_array_equal(pack_keys(vox), uk)
+    np.testing.assert_array_equal(counts, ref_counts)
+    ref = np.stack([np.bincount(inv, weights=pts[:, i]) for i in range(3)], 1) / ref_counts[:, None]
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-12)
 
 
 def test_multiview_consistency_on_real_data():
@@ -174,34 +193,13 @@ def test_tsdf_mode_surface(demo_scene, tmp_path):
 
 
 def test_fusion_is_deterministic(demo_scene):
-    """Bit-identical for any number of workers, over several chunks and a partial one."""
-    from ipmap.fusion import CHUNK_FRAMES
-
-    seq = open_source(demo_scene, SourceConfig(max_frames=2 * CHUNK_FRAMES + 3))
+    """Bit-identical for any number of workers."""
+    seq = open_source(demo_scene, SourceConfig(max_frames=35))
     a = fuse(seq, workers=3)
     b = fuse(seq, workers=1)
     np.testing.assert_array_equal(a.points, b.points)
     np.testing.assert_array_equal(a.counts, b.counts)
     assert a.frames_used == b.frames_used == len(seq)
-
-
-def test_groups_respect_size_chunks_and_motion():
-    from ipmap.fusion import CHUNK_FRAMES, GROUP_FRAMES, group_frames
-
-    n = 3 * CHUNK_FRAMES + 5
-    T = np.tile(np.eye(4), (n, 1, 1))
-    T[:, 0, 3] = np.arange(n) * 0.01  # 1 cm per frame
-    T[30:, 1, 3] += 5.0  # a 5 m jump at frame 30
-    groups = group_frames(T, 0.05, motion_budget_vox=20)
-    assert groups[0][0] == 0 and groups[-1][1] == n
-    assert all(a[1] == b[0] for a, b in zip(groups, groups[1:], strict=False))
-    for start, stop in groups:
-        assert 0 < stop - start <= GROUP_FRAMES
-        assert start // CHUNK_FRAMES == (stop - 1) // CHUNK_FRAMES
-        offsets = T[start:stop, :3, 3] / 0.05 - np.floor(T[start, :3, 3] / 0.05)
-        assert np.abs(offsets).max() <= 20
-    assert any(start == 30 for start, _ in groups)
-    assert len(group_frames(T, 0.05, motion_budget_vox=1e9)) == 3 * CHUNK_FRAMES // GROUP_FRAMES + 2
 
 
 def test_fusion_with_jumping_cameras_matches_reference(demo_scene):
@@ -220,15 +218,6 @@ def test_fusion_with_jumping_cameras_matches_reference(demo_scene):
     assert abs(len(got) - len(uk)) <= 0.005 * len(uk)
     assert len(np.intersect1d(got, uk)) >= 0.995 * len(uk)
     assert res.points_integrated == counts.sum()
-
-
-def test_radix_argsort_is_a_stable_argsort():
-    from ipmap.fusion import _argsort_radix32
-
-    rng = np.random.default_rng(0)
-    for high in (1 << 12, 1 << 20, (1 << 31) - 1):  # many ties, some, almost none
-        keys = rng.integers(0, high, 5000).astype(np.int32)
-        np.testing.assert_array_equal(_argsort_radix32(keys), np.argsort(keys, kind="stable"))
 
 
 def test_folder_readers_pickle(demo_scene):

@@ -1,0 +1,153 @@
+"""Compiled fusion kernels (numba): one pass per pixel into an open-addressing voxel table.
+
+Imported only by :mod:`ipmap.fusion` when it fuses, so that ``import ipmap`` and the CLI's
+start-up never pay for numba. ``cache=True`` keeps the machine code on disk next to this file
+(or under ``NUMBA_CACHE_DIR``), so only the first run on a machine compiles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+#: Marks a free slot; packed keys are never negative (see ``ipmap.fusion.pack_keys``).
+EMPTY = -1
+_BITS = 21
+_OFFSET = float(1 << (_BITS - 1))
+#: Fibonacci hashing: the key times 2^64 / golden ratio, top bits as the slot.
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+
+
+@njit(cache=True, nogil=True)
+def _find(keys: np.ndarray, key: int, shift: np.uint64) -> int:
+    """Slot of ``key``, or ``-1 - slot`` of the free slot where it belongs (linear probing)."""
+    mask = keys.size - 1
+    i = np.int64((np.uint64(key) * _GOLDEN) >> shift)
+    while True:
+        k = keys[i]
+        if k == key:
+            return i
+        if k == EMPTY:
+            return -1 - i
+        i = (i + 1) & mask
+
+
+@njit(cache=True, nogil=True)
+def integrate_frame(depth, coef, s, lo, hi, keys, vals, state, row_keys, col_key, col_slot):
+    """Add every pixel of ``depth`` whose value lies in [lo, hi] to the voxel table.
+
+    A pixel (u, v) with value d lands at world coordinate d * (a_k u + b_k(v)) + t_k on axis k,
+    with ``coef[k] = (a_k, b_k(0), db_k/dv, t_k)``; its voxel is floor(w / s). Pixels of one
+    image row that fall in one voxel form a run whose point sum is a_k sum(u d) + b_k(v)
+    sum(d) + t_k n: the run adds that to its voxel's slot once. For integer depth the run
+    sums of d and u d are exact integers (below 2^53). The run's voxel is looked up in the
+    previous row's runs first (``col_key``/``col_slot``, per column), where neighbouring rows
+    mostly meet the same voxels, and in the hash table only otherwise.
+
+    ``state`` is (voxels used, hash shift); the caller keeps room for a whole frame of new
+    voxels. Returns the number of pixels added.
+    """
+    h, w = depth.shape
+    shift = np.uint64(state[1])
+    used = state[0]
+    a0, a1, a2 = coef[0, 0], coef[1, 0], coef[2, 0]
+    t0, t1, t2 = coef[0, 3], coef[1, 3], coef[2, 3]
+    n_added = 0
+    for u in range(w):
+        col_key[u] = EMPTY
+    for v in range(h):
+        b0 = coef[0, 1] + coef[0, 2] * v
+        b1 = coef[1, 1] + coef[1, 2] * v
+        b2 = coef[2, 1] + coef[2, 2] * v
+        row = depth[v]
+        # Keys of the row, branch-free so that it vectorises; coordinates are offset to be
+        # positive, where truncation is floor.
+        for u in range(w):
+            d = np.float64(row[u])
+            ok = d >= lo and d <= hi  # NaN fails both
+            if not ok:
+                d = 0.0
+            fu = np.float64(u)
+            ix = np.int64((d * (a0 * fu + b0) + t0) / s + _OFFSET)
+            iy = np.int64((d * (a1 * fu + b1) + t1) / s + _OFFSET)
+            iz = np.int64((d * (a2 * fu + b2) + t2) / s + _OFFSET)
+            key = (ix << 42) | (iy << 21) | iz
+            row_keys[u] = key if ok else EMPTY
+        u = 0
+        while u < w:
+            key = row_keys[u]
+            if key == EMPTY:
+                col_key[u] = EMPTY
+                u += 1
+                continue
+            u0 = u
+            sum_d = 0.0
+            sum_ud = 0.0
+            while u < w and row_keys[u] == key:
+                d = np.float64(row[u])
+                sum_d += d
+                sum_ud += d * u
+                u += 1
+            n = u - u0
+            if col_key[u0] == key:
+                slot = col_slot[u0]
+            else:
+                slot = _find(keys, key, shift)
+                if slot < 0:
+                    slot = -1 - slot
+                    keys[slot] = key
+                    used += 1
+            vals[slot, 0] += a0 * sum_ud + b0 * sum_d + t0 * n
+            vals[slot, 1] += a1 * sum_ud + b1 * sum_d + t1 * n
+            vals[slot, 2] += a2 * sum_ud + b2 * sum_d + t2 * n
+            vals[slot, 3] += n
+            n_added += n
+            for j in range(u0, u):
+                col_key[j] = key
+                col_slot[j] = slot
+    state[0] = used
+    return n_added
+
+
+@njit(cache=True, nogil=True)
+def add_points(keys, vals, state, point_keys, points):
+    """Add (N, 3) points with their packed voxel keys to the table (one slot per key)."""
+    shift = np.uint64(state[1])
+    used = state[0]
+    for i in range(point_keys.size):
+        slot = _find(keys, point_keys[i], shift)
+        if slot < 0:
+            slot = -1 - slot
+            keys[slot] = point_keys[i]
+            used += 1
+        for k in range(3):
+            vals[slot, k] += points[i, k]
+        vals[slot, 3] += 1.0
+    state[0] = used
+
+
+@njit(cache=True, nogil=True)
+def rehash(keys, vals, new_keys, new_vals, new_shift):
+    """Move every entry of the table (keys, vals) into the empty (new_keys, new_vals)."""
+    shift = np.uint64(new_shift)
+    for i in range(keys.size):
+        if keys[i] != EMPTY:
+            slot = -1 - _find(new_keys, keys[i], shift)
+            new_keys[slot] = keys[i]
+            for k in range(4):
+                new_vals[slot, k] = vals[i, k]
+
+
+@njit(cache=True, nogil=True)
+def compact(keys, vals, n):
+    """The n used entries of the table, in slot order: (keys (n,), vals (n, 4))."""
+    out_keys = np.empty(n, np.int64)
+    out_vals = np.empty((n, 4), np.float64)
+    j = 0
+    for i in range(keys.size):
+        if keys[i] != EMPTY:
+            out_keys[j] = keys[i]
+            for k in range(4):
+                out_vals[j, k] = vals[i, k]
+            j += 1
+    return out_keys, out_vals
