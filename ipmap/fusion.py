@@ -136,15 +136,13 @@ class FrameIntegrator:
         self._raw_range = (float(lo), float(hi))
         w = camera.width
         self._row_keys = np.empty(w, np.int64)
-        self._col_key = np.empty(w, np.int64)
-        self._col_slot = np.empty(w, np.int64)
 
     def new_table(self) -> VoxelTable:
         return VoxelTable(self.cfg.voxel_size_m, reserve=self.camera.width * self.camera.height)
 
     def _coefficients(self, T_world_cam: np.ndarray, scale: float) -> np.ndarray:
-        """(3, 4): per world axis k, (a_k, b_k(0), db_k/dv, t_k) such that the pixel (u, v)
-        with value d lies at d (a_k u + b_k(v)) + t_k (see ``integrate_frame``)."""
+        """(3, 4): per world axis k, (a_k, b_k, c_k, t_k) such that the pixel (u, v) with
+        value d lies at d (a_k u + b_k + c_k v) + t_k (see ``integrate_frame``)."""
         cam = self.camera
         T = np.asarray(T_world_cam, dtype=np.float64)
         R, t = T[:3, :3], T[:3, 3]
@@ -172,7 +170,7 @@ class FrameIntegrator:
         n = table._k.integrate_frame(
             np.ascontiguousarray(depth), self._coefficients(T_world_cam, scale),
             cfg.voxel_size_m, lo, hi, table.keys, table.vals, table.state,
-            self._row_keys, self._col_key, self._col_slot)
+            self._row_keys)
         table.points_added += n
         return n
 
