@@ -330,31 +330,81 @@ def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None
     )
 
 
+#: The header ipmap writes (as Open3D does, less its comment): x, y, z as little-endian doubles.
+_PLY_HEADER = ("ply\nformat binary_little_endian 1.0\ncomment written by ipmap\n"
+               "element vertex {n}\nproperty double x\nproperty double y\nproperty double z\n"
+               "end_header\n")
+
+
 def write_ply(path, points: np.ndarray) -> None:
-    """Write points as a binary PLY through Open3D, atomically (temp name, then rename)."""
+    """Write points as a binary PLY (x, y, z doubles), atomically (temp name, then rename).
+
+    Written directly from the array (no Open3D round trip): the bytes go out at the speed of
+    the disk."""
     import os
     from pathlib import Path
-
-    from ipmap._o3d import o3d as _load_o3d
-    o3d = _load_o3d()
 
     path = Path(path)
     if len(points) == 0:
         raise DataError(f"{path}: no points to write (all depth invalid or out of range?)")
+    pts = np.ascontiguousarray(points, dtype="<f8").reshape(-1, 3)
     tmp = temp_path(path, keep_suffix=True)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(_PLY_HEADER.format(n=len(pts)).encode("ascii"))
+            fh.write(memoryview(pts).cast("B"))
+        os.replace(tmp, path)
+    except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise DataError(f"{path}: Open3D could not write the PLY")
-    os.replace(tmp, path)
+        raise DataError(f"{path}: cannot write the PLY ({exc.strerror or exc})") from None
+
+
+def own_ply_layout(path) -> tuple[int, int] | None:
+    """(vertex count, data offset) of a PLY in exactly the layout :func:`write_ply` (or
+    Open3D) writes: one vertex element of x, y, z little-endian doubles, the data complete;
+    None for any other file."""
+    import os
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(512)
+    except OSError:
+        return None
+    end = head.find(b"end_header\n")
+    if end < 0:
+        return None
+    lines = [ln for ln in head[:end].decode("ascii", "replace").split("\n")
+             if ln and not ln.startswith("comment")]
+    want = ["ply", "format binary_little_endian 1.0", None, "property double x",
+            "property double y", "property double z"]
+    if len(lines) != len(want) or any(w is not None and ln != w
+                                      for ln, w in zip(lines, want, strict=True)):
+        return None
+    parts = lines[2].split()
+    if len(parts) != 3 or parts[:2] != ["element", "vertex"] or not parts[2].isdigit():
+        return None
+    n, offset = int(parts[2]), end + len(b"end_header\n")
+    if os.path.getsize(path) != offset + 24 * n:
+        return None  # truncated or trailing data: let Open3D's reader judge it
+    return n, offset
+
+
+def _read_own_ply(path) -> np.ndarray | None:
+    """The points of a PLY in :func:`own_ply_layout`, read without Open3D; else None."""
+    layout = own_ply_layout(path)
+    if layout is None:
+        return None
+    n, offset = layout
+    with open(path, "rb") as fh:
+        fh.seek(offset)
+        pts = np.fromfile(fh, dtype="<f8", count=3 * n)
+    return pts.reshape(n, 3).astype(np.float64, copy=False)
 
 
 def read_ply(path) -> np.ndarray:
-    """Points (N, 3) float64 of a PLY file; a clear error when unreadable or empty."""
+    """Points (N, 3) float64 of a PLY file; a clear error when unreadable or empty. Files
+    in ipmap's own layout are read directly, any other PLY through Open3D."""
     from pathlib import Path
-
-    from ipmap._o3d import o3d as _load_o3d
-    o3d = _load_o3d()
 
     from ipmap.errors import InputError
 
@@ -364,8 +414,12 @@ def read_ply(path) -> np.ndarray:
     with open(path, "rb") as fh:
         if fh.read(3) != b"ply":
             raise InputError(f"{path}: not a PLY file")
-    pcd = o3d.io.read_point_cloud(str(path), format="ply")
-    pts = np.asarray(pcd.points, dtype=np.float64)
+    pts = _read_own_ply(path)
+    if pts is None:
+        from ipmap._o3d import o3d as _load_o3d
+
+        pcd = _load_o3d().io.read_point_cloud(str(path), format="ply")
+        pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise InputError(f"{path}: PLY holds no points (or could not be parsed)")
     pts = pts[np.all(np.isfinite(pts), axis=1)]

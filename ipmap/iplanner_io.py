@@ -79,6 +79,39 @@ def format_list_line(values) -> str:
     return "[" + ", ".join(repr(float(v)) for v in values) + "]\n"
 
 
+def format_text_rows(values: np.ndarray) -> bytes:
+    """``values`` (1-D: one per line, or 2-D: one row per line) as the lines ``np.savetxt``
+    would write, but with the shortest of 15-17 significant digits that reads back exactly
+    (``np.loadtxt`` returns the same doubles), about 5x faster (compiled, see
+    ``ipmap._text_kernels``)."""
+    from ipmap import _text_kernels as K
+
+    a = np.asarray(values, dtype=np.float64)
+    a = np.ascontiguousarray(a.reshape(-1, 1) if a.ndim <= 1 else a.reshape(len(a), -1))
+    buf = np.empty(a.size * K.MAX_VALUE_BYTES + len(a), np.uint8)
+    n = K.format_rows(a, buf)
+    if n >= 0:
+        return buf[:n].tobytes()
+    # Values beyond 1e+-270 or subnormal: Python's repr (shortest exact) for every row.
+    return "".join(" ".join(map(repr, row)) + "\n" for row in a.tolist()).encode("ascii")
+
+
+def write_text_map(path: Path, values: np.ndarray, chunk_rows: int = 4096) -> None:
+    """Write a map for iPlanner's ``np.loadtxt`` (see :func:`format_text_rows`) through a
+    temporary file and a rename, a block of rows at a time (bounded memory)."""
+    path = Path(path)
+    a = np.asarray(values, dtype=np.float64)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as fh:
+            for start in range(0, max(len(a), 1), chunk_rows):
+                fh.write(format_text_rows(a[start:start + chunk_rows]) if len(a) else b"")
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
@@ -128,12 +161,64 @@ def write_pose_files(folder: Path, T_world_base: np.ndarray, T_base_cam: np.ndar
     write_text_atomic(folder / "depth_intrinsic.txt", format_list_line(K))
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def is_millimetre_png(path: str | os.PathLike, size: tuple[int, int]) -> bool:
+    """Whether ``path`` is a PNG of 16-bit grey pixels of ``size`` (width, height), from its
+    header alone: what iPlanner's depth folder holds, so it can be copied as bytes."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(26)
+    except OSError:
+        return False
+    if len(head) < 26 or head[:8] != _PNG_SIGNATURE or head[12:16] != b"IHDR":
+        return False
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    return (width, height) == tuple(size) and head[24] == 16 and head[25] == 0
+
+
+def _millimetre_png_files(seq) -> list[str] | None:
+    """The source files of ``seq``'s frames when every one is already a 16-bit millimetre
+    PNG that decodes to exactly what ipmap would write (no invalid-value remapping, scale
+    1 mm); None otherwise."""
+    from ipmap.depth_io import DepthFileReader
+
+    reader = seq.read_depth
+    if (not isinstance(reader, DepthFileReader) or reader.invalid_value is not None
+            or seq.camera.depth_scale_m != 0.001
+            or tuple(reader.size) != (seq.camera.width, seq.camera.height)):
+        return None
+    files = [reader.files[int(i)] for i in seq.source_indices]
+    if not all(f.lower().endswith(".png") and is_millimetre_png(f, reader.size) for f in files):
+        return None
+    return files
+
+
+def _link_or_copy(src: str | os.PathLike, dst: Path) -> None:
+    """Hard-link ``src`` as ``dst`` where the file system allows it, else copy the bytes.
+    (Output folders are replaced by renaming, never rewritten in place, so the link never
+    lets ipmap change the source.)"""
+    import shutil
+
+    try:
+        os.link(src, dst)
+    except OSError:
+        try:
+            shutil.copyfile(src, dst)
+        except OSError as exc:
+            raise InputError(f"{dst}: cannot copy {src} "
+                             f"({exc.strerror or exc})") from None
+
+
 def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
     """Write ``seq`` as the frame part of an iPlanner environment folder: ``depth/<i>.png``
     (mm), ``odom_ground_truth.txt``, ``camera_extrinsic.txt``, ``depth_intrinsic.txt`` (4x4).
 
     Base poses and extrinsic are written when the source knows them, otherwise the camera
-    poses with an identity extrinsic (iPlanner composes the two, so the camera is right)."""
+    poses with an identity extrinsic (iPlanner composes the two, so the camera is right).
+    Depth files that already are 16-bit millimetre PNGs are hard-linked (or copied), not
+    decoded and encoded again."""
     import cv2
 
     from ipmap.frames import ordered_map
@@ -144,15 +229,22 @@ def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
     T_base, T_ext = (seq.T_world_base, seq.T_base_cam) if with_base else (seq.T_world_cam,
                                                                          np.eye(4))
 
-    def write(item: tuple[int, np.ndarray]) -> None:
-        i, depth = item
-        path = folder / "depth" / f"{i}.png"
-        if not cv2.imwrite(str(path), depth_as_millimetres(depth, seq.camera)):
-            raise InputError(f"{path}: cannot write depth image")
+    files = _millimetre_png_files(seq)
+    if files is not None:
+        for i, src in enumerate(files):
+            _link_or_copy(src, folder / "depth" / f"{i}.png")
+            if progress is not None:
+                progress.update(1)
+    else:
+        def write(item: tuple[int, np.ndarray]) -> None:
+            i, depth = item
+            path = folder / "depth" / f"{i}.png"
+            if not cv2.imwrite(str(path), depth_as_millimetres(depth, seq.camera)):
+                raise InputError(f"{path}: cannot write depth image")
 
-    for _ in ordered_map(write, enumerate(seq.iter_depth()), workers, 2 * workers):
-        if progress is not None:
-            progress.update(1)
+        for _ in ordered_map(write, enumerate(seq.iter_depth()), workers, 2 * workers):
+            if progress is not None:
+                progress.update(1)
     write_pose_files(folder, T_base, T_ext, seq.camera, intrinsic_numbers=16)
     return {"frames": len(seq), "base_poses": "base" if with_base else
             "camera poses (identity extrinsic): the source has no base frame"}
@@ -190,22 +282,31 @@ class AtomicFolder:
 
 def write_training_folder(out: Path, seq, cost_map, cloud_points: np.ndarray,
                           map_points: np.ndarray, name: str = "tsdf1",
-                          clear_distance_m: float = 1.0, progress=None) -> Path:
+                          clear_distance_m: float = 1.0, progress=None,
+                          cloud_file: Path | None = None) -> Path:
     """Write an iPlanner TrainingData environment folder its trainer loads unchanged.
 
     ``seq`` gives depth images and poses (see :func:`write_frames`); ``cost_map`` gives the
-    cost and ground layers. The folder is assembled under a temporary name and renamed.
+    cost and ground layers. ``cloud_file``: a PLY already holding ``cloud_points`` (the
+    map's ``cloud.ply``), hard-linked or copied instead of written again when it is in
+    ipmap's own layout with as many points. The folder is assembled under a temporary name
+    and renamed.
     """
-    from ipmap.fusion import write_ply
+    from ipmap.fusion import own_ply_layout, write_ply
 
     with AtomicFolder(out) as tmp:
         for sub in ("data", "cloud", "params"):
             (tmp / "maps" / sub).mkdir(parents=True)
         write_frames(tmp, seq, progress)
-        write_ply(tmp / "cloud.ply", cloud_points)
-        np.savetxt(tmp / "maps" / "data" / f"{name}_map.txt", cost_map.layer("cost"))
-        np.savetxt(tmp / "maps" / "data" / f"{name}_ground.txt", cost_map.layer("ground_height"))
-        np.savetxt(tmp / "maps" / "cloud" / f"{name}_cloud.txt", map_points)
+        layout = own_ply_layout(cloud_file) if cloud_file is not None else None
+        if layout is not None and layout[0] == len(cloud_points):
+            _link_or_copy(cloud_file, tmp / "cloud.ply")
+        else:
+            write_ply(tmp / "cloud.ply", cloud_points)
+        write_text_map(tmp / "maps" / "data" / f"{name}_map.txt", cost_map.layer("cost"))
+        write_text_map(tmp / "maps" / "data" / f"{name}_ground.txt",
+                       cost_map.layer("ground_height"))
+        write_text_map(tmp / "maps" / "cloud" / f"{name}_cloud.txt", map_points)
         g = cost_map.grid
         (tmp / "maps" / "params" / f"{name}_param.txt").write_text(
             "".join(f"{v!r}\n" for v in (float(g.resolution_m), float(g.origin_xy[0]),

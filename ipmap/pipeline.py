@@ -218,7 +218,7 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
         occ_pts = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))]
         bar = progress_factory(len(seq), "iplanner folder") if progress_factory else None
         write_training_folder(Path(iplanner_out), seq, cm, points, occ_pts, name,
-                              map_cfg.cost.clear_distance_m, bar)
+                              map_cfg.cost.clear_distance_m, bar, cloud_file=cloud_path)
         if bar is not None:
             bar.close()
     notes = {"source_notes": seq.notes} if seq is not None else {}

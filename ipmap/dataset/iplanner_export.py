@@ -39,7 +39,8 @@ def export_iplanner(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str
     out_dir.mkdir(parents=True, exist_ok=True)
     bar = progress_factory(len(seq), f"iplanner {name}") if progress_factory else None
     try:
-        write_training_folder(env, seq, cm, points, map_points, "tsdf1", clear, bar)
+        write_training_folder(env, seq, cm, points, map_points, "tsdf1", clear, bar,
+                              cloud_file=cloud_file)
     finally:
         if bar is not None:
             bar.close()
