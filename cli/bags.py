@@ -8,8 +8,6 @@ from pathlib import Path
 import click
 
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
-from ipmap.extract import extract
-from ipmap.sources.rosbag import format_inspect, inspect_bag
 
 
 @click.command("inspect")
@@ -20,6 +18,8 @@ from ipmap.sources.rosbag import format_inspect, inspect_bag
 def inspect_cmd(bag, as_json, **kw):
     """List a bag's topics (types, counts, rates, span), its TF tree, and the depth, camera
     info and pose sources ipmap would use."""
+    from ipmap.sources.rosbag import format_inspect, inspect_bag
+
     report = inspect_bag(list(bag), source_config(kw))
     if as_json:
         click.echo(json.dumps(report, indent=1))
@@ -38,6 +38,8 @@ def inspect_cmd(bag, as_json, **kw):
 def extract_cmd(source, output, overwrite, as_json, **kw):
     """Write the synchronised frames of SOURCE (a bag, or any folder source) as an iPlanner
     CollectedData folder."""
+    from ipmap.extract import extract
+
     summary = extract(list(source) if len(source) > 1 else source[0], output,
                       source_config(kw), overwrite=overwrite, progress_factory=progress)
     echo_summary(f"extracted {summary['frames']} frames to {output}", summary, as_json)

@@ -7,13 +7,18 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from cli.common import handle_errors
-from ipmap.project import FAILED, EnvResult, build_project, load_project
-from ipmap.project.backends import BACKENDS
-from ipmap.project.build import check_dataset_owner, plan_project
+
+if TYPE_CHECKING:
+    from ipmap.project import EnvResult
+
+#: ipmap.project.backends.BACKENDS, spelled out: that module is slow to import and ``--help``
+#: must not be (tests/test_speed_paths.py checks that the two agree).
+BACKENDS = ("local", "inline", "ray")
 
 
 def default_jobs() -> int:
@@ -58,6 +63,8 @@ class ProjectProgress:
 
 
 def _line(r: EnvResult) -> str:
+    from ipmap.project import FAILED
+
     text = f"  {r.name:<24} {r.status:<9} {r.seconds:7.1f} s"
     if r.status == FAILED:
         return f"{text}  {r.error}"
@@ -90,6 +97,9 @@ def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_jso
     """Build every environment of PROJECT_FILE (YAML) and export them into one dataset,
     skipping environments whose inputs and settings did not change. Exit status 1 when any
     environment failed."""
+    from ipmap.project import build_project, load_project
+    from ipmap.project.build import check_dataset_owner, plan_project
+
     project = load_project(project_file)
     names = [n.strip() for item in only for n in item.split(",") if n.strip()]
     for n in names:

@@ -4,18 +4,23 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
-from ipmap.config import FusionConfig, load_config_file
-from ipmap.errors import ConfigError
-from ipmap.mapping import MapConfig
-from ipmap.pipeline import MAP_SHORTHANDS, build_map, map_configs, map_sections
+
+if TYPE_CHECKING:
+    from ipmap.config import FusionConfig
+    from ipmap.mapping import MapConfig
 
 
 def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, FusionConfig | None]:
     """Defaults <- config file (sections terrain / cost / fusion / top level) <- options."""
+    from ipmap.config import load_config_file
+    from ipmap.errors import ConfigError
+    from ipmap.pipeline import MAP_SHORTHANDS, map_configs, map_sections
+
     data = load_config_file(config_file) if config_file else {}
     origin = str(config_file)
     sections, rest = map_sections(data, origin)
@@ -57,6 +62,8 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
 @handle_errors
 def build_cost_map_cmd(source, output, config_file, iplanner_out, name, as_json, **kw):
     """Build the cost map of SOURCE (a recording or a fused .ply) into OUTPUT."""
+    from ipmap.pipeline import build_map
+
     map_cfg, fus_cfg = map_config_from(config_file, kw)
     src_cfg = source_config(kw)
     summary = build_map(list(source) if len(source) > 1 else source[0], output, src_cfg, fus_cfg,

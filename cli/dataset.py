@@ -9,8 +9,6 @@ from pathlib import Path
 import click
 
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
-from ipmap.config import ExportConfig
-from ipmap.dataset import export_dataset, validate
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -56,6 +54,9 @@ def export_dataset_cmd(source, map_dir, output, env_name, shard_frames, compress
                        val_fraction, split_by, segment_frames, seed, image_size, fmt,
                        overwrite, as_json, **kw):
     """Export SOURCE with its cost map as one environment of the training set OUTPUT."""
+    from ipmap.config import ExportConfig
+    from ipmap.dataset import export_dataset
+
     cfg = ExportConfig(env_name=env_name, shard_frames=shard_frames, compression=compression,
                        goals=goals, val_fraction=val_fraction, split_by=split_by,
                        segment_frames=segment_frames, seed=seed,
@@ -73,6 +74,8 @@ def export_dataset_cmd(source, map_dir, output, env_name, shard_frames, compress
 def validate_cmd(path, as_json):
     """Check a dataset (manifest, checksums, schema, shapes, indices, maps) or a map;
     exit status 1 when anything is wrong."""
+    from ipmap.dataset import validate
+
     problems, summary = validate(path)
     if as_json:
         click.echo(json.dumps({"ok": not problems, "problems": problems, **summary}, indent=1))

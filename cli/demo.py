@@ -8,9 +8,6 @@ from pathlib import Path
 import click
 
 from cli.common import echo_summary, handle_errors, progress
-from ipmap.config import FusionConfig
-from ipmap.pipeline import fuse_source
-from ipmap.synth import write_demo_scene
 
 
 @click.command("demo")
@@ -22,6 +19,10 @@ from ipmap.synth import write_demo_scene
 @handle_errors
 def demo_cmd(output: Path, frames: int, seed: int, ramp: bool):
     """Render a synthetic garage (known geometry) and run the pipeline on it."""
+    from ipmap.config import FusionConfig
+    from ipmap.pipeline import fuse_source
+    from ipmap.synth import write_demo_scene
+
     t0 = time.perf_counter()
     scene_dir = output / "scene"
     bar = progress(frames, "render")

@@ -16,7 +16,6 @@ from cli.common import (
     source_config,
     source_options,
 )
-from ipmap.pipeline import fuse_source
 
 
 @click.command("fuse")
@@ -29,6 +28,8 @@ from ipmap.pipeline import fuse_source
 @handle_errors
 def fuse_cmd(source, output, as_json, **kw):
     """Fuse depth frames of SOURCE into a world point cloud (one point per voxel)."""
+    from ipmap.pipeline import fuse_source
+
     src_cfg = source_config(kw)
     fus_cfg = fusion_config(kw)
     result, seq = fuse_source(list(source) if len(source) > 1 else source[0], output,

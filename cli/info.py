@@ -8,7 +8,6 @@ from pathlib import Path
 import click
 
 from cli.common import echo_summary, handle_errors, source_config, source_options
-from ipmap.info import describe
 
 
 @click.command("info")
@@ -18,6 +17,8 @@ from ipmap.info import describe
 @handle_errors
 def info_cmd(path, as_json, **kw):
     """Describe PATH: a source folder, a PLY cloud or a map directory."""
+    from ipmap.info import describe
+
     cfg = source_config(kw)
     out = describe(path, cfg)
     if as_json:

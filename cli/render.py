@@ -7,8 +7,6 @@ from pathlib import Path
 import click
 
 from cli.common import handle_errors
-from ipmap.costmap import CostMap
-from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write_png
 
 
 @click.command("render")
@@ -28,6 +26,9 @@ def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: i
                env_name: str | None, n_pairs: int):
     """Render the map in PATH (a map directory, map.h5, or a dataset with --env) top-down,
     north up."""
+    from ipmap.costmap import CostMap
+    from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write_png
+
     pairs = None
     if (path / "manifest.json").is_file():
         from ipmap.dataset.render import environment_overlay

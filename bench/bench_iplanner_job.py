@@ -1,0 +1,173 @@
+"""The user's iPlanner job, timed against decoding its own PNGs in the same run.
+
+Renders (or reuses) a synthetic 300-frame 640x360 CollectedData folder (``ipmap.synth``), then
+alternates, ``--repeats`` times:
+
+- decoding its depth PNGs with OpenCV in this process (one thread): the yardstick;
+- the whole job from the command line, start-up included, in a fresh process:
+  ``ipmap build-cost-map SRC -o MAP --cost-model iplanner --terrain absolute --iplanner-out OUT``
+  (fresh output folders each time, so nothing is reused), with that process's peak RSS;
+- the same job stage by stage through the Python API in another fresh process: imports,
+  fuse (with the PLY), map (cost map, map.h5, preview), writes (the TrainingData folder).
+
+Prints seconds and ratios to the decode time of the same repeat, medians over repeats, and
+peak memory. iPlanner's own ``data_generation.py`` took about 22-26x the decode time on the
+machine of issue 15; 10x faster than iPlanner means <= 2.5x decode.
+
+    python bench/bench_iplanner_job.py [--frames 300] [--repeats 3] [--workdir /tmp/ipmap-bench]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+
+ROOT = Path(__file__).resolve().parents[1]
+JOB_ARGS = ["--cost-model", "iplanner", "--terrain", "absolute"]
+
+
+def decode_only(folder: Path, n: int) -> float:
+    t0 = time.perf_counter()
+    for i in range(n):
+        cv2.imread(str(folder / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
+    return time.perf_counter() - t0
+
+
+def cli_child(args: list[str]) -> None:
+    """Run the ipmap command line in this process; print seconds and peak RSS (MB)."""
+    import resource
+
+    t0 = time.perf_counter()
+    sys.argv = ["ipmap", *args]
+    code = 0
+    try:
+        from cli.main import main
+
+        main()
+    except SystemExit as exc:
+        code = exc.code or 0
+    print(json.dumps({"seconds": time.perf_counter() - t0, "exit": code,
+                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def stages_child(src: str, map_dir: str, out: str) -> None:
+    """The job's stages through the API, as ``build_map`` runs them, each timed."""
+    import resource
+
+    t0 = time.perf_counter()
+    import numpy as np
+
+    from ipmap.config import SourceConfig, to_dict
+    from ipmap.cost_models import CostConfig
+    from ipmap.iplanner_io import write_training_folder
+    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.pipeline import default_fusion_config, fuse_source
+    from ipmap.render import render_panel, write_png
+    from ipmap.sources import open_source
+    from ipmap.terrain import TerrainConfig
+
+    times = {"imports": time.perf_counter() - t0}
+    map_cfg = MapConfig(terrain=TerrainConfig(mode="absolute"), cost=CostConfig(model="iplanner"))
+    fus_cfg = default_fusion_config(map_cfg)
+    t = time.perf_counter()
+    seq = open_source(src, SourceConfig())
+    cloud = Path(map_dir) / "cloud.ply"
+    Path(map_dir).mkdir(parents=True, exist_ok=True)
+    result, _ = fuse_source(src, cloud, SourceConfig(), fus_cfg, seq=seq)
+    times["fuse"] = time.perf_counter() - t
+    t = time.perf_counter()
+    traj = seq.T_world_cam[:, :3, 3]
+    cm, _ = build_cost_map(result.points, map_cfg, base_heights=seq.T_world_base[:, 2, 3],
+                           trajectory_xyz=traj,
+                           metadata={"source": seq.describe(), "fusion_config": to_dict(fus_cfg)})
+    cm.save(Path(map_dir) / "map.h5")
+    write_png(Path(map_dir) / "preview.png", render_panel(cm, trajectory=traj))
+    times["map"] = time.perf_counter() - t
+    t = time.perf_counter()
+    pts = result.points
+    occ = pts[np.isin(cm.lookup("occupancy", pts[:, :2], outside=-1), (0, 1))]
+    write_training_folder(Path(out), seq, cm, pts, occ, "tsdf1",
+                          map_cfg.cost.clear_distance_m, cloud_file=cloud)
+    times["writes"] = time.perf_counter() - t
+    times["total"] = time.perf_counter() - t0
+    print(json.dumps({**times, "voxels": len(pts), "map_cells": int(cm.grid.shape[0]
+                                                                     * cm.grid.shape[1]),
+                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+
+
+def run_child(*args: str) -> dict:
+    out = subprocess.run([sys.executable, __file__, *args], check=True, capture_output=True,
+                         text=True, cwd=ROOT).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
+    ap.add_argument("--cli-child", nargs=argparse.REMAINDER)
+    ap.add_argument("--stages-child", nargs=3)
+    args = ap.parse_args()
+    if args.cli_child is not None:
+        cli_child(args.cli_child)
+        return
+    if args.stages_child:
+        stages_child(*args.stages_child)
+        return
+    from ipmap.synth import write_demo_scene
+
+    folder = args.workdir / f"garage_{args.frames}"
+    if not (folder / "depth" / f"{args.frames - 1}.png").is_file():
+        print(f"rendering {args.frames} frames into {folder} ...", flush=True)
+        write_demo_scene(folder, seed=0, n_frames=args.frames)
+    n = args.frames
+    decode_only(folder, n)  # warm the page cache
+    scratch = args.workdir / "job"
+    rows = []
+    for rep in range(args.repeats):
+        shutil.rmtree(scratch, ignore_errors=True)
+        scratch.mkdir(parents=True)
+        t_decode = decode_only(folder, n)
+        job = run_child("--cli-child", "build-cost-map", str(folder), "-o", str(scratch / "map"),
+                        *JOB_ARGS, "--iplanner-out", str(scratch / "TrainingData" / "env"),
+                        "--json")
+        if job["exit"]:
+            sys.exit(f"build-cost-map failed with exit status {job['exit']}")
+        stages = run_child("--stages-child", str(folder), str(scratch / "map2"),
+                           str(scratch / "TrainingData2" / "env"))
+        rows.append((t_decode, job, stages))
+        print(f"run {rep + 1}: decode {t_decode:.2f} s; job {job['seconds']:.2f} s "
+              f"({job['seconds'] / t_decode:.2f}x), peak {job['peak_rss_mb']:.0f} MB; stages "
+              + ", ".join(f"{k} {stages[k]:.2f} s ({stages[k] / t_decode:.2f}x)"
+                          for k in ("imports", "fuse", "map", "writes")), flush=True)
+    shutil.rmtree(scratch, ignore_errors=True)
+
+    def med(values: list[float]) -> str:
+        return (f"{statistics.median(values):.2f} (range {min(values):.2f}-{max(values):.2f})"
+                if len(values) > 1 else f"{values[0]:.2f}")
+
+    t_dec = [r[0] for r in rows]
+    print(f"\n{n} frames 640x360, {rows[-1][2]['voxels'] / 1e6:.2f} M voxels, "
+          f"{rows[-1][2]['map_cells'] / 1e6:.2f} M map cells")
+    print(f"decode PNGs only (OpenCV, 1 thread): {med(t_dec)} s")
+    job_ratios = [r[1]["seconds"] / r[0] for r in rows]
+    print(f"whole job (CLI, start-up included) / decode: {med(job_ratios)}; "
+          f"{med([r[1]['seconds'] for r in rows])} s")
+    for k in ("imports", "fuse", "map", "writes"):
+        print(f"  {k:<8} / decode: {med([r[2][k] / r[0] for r in rows])}; "
+              f"{med([r[2][k] for r in rows])} s")
+    print(f"peak RSS: job {max(r[1]['peak_rss_mb'] for r in rows):.0f} MB, "
+          f"stages {max(r[2]['peak_rss_mb'] for r in rows):.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
