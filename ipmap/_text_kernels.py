@@ -2,10 +2,10 @@
 
 Each value is written with 17 correctly rounded significant digits, or 15 or 16 where those
 are as close (trailing zeros dropped), which any correctly rounding parser (``np.loadtxt``,
-``float``) reads back to the very same double. The digits come from the value times 10^k in double-double arithmetic (Dekker's exact
-product, no FMA needed), with 10^k itself as a double-double from exact rationals; the error
-is below 1e-14 of the last digit. Values beyond 1e+-270 (and subnormals) are left to
-Python's ``repr`` (the caller's fallback).
+``float``) reads back to the very same double. The digits come from the value times 10^k in
+double-double arithmetic (Dekker's exact product, no FMA needed), with 10^k itself as a
+double-double from exact rationals; the error is below 1e-14 of the last digit. Values
+beyond 1e+-270 (and subnormals) are left to Python's ``repr`` (the caller's fallback).
 Imported lazily: numba is slow to import.
 """
 

@@ -92,16 +92,14 @@ def iplanner_grid(obstacle_xy: np.ndarray, cfg: CostConfig) -> Grid2D:
 
 
 def iplanner_prepare_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.ndarray:
-    """Step 1's obstacle filtering: Open3D voxel downsampling, then statistical outliers."""
-    from ipmap._o3d import o3d as _load_o3d
-    o3d = _load_o3d()
+    """Step 1's obstacle filtering: Open3D's voxel downsampling, then its statistical
+    outlier removal (re-implemented in ipmap.fusion: importing Open3D costs more than both)."""
+    from ipmap.fusion import remove_outliers, voxel_down_sample
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obstacle_pts.astype(np.float64)))
-    pcd = pcd.voxel_down_sample(cfg.resolution_m)
-    if len(pcd.points) > cfg.iplanner_outlier_neighbors:
-        pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=cfg.iplanner_outlier_neighbors,
-                                                std_ratio=cfg.iplanner_outlier_std)
-    return np.asarray(pcd.points)
+    pts = voxel_down_sample(obstacle_pts, cfg.resolution_m)
+    if len(pts) > cfg.iplanner_outlier_neighbors:
+        pts = pts[remove_outliers(pts, cfg.iplanner_outlier_neighbors, cfg.iplanner_outlier_std)]
+    return pts
 
 
 def iplanner_cost(obstacle_pts: np.ndarray, free_pts: np.ndarray, cfg: CostConfig,

@@ -269,14 +269,47 @@ def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | No
         seconds=time.perf_counter() - t0, peak_table_bytes=peak,
     )
 
-def remove_outliers(pts: np.ndarray, nb_neighbors: int, std_ratio: float) -> np.ndarray:
-    """Indices of the points Open3D's statistical outlier removal keeps."""
-    from ipmap._o3d import o3d as _load_o3d
-    o3d = _load_o3d()
+def remove_outliers(pts: np.ndarray, nb_neighbors: int, std_ratio: float,
+                    chunk: int = 16_384) -> np.ndarray:
+    """Indices (increasing) of the points Open3D's statistical outlier removal keeps: those
+    whose mean distance to their ``nb_neighbors`` nearest points (the point itself among
+    them) is positive and below the mean of those distances plus ``std_ratio`` sample
+    standard deviations. scipy's KD-tree, queried a chunk of points at a time (bounded
+    memory), instead of importing Open3D for it."""
+    from scipy.spatial import cKDTree
 
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-    _, idx = pcd.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
-    return np.asarray(idx, dtype=np.int64)
+    pts = np.asarray(pts, dtype=np.float64)
+    k = min(int(nb_neighbors), len(pts))
+    if k <= 0:
+        return np.arange(len(pts))
+    tree = cKDTree(pts)
+    avg = np.empty(len(pts))
+    for start in range(0, len(pts), chunk):
+        dist, _ = tree.query(pts[start:start + chunk], k=k)
+        avg[start:start + chunk] = dist.reshape(len(dist), -1).mean(axis=1)
+    valid = avg > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        return np.empty(0, np.int64)
+    mean = avg[valid].sum() / n_valid
+    std = np.sqrt(((avg[valid] - mean) ** 2).sum() / (n_valid - 1)) if n_valid > 1 else 0.0
+    return np.flatnonzero(valid & (avg < mean + std_ratio * std))
+
+
+def voxel_down_sample(pts: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Open3D's ``voxel_down_sample``: the mean of the points in each voxel of a grid whose
+    corner is half a voxel below the cloud's minimum (same sums in the same order, so the
+    same means), in voxel order rather than Open3D's hash order."""
+    pts = np.asarray(pts, dtype=np.float64)
+    if len(pts) == 0:
+        return pts.reshape(0, 3)
+    lo = pts.min(axis=0) - voxel_size_m * 0.5
+    vox = np.floor((pts - lo) / voxel_size_m).astype(np.int64)
+    _, inverse, counts = np.unique(pack_keys(vox), return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.stack([np.bincount(inverse, weights=pts[:, k], minlength=len(counts))
+                     for k in range(3)], axis=1)
+    return sums / counts[:, None]
 
 
 def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None) -> FusionResult:

@@ -163,3 +163,23 @@ def test_ply_is_binary_exact_and_reused_for_the_training_folder(demo_scene, tmp_
     first, second = tmp_path / "map" / "cloud.ply", tmp_path / "td" / "env" / "cloud.ply"
     assert first.read_bytes() == second.read_bytes()
     np.testing.assert_array_equal(read_ply(second), read_ply(first))
+
+
+def test_downsampling_and_outliers_match_open3d():
+    """ipmap's voxel downsampling and statistical outlier removal keep what Open3D's keep."""
+    import open3d as o3d
+
+    from ipmap.fusion import remove_outliers, voxel_down_sample
+
+    rng = np.random.default_rng(3)
+    pts = np.vstack([rng.normal(size=(4000, 3)) * [2.0, 1.0, 0.3],
+                     rng.uniform(-30, 30, (40, 3))])  # a blob and scattered outliers
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    ref = np.asarray(pcd.voxel_down_sample(0.1).points)
+    ours = voxel_down_sample(pts, 0.1)
+    assert ours.shape == ref.shape
+    np.testing.assert_array_equal(ours[np.lexsort(ours.T)], ref[np.lexsort(ref.T)])  # bit for bit
+    _, kept = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.0)
+    mine = remove_outliers(pts, 20, 2.0)
+    np.testing.assert_array_equal(mine, np.asarray(kept))
+    assert len(mine) < len(pts) - 20
