@@ -40,7 +40,7 @@ _P10_HI, _P10_LO = _powers_of_ten()
 _SPLIT = 134217729.0  # 2^27 + 1
 
 
-@njit(cache=True, nogil=True, inline="always")
+@njit(cache=True, nogil=True)
 def _two_prod(a, b):
     """(p, e) with p + e == a * b exactly (Dekker)."""
     p = a * b

@@ -52,7 +52,7 @@ def _kernels():
 
 class VoxelTable:
     """Occupied voxels with running point sums and counts: an open-addressing hash table
-    (int64 keys, float64 x/y/z sums and count per slot), grown by doubling.
+    (one record per slot: int64 key, float64 x/y/z sums and count), grown by doubling.
 
     ``reserve`` is how many new voxels one call may add at most (a frame's pixel count):
     the table keeps that much room, so the compiled passes never need to grow it.
@@ -75,20 +75,20 @@ class VoxelTable:
         self.points_added = 0
 
     def _alloc(self, cap: int) -> None:
-        self.keys = np.full(cap, self._k.EMPTY, dtype=np.int64)
-        self.vals = np.zeros((cap, 4), dtype=np.float64)
+        self.table = np.zeros((cap, 5), dtype=np.float64)
+        self.table.view(np.int64)[:, 0] = self._k.EMPTY
 
     def make_room(self) -> None:
         """Grow (rehash into twice the slots) unless a full reserve still fits."""
-        cap = self.keys.size
+        cap = self.slots
         if self.state[0] + self.reserve <= self.MAX_LOAD * cap:
             return
         while self.state[0] + self.reserve > self.MAX_LOAD * cap:
             cap *= 2
-        keys, vals = self.keys, self.vals
+        old = self.table
         self._alloc(cap)
         shift = 64 - (cap.bit_length() - 1)
-        self._k.rehash(keys, vals, self.keys, self.vals, shift)
+        self._k.rehash(old, self.table, shift)
         self.state[1] = shift
 
     def add_points(self, points: np.ndarray) -> None:
@@ -97,22 +97,26 @@ class VoxelTable:
         keys = pack_keys(np.floor(points / self.voxel_size_m))
         for start in range(0, len(points), self.reserve):
             self.make_room()
-            self._k.add_points(self.keys, self.vals, self.state,
+            self._k.add_points(self.table, self.state,
                                keys[start:start + self.reserve],
                                points[start:start + self.reserve])
         self.points_added += len(points)
+
+    @property
+    def slots(self) -> int:
+        return len(self.table)
 
     @property
     def n_voxels(self) -> int:
         return int(self.state[0])
 
     def nbytes(self) -> int:
-        return self.keys.nbytes + self.vals.nbytes
+        return self.table.nbytes
 
     def centroids(self, min_points: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(points (M, 3) float64, counts (M,), voxel coords (M, 3)) of voxels with at least
         ``min_points`` points, in key order (lexicographic in voxel x, y, z)."""
-        keys, vals = self._k.compact(self.keys, self.vals, self.n_voxels)
+        keys, vals = self._k.compact(self.table, self.n_voxels)
         order = np.argsort(keys)
         keys, vals = keys.take(order), vals.take(order, axis=0)
         counts = vals[:, 3]
@@ -169,8 +173,7 @@ class FrameIntegrator:
         table.make_room()
         n = table._k.integrate_frame(
             np.ascontiguousarray(depth), self._coefficients(T_world_cam, scale),
-            cfg.voxel_size_m, lo, hi, table.keys, table.vals, table.state,
-            self._row_keys)
+            cfg.voxel_size_m, lo, hi, table.table, table.state, self._row_keys)
         table.points_added += n
         return n
 

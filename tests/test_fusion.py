@@ -131,10 +131,10 @@ def test_voxel_table_grows_and_matches_unique():
     pts = rng.uniform(-3.0, 3.0, (60_000, 3))
     pts[::3] = pts[1::3][: len(pts[::3])]  # many voxels hit more than once
     table = VoxelTable(0.05, reserve=500)
-    start_slots = table.keys.size
+    start_slots = table.slots
     for batch in np.array_split(pts, 40):
         table.add_points(batch)
-    assert table.keys.size > 4 * start_slots  # it did grow
+    assert table.slots > 4 * start_slots  # it did grow
     got, counts, vox = table.centroids()
     keys = pack_keys(np.floor(pts / 0.05).astype(np.int64))
     uk, inv, ref_counts = np.unique(keys, return_inverse=True, return_counts=True)
