@@ -1,11 +1,15 @@
 """Fusion throughput and memory on the synthetic scene (640x360).
 
-Prints, in one run: time to merely decode the PNGs with OpenCV, time to fuse the same
-frames, their ratio, and peak RSS of fusion runs over 250 and 1000 frames (each in a fresh
+Prints, in one run: time to merely decode the PNGs with OpenCV (one thread), time to fuse the
+same frames (two decode threads feeding the compiled integration pass), their ratio, the same
+with one thread (the single-thread profile: decode and integrate in turn), ``ipmap fuse`` from
+the command line including interpreter start-up and imports, the numba first-call cost from a
+cold and a warm cache, and peak RSS of fusion runs over 250 and 1000 frames (each in a fresh
 process, so the peaks are comparable), and of the first 250 frames fused four times over:
-1000 frames of one map, which must take no more memory than 250 of it. With
-``--repeats N`` decoding and fusing alternate N times and the median ratio is printed too:
-on a shared machine single timings drift by 10 % or more.
+1000 frames of one map, which must take no more memory than 250 of it. With ``--repeats N``
+decoding and the fusion runs alternate N times and medians (with ranges) are printed: on a
+shared machine single timings drift by 10 % or more. CPU seconds (user + system) are printed
+next to the wall times: they are less disturbed by other processes.
 
     python bench/bench_fusion.py [--frames 1000] [--repeats 1] [--workdir /tmp/ipmap-bench]
 """
@@ -14,33 +18,42 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import cv2
 
+ROOT = Path(__file__).resolve().parents[1]
 
-def decode_only(folder: Path, n: int, reuse_buffer: bool = False) -> float:
-    """Seconds to decode the first n PNGs with OpenCV. ``reuse_buffer``: into one
-    preallocated image (OpenCV >= 4.10), the fastest plain decode; a fresh image per call
+
+def cpu_seconds(who: int = resource.RUSAGE_SELF) -> float:
+    r = resource.getrusage(who)
+    return r.ru_utime + r.ru_stime
+
+
+def decode_only(folder: Path, n: int, reuse_buffer: bool = False) -> tuple[float, float]:
+    """(wall, CPU) seconds to decode the first n PNGs with OpenCV. ``reuse_buffer``: into
+    one preallocated image (OpenCV >= 4.10), the fastest plain decode; a fresh image per call
     costs page faults that the allocator only sometimes avoids."""
     dst = cv2.imread(str(folder / "depth" / "0.png"), cv2.IMREAD_UNCHANGED) \
         if reuse_buffer else None
-    t0 = time.perf_counter()
+    c0, t0 = cpu_seconds(), time.perf_counter()
     for i in range(n):
         path = str(folder / "depth" / f"{i}.png")
         if dst is None:
             cv2.imread(path, cv2.IMREAD_UNCHANGED)
         else:
             cv2.imread(path, dst, cv2.IMREAD_UNCHANGED)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, cpu_seconds() - c0
 
 
-def fuse_child(folder: str, n: int, laps: int = 1) -> None:
+def fuse_child(folder: str, n: int, laps: int = 1, workers: int = 2) -> None:
     """Fuse the first n frames, ``laps`` times over (the same map seen again)."""
     import dataclasses
 
@@ -51,25 +64,40 @@ def fuse_child(folder: str, n: int, laps: int = 1) -> None:
     from ipmap.sources import open_source
 
     seq = open_source(folder, SourceConfig(max_frames=n))
+    t_first = time.perf_counter()
+    fuse(seq.subset(np.arange(1)), FusionConfig(), workers=1)  # numba: load (or compile)
+    t_first = time.perf_counter() - t_first
     if laps > 1:
         seq = dataclasses.replace(
             seq, timestamps_s=np.tile(seq.timestamps_s, laps),
             T_world_cam=np.tile(seq.T_world_cam, (laps, 1, 1)),
             source_indices=np.tile(seq.source_indices, laps), T_world_base=None)
     n *= laps
-    t0 = time.perf_counter()
-    res = fuse(seq, FusionConfig())
-    dt = time.perf_counter() - t0
+    c0, t0 = cpu_seconds(), time.perf_counter()
+    res = fuse(seq, FusionConfig(), workers=workers)
+    dt, dc = time.perf_counter() - t0, cpu_seconds() - c0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"frames": n, "seconds": dt, "peak_rss_mb": peak_mb,
+    print(json.dumps({"frames": n, "seconds": dt, "cpu_seconds": dc, "peak_rss_mb": peak_mb,
+                      "first_call_s": t_first,
                       "voxels": len(res.points), "points": res.points_integrated,
                       "table_mb": res.peak_table_bytes / 1e6}))
 
 
-def run_child(folder: Path, n: int, laps: int = 1) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", str(folder), str(n), str(laps)],
-                         check=True, capture_output=True, text=True).stdout
+def run_child(folder: Path, n: int, laps: int = 1, workers: int = 2,
+              env: dict | None = None) -> dict:
+    out = subprocess.run([sys.executable, __file__, "--child", str(folder), str(n), str(laps),
+                          str(workers)], check=True, capture_output=True, text=True,
+                         env=env).stdout
     return json.loads(out.strip().splitlines()[-1])
+
+
+def cli_fuse(folder: Path, n: int, out: Path) -> float:
+    """Wall seconds of ``ipmap fuse`` from the command line (start-up included)."""
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "cli.main", "fuse", str(folder), "-o", str(out),
+                    "--max-frames", str(n)], check=True, capture_output=True, cwd=ROOT,
+                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+    return time.perf_counter() - t0
 
 
 def main() -> None:
@@ -77,10 +105,10 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
-    ap.add_argument("--child", nargs=3)
+    ap.add_argument("--child", nargs=4)
     args = ap.parse_args()
     if args.child:
-        fuse_child(args.child[0], int(args.child[1]), int(args.child[2]))
+        fuse_child(args.child[0], int(args.child[1]), int(args.child[2]), int(args.child[3]))
         return
     from ipmap.synth import write_demo_scene
 
@@ -90,28 +118,47 @@ def main() -> None:
         write_demo_scene(folder, seed=0, n_frames=args.frames)
     decode_only(folder, min(50, args.frames))  # warm the page cache
     n = args.frames
-    ratios = []
+    rows = []
     for rep in range(args.repeats):
-        t_decode = decode_only(folder, n)
+        t_decode, c_decode = decode_only(folder, n)
         full = run_child(folder, n)
-        ratios.append(full["seconds"] / t_decode)
-        if args.repeats > 1:
-            print(f"run {rep + 1}: decode {t_decode:.2f} s, fuse {full['seconds']:.2f} s, "
-                  f"ratio {ratios[-1]:.2f}", flush=True)
+        one = run_child(folder, n, workers=1)
+        t_cli = cli_fuse(folder, n, args.workdir / "bench_fusion_cli.ply")
+        rows.append({"decode": t_decode, "decode_cpu": c_decode, "fuse": full["seconds"],
+                     "fuse_cpu": full["cpu_seconds"], "one": one["seconds"],
+                     "one_cpu": one["cpu_seconds"], "cli": t_cli})
+        r = rows[-1]
+        print(f"run {rep + 1}: decode {t_decode:.2f} s, fuse {r['fuse']:.2f} s "
+              f"(ratio {r['fuse'] / t_decode:.2f}), 1 thread {r['one']:.2f} s "
+              f"({r['one'] / t_decode:.2f}), ipmap fuse CLI {t_cli:.2f} s "
+              f"({t_cli / t_decode:.2f}); CPU s: decode {c_decode:.2f}, fuse "
+              f"{r['fuse_cpu']:.2f}, 1 thread {r['one_cpu']:.2f}", flush=True)
+    (args.workdir / "bench_fusion_cli.ply").unlink(missing_ok=True)
     quarter = run_child(folder, n // 4)
     laps = run_child(folder, n // 4, laps=4)
-    t_reuse = decode_only(folder, n, reuse_buffer=True)
-    print(f"decode PNGs only (OpenCV, 1 thread): {t_decode:.2f} s "
-          f"({t_decode / n * 1e3:.2f} ms/frame)")
-    print(f"fuse (decode + back-project + voxelise): {full['seconds']:.2f} s "
-          f"({full['seconds'] / n * 1e3:.2f} ms/frame), {full['points'] / 1e6:.0f} M points -> "
-          f"{full['voxels'] / 1e6:.2f} M voxels")
-    print(f"ratio fuse / decode: {ratios[-1]:.2f}")
-    print(f"  stricter: decoding into one reused image takes {t_reuse:.2f} s "
-          f"({t_reuse / n * 1e3:.2f} ms/frame); fuse / that: {full['seconds'] / t_reuse:.2f}")
-    if args.repeats > 1:
-        print(f"median ratio over {args.repeats} runs: {statistics.median(ratios):.2f} "
-              f"(min {min(ratios):.2f}, max {max(ratios):.2f})")
+    with tempfile.TemporaryDirectory() as cache:
+        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        cold = run_child(folder, 2, env=env)["first_call_s"]
+        warm = run_child(folder, 2, env=env)["first_call_s"]
+    t_reuse, _ = decode_only(folder, n, reuse_buffer=True)
+
+    def med(key: str, per: str | None = "decode") -> str:
+        vals = [r[key] / r[per] if per else r[key] for r in rows]
+        text = f"{statistics.median(vals):.2f}"
+        return text + (f" (range {min(vals):.2f}-{max(vals):.2f})" if len(vals) > 1 else "")
+
+    print(f"\n{n} frames, {full['points'] / 1e6:.0f} M points -> {full['voxels'] / 1e6:.2f} M "
+          f"voxels; medians over {len(rows)} run(s)")
+    print(f"decode PNGs only (OpenCV, 1 thread): {med('decode', None)} s")
+    print(f"fuse (2 decode threads + the integration pass) / decode: {med('fuse')}")
+    print(f"fuse in 1 thread (decode, integrate in turn) / decode: {med('one')}")
+    print(f"ipmap fuse from the command line (start-up, imports, PLY) / decode: {med('cli')}")
+    print(f"CPU time: fuse / decode {med('fuse_cpu', 'decode_cpu')}, 1 thread / decode "
+          f"{med('one_cpu', 'decode_cpu')}")
+    print(f"  stricter: decoding into one reused image takes {t_reuse:.2f} s; fuse / that: "
+          f"{rows[-1]['fuse'] / t_reuse:.2f}")
+    print(f"numba first call (load or compile the kernels): cold cache {cold:.2f} s, "
+          f"warm cache {warm:.2f} s")
     print(f"peak RSS: {quarter['frames']} frames {quarter['peak_rss_mb']:.0f} MB, "
           f"{full['frames']} frames {full['peak_rss_mb']:.0f} MB "
           f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB); "

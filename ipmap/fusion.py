@@ -113,16 +113,20 @@ class VoxelTable:
     def nbytes(self) -> int:
         return self.table.nbytes
 
-    def centroids(self, min_points: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def centroids(self, min_points: int = 1, release: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(points (M, 3) float64, counts (M,), voxel coords (M, 3)) of voxels with at least
-        ``min_points`` points, in key order (lexicographic in voxel x, y, z)."""
+        ``min_points`` points, in key order (lexicographic in voxel x, y, z). ``release``:
+        empty the table as soon as it is copied out (lower peak memory)."""
         keys, vals = self._k.compact(self.table, self.n_voxels)
+        if release:
+            self._alloc(4096)
+            self.state[:] = (0, 64 - 12)
         order = np.argsort(keys)
-        keys, vals = keys.take(order), vals.take(order, axis=0)
-        counts = vals[:, 3]
-        keep = counts >= min_points
-        pts = vals[keep, :3] / counts[keep, None]
-        return pts, counts[keep].astype(np.int64), unpack_keys(keys[keep])
+        sel = order[vals[:, 3].take(order) >= min_points]
+        counts = vals[sel, 3]
+        pts = vals[sel, :3] / counts[:, None]
+        return pts, counts.astype(np.int64), unpack_keys(keys.take(sel))
 
 
 class FrameIntegrator:
@@ -260,7 +264,7 @@ def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | No
             progress.update(1)
     if n_frames != len(seq):
         raise DataError(f"{seq.path}: the depth stream ended early")
-    pts, counts, vox = table.centroids(cfg.min_points_per_voxel)
+    pts, counts, vox = table.centroids(cfg.min_points_per_voxel, release=True)
     n_before = len(pts)
     if cfg.outlier_nb_neighbors > 0 and len(pts) > cfg.outlier_nb_neighbors:
         keep = remove_outliers(pts, cfg.outlier_nb_neighbors, cfg.outlier_std_ratio)
@@ -288,7 +292,7 @@ def remove_outliers(pts: np.ndarray, nb_neighbors: int, std_ratio: float,
     tree = cKDTree(pts)
     avg = np.empty(len(pts))
     for start in range(0, len(pts), chunk):
-        dist, _ = tree.query(pts[start:start + chunk], k=k)
+        dist, _ = tree.query(pts[start:start + chunk], k=k, workers=-1)
         avg[start:start + chunk] = dist.reshape(len(dist), -1).mean(axis=1)
     valid = avg > 0
     n_valid = int(valid.sum())
