@@ -183,3 +183,20 @@ def test_downsampling_and_outliers_match_open3d():
     mine = remove_outliers(pts, 20, 2.0)
     np.testing.assert_array_equal(mine, np.asarray(kept))
     assert len(mine) < len(pts) - 20
+
+
+def test_training_folder_maps_hold_the_map_values(demo_scene, tmp_path):
+    """iPlanner's loader gets the cost map's own values from the TrainingData text maps."""
+    from ipmap.costmap import CostMap
+
+    r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "map", "--max-frames", "6",
+                "--cost-model", "iplanner", "--terrain", "absolute",
+                "--iplanner-out", tmp_path / "td" / "env")
+    assert r.exit_code == 0, r.output
+    cm = CostMap.load(tmp_path / "map")
+    data = tmp_path / "td" / "env" / "maps" / "data"
+    for fname, layer in (("tsdf1_map.txt", "cost"), ("tsdf1_ground.txt", "ground_height")):
+        want = np.asarray(cm.layer(layer), dtype=np.float64)
+        np.testing.assert_array_equal(np.loadtxt(data / fname), want)
+    cloud = np.loadtxt(tmp_path / "td" / "env" / "maps" / "cloud" / "tsdf1_cloud.txt")
+    assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 100
