@@ -9,10 +9,11 @@ import numpy as np
 
 from ipmap.config import SourceConfig
 from ipmap.errors import InputError
-from ipmap.sources import detect, open_source
 
 
 def describe_source(path, cfg: SourceConfig | None = None, sample_frames: int = 12) -> dict:
+    from ipmap.sources import open_source  # imported here: slow, and maps do not need it
+
     seq = open_source(path, cfg or SourceConfig())
     cam = seq.camera
     n = len(seq)
@@ -83,5 +84,7 @@ def describe(path, cfg: SourceConfig | None = None) -> dict:
     found = describe_hooks.describe(path)
     if found is not None:
         return found
+    from ipmap.sources import detect
+
     detect(path)
     return describe_source(path, cfg)

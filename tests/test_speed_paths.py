@@ -200,3 +200,16 @@ def test_training_folder_maps_hold_the_map_values(demo_scene, tmp_path):
         np.testing.assert_array_equal(np.loadtxt(data / fname), want)
     cloud = np.loadtxt(tmp_path / "td" / "env" / "maps" / "cloud" / "tsdf1_cloud.txt")
     assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 100
+
+
+def test_info_of_a_map_stays_light(demo_scene, tmp_path):
+    """``ipmap info MAP`` reads the map file only: no sources, OpenCV, scipy or numba."""
+    r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "map", "--max-frames", "3")
+    assert r.exit_code == 0, r.output
+    code = ("import sys; from ipmap.info import describe; "
+            f"assert describe({str(tmp_path / 'map')!r})['kind']; "
+            f"print([m for m in {(*HEAVY, 'cv2')!r} if m in sys.modules and m != 'h5py'])")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
+                         capture_output=True, text=True,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
+    assert json.loads(out.strip().replace("'", '"')) == []
