@@ -34,11 +34,19 @@ ROOT = Path(__file__).resolve().parents[1]
 JOB_ARGS = ["--cost-model", "iplanner", "--terrain", "absolute"]
 
 
-def decode_only(folder: Path, n: int) -> float:
-    t0 = time.perf_counter()
+def cpu_seconds() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def decode_only(folder: Path, n: int) -> tuple[float, float]:
+    """(wall, CPU) seconds to decode the n PNGs with OpenCV in this thread."""
+    c0, t0 = cpu_seconds(), time.perf_counter()
     for i in range(n):
         cv2.imread(str(folder / "depth" / f"{i}.png"), cv2.IMREAD_UNCHANGED)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, cpu_seconds() - c0
 
 
 def cli_child(args: list[str]) -> None:
@@ -55,6 +63,7 @@ def cli_child(args: list[str]) -> None:
     except SystemExit as exc:
         code = exc.code or 0
     print(json.dumps({"seconds": time.perf_counter() - t0, "exit": code,
+                      "cpu_seconds": cpu_seconds(),
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 
 
@@ -98,6 +107,20 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
                           map_cfg.cost.clear_distance_m, cloud_file=cloud)
     times["writes"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - t0
+    # The three text maps once more, by ipmap and by np.savetxt (one thread, CPU time).
+    from ipmap.iplanner_io import write_text_map
+
+    maps = (cm.layer("cost"), cm.layer("ground_height"), occ)
+    scratch = Path(out).parent / "text_maps.txt"
+    c = time.thread_time()
+    for a in maps:
+        write_text_map(scratch, a)
+    times["text_maps_cpu"] = time.thread_time() - c
+    c = time.thread_time()
+    for a in maps:
+        np.savetxt(scratch, a)
+    times["savetxt_cpu"] = time.thread_time() - c
+    scratch.unlink()
     print(json.dumps({**times, "voxels": len(pts), "map_cells": int(cm.grid.shape[0]
                                                                      * cm.grid.shape[1]),
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
@@ -136,7 +159,7 @@ def main() -> None:
     for rep in range(args.repeats):
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
-        t_decode = decode_only(folder, n)
+        t_decode, c_decode = decode_only(folder, n)
         job = run_child("--cli-child", "build-cost-map", str(folder), "-o", str(scratch / "map"),
                         *JOB_ARGS, "--iplanner-out", str(scratch / "TrainingData" / "env"),
                         "--json")
@@ -144,6 +167,7 @@ def main() -> None:
             sys.exit(f"build-cost-map failed with exit status {job['exit']}")
         stages = run_child("--stages-child", str(folder), str(scratch / "map2"),
                            str(scratch / "TrainingData2" / "env"))
+        job["decode_cpu"] = c_decode
         rows.append((t_decode, job, stages))
         print(f"run {rep + 1}: decode {t_decode:.2f} s; job {job['seconds']:.2f} s "
               f"({job['seconds'] / t_decode:.2f}x), peak {job['peak_rss_mb']:.0f} MB; stages "
@@ -162,9 +186,13 @@ def main() -> None:
     job_ratios = [r[1]["seconds"] / r[0] for r in rows]
     print(f"whole job (CLI, start-up included) / decode: {med(job_ratios)}; "
           f"{med([r[1]['seconds'] for r in rows])} s")
+    print("whole job, CPU time (all threads, start-up included) / decode CPU time: "
+          f"{med([r[1]['cpu_seconds'] / r[1]['decode_cpu'] for r in rows])}")
     for k in ("imports", "fuse", "map", "writes"):
         print(f"  {k:<8} / decode: {med([r[2][k] / r[0] for r in rows])}; "
               f"{med([r[2][k] for r in rows])} s")
+    print("text maps (cost, ground, map cloud), CPU time np.savetxt / ipmap: "
+          f"{med([r[2]['savetxt_cpu'] / r[2]['text_maps_cpu'] for r in rows])}")
     print(f"peak RSS: job {max(r[1]['peak_rss_mb'] for r in rows):.0f} MB, "
           f"stages {max(r[2]['peak_rss_mb'] for r in rows):.0f} MB")
 
