@@ -84,6 +84,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     from ipmap.terrain import TerrainConfig
 
     times = {"imports": time.perf_counter() - t0}
+    rss_imports = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     map_cfg = MapConfig(terrain=TerrainConfig(mode="absolute"), cost=CostConfig(model="iplanner"))
     fus_cfg = default_fusion_config(map_cfg)
     t = time.perf_counter()
@@ -92,6 +93,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     Path(map_dir).mkdir(parents=True, exist_ok=True)
     result, _ = fuse_source(src, cloud, SourceConfig(), fus_cfg, seq=seq)
     times["fuse"] = time.perf_counter() - t
+    rss = {"after_fuse": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     t = time.perf_counter()
     traj = seq.T_world_cam[:, :3, 3]
     cm, _ = build_cost_map(result.points, map_cfg, base_heights=seq.T_world_base[:, 2, 3],
@@ -100,12 +102,14 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     cm.save(Path(map_dir) / "map.h5")
     write_png(Path(map_dir) / "preview.png", render_panel(cm, trajectory=traj))
     times["map"] = time.perf_counter() - t
+    rss["after_map"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     t = time.perf_counter()
     pts = result.points
     occ = pts[np.isin(cm.lookup("occupancy", pts[:, :2], outside=-1), (0, 1))]
     write_training_folder(Path(out), seq, cm, pts, occ, "tsdf1",
                           map_cfg.cost.clear_distance_m, cloud_file=cloud)
     times["writes"] = time.perf_counter() - t
+    rss["after_writes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     times["total"] = time.perf_counter() - t0
     # The three text maps once more, by ipmap and by np.savetxt (one thread, CPU time).
     from ipmap.iplanner_io import write_text_map
@@ -121,7 +125,8 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
         np.savetxt(scratch, a)
     times["savetxt_cpu"] = time.thread_time() - c
     scratch.unlink()
-    print(json.dumps({**times, "voxels": len(pts), "map_cells": int(cm.grid.shape[0]
+    print(json.dumps({**times, "peak_rss_mb_by_stage": {"imports": rss_imports, **rss},
+                      "voxels": len(pts), "map_cells": int(cm.grid.shape[0]
                                                                      * cm.grid.shape[1]),
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 
@@ -194,7 +199,9 @@ def main() -> None:
     print("text maps (cost, ground, map cloud), CPU time np.savetxt / ipmap: "
           f"{med([r[2]['savetxt_cpu'] / r[2]['text_maps_cpu'] for r in rows])}")
     print(f"peak RSS: job {max(r[1]['peak_rss_mb'] for r in rows):.0f} MB, "
-          f"stages {max(r[2]['peak_rss_mb'] for r in rows):.0f} MB")
+          f"stages {max(r[2]['peak_rss_mb'] for r in rows):.0f} MB (after "
+          + ", ".join(f"{k.replace('after_', '')} {v:.0f}"
+                      for k, v in rows[-1][2]["peak_rss_mb_by_stage"].items()) + ")")
 
 
 if __name__ == "__main__":
