@@ -83,32 +83,32 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     from ipmap.sources import open_source
     from ipmap.terrain import TerrainConfig
 
-    times = {"imports": time.perf_counter() - t0}
+    times = {"imports": time.perf_counter() - t0, "imports_cpu": cpu_seconds()}
     rss_imports = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     map_cfg = MapConfig(terrain=TerrainConfig(mode="absolute"), cost=CostConfig(model="iplanner"))
     fus_cfg = default_fusion_config(map_cfg)
-    t = time.perf_counter()
+    t, c = time.perf_counter(), cpu_seconds()
     seq = open_source(src, SourceConfig())
     cloud = Path(map_dir) / "cloud.ply"
     Path(map_dir).mkdir(parents=True, exist_ok=True)
     result, _ = fuse_source(src, cloud, SourceConfig(), fus_cfg, seq=seq)
-    times["fuse"] = time.perf_counter() - t
+    times["fuse"], times["fuse_cpu"] = time.perf_counter() - t, cpu_seconds() - c
     rss = {"after_fuse": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
-    t = time.perf_counter()
+    t, c = time.perf_counter(), cpu_seconds()
     traj = seq.T_world_cam[:, :3, 3]
     cm, _ = build_cost_map(result.points, map_cfg, base_heights=seq.T_world_base[:, 2, 3],
                            trajectory_xyz=traj,
                            metadata={"source": seq.describe(), "fusion_config": to_dict(fus_cfg)})
     cm.save(Path(map_dir) / "map.h5")
     write_png(Path(map_dir) / "preview.png", render_panel(cm, trajectory=traj))
-    times["map"] = time.perf_counter() - t
+    times["map"], times["map_cpu"] = time.perf_counter() - t, cpu_seconds() - c
     rss["after_map"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    t = time.perf_counter()
+    t, c = time.perf_counter(), cpu_seconds()
     pts = result.points
     occ = pts[np.isin(cm.lookup("occupancy", pts[:, :2], outside=-1), (0, 1))]
     write_training_folder(Path(out), seq, cm, pts, occ, "tsdf1",
                           map_cfg.cost.clear_distance_m, cloud_file=cloud)
-    times["writes"] = time.perf_counter() - t
+    times["writes"], times["writes_cpu"] = time.perf_counter() - t, cpu_seconds() - c
     rss["after_writes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     times["total"] = time.perf_counter() - t0
     # The three text maps once more, by ipmap and by np.savetxt (one thread, CPU time).
@@ -195,7 +195,8 @@ def main() -> None:
           f"{med([r[1]['cpu_seconds'] / r[1]['decode_cpu'] for r in rows])}")
     for k in ("imports", "fuse", "map", "writes"):
         print(f"  {k:<8} / decode: {med([r[2][k] / r[0] for r in rows])}; "
-              f"{med([r[2][k] for r in rows])} s")
+              f"{med([r[2][k] for r in rows])} s; CPU / decode CPU "
+              f"{med([r[2][k + '_cpu'] / r[1]['decode_cpu'] for r in rows])}")
     print("text maps (cost, ground, map cloud), CPU time np.savetxt / ipmap: "
           f"{med([r[2]['savetxt_cpu'] / r[2]['text_maps_cpu'] for r in rows])}")
     print(f"peak RSS: job {max(r[1]['peak_rss_mb'] for r in rows):.0f} MB, "
