@@ -38,8 +38,9 @@ def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys):
     """Add every pixel of ``depth`` whose value lies in [lo, hi] to the voxel ``table``.
 
     The table has one 40-byte record per slot, (key, sum x, sum y, sum z, count), the key's
-    bits stored in the float64 column 0: a look-up touches one cache line, not one in a key
-    array and another in a value array (measured 5-15 % faster).
+    bits stored in the float64 column 0: a look-up touches one cache line (two where a
+    record straddles them), not one in a key array and another in a value array (measured
+    5-15 % faster).
 
     A pixel (u, v) with value d lands at world coordinate d * (a_k u + b_k(v)) + t_k on axis k,
     with ``coef[k] = (a_k, b_k(0), db_k/dv, t_k)``; its voxel is floor(w / s). Pixels of one
