@@ -21,6 +21,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) bench/bench_fusion.py --repeats 3
+	$(PY) bench/bench_iplanner_job.py --repeats 3
 	$(PY) bench/bench_bags.py
 	$(PY) bench/bench_costmap.py
 	$(PY) bench/bench_dataset.py
