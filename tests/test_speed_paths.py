@@ -22,7 +22,7 @@ def test_start_up_imports_stay_light(statement):
     """``ipmap --help`` (cli.main) and ``import ipmap`` load none of the slow packages;
     fusion loads numba only when it fuses."""
     code = (f"import sys; {statement}; "
-            f"print([m for m in {HEAVY!r} if m in sys.modules])")
+            f"print([m for m in {(*HEAVY, 'numpy', 'cv2')!r} if m in sys.modules])")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
                          capture_output=True, text=True,
                          env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
