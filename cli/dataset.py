@@ -17,8 +17,6 @@ from cli.common import (
     source_options,
 )
 from cli.config import config_from_file, explicit_options
-from ipmap.config import ExportConfig
-from ipmap.dataset import export_dataset, validate
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -73,6 +71,9 @@ def export_dataset_cmd(source, map_dir, output, config_file, env_name, shard_fra
                        goals, goals_per_frame, goal_distance, goal_max_bearing, val_fraction,
                        split_by, segment_frames, seed, image_size, fmt, overwrite, as_json, **kw):
     """Export SOURCE with its cost map as one environment of the training set OUTPUT."""
+    from ipmap.config import ExportConfig
+    from ipmap.dataset import export_dataset
+
     given = explicit_options(
         {"env_name": env_name, "shard_frames": shard_frames, "compression": compression,
          "goals": goals, "goals_per_frame": goals_per_frame,
@@ -97,6 +98,7 @@ def validate_cmd(path, as_json):
     """Check a dataset (manifest, checksums, schema, shapes, indices, maps), a map, or an
     iPlanner TrainingData folder (what its trainer reads); exit status 1 when anything is
     wrong."""
+    from ipmap.dataset import validate
     from ipmap.dataset.validate_iplanner import looks_like_iplanner, validate_iplanner
 
     if looks_like_iplanner(path) and not (path / "manifest.json").is_file():

@@ -8,7 +8,6 @@ from pathlib import Path
 import click
 
 from cli.common import echo_summary, handle_errors, source_config, source_options
-from ipmap.info import describe
 
 
 @click.command("info", short_help="What a recording, cloud, map or dataset holds.")
@@ -22,6 +21,8 @@ def info_cmd(path, as_json, **kw):
     a dataset (environments, frames, samples per split, image sizes, shards).
 
     The source options apply when PATH is a recording."""
+    from ipmap.info import describe
+
     cfg = source_config(kw)
     out = describe(path, cfg)
     if as_json:

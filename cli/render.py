@@ -7,14 +7,16 @@ from pathlib import Path
 import click
 
 from cli.common import handle_errors
-from ipmap.costmap import CostMap
-from ipmap.render import LAYERS, render_esdf3d_slices, render_layer, render_panel, write_png
+
+# The layer names of ipmap.render.LAYERS, written out so that `ipmap --help` need not import
+# OpenCV; tests/test_render.py checks that the two agree.
+LAYER_CHOICES = ("cost", "esdf", "occupancy", "height")
 
 
 @click.command("render", short_help="A map or dataset environment as a PNG.")
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="PNG file.")
-@click.option("--layer", type=click.Choice([*LAYERS, "all", "esdf3d"]),
+@click.option("--layer", type=click.Choice([*LAYER_CHOICES, "all", "esdf3d"]),
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
 @click.option("--max-px", type=int, default=1400, show_default=True,
@@ -28,6 +30,9 @@ def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: i
                env_name: str | None, n_pairs: int):
     """Render the map in PATH (a map directory, map.h5, or a dataset with --env) top-down,
     north up."""
+    from ipmap.costmap import CostMap
+    from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write_png
+
     pairs = None
     if (path / "manifest.json").is_file():
         from ipmap.dataset.render import environment_overlay

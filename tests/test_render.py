@@ -214,3 +214,10 @@ def test_preview_rows_share_one_map_scale_and_width(demo_scene, tmp_path):
     assert half >= 2.0 + 6.0 / (2 * np.sqrt(2))  # the long path sets the square for both rows
     fig = _figure(planner, ds, samples)
     assert fig.shape == (2 * rows[0].shape[0], rows[0].shape[1], 3)
+
+
+def test_cli_layer_choices_match_the_renderer():
+    from cli.render import LAYER_CHOICES
+    from ipmap.render import LAYERS
+
+    assert tuple(LAYER_CHOICES) == tuple(LAYERS)
