@@ -111,11 +111,15 @@ def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_jso
         if not as_json:
             click.echo(_line(r))
 
-    if not as_json:
-        n = len(names) or len(project.environments)
-        click.echo(f"{project.path.name}: {n} environment(s), backend {backend}, jobs {jobs}")
+    def on_start() -> None:  # once the folders are locked: a refusal stays one line
+        if not as_json:
+            n = len(names) or len(project.environments)
+            click.echo(f"{project.path.name}: {n} environment(s), backend {backend}, "
+                       f"jobs {jobs}")
+
     report = build_project(project, jobs=jobs, only=names or None, backend=backend,
-                           address=address, force=force, on_progress=bars, on_result=on_result)
+                           address=address, force=force, on_progress=bars, on_result=on_result,
+                           on_start=on_start)
     if as_json:
         click.echo(json.dumps(report.as_dict(), indent=1, default=str))
     else:

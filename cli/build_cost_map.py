@@ -48,6 +48,8 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
 @click.option("--iplanner-out", type=click.Path(path_type=Path),
               help="Also write an iPlanner TrainingData environment folder here.")
 @click.option("--name", default="tsdf1", show_default=True, help="iPlanner map name.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace an existing --iplanner-out folder (only one ipmap wrote).")
 @click.option("--voxel-size", type=float,
               help="Fusion voxel, m (default: resolution; 0.9 x resolution for iplanner).")
 @click.option("--min-depth", type=float, help="Fusion: discard depth below, m (default 0.2).")
@@ -55,12 +57,14 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
 @source_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors
-def build_cost_map_cmd(source, output, config_file, iplanner_out, name, as_json, **kw):
+def build_cost_map_cmd(source, output, config_file, iplanner_out, name, overwrite, as_json,
+                       **kw):
     """Build the cost map of SOURCE (a recording or a fused .ply) into OUTPUT."""
     map_cfg, fus_cfg = map_config_from(config_file, kw)
     src_cfg = source_config(kw)
     summary = build_map(list(source) if len(source) > 1 else source[0], output, src_cfg, fus_cfg,
-                        map_cfg, iplanner_out=iplanner_out, name=name, progress_factory=progress)
+                        map_cfg, iplanner_out=iplanner_out, name=name, progress_factory=progress,
+                        overwrite=overwrite)
     if as_json:
         click.echo(json.dumps(summary, indent=1, default=str))
     else:

@@ -49,6 +49,8 @@ from cli.dataset import parse_size
 @click.option("--max-seconds", type=float, help="Stop after this much training time.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--resume", is_flag=True, help="Continue from OUTPUT/last.pt.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace the run already in OUTPUT (its checkpoints, metrics, previews).")
 @click.option("--keypoints", type=int, default=5, show_default=True, help="Path key points.")
 @click.option("--encoder-width", type=int, default=64, show_default=True,
               help="First-stage channels of the encoder (ResNet-18, or the bev CNN).")
@@ -59,7 +61,7 @@ from cli.dataset import parse_size
 @click.option("--collision-cost", type=float,
               help="Collision threshold on the cost (default: 1 for esdf maps, 0.5 iplanner).")
 @handle_errors
-def train_cmd(dataset, output, image_size, **kw):
+def train_cmd(dataset, output, image_size, overwrite, **kw):
     """Train an iPlanner-style planner on DATASET by imperative learning (no labels)."""
     from ipmap.train import require_torch
 
@@ -68,7 +70,8 @@ def train_cmd(dataset, output, image_size, **kw):
     from ipmap.train.loop import train
 
     cfg = TrainConfig(image_size=parse_size(image_size), **kw)
-    summary = train(dataset, output, cfg, progress_factory=progress, log=click.echo)
+    summary = train(dataset, output, cfg, progress_factory=progress, log=click.echo,
+                    overwrite=overwrite)
     echo_summary(f"trained: {output}", summary)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmap.atomic import temp_path
+from ipmap.atomic import AtomicFolder, temp_path
 from ipmap.errors import FormatError, InputError
 
 _NUMBER = re.compile(r"^[+-]?((\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?|inf|infinity|nan)$", re.IGNORECASE)
@@ -156,36 +156,6 @@ def write_frames(folder: Path, seq, progress=None, workers: int = 2) -> dict:
     write_pose_files(folder, T_base, T_ext, seq.camera, intrinsic_numbers=16)
     return {"frames": len(seq), "base_poses": "base" if with_base else
             "camera poses (identity extrinsic): the source has no base frame"}
-
-
-class AtomicFolder:
-    """Assemble a folder under a temporary sibling name; rename it into place on success,
-    remove it on failure, so no half-written folder ever carries the final name."""
-
-    def __init__(self, out: Path, overwrite: bool = True):
-        self.out = Path(out)
-        self.overwrite = overwrite
-        self.tmp = temp_path(self.out)
-
-    def __enter__(self) -> Path:
-        import shutil
-
-        if self.out.exists() and not self.overwrite:
-            raise InputError(f"{self.out}: already exists (use --overwrite to replace it)")
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
-        self.tmp.mkdir(parents=True)
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        import shutil
-
-        if exc_type is not None:
-            shutil.rmtree(self.tmp, ignore_errors=True)
-            return
-        if self.out.exists():
-            shutil.rmtree(self.out)
-        os.replace(self.tmp, self.out)
 
 
 def write_training_folder(out: Path, seq, cost_map, cloud_points: np.ndarray,

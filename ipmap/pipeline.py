@@ -139,12 +139,63 @@ def map_configs(sections: dict[str, dict], origin: str):
     return cfg, fus
 
 
+MAP_FILES = ("map.h5", "cloud.ply", "cloud.ply.json", "preview.png")
+
+
+def _cloud_stamp(path: Path) -> dict:
+    """What ties a sidecar to its cloud: the cloud file's size and SHA-256."""
+    from ipmap.dataset.writer import file_sha256
+
+    return {"cloud_bytes": path.stat().st_size, "cloud_sha256": file_sha256(path)}
+
+
+def _cached_cloud(cloud: Path, side: Path, fingerprint: str) -> bool:
+    """Whether ``cloud`` is the fusion of this source and config: its sidecar must carry the
+    fingerprint and the cloud file's own size and checksum, so a cloud copied, fused from
+    another source or renamed in by a run killed before its sidecar is never taken for it."""
+    if not (cloud.is_file() and side.is_file()):
+        return False
+    try:
+        meta = json.loads(side.read_text())
+        if not isinstance(meta, dict) or meta.get("fingerprint") != fingerprint:
+            return False
+        if meta.get("cloud_bytes") != cloud.stat().st_size:
+            return False
+        return meta.get("cloud_sha256") == _cloud_stamp(cloud)["cloud_sha256"]
+    except (OSError, ValueError):
+        return False
+
+
+def check_map_folder(out_dir: Path) -> None:
+    """A map is written into a new or empty folder or one ipmap made; never into another
+    folder, where ``map.h5`` or ``cloud.ply`` could be the user's."""
+    from ipmap.atomic import OWNER_FILE, is_empty, refuse_link
+    from ipmap.errors import InputError
+
+    out_dir = Path(out_dir)
+    refuse_link(out_dir)
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise InputError(f"{out_dir}: exists and is not a folder")
+    if not is_empty(out_dir) and not any((out_dir / n).is_file()
+                                         for n in (OWNER_FILE, "map.h5", "cloud.ply.json")):
+        raise InputError(f"{out_dir}: exists and is not an ipmap map folder; choose a new or "
+                         f"empty folder")
+
+
+def _nested(a: Path, b: Path) -> bool:
+    a, b = Path(a).resolve(), Path(b).resolve()
+    return a == b or a in b.parents or b in a.parents
+
+
 def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
               fus_cfg: FusionConfig | None = None, map_cfg=None,
               iplanner_out: Path | None = None, name: str = "tsdf1",
-              progress_factory=None) -> dict:
+              progress_factory=None, overwrite: bool = False) -> dict:
     """SOURCE (anything ``fuse`` reads, or a .ply) -> MAP_DIR with map.h5, cloud.ply,
-    preview.png (and optionally an iPlanner TrainingData folder). Returns a summary.
+    preview.png (and optionally an iPlanner TrainingData folder, replaced only with
+    ``overwrite`` and only when ipmap wrote all of it). Returns a summary.
 
     An existing ``cloud.ply`` fused from the same source with the same source and fusion
     config is reused, so changing only cost parameters does not re-fuse.
@@ -161,9 +212,17 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     map_cfg = map_cfg or MapConfig()
+    from ipmap.atomic import add_owned, check_replaceable, temp_path
+
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    check_map_folder(out_dir)
+    if iplanner_out is not None:
+        if _nested(out_dir, iplanner_out):
+            raise ConfigError(f"--iplanner-out {iplanner_out}: must be a folder of its own, "
+                              f"outside the map folder {out_dir}")
+        check_replaceable(iplanner_out, overwrite)
     cloud_path = out_dir / "cloud.ply"
+    side = cloud_path.with_suffix(".ply.json")
     seq = None
     base_heights = traj = None
     fusion_summary: dict = {"reused": False}
@@ -174,24 +233,26 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
         points = read_ply(srcs[0])
         fusion_summary = {"input_cloud": str(srcs[0]), "points": int(len(points))}
         source_desc = {"kind": "ply", "path": str(srcs[0])}
+        import os
         import shutil
 
+        out_dir.mkdir(parents=True, exist_ok=True)
         if Path(srcs[0]).resolve() != cloud_path.resolve():
-            shutil.copyfile(srcs[0], cloud_path)
+            tmp = temp_path(cloud_path)
+            shutil.copyfile(srcs[0], tmp)
+            os.replace(tmp, cloud_path)
+        # No fingerprint: this cloud is never reused for a recording.
+        write_text_atomic(side, json.dumps({"ipmap_version": __version__,
+                                            "source": source_desc,
+                                            **_cloud_stamp(cloud_path)}, indent=1))
     else:
         if fus_cfg is None:
             fus_cfg = default_fusion_config(map_cfg)
         seq = open_source(source, src_cfg)
         source_desc = seq.describe()
         fp = _fingerprint(source_fingerprint_desc(seq), src_cfg, fus_cfg)
-        side = cloud_path.with_suffix(".ply.json")
-        reuse = False
-        if cloud_path.is_file() and side.is_file():
-            try:
-                reuse = json.loads(side.read_text()).get("fingerprint") == fp
-            except (OSError, ValueError):
-                reuse = False
-        if reuse:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if _cached_cloud(cloud_path, side, fp):
             points = read_ply(cloud_path)
             fusion_summary = {"reused": True, "points": int(len(points))}
         else:
@@ -199,6 +260,7 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
                                     seq=seq)
             meta = json.loads(side.read_text())
             meta["fingerprint"] = fp
+            meta.update(_cloud_stamp(cloud_path))
             write_text_atomic(side, json.dumps(meta, indent=1))
             points = result.points
             fusion_summary = {"reused": False, **result.summary()}
@@ -212,6 +274,7 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     )
     cm.save(out_dir / "map.h5")
     write_png(out_dir / "preview.png", render_panel(cm, trajectory=traj))
+    add_owned(out_dir, "map", list(MAP_FILES))
     if iplanner_out is not None:
         from ipmap.iplanner_io import write_training_folder
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ipmap.atomic import DirLock, check_replaceable
 from ipmap.config import ExportConfig, SourceConfig
 from ipmap.costmap import FREE, OBSTACLE, CostMap
 from ipmap.errors import InputError
@@ -25,8 +26,7 @@ def export_iplanner(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     env = out_dir / name
-    if env.exists() and not cfg.overwrite:
-        raise InputError(f"{env}: already exists (use --overwrite to replace it)")
+    check_replaceable(env, cfg.overwrite)
     cloud_file = Path(map_dir) / "cloud.ply"
     if not cloud_file.is_file():
         raise InputError(f"{map_dir}: no cloud.ply next to the map (build it with "
@@ -36,18 +36,19 @@ def export_iplanner(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str
     map_points = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1),
                                 (FREE, OBSTACLE))]
     clear = float(cm.setting("cost", "clear_distance_m", 1.0))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    bar = progress_factory(len(seq), f"iplanner {name}") if progress_factory else None
-    try:
-        write_training_folder(env, seq, cm, points, map_points, "tsdf1", clear, bar)
-    finally:
-        if bar is not None:
-            bar.close()
     listing = out_dir / TRAINING_LIST
-    names = listing.read_text().split() if listing.is_file() else []
-    if name not in names:
-        names.append(name)
-    write_text_atomic(listing, "".join(f"{n}\n" for n in names))
+    with DirLock(out_dir, "dataset"):  # one writer of the training list at a time
+        check_replaceable(env, cfg.overwrite)
+        bar = progress_factory(len(seq), f"iplanner {name}") if progress_factory else None
+        try:
+            write_training_folder(env, seq, cm, points, map_points, "tsdf1", clear, bar)
+        finally:
+            if bar is not None:
+                bar.close()
+        names = listing.read_text().split() if listing.is_file() else []
+        if name not in names:
+            names.append(name)
+        write_text_atomic(listing, "".join(f"{n}\n" for n in names))
     return {"dataset": str(out_dir), "environment": name, "format": "iplanner",
             "frames": len(seq), "training_list": str(listing), "dropped": dict(seq.dropped),
             "seconds": round(time.perf_counter() - t0, 3)}

@@ -6,8 +6,9 @@ import hashlib
 import json
 import math
 import os
-import shutil
+import re
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,7 +16,18 @@ import cv2
 import numpy as np
 
 from ipmap import __version__
-from ipmap.atomic import is_temp_name
+from ipmap.atomic import (
+    AtomicFolder,
+    DirLock,
+    foreign_entries,
+    leftover_of,
+    read_owner,
+    refuse_link,
+    remove_tree,
+    swap_in,
+    temp_path,
+    write_owner,
+)
 from ipmap.config import ExportConfig, SourceConfig, to_dict
 from ipmap.costmap import CostMap
 from ipmap.dataset import schema
@@ -29,8 +41,17 @@ from ipmap.dataset.goals import (
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
 from ipmap.errors import DataError, InputError
 from ipmap.frames import Sequence
-from ipmap.iplanner_io import AtomicFolder, depth_as_millimetres, write_text_atomic
+from ipmap.iplanner_io import depth_as_millimetres, write_text_atomic
 from ipmap.sources import open_source
+
+#: Where new environment folders wait, complete, until they are swapped into ``envs/``.
+STAGING = ".staging"
+_SHARD = re.compile(r"^shard-\d{5}\.h5$")
+
+
+def env_folder_own(rel: str) -> bool:
+    """Names ipmap writes in an environment folder (an ``env.h5`` and its shards)."""
+    return rel == schema.ENV_FILE or _SHARD.match(rel) is not None
 
 
 def file_sha256(path: Path, block: int = 1 << 20) -> str:
@@ -185,7 +206,7 @@ def _write_env_file(path: Path, seq: Sequence, cm: CostMap, plan: Plan, cfg: Exp
     os.replace(part, path)
 
 
-def _new_manifest() -> dict:
+def new_manifest() -> dict:
     return {"schema": schema.SCHEMA, "schema_version": schema.SCHEMA_VERSION,
             "ipmap_version": __version__, "environments": []}
 
@@ -204,12 +225,135 @@ def _write_manifest(root: Path, manifest: dict) -> None:
     write_text_atomic(root / schema.MANIFEST, json.dumps(manifest, indent=1))
 
 
-def _clean_stale(envs_dir: Path) -> None:
-    """Folders of exports that were killed (never renamed into place) are not data."""
-    if envs_dir.is_dir():
-        for p in envs_dir.iterdir():
-            if is_temp_name(p.name):
-                shutil.rmtree(p, ignore_errors=True)
+def is_dataset(root: Path) -> bool:
+    """Whether ``root`` is a dataset ipmap made (its manifest reads, or ipmap's owner record
+    says so: a first export killed before its manifest was written)."""
+    record = read_owner(root)
+    if record is not None and record.get("kind") == "dataset":
+        return True
+    try:
+        schema.read_manifest(root)
+    except InputError:
+        return False
+    return True
+
+
+def check_dataset_folder(root: Path) -> None:
+    """Refuse to write a dataset into a folder that holds something else, or whose own
+    subfolders are symbolic links (ipmap never deletes through a link)."""
+    from ipmap.atomic import is_empty
+
+    root = Path(root)
+    if not root.exists():
+        return
+    if not root.is_dir():
+        raise InputError(f"{root}: exists and is not a folder")
+    if not is_empty(root) and not is_dataset(root):
+        raise InputError(f"{root}: exists and is not an ipmap dataset (no readable "
+                         f"{schema.MANIFEST}); choose a new or empty folder")
+    for sub in (schema.ENVS, STAGING):
+        refuse_link(root / sub)
+
+
+def _env_sha(folder: Path) -> str | None:
+    path = folder / schema.ENV_FILE
+    return file_sha256(path) if path.is_file() and not path.is_symlink() else None
+
+
+def recover_dataset(root: Path) -> None:
+    """Undo what a killed writer left in the dataset ``root``, under its lock: an environment
+    renamed aside is put back when the manifest still describes it (the kill came before the
+    new manifest was written) and deleted when the manifest describes the new one; temporary
+    and staging folders, half-written manifests and environment folders no manifest lists
+    (swapped in, never committed) are deleted."""
+    root = Path(root)
+    envs = root / schema.ENVS
+    refuse_link(envs)
+    refuse_link(root / STAGING)
+    try:
+        manifest = schema.read_manifest(root) if (root / schema.MANIFEST).is_file() else {}
+        listed = {e.get("name"): e for e in manifest.get("environments", [])
+                  if isinstance(e, dict)}
+        readable = True
+    except (InputError, AttributeError, TypeError):
+        listed, readable = {}, False  # keep every folder: nothing says which are stale
+    if envs.is_dir():
+        for p in sorted(envs.iterdir()):
+            info = leftover_of(p.name)
+            if info is None or p.is_symlink():
+                continue
+            base, tag, _pid = info
+            final = envs / base
+            if tag == "tmp":
+                remove_tree(p)
+            elif not final.exists() and not final.is_symlink():
+                os.rename(p, final)  # killed between the two renames of a swap
+            elif readable:
+                want = (listed.get(base) or {}).get("env_sha256")
+                if want is not None and _env_sha(final) != want and _env_sha(p) == want:
+                    # The new one was never committed: it goes, the old one comes back.
+                    uncommitted = temp_path(final)
+                    os.rename(final, uncommitted)
+                    os.rename(p, final)
+                    remove_tree(uncommitted)
+                else:
+                    remove_tree(p)
+        if readable:
+            for p in sorted(envs.iterdir()):
+                if (p.name not in listed and leftover_of(p.name) is None and p.is_dir()
+                        and not p.is_symlink() and not foreign_entries(p, env_folder_own)):
+                    remove_tree(p)
+    remove_tree(root / STAGING)
+    for p in root.iterdir():
+        info = leftover_of(p.name)
+        if info is not None and p.is_file() and not p.is_symlink():
+            p.unlink()
+
+
+@contextmanager
+def open_dataset(root: Path):
+    """Lock the dataset ``root`` (creating it), check that it is ipmap's and clear what
+    killed writers left: the frame around every change of a dataset."""
+    root = Path(root)
+    check_dataset_folder(root)
+    with DirLock(root, "dataset"):
+        check_dataset_folder(root)
+        recover_dataset(root)
+        yield root
+
+
+def commit_environments(root: Path, staged: dict[str, Path], manifest: dict,
+                        drop: list[str] = ()) -> None:
+    """Make ``manifest`` the dataset's, with the complete folders ``staged`` (name -> folder)
+    as its environments: each is swapped in by rename, the manifest is written, and only
+    then are the old copies and the ``drop`` environments (ones the old manifest listed)
+    deleted. A kill at any point leaves each environment complete, old or new, and
+    :func:`recover_dataset` makes the folders agree with the manifest again."""
+    root = Path(root)
+    envs = root / schema.ENVS
+    refuse_link(envs)
+    if read_owner(root) is None:  # before the first environment: it is ipmap's from now on
+        write_owner(root, "dataset", [])
+    envs.mkdir(parents=True, exist_ok=True)
+    for name in staged:
+        _check_env_replaceable(envs / name)
+    asides = [swap_in(staged[name], envs / name) for name in sorted(staged)]
+    _write_manifest(root, manifest)
+    for aside in asides:
+        if aside is not None:
+            remove_tree(aside)
+    keep = {e["name"] for e in manifest["environments"]}
+    for name in drop:
+        p = envs / schema.check_env_name(name)
+        if (name not in keep and p.is_dir() and not p.is_symlink()
+                and not foreign_entries(p, env_folder_own)):
+            remove_tree(p)
+
+
+def _check_env_replaceable(path: Path) -> None:
+    from ipmap.atomic import check_replaceable
+
+    check_replaceable(path, True, env_folder_own)
 
 
 def export_environment(source, map_dir: Path, env_dir: Path, name: str,
@@ -233,7 +377,7 @@ def export_environment(source, map_dir: Path, env_dir: Path, name: str,
             "map": str(Path(map_dir)), "map_metadata": cm.metadata}
     bar = progress_factory(len(seq), f"export {name}") if progress_factory else None
     try:
-        with AtomicFolder(env_dir, overwrite=True) as tmp:
+        with AtomicFolder(env_dir, overwrite=True, own=env_folder_own, marker=False) as tmp:
             shards = _write_shards(tmp, seq, plan, cfg, name, bar, frame_hook)
             _write_env_file(tmp / schema.ENV_FILE, seq, cm, plan, cfg, name, meta)
     finally:
@@ -277,13 +421,13 @@ def load_manifest(out_dir: Path) -> dict:
     """The dataset's manifest, or a new empty one when there is no dataset yet."""
     out_dir = Path(out_dir)
     return (schema.read_manifest(out_dir) if (out_dir / schema.MANIFEST).exists()
-            else _new_manifest())
+            else new_manifest())
 
 
 def write_manifest(out_dir: Path, environments: list[dict], extra: dict | None = None) -> None:
     """Write the manifest of ``environments`` (entries of :func:`export_environment`) with
     totals, atomically: the one step that makes a set of environment folders a dataset."""
-    manifest = {**_new_manifest(), **(extra or {}), "environments": list(environments)}
+    manifest = {**new_manifest(), **(extra or {}), "environments": list(environments)}
     _write_manifest(Path(out_dir), manifest)
 
 
@@ -301,18 +445,26 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
 
         return export_iplanner(source, map_dir, CostMap.load(map_dir), out_dir, name, src_cfg,
                                cfg, progress_factory)
-    manifest = load_manifest(out_dir)
-    if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-        raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite to "
-                         f"replace it, or --env-name for another)")
-    _clean_stale(out_dir / schema.ENVS)
-    entry, summary = export_environment(source, map_dir, out_dir / schema.ENVS / name, name,
-                                        src_cfg, cfg, progress_factory, frame_hook)
-    manifest["environments"] = [e for e in manifest["environments"] if e["name"] != name]
-    manifest["environments"].append(entry)
-    _write_manifest(out_dir, manifest)
+    with open_dataset(out_dir):
+        manifest = load_manifest(out_dir)
+        if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
+            raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite "
+                             f"to replace it, or --env-name for another)")
+        _check_env_replaceable(out_dir / schema.ENVS / name)
+        staging = out_dir / STAGING
+        try:
+            entry, summary = export_environment(source, map_dir, staging / name, name, src_cfg,
+                                                cfg, progress_factory, frame_hook)
+            manifest["environments"] = [e for e in manifest["environments"]
+                                        if e["name"] != name]
+            manifest["environments"].append(entry)
+            commit_environments(out_dir, {name: staging / name}, manifest)
+        finally:
+            remove_tree(staging)
     return {"dataset": str(out_dir), **summary}
 
 
-__all__ = ["default_env_name", "export_dataset", "export_environment", "file_sha256",
-           "load_manifest", "plan_environment", "write_manifest"]
+__all__ = ["STAGING", "check_dataset_folder", "commit_environments", "default_env_name",
+           "env_folder_own", "export_dataset", "export_environment", "file_sha256",
+           "is_dataset", "load_manifest", "new_manifest", "open_dataset", "plan_environment",
+           "recover_dataset", "write_manifest"]

@@ -27,9 +27,44 @@ def run_inline(tasks: list[EnvTask], on_progress: Report, on_result: OnResult) -
         on_result(run_environment(task, on_progress))
 
 
+def die_with_parent() -> None:
+    """End this process when the process that started it dies (a killed ``ipmap build``
+    must not leave workers writing): on Linux the kernel sends SIGKILL
+    (``PR_SET_PDEATHSIG``); elsewhere a watchdog thread notices the new parent."""
+    import os
+    import signal
+    import sys
+
+    started_by = mp.parent_process()
+    parent = started_by.pid if started_by is not None else os.getppid()
+    if os.getppid() != parent:  # it died before this was called
+        os._exit(1)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(1, signal.SIGKILL, 0, 0, 0) == 0:  # 1: PR_SET_PDEATHSIG
+                if os.getppid() != parent:  # the parent died before the call
+                    os._exit(1)
+                return
+        except (OSError, AttributeError):
+            pass
+    import threading
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="ipmap-parent-watch").start()
+
+
 def _worker(conn: Any) -> None:
     """Run the tasks the coordinator sends until it sends None. Each worker has its own pipe:
     a worker killed while writing can corrupt nothing but its own channel."""
+    die_with_parent()
+
     def report(*event) -> None:
         conn.send(("progress", event))
 
@@ -188,4 +223,4 @@ def run_tasks(tasks: list[EnvTask], backend: str, jobs: int, on_progress: Report
         run_ray(tasks, on_progress, on_result, jobs, address)
 
 
-__all__ = ["BACKENDS", "run_inline", "run_local", "run_ray", "run_tasks"]
+__all__ = ["BACKENDS", "die_with_parent", "run_inline", "run_local", "run_ray", "run_tasks"]

@@ -2,28 +2,30 @@
 
 The coordinator decides what is out of date, hands the rest to a backend, and is the only
 writer of the dataset's manifest: workers write their environment's folder under
-``<dataset>/.staging/``; once all are done the new folders are moved into ``envs/`` and the
-manifest is written once, atomically. Environments that failed are left out of the dataset
-(their inputs changed and the new ones are unusable); the report says why.
+``<dataset>/.staging/``; once all are done the new folders are swapped into ``envs/`` by
+rename and the manifest is written once, atomically, before any old copy is deleted. The
+maps folder and the dataset are locked for the whole build. Environments that failed are
+left out of the dataset (their inputs changed and the new ones are unusable); the report
+says why.
 """
 
 from __future__ import annotations
 
 import json
-import shutil
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from ipmap import __version__
+from ipmap.atomic import DirLock, remove_tree
 from ipmap.dataset import schema
+from ipmap.dataset.writer import STAGING
 from ipmap.errors import ConfigError, InputError
 from ipmap.iplanner_io import write_text_atomic
 from ipmap.project.backends import run_tasks
 from ipmap.project.spec import Project
 from ipmap.project.tasks import FAILED, EnvResult, EnvTask, Report, out_of_date
-
-STAGING = ".staging"
 
 
 @dataclass
@@ -81,32 +83,41 @@ def _previous_entries(dataset_dir: Path | None, manifest: dict) -> dict[str, dic
 
 
 def _commit_dataset(dataset_dir: Path, project: Project, entries: list[dict],
-                    fresh: set[str]) -> None:
-    """Move freshly exported folders into place, write the manifest, drop what it no longer
-    lists."""
-    from ipmap.dataset.writer import write_manifest
+                    fresh: set[str], old_names: list[str]) -> None:
+    """Swap the freshly exported folders in, write the manifest, then delete the old copies
+    and the environments it no longer lists (only ones the old manifest listed: the names
+    ipmap itself wrote)."""
+    from ipmap.dataset.writer import commit_environments, new_manifest
 
-    envs = dataset_dir / schema.ENVS
-    staging = dataset_dir / STAGING
-    envs.mkdir(parents=True, exist_ok=True)
-    for name in sorted(fresh):
-        dst = envs / name
-        if dst.exists():
-            shutil.rmtree(dst)
-        (staging / name).rename(dst)
-    write_manifest(dataset_dir, entries, {"project": {"path": str(project.path),
-                                                      "sha256": project.sha256}})
-    keep = {e["name"] for e in entries}
-    for p in envs.iterdir():
-        if p.is_dir() and p.name not in keep:
-            shutil.rmtree(p, ignore_errors=True)
-    shutil.rmtree(staging, ignore_errors=True)
+    manifest = {**new_manifest(), "project": {"path": str(project.path),
+                                              "sha256": project.sha256},
+                "environments": list(entries)}
+    commit_environments(dataset_dir, {n: dataset_dir / STAGING / n for n in fresh}, manifest,
+                        drop=old_names)
+
+
+def check_outputs(project: Project) -> None:
+    """The maps and the dataset are separate folders (a map folder inside the dataset would
+    be deleted as a stale environment, the dataset inside the maps taken for a map)."""
+    ds = project.dataset_dir
+    if ds is None:
+        return
+    a, b = project.maps_dir.resolve(), ds.resolve()
+    if a == b or a in b.parents or b in a.parents:
+        raise ConfigError(f"{project.path}: 'maps:' ({project.maps_dir}) and 'dataset:' "
+                          f"({ds}) overlap; give them separate folders")
 
 
 def check_dataset_owner(project: Project) -> dict:
-    """The existing manifest of the project's dataset ({} when none). A dataset assembled
-    with ``export-dataset`` is refused: a project build keeps exactly its own environments
-    and would drop the others."""
+    """The existing manifest of the project's dataset ({} when none), once the outputs are
+    known to be separate folders and the dataset folder new, empty or ipmap's. A dataset
+    assembled with ``export-dataset`` is refused: a project build keeps exactly its own
+    environments and would drop the others."""
+    from ipmap.dataset.writer import check_dataset_folder
+
+    check_outputs(project)
+    if project.dataset_dir is not None:
+        check_dataset_folder(project.dataset_dir)
     manifest = _previous_manifest(project.dataset_dir)
     if manifest.get("environments") and "project" not in manifest:
         raise ConfigError(f"{project.dataset_dir}: this dataset was not made by a project "
@@ -138,10 +149,33 @@ def plan_project(project: Project, only: list[str] | None = None,
 
 def build_project(project: Project, jobs: int = 1, only: list[str] | None = None,
                   backend: str = "local", address: str | None = None, force: bool = False,
-                  on_progress: Report | None = None, on_result=None) -> BuildReport:
+                  on_progress: Report | None = None, on_result=None,
+                  on_start=None) -> BuildReport:
     """Bring every (or every ``only``) environment's map and export up to date and write
     the dataset and ``build-report.json``. Returns the report; check ``report.ok``."""
+    from ipmap.dataset.writer import open_dataset
+
     t0 = time.perf_counter()
+    check_dataset_owner(project)  # refused before anything is created
+    ds = project.dataset_dir
+    with ExitStack() as held:
+        # One build of these folders at a time: workers write map folders and staging.
+        held.enter_context(DirLock(project.maps_dir, "maps folder"))
+        if ds is not None:
+            held.enter_context(open_dataset(ds))  # locked; what a killed run left undone
+        if on_start is not None:
+            on_start()
+        report = _build_locked(project, jobs, only, backend, address, force, on_progress,
+                               on_result)
+    report.seconds = time.perf_counter() - t0
+    project.report_path.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(project.report_path, json.dumps(report.as_dict(), indent=1, default=str))
+    return report
+
+
+def _build_locked(project: Project, jobs: int, only: list[str] | None, backend: str,
+                  address: str | None, force: bool, on_progress: Report | None,
+                  on_result) -> BuildReport:
     selected = _selected(project, only)
     chosen = {e.name for e in selected}
     ds = project.dataset_dir
@@ -155,8 +189,6 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
         if on_result is not None:
             on_result(result)
 
-    if ds is not None:
-        shutil.rmtree(ds / STAGING, ignore_errors=True)
     tasks = []
     for task in _tasks(project, selected, previous, force):
         _why, unchanged = out_of_date(task)
@@ -164,7 +196,6 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
             done(unchanged)
         else:
             tasks.append(task)
-    project.maps_dir.mkdir(parents=True, exist_ok=True)
     run_tasks(tasks, backend, jobs, on_progress or (lambda *a: None), done, address)
     report.results = [results[e.name] for e in selected]
 
@@ -183,15 +214,14 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
                      and old_manifest.get("project", {}).get("sha256") == project.sha256)
         if entries:
             if not unchanged:
-                _commit_dataset(ds, project, entries, fresh)
+                old_names = [e.get("name") for e in old_manifest.get("environments", [])
+                             if isinstance(e, dict) and isinstance(e.get("name"), str)]
+                _commit_dataset(ds, project, entries, fresh, old_names)
             report.dataset = str(ds)
-        else:  # nothing to export: an existing dataset is left as it was
-            shutil.rmtree(ds / STAGING, ignore_errors=True)
+        remove_tree(ds / STAGING)  # nothing to export: an existing dataset stays as it was
         report.dataset_environments = [e["name"] for e in entries]
-    report.seconds = time.perf_counter() - t0
-    project.report_path.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(project.report_path, json.dumps(report.as_dict(), indent=1, default=str))
     return report
 
 
-__all__ = ["BuildReport", "build_project", "check_dataset_owner", "plan_project"]
+__all__ = ["STAGING", "BuildReport", "build_project", "check_dataset_owner", "check_outputs",
+           "plan_project"]

@@ -128,11 +128,13 @@ def _map_complete(map_dir: Path) -> bool:
 def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
     """Build into a temporary folder and rename it over the old map only when complete, so
     a failed build leaves the previous map (and its stamp) as they were."""
-    from ipmap.iplanner_io import AtomicFolder, write_text_atomic
-    from ipmap.pipeline import build_map
+    from ipmap.atomic import AtomicFolder
+    from ipmap.iplanner_io import write_text_atomic
+    from ipmap.pipeline import MAP_FILES, build_map
 
     spec = task.spec
-    with AtomicFolder(task.map_dir) as tmp:
+    own = set(MAP_FILES) | {stamps.STAMP}  # a map folder made before owner records
+    with AtomicFolder(task.map_dir, own=own.__contains__, kind="map") as tmp:
         for name in ("cloud.ply", "cloud.ply.json"):  # build_map reuses a cloud still valid
             old = task.map_dir / name
             if old.is_file() and not task.force:

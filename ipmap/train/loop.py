@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -187,14 +188,44 @@ def evaluate(planner: Planner, loader: DataLoader) -> dict:
     return out
 
 
+#: What a run writes in its folder: only these are replaced by ``--overwrite``.
+RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
+_PREVIEW = re.compile(r"^epoch_\d{3,}\.png$")
+
+
+def _claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Refuse to train over an existing run unless it is resumed or ``overwrite`` is given;
+    then remove only the old run's own files (a new run must not inherit its best.pt or
+    previews), never anything else, never through a link."""
+    previews = run_dir / "previews"
+    old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
+    if previews.is_dir() and not previews.is_symlink():
+        old += [p for p in previews.iterdir() if _PREVIEW.match(p.name)]
+    if not old or resume:
+        return
+    if not overwrite:
+        raise ConfigError(f"{run_dir}: already holds a training run ({old[0].name}); use "
+                          f"--resume to continue it or --overwrite to replace it")
+    for p in old:
+        if p.is_file() and not p.is_symlink():
+            p.unlink()
+
+
 def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
-          progress_factory=None, log=print) -> dict:
-    """Train a planner on ``dataset_dir``; checkpoints, metrics and previews go to ``run_dir``."""
+          progress_factory=None, log=print, overwrite: bool = False) -> dict:
+    """Train a planner on ``dataset_dir``; checkpoints, metrics and previews go to ``run_dir``
+    (an existing run there is continued with ``cfg.resume``, replaced with ``overwrite``,
+    and refused otherwise)."""
     from ipmap.train.preview import write_previews
 
     cfg = cfg or TrainConfig()
     cfg.validate()
     dataset_dir, run_dir = Path(dataset_dir), Path(run_dir)
+    if run_dir.is_symlink() or (run_dir.exists() and not run_dir.is_dir()):
+        raise ConfigError(f"{run_dir}: not a folder (a run is written into a folder of its own)")
+    if cfg.resume and overwrite:
+        raise ConfigError("--resume and --overwrite: choose one")
+    _claim_run_dir(run_dir, cfg.resume, overwrite)
     check_dataset(dataset_dir)
     torch.manual_seed(cfg.seed)
     np.random.seed(cfg.seed)

@@ -1,0 +1,435 @@
+"""ipmap deletes or replaces only what it wrote, never through a link, and loses nothing to a
+kill, a second writer or another source's cached cloud (issue 16, "Deletes or loses data")."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import select
+import shutil
+import signal
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from ipmap.config import ExportConfig
+from ipmap.dataset import export_dataset, validate
+from ipmap.dataset.writer import file_sha256
+from tests.conftest import ROOT, assert_clean_error, run_cli
+
+CFG = ExportConfig(segment_frames=5, shard_frames=16)
+EXPORT = {"segment_frames": 5, "shard_frames": 16, "image_size": [36, 64]}
+
+
+@pytest.fixture(scope="module")
+def demo_map(demo_scene, tmp_path_factory) -> Path:
+    from ipmap.cost_models import CostConfig
+    from ipmap.mapping import MapConfig
+    from ipmap.pipeline import build_map
+
+    out = tmp_path_factory.mktemp("safemap") / "m"
+    build_map(demo_scene, out, map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
+    return out
+
+
+@pytest.fixture(scope="module")
+def dataset(demo_scene, demo_map, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("safeds") / "ds"
+    export_dataset(demo_scene, demo_map, out, cfg=replace(CFG, env_name="a"))
+    return out
+
+
+def _copy(folder: Path, tmp_path: Path, name: str = "ds") -> Path:
+    shutil.copytree(folder, tmp_path / name, symlinks=True)
+    return tmp_path / name
+
+
+def write_project(folder: Path, scene: Path, seed: int = 0, **keys) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "project.yaml"
+    path.write_text(yaml.safe_dump({
+        **keys, "defaults": {"resolution": 0.1, "export": {**EXPORT, "seed": seed}},
+        "environments": [{"name": "g", "input": str(scene)}]}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def project_build(demo_scene, tmp_path_factory) -> Path:
+    """A built project (one environment, 'g') whose file now asks for another export seed:
+    the next build re-exports 'g' and replaces it in the dataset, the map unchanged."""
+    folder = tmp_path_factory.mktemp("safeproj") / "p"
+    path = write_project(folder, demo_scene)
+    r = run_cli("build", path, "--backend", "inline")
+    assert r.exit_code == 0, r.output
+    write_project(folder, demo_scene, seed=1)
+    return folder
+
+
+def _summary(result) -> dict:
+    assert result.exit_code == 0, result.output
+    return json.loads(result.output[result.output.index("{"):])
+
+
+# -- R: a folder ipmap did not write is never replaced --------------------------------------
+
+def test_iplanner_out_never_replaces_a_folder_ipmap_did_not_write(demo_scene, tmp_path):
+    v2 = tmp_path / "v2"
+    (v2 / "sub").mkdir(parents=True)
+    (v2 / "thesis.tex").write_text("x")
+    args = ("build-cost-map", demo_scene, "-o", tmp_path / "m", "--resolution", "0.1")
+    assert_clean_error(run_cli(*args, "--iplanner-out", v2), str(v2), "--overwrite")
+    assert_clean_error(run_cli(*args, "--iplanner-out", v2, "--overwrite"), str(v2),
+                       "did not write")
+    assert (v2 / "thesis.tex").read_text() == "x" and (v2 / "sub").is_dir()
+    assert not (tmp_path / "m").exists()  # refused before anything was written
+
+    ip = tmp_path / "ip"
+    assert run_cli(*args, "--iplanner-out", ip).exit_code == 0
+    assert_clean_error(run_cli(*args, "--iplanner-out", ip), "already exists", "--overwrite")
+    r = run_cli(*args, "--iplanner-out", ip, "--overwrite")
+    assert r.exit_code == 0, r.output
+    assert len(list((ip / "depth").iterdir())) == 40
+    (ip / "notes.txt").write_text("mine")
+    assert_clean_error(run_cli(*args, "--iplanner-out", ip, "--overwrite"), "notes.txt",
+                       "did not write")
+    assert (ip / "notes.txt").read_text() == "mine" and (ip / "depth").is_dir()
+    assert_clean_error(run_cli(*args, "--iplanner-out", tmp_path / "m" / "ip"), "map folder")
+
+
+def test_a_map_is_never_written_into_a_folder_that_is_not_a_map(demo_scene, tmp_path):
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "cloud.ply").write_bytes(b"my own scan")
+    r = run_cli("build-cost-map", demo_scene, "-o", mine, "--resolution", "0.1")
+    assert_clean_error(r, str(mine), "not an ipmap map folder")
+    assert (mine / "cloud.ply").read_bytes() == b"my own scan"
+    assert sorted(os.listdir(mine)) == ["cloud.ply"]
+
+
+def test_an_unreadable_source_leaves_no_output_folder(demo_map, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert_clean_error(run_cli("build-cost-map", empty, "-o", tmp_path / "m"), str(empty))
+    assert not (tmp_path / "m").exists()
+    r = run_cli("export-dataset", empty, "--map", demo_map, "-o", tmp_path / "d")
+    assert_clean_error(r, str(empty))
+    assert not (tmp_path / "d").exists()
+
+
+# -- O, S: a project writes only into its own, separate folders ------------------------------
+
+def test_a_project_dataset_that_is_not_an_ipmap_dataset_is_refused(demo_scene, demo_map,
+                                                                   tmp_path):
+    ds = tmp_path / "photos"
+    (ds / "envs" / "photos").mkdir(parents=True)
+    (ds / "envs" / "photos" / "1.jpg").write_bytes(b"jpg")
+    path = write_project(tmp_path, demo_scene, dataset=str(ds))
+    assert_clean_error(run_cli("build", path, "--backend", "inline"), str(ds),
+                       "not an ipmap dataset")
+    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds)
+    assert_clean_error(r, str(ds), "not an ipmap dataset")
+    assert (ds / "envs" / "photos" / "1.jpg").read_bytes() == b"jpg"
+    assert sorted(p.name for p in ds.rglob("*")) == ["1.jpg", "envs", "photos"]
+
+
+@pytest.mark.parametrize("keys", [{"maps": "build/dataset/envs"}, {"maps": "build/dataset"},
+                                  {"dataset": "build/maps/all"}, {"dataset": "build/maps"}])
+def test_overlapping_maps_and_dataset_folders_are_refused(demo_scene, tmp_path, keys):
+    path = write_project(tmp_path, demo_scene, **keys)
+    assert_clean_error(run_cli("build", path, "--backend", "inline"), "overlap", "maps:",
+                       "dataset:")
+    assert not (tmp_path / "build").exists()
+
+
+# -- P, Q: never through a link ---------------------------------------------------------------
+
+def test_build_force_never_deletes_through_a_linked_envs(project_build, tmp_path):
+    proj = _copy(project_build, tmp_path, "p")
+    ds = proj / "build" / "dataset"
+    outside = tmp_path / "outside"
+    shutil.move(ds / "envs", outside)
+    (outside / "precious").mkdir()
+    (outside / "precious" / "f").write_text("keep")
+    (ds / "envs").symlink_to(outside)
+    r = run_cli("build", proj / "project.yaml", "--force", "--backend", "inline")
+    assert_clean_error(r, str(ds / "envs"), "symbolic link")
+    assert (outside / "precious" / "f").read_text() == "keep"
+    assert sorted(os.listdir(outside)) == ["g", "precious"]
+
+
+def test_export_never_deletes_through_a_linked_envs(demo_scene, demo_map, dataset, tmp_path):
+    ds = _copy(dataset, tmp_path)
+    outside = tmp_path / "outside"
+    shutil.move(ds / "envs", outside)
+    (outside / ".photos.tmp1").mkdir()
+    (outside / ".photos.tmp1" / "f").write_text("keep")
+    (ds / "envs").symlink_to(outside)
+    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+    assert_clean_error(r, str(ds / "envs"), "symbolic link")
+    assert (outside / ".photos.tmp1" / "f").read_text() == "keep"
+    assert sorted(os.listdir(outside)) == [".photos.tmp1", "a"]
+
+
+def test_a_lock_file_planted_as_a_link_writes_nothing_outside(demo_scene, demo_map, dataset,
+                                                              tmp_path):
+    ds = _copy(dataset, tmp_path)
+    victim = tmp_path / "victim.txt"
+    victim.write_text("keep")
+    (ds / ".ipmap.lock").symlink_to(victim)
+    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+    assert_clean_error(r, ".ipmap.lock")
+    assert victim.read_text() == "keep"
+
+
+# -- T, U: a kill at any point loses no environment -------------------------------------------
+
+def _killed_at(k: int, target, *args) -> int:
+    """Run ``target(*args)`` in a forked child that dies like kill -9 (``os._exit``, no
+    clean-up) just before its ``k``-th change of the file system once it touches the
+    dataset's environments or manifest. Exit status: 0 when it ran to the end."""
+    ctx = mp.get_context("fork")
+    proc = ctx.Process(target=_child, args=(k, target, args))
+    proc.start()
+    proc.join()
+    return proc.exitcode
+
+
+def _child(k: int, target, args) -> None:
+    count = [0]
+    armed = [False]
+
+    def wrap(fn):
+        def inner(*a, **kw):
+            paths = [str(x) for x in a if isinstance(x, str | os.PathLike)]
+            if any("/envs/" in p or p.endswith("/envs") or "manifest.json" in p
+                   for p in paths):
+                armed[0] = True
+            if armed[0]:
+                if count[0] == k:
+                    os._exit(137)
+                count[0] += 1
+            return fn(*a, **kw)
+        return inner
+
+    for name in ("rename", "replace", "unlink", "rmdir"):
+        setattr(os, name, wrap(getattr(os, name)))
+    shutil.rmtree = wrap(shutil.rmtree)
+    try:
+        target(*args)
+    except BaseException as exc:  # a bug: report it as a failure, not as a kill
+        print(f"child failed: {exc!r}", file=sys.stderr)
+        os._exit(3)
+    os._exit(0)
+
+
+def _complete_copies(ds: Path, name: str) -> list[str]:
+    """Folders (the environment's own or a copy renamed aside) that hold the environment the
+    manifest lists, every file with its recorded checksum."""
+    entry = next(e for e in json.loads((ds / "manifest.json").read_text())["environments"]
+                 if e["name"] == name)
+    out = []
+    for folder in sorted((ds / "envs").iterdir()):
+        if folder.name != name and not folder.name.startswith(f".{name}."):
+            continue
+        env, shards = folder / "env.h5", [folder / Path(s["file"]).name for s in entry["shards"]]
+        if (env.is_file() and file_sha256(env) == entry["env_sha256"]
+                and all(p.is_file() and file_sha256(p) == s["sha256"]
+                        for p, s in zip(shards, entry["shards"], strict=True))):
+            out.append(folder.name)
+    return out
+
+
+def _leftovers(ds: Path) -> list[str]:
+    return sorted(str(p.relative_to(ds)) for p in ds.rglob("*")
+                  if p.name.startswith(".") and p.name != ".ipmap-owned.json")
+
+
+def _every_kill_point(template: Path, tmp_path: Path, ds_of, name: str, target) -> int:
+    from ipmap.dataset.writer import open_dataset
+
+    old_sha = json.loads((ds_of(template) / "manifest.json").read_text()
+                         )["environments"][0]["env_sha256"]
+    shas = set()
+    for k in range(100):
+        work = tmp_path / f"k{k}"
+        shutil.copytree(template, work)
+        ds = ds_of(work)
+        status = _killed_at(k, target, work)
+        assert status in (0, 137), f"kill point {k}: the run failed ({status})"
+        assert _complete_copies(ds, name), f"kill point {k}: no complete copy of {name}"
+        with open_dataset(ds):  # what the next run does first
+            pass
+        assert validate(ds)[0] == [], k
+        assert _complete_copies(ds, name) == [name], k
+        assert _leftovers(ds) == [], k
+        shas.add(json.loads((ds / "manifest.json").read_text())["environments"][0]["env_sha256"])
+        shutil.rmtree(work)
+        if status == 0:
+            break
+    # Killed at many points, and the old environment as well as the new one came out.
+    assert k >= 5 and old_sha in shas and len(shas) >= 2, (k, shas)
+    return k
+
+
+def test_kill_during_export_overwrite_keeps_one_complete_environment(demo_scene, demo_map,
+                                                                     dataset, tmp_path):
+    def overwrite(work: Path) -> None:
+        export_dataset(demo_scene, demo_map, work / "ds",
+                       cfg=replace(CFG, env_name="a", overwrite=True, seed=1, shard_frames=12))
+
+    template = _copy(dataset, tmp_path / "template")
+    _every_kill_point(template.parent, tmp_path, lambda w: w / "ds", "a", overwrite)
+
+
+def _build(work: Path) -> None:
+    from ipmap.project import build_project, load_project
+
+    report = build_project(load_project(work / "project.yaml"), backend="inline")
+    assert report.ok
+
+
+def test_kill_during_build_commit_keeps_one_complete_environment(project_build, tmp_path):
+    _every_kill_point(project_build, tmp_path, lambda w: w / "build" / "dataset", "g",
+                      _build)
+
+
+def test_a_rerun_clears_temporary_manifests_and_staging(demo_scene, demo_map, dataset,
+                                                        tmp_path):
+    ds = _copy(dataset, tmp_path)
+    (ds / ".manifest.json.tmp99999999").write_text("{")
+    (ds / ".staging" / ".b.tmp99999999").mkdir(parents=True)
+    export_dataset(demo_scene, demo_map, ds, cfg=replace(CFG, env_name="b"))
+    assert _leftovers(ds) == []
+    assert validate(ds)[0] == []
+
+
+# -- W: one writer at a time -------------------------------------------------------------------
+
+def _hold_lock(root: Path, conn) -> None:
+    from ipmap.atomic import DirLock
+
+    with DirLock(root, "dataset"):
+        conn.send("locked")
+        conn.recv()  # until the test kills this process
+
+
+def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scene, demo_map,
+                                                                       dataset, tmp_path):
+    ds = _copy(dataset, tmp_path)
+    ours, theirs = mp.get_context("fork").Pipe()
+    holder = mp.get_context("fork").Process(target=_hold_lock, args=(ds, theirs))
+    holder.start()
+    try:
+        assert ours.recv() == "locked"
+        before = (ds / "manifest.json").read_bytes()
+        r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+        assert_clean_error(r, str(ds), f"in use by pid {holder.pid}")
+        assert (ds / "manifest.json").read_bytes() == before
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)  # dies holding it: the lock file stays
+        holder.join()
+    assert (ds / ".ipmap.lock").read_text().strip() == str(holder.pid)
+    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+    assert r.exit_code == 0, r.output
+    names = [e["name"] for e in json.loads((ds / "manifest.json").read_text())["environments"]]
+    assert names == ["a", "b"]
+    assert not (ds / ".ipmap.lock").exists()
+    assert validate(ds)[0] == []
+
+
+def test_a_second_build_of_a_project_is_refused(project_build, tmp_path):
+    proj = _copy(project_build, tmp_path, "p")
+    ours, theirs = mp.get_context("fork").Pipe()
+    holder = mp.get_context("fork").Process(target=_hold_lock,
+                                            args=(proj / "build" / "maps", theirs))
+    holder.start()
+    try:
+        assert ours.recv() == "locked"
+        r = run_cli("build", proj / "project.yaml", "--backend", "inline")
+        assert_clean_error(r, "in use by pid")
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.join()
+
+
+# -- Y, Z: a cached cloud is reused only when it is this source's ------------------------------
+
+def test_a_cloud_from_another_source_is_never_reused(demo_scene, tmp_path):
+    from ipmap.fusion import write_ply
+
+    m = tmp_path / "m"
+    args = ("build-cost-map", demo_scene, "-o", m, "--resolution", "0.1", "--json")
+    first = _summary(run_cli(*args))["fusion"]
+    assert first["reused"] is False
+    n = first["voxels"]
+    assert _summary(run_cli(*args))["fusion"] == {"reused": True, "points": n}
+
+    other = tmp_path / "other.ply"
+    rng = np.random.default_rng(0)
+    write_ply(other, rng.uniform([-1, -1, 0], [1, 1, 0.5], (500, 3)))
+    run_cli("build-cost-map", other, "-o", m, "--resolution", "0.1")  # ok or not: no matter
+    again = _summary(run_cli(*args))["fusion"]
+    assert again["reused"] is False and again["voxels"] == n
+
+    # A run fusing another source, killed after its cloud was renamed in but before its
+    # sidecar: the sidecar still describes (and fingerprints) the old cloud.
+    side = json.loads((m / "cloud.ply.json").read_text())
+    shutil.copyfile(other, m / "cloud.ply")
+    assert json.loads((m / "cloud.ply.json").read_text()) == side
+    again = _summary(run_cli(*args))["fusion"]
+    assert again["reused"] is False and again["voxels"] == n
+
+
+# -- train -o RUN ------------------------------------------------------------------------------
+
+def test_train_refuses_an_existing_run_without_resume_or_overwrite(dataset, tmp_path):
+    pytest.importorskip("torch")
+    run = tmp_path / "run"
+    (run / "previews").mkdir(parents=True)
+    (run / "last.pt").write_bytes(b"old checkpoint")
+    (run / "previews" / "epoch_007.png").write_bytes(b"old preview")
+    (run / "notes.md").write_text("mine")
+    args = ("train", dataset, "-o", run, "--image-size", "32x48", "--encoder-width", "8",
+            "--batch-size", "8", "--workers", "0", "--max-steps", "2", "--epochs", "1")
+    assert_clean_error(run_cli(*args), str(run), "--resume", "--overwrite")
+    assert (run / "last.pt").read_bytes() == b"old checkpoint"
+    assert_clean_error(run_cli(*args, "--overwrite", "--resume"), "choose one")
+    r = run_cli(*args, "--overwrite")
+    assert r.exit_code == 0, r.output
+    assert (run / "last.pt").read_bytes() != b"old checkpoint"
+    assert not (run / "previews" / "epoch_007.png").exists()
+    assert (run / "notes.md").read_text() == "mine"
+
+
+# -- workers of a killed build ----------------------------------------------------------------
+
+def _start_worker(w: int) -> None:
+    code = ("import signal; from ipmap.project.backends import die_with_parent; "
+            "die_with_parent(); print('ready', flush=True); signal.pause()")
+    worker = subprocess.Popen([sys.executable, "-c", code], pass_fds=(w,), cwd=ROOT,
+                              stdout=subprocess.PIPE,
+                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    ready = worker.stdout.readline() == b"ready\n"
+    os._exit(0 if ready else 1)  # the coordinator dies; the worker must follow
+
+
+def test_a_worker_exits_when_its_coordinator_dies():
+    r, w = os.pipe()
+    proc = mp.get_context("fork").Process(target=_start_worker, args=(w,))
+    proc.start()
+    os.close(w)
+    proc.join()
+    try:
+        assert proc.exitcode == 0, "the worker did not start"
+        # The pipe reaches end-of-file once the last holder of its write end, the worker,
+        # is gone.
+        ready, _, _ = select.select([r], [], [], 60)
+        assert ready and os.read(r, 1) == b"", "the worker outlived its coordinator"
+    finally:
+        os.close(r)
