@@ -250,31 +250,31 @@ def _leftovers(ds: Path) -> list[str]:
                   if p.name.startswith(".") and p.name != ".ipmap-owned.json")
 
 
-def _every_kill_point(template: Path, tmp_path: Path, ds_of, name: str, target) -> int:
-    from ipmap.dataset.writer import open_dataset
-
+def _every_kill_point(template: Path, tmp_path: Path, ds_of, name: str, target) -> None:
     old_sha = json.loads((ds_of(template) / "manifest.json").read_text()
                          )["environments"][0]["env_sha256"]
-    shas = set()
-    for k in range(100):
+    runs = []
+    for k in range(100):  # first: at no kill point is the environment lost
         work = tmp_path / f"k{k}"
         shutil.copytree(template, work)
-        ds = ds_of(work)
         status = _killed_at(k, target, work)
         assert status in (0, 137), f"kill point {k}: the run failed ({status})"
-        assert _complete_copies(ds, name), f"kill point {k}: no complete copy of {name}"
-        with open_dataset(ds):  # what the next run does first
+        assert _complete_copies(ds_of(work), name), f"kill point {k}: no complete copy of {name}"
+        runs.append(ds_of(work))
+        if status == 0:
+            break
+    from ipmap.dataset.writer import open_dataset
+
+    shas = set()
+    for k, ds in enumerate(runs):  # then: the next run puts everything back in line
+        with open_dataset(ds):
             pass
         assert validate(ds)[0] == [], k
         assert _complete_copies(ds, name) == [name], k
         assert _leftovers(ds) == [], k
         shas.add(json.loads((ds / "manifest.json").read_text())["environments"][0]["env_sha256"])
-        shutil.rmtree(work)
-        if status == 0:
-            break
     # Killed at many points, and the old environment as well as the new one came out.
-    assert k >= 5 and old_sha in shas and len(shas) >= 2, (k, shas)
-    return k
+    assert len(runs) > 5 and old_sha in shas and len(shas) >= 2, (len(runs), shas)
 
 
 def test_kill_during_export_overwrite_keeps_one_complete_environment(demo_scene, demo_map,
@@ -325,8 +325,9 @@ def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scen
     ours, theirs = mp.get_context("fork").Pipe()
     holder = mp.get_context("fork").Process(target=_hold_lock, args=(ds, theirs))
     holder.start()
+    theirs.close()
     try:
-        assert ours.recv() == "locked"
+        assert ours.poll(60) and ours.recv() == "locked"
         before = (ds / "manifest.json").read_bytes()
         r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
         assert_clean_error(r, str(ds), f"in use by pid {holder.pid}")
@@ -349,8 +350,9 @@ def test_a_second_build_of_a_project_is_refused(project_build, tmp_path):
     holder = mp.get_context("fork").Process(target=_hold_lock,
                                             args=(proj / "build" / "maps", theirs))
     holder.start()
+    theirs.close()
     try:
-        assert ours.recv() == "locked"
+        assert ours.poll(60) and ours.recv() == "locked"
         r = run_cli("build", proj / "project.yaml", "--backend", "inline")
         assert_clean_error(r, "in use by pid")
     finally:

@@ -264,8 +264,8 @@ def recover_dataset(root: Path) -> None:
     """Undo what a killed writer left in the dataset ``root``, under its lock: an environment
     renamed aside is put back when the manifest still describes it (the kill came before the
     new manifest was written) and deleted when the manifest describes the new one; temporary
-    and staging folders, half-written manifests and environment folders no manifest lists
-    (swapped in, never committed) are deleted."""
+    and staging folders and half-written manifests are deleted. A folder no manifest lists
+    is left alone (``validate`` flags it; exporting that name again replaces it)."""
     root = Path(root)
     envs = root / schema.ENVS
     refuse_link(envs)
@@ -297,11 +297,6 @@ def recover_dataset(root: Path) -> None:
                     os.rename(p, final)
                     remove_tree(uncommitted)
                 else:
-                    remove_tree(p)
-        if readable:
-            for p in sorted(envs.iterdir()):
-                if (p.name not in listed and leftover_of(p.name) is None and p.is_dir()
-                        and not p.is_symlink() and not foreign_entries(p, env_folder_own)):
                     remove_tree(p)
     remove_tree(root / STAGING)
     for p in root.iterdir():
@@ -344,7 +339,9 @@ def commit_environments(root: Path, staged: dict[str, Path], manifest: dict,
             remove_tree(aside)
     keep = {e["name"] for e in manifest["environments"]}
     for name in drop:
-        p = envs / schema.check_env_name(name)
+        if not isinstance(name, str) or not schema.NAME_RE.fullmatch(name):
+            continue  # not a name ipmap gives an environment: not a folder it made
+        p = envs / name
         if (name not in keep and p.is_dir() and not p.is_symlink()
                 and not foreign_entries(p, env_folder_own)):
             remove_tree(p)
