@@ -254,17 +254,29 @@ class AtomicFolder:
         self.out = Path(out)
         self.overwrite, self.own, self.marker, self.kind = overwrite, own, marker, kind
         self.tmp = temp_path(self.out)
+        self.made: list[Path] = []
+        """Parent folders this created (removed again, when empty, on failure)."""
 
     def __enter__(self) -> Path:
         recover_siblings(self.out)
         check_replaceable(self.out, self.overwrite, self.own)
         remove_tree(self.tmp)
+        parent = self.out.parent
+        while not parent.exists() and parent != parent.parent:
+            self.made.append(parent)
+            parent = parent.parent
         self.tmp.mkdir(parents=True)
         return self.tmp
 
+    def _failed(self) -> None:
+        remove_tree(self.tmp)
+        for p in self.made:  # innermost first: no empty output folders are left behind
+            with contextlib.suppress(OSError):
+                p.rmdir()
+
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is not None:
-            remove_tree(self.tmp)
+            self._failed()
             return
         try:
             if self.marker:
@@ -272,7 +284,7 @@ class AtomicFolder:
             check_replaceable(self.out, self.overwrite, self.own)  # it may have changed since
             aside = swap_in(self.tmp, self.out)
         except BaseException:
-            remove_tree(self.tmp)
+            self._failed()
             raise
         if aside is not None:
             remove_tree(aside)

@@ -187,6 +187,34 @@ def test_a_lock_file_planted_as_a_link_writes_nothing_outside(demo_scene, demo_m
     assert victim.read_text() == "keep"
 
 
+def _dead_pid() -> int:
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_folder_swap_killed_between_its_renames_is_put_back(tmp_path):
+    from ipmap.atomic import AtomicFolder, recover_siblings, write_owner
+
+    out = tmp_path / "nested" / "out"
+    out.mkdir(parents=True)
+    (out / "f").write_text("old")
+    write_owner(out, "folder")
+    dead = _dead_pid()
+    os.rename(out, out.with_name(f".out.old{dead}"))  # killed here: the old one aside,
+    (out.with_name(f".out.tmp{dead}")).mkdir()  # the new one not yet renamed in
+    recover_siblings(out)
+    assert (out / "f").read_text() == "old"
+    assert sorted(os.listdir(out.parent)) == ["out"]
+    with AtomicFolder(out) as tmp:
+        (tmp / "g").write_text("new")
+    assert sorted(os.listdir(out)) == [".ipmap-owned.json", "g"]
+    # A failure leaves neither a temporary folder nor the empty parents it created.
+    with pytest.raises(RuntimeError), AtomicFolder(tmp_path / "a" / "b" / "out") as tmp:
+        raise RuntimeError
+    assert not (tmp_path / "a").exists()
+
+
 # -- T, U: a kill at any point loses no environment -------------------------------------------
 
 def _killed_at(k: int, target, *args) -> int:
