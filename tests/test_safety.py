@@ -163,6 +163,28 @@ def test_build_force_never_deletes_through_a_linked_envs(project_build, tmp_path
     assert sorted(os.listdir(outside)) == ["g", "precious"]
 
 
+def test_a_build_deletes_only_environments_its_manifest_listed(project_build, tmp_path):
+    proj = _copy(project_build, tmp_path, "p")
+    envs = proj / "build" / "dataset" / "envs"
+    (envs / "photos").mkdir()
+    (envs / "photos" / "1.jpg").write_bytes(b"jpg")
+    r = run_cli("build", proj / "project.yaml", "--force", "--backend", "inline")
+    assert r.exit_code == 0, r.output
+    assert (envs / "photos" / "1.jpg").read_bytes() == b"jpg"
+    assert sorted(os.listdir(envs)) == ["g", "photos"]
+
+
+def test_export_overwrite_refuses_an_environment_folder_holding_other_files(
+        demo_scene, demo_map, dataset, tmp_path):
+    ds = _copy(dataset, tmp_path)
+    (ds / "envs" / "a" / "notes.txt").write_text("mine")
+    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "a",
+                "--overwrite")
+    assert_clean_error(r, "notes.txt", "did not write")
+    assert (ds / "envs" / "a" / "notes.txt").read_text() == "mine"
+    assert _leftovers(ds) == []
+
+
 def test_export_never_deletes_through_a_linked_envs(demo_scene, demo_map, dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     outside = tmp_path / "outside"
