@@ -48,7 +48,8 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 @click.option("--image-size", metavar="HxW", help="Resize stored depth (nearest).")
 @click.option("--format", "fmt", type=click.Choice(["hdf5", "iplanner"]), default="hdf5",
               show_default=True, help="HDF5 shards, or iPlanner TrainingData folders.")
-@click.option("--overwrite", is_flag=True, help="Replace this environment if it exists.")
+@click.option("--overwrite", is_flag=True,
+              help="Replace this environment if it exists (only files ipmap wrote).")
 @source_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors

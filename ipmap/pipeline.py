@@ -204,6 +204,7 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
 
     import numpy as np
 
+    from ipmap.atomic import add_owned, check_replaceable, temp_path
     from ipmap.errors import ConfigError
     from ipmap.fusion import read_ply
     from ipmap.mapping import MapConfig, build_cost_map
@@ -212,8 +213,6 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     map_cfg = map_cfg or MapConfig()
-    from ipmap.atomic import add_owned, check_replaceable, temp_path
-
     out_dir = Path(out_dir)
     check_map_folder(out_dir)
     if iplanner_out is not None:

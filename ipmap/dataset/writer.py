@@ -337,7 +337,7 @@ def commit_environments(root: Path, staged: dict[str, Path], manifest: dict,
     for aside in asides:
         if aside is not None:
             remove_tree(aside)
-    keep = {e["name"] for e in manifest["environments"]}
+    keep = {e.get("name") for e in manifest["environments"] if isinstance(e, dict)}
     for name in drop:
         if not isinstance(name, str) or not schema.NAME_RE.fullmatch(name):
             continue  # not a name ipmap gives an environment: not a folder it made
