@@ -448,7 +448,7 @@ def test_train_refuses_an_existing_run_without_resume_or_overwrite(dataset, tmp_
     (run / "previews" / "epoch_007.png").write_bytes(b"old preview")
     (run / "notes.md").write_text("mine")
     args = ("train", dataset, "-o", run, "--image-size", "32x48", "--encoder-width", "8",
-            "--batch-size", "8", "--workers", "0", "--max-steps", "2", "--epochs", "1")
+            "--batch-size", "4", "--workers", "0", "--max-steps", "1", "--epochs", "1")
     assert_clean_error(run_cli(*args), str(run), "--resume", "--overwrite")
     assert (run / "last.pt").read_bytes() == b"old checkpoint"
     assert_clean_error(run_cli(*args, "--overwrite", "--resume"), "choose one")
