@@ -4,11 +4,19 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from ipmap.errors import ConfigError
+
+#: A config file larger than this is not a config (and could take minutes to parse).
+MAX_CONFIG_BYTES = 1024**2
+#: Values a config may hold once YAML aliases are expanded; a "billion laughs" file holds
+#: 10^9 and would hang every later repr() or json.dumps() of it.
+MAX_CONFIG_NODES = 100_000
 
 
 @dataclass
@@ -54,6 +62,9 @@ class SourceConfig:
     min_rotation_deg: float = 0.0
     """Keyframes: or turned this much (0 = off)."""
 
+    def validate(self, origin: str = "source") -> None:
+        check_ranges(self, origin)
+
 
 @dataclass
 class FusionConfig:
@@ -76,13 +87,14 @@ class FusionConfig:
     tsdf_trunc_voxels: float = 4.0
     """TSDF truncation distance in voxels."""
 
-    def validate(self) -> None:
+    def validate(self, origin: str = "fusion") -> None:
         if not self.voxel_size_m > 0:
             raise ConfigError(f"voxel size must be positive, got {self.voxel_size_m}")
         if not 0 <= self.min_depth_m < self.max_depth_m:
             raise ConfigError(
                 f"need 0 <= min depth < max depth, got {self.min_depth_m}, {self.max_depth_m}"
             )
+        check_ranges(self, origin)
 
 
 @dataclass
@@ -124,33 +136,38 @@ class ExportConfig:
     overwrite: bool = False
     """Replace an environment of the same name (only that one)."""
 
-    def validate(self) -> None:
-        checks = [
-            (self.shard_frames >= 1, f"shard frames must be >= 1, got {self.shard_frames}"),
-            (self.compression in ("zstd", "lz4", "lzf", "gzip", "none"),
-             f"compression must be zstd, lz4, lzf, gzip or none, got {self.compression!r}"),
-            (self.goals in ("iplanner", "costmap"),
-             f"goals must be iplanner or costmap, got {self.goals!r}"),
-            (0.0 <= self.val_fraction < 1.0,
-             f"val fraction must be in [0, 1), got {self.val_fraction}"),
-            (self.split_by in ("segment", "frame"),
-             f"split must be by segment or frame, got {self.split_by!r}"),
-            (self.segment_frames >= 1, "segment frames must be >= 1"),
-            (self.guard_frames >= 0, "guard frames must be >= 0"),
-            (all(a >= 1 for a in self.lookahead_frames) and len(self.lookahead_frames) > 0,
-             "look-aheads must be positive frame counts"),
-            (0 < self.goal_distance_m[0] <= self.goal_distance_m[1],
-             f"goal distances must be 0 < min <= max, got {self.goal_distance_m}"),
-            (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
-            (self.format in ("hdf5", "iplanner"), f"format must be hdf5 or iplanner, got "
-                                                  f"{self.format!r}"),
-            (self.image_size is None or (len(self.image_size) == 2
-                                         and min(self.image_size) > 0),
-             f"image size must be HEIGHTxWIDTH, got {self.image_size}"),
-        ]
+    def validate(self, origin: str = "export") -> None:
+        try:
+            checks = [
+                (self.shard_frames >= 1, f"shard frames must be >= 1, got {self.shard_frames}"),
+                (self.compression in ("zstd", "lz4", "lzf", "gzip", "none"),
+                 f"compression must be zstd, lz4, lzf, gzip or none, got {self.compression!r}"),
+                (self.goals in ("iplanner", "costmap"),
+                 f"goals must be iplanner or costmap, got {self.goals!r}"),
+                (0.0 <= self.val_fraction < 1.0,
+                 f"val fraction must be in [0, 1), got {self.val_fraction}"),
+                (self.split_by in ("segment", "frame"),
+                 f"split must be by segment or frame, got {self.split_by!r}"),
+                (self.segment_frames >= 1, "segment frames must be >= 1"),
+                (self.guard_frames >= 0, "guard frames must be >= 0"),
+                (all(a >= 1 for a in self.lookahead_frames) and len(self.lookahead_frames) > 0,
+                 "look-aheads must be positive frame counts"),
+                (0 < self.goal_distance_m[0] <= self.goal_distance_m[1],
+                 f"goal distances must be 0 < min <= max, got {self.goal_distance_m}"),
+                (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
+                (self.format in ("hdf5", "iplanner"), f"format must be hdf5 or iplanner, got "
+                                                      f"{self.format!r}"),
+                (self.image_size is None or (len(self.image_size) == 2
+                                             and min(self.image_size) > 0),
+                 f"image size must be HEIGHTxWIDTH, got {self.image_size}"),
+            ]
+        except (TypeError, IndexError, ValueError):  # values of the wrong kind: name them
+            check_ranges(self, origin)
+            raise
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(msg)
+        check_ranges(self, origin)
 
 
 def to_dict(cfg: Any) -> dict:
@@ -158,22 +175,91 @@ def to_dict(cfg: Any) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
+def _yaml_loader():
+    """yaml.SafeLoader that refuses duplicate keys and reads ``1e6`` as a float (YAML 1.1
+    wants ``1.0e+6``; a user writing 1e6 means the number)."""
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        def construct_mapping(self, node, deep=False):
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                try:
+                    dup = key in seen
+                    seen.add(key)
+                except TypeError:  # an unhashable key: the base class explains it
+                    continue
+                if dup:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {short_repr(key)}", key_node.start_mark)
+            return super().construct_mapping(node, deep)
+
+    Loader.add_implicit_resolver(
+        "tag:yaml.org,2002:float",
+        re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+        list("-+0123456789"))
+    return Loader
+
+
+def expanded_size(data: Any, limit: int = MAX_CONFIG_NODES) -> int:
+    """How many values ``data`` holds with shared (aliased) parts counted every time they are
+    used, stopping at ``limit``; each distinct object is visited once."""
+    memo: dict[int, int] = {}
+
+    def size(obj: Any) -> int:
+        key = id(obj)
+        if key in memo:
+            return memo[key]
+        n = 1
+        if isinstance(obj, dict):
+            items = [*obj.keys(), *obj.values()]
+        elif isinstance(obj, list | tuple):
+            items = list(obj)
+        else:
+            items = []
+        for item in items:
+            n += size(item)
+            if n > limit:
+                break
+        memo[key] = n = min(n, limit + 1)
+        return n
+
+    return size(data)
+
+
 def load_config_file(path: Path) -> dict:
-    """Read a YAML or JSON config file into a dict (never executes anything)."""
+    """Read a YAML or JSON config file into a dict (never executes anything; bounded in size,
+    also after YAML aliases are expanded; duplicate keys refused)."""
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+        text = raw.decode("utf-8")
     except OSError as exc:
-        raise ConfigError(f"{path}: cannot read config ({exc})") from None
+        raise ConfigError(f"{path}: cannot read config ({exc.strerror or exc})") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: config is not UTF-8 text") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"{path}: over {MAX_CONFIG_BYTES // 1024} KB, too large for a config")
     try:
         if Path(path).suffix.lower() == ".json":
             data = json.loads(text)
         else:
             import yaml
 
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_yaml_loader())  # noqa: S506 (a SafeLoader)
+        too_big = expanded_size(data) > MAX_CONFIG_NODES
+    except RecursionError:
+        raise ConfigError(f"{path}: config does not parse: nested too deeply") from None
     except Exception as exc:  # yaml and json raise many types; all mean "does not parse"
-        msg = str(exc).splitlines()[0] if str(exc) else exc.__class__.__name__
+        lines = [ln for ln in str(exc).splitlines() if ln.strip()]
+        msg = " ".join(ln.strip() for ln in lines[:4])[:200] if lines else type(exc).__name__
         raise ConfigError(f"{path}: config does not parse: {msg}") from None
+    if too_big:
+        raise ConfigError(f"{path}: config holds over {MAX_CONFIG_NODES} values once its YAML "
+                          f"aliases are expanded; refusing it")
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -181,21 +267,44 @@ def load_config_file(path: Path) -> dict:
     return data
 
 
+def short_repr(value: Any, limit: int = 80) -> str:
+    from ipmap.dataset.schema import short_repr as bounded
+
+    return bounded(value, limit)
+
+
 _SCALARS = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,),
             "None": (type(None),), "tuple": (tuple, list), "dict": (dict,)}
 
 
+def _accepts_one(head: str, value: Any) -> bool:
+    kinds = _SCALARS.get(head)
+    if kinds is None:
+        return True
+    if isinstance(value, bool) and head != "bool":
+        return False
+    return isinstance(value, kinds)
+
+
 def _accepts(annotation: str, value: Any) -> bool:
-    """Does ``value`` fit a field annotated ``annotation`` (e.g. ``float | None``)?"""
-    for part in annotation.split("|"):
-        head = part.strip().split("[")[0]
-        kinds = _SCALARS.get(head)
-        if kinds is None:
+    """Does ``value`` fit a field annotated ``annotation`` (e.g. ``float | None``,
+    ``tuple[int, int]``, ``tuple[float, ...]``)?"""
+    for part in re.split(r"\|(?![^\[]*\])", annotation):
+        part = part.strip()
+        head = part.split("[")[0]
+        if head not in _SCALARS:
             return True  # a nested config or anything else: its own validate() decides
-        if isinstance(value, bool) and head != "bool":
+        if not _accepts_one(head, value):
             continue
-        if isinstance(value, kinds):
-            return True
+        if head == "tuple" and "[" in part:
+            inner = [t.strip() for t in part[part.index("[") + 1:part.rindex("]")].split(",")]
+            if inner[-1] == "...":
+                if not all(_accepts_one(inner[0], v) for v in value):
+                    continue
+            elif len(value) != len(inner) or not all(
+                    _accepts_one(t, v) for t, v in zip(inner, value, strict=True)):
+                continue
+        return True
     return False
 
 
@@ -214,14 +323,112 @@ def apply_overrides(cfg: Any, values: dict, origin: str) -> Any:
                               f"{', '.join(sorted(names))})")
         annotation = names[name].type if isinstance(names[name].type, str) else ""
         if annotation and not _accepts(annotation, value):
-            raise ConfigError(f"{origin}: option {key!r} must be {annotation}, got {value!r}")
-        if isinstance(value, list):
-            value = tuple(value)
+            raise ConfigError(f"{origin}: option {short_repr(key)} must be {annotation}, got "
+                              f"{short_repr(value)}")
+        if isinstance(value, list | tuple):
+            value = tuple(float(v) if annotation.startswith("tuple[float")
+                          and isinstance(v, int) else v for v in value)
         elif annotation.startswith("float") and isinstance(value, int):
             value = float(value)
         changes[name] = value
-    return dataclasses.replace(cfg, **changes)
+    out = dataclasses.replace(cfg, **changes)
+    check_ranges(out, origin)
+    return out
 
 
-__all__ = ["ExportConfig", "FusionConfig", "SourceConfig", "apply_overrides",
-           "load_config_file", "to_dict"]
+# -- ranges ---------------------------------------------------------------------------------
+def _num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+POSITIVE = (lambda v: _num(v) and v > 0, "a positive number")
+NON_NEGATIVE = (lambda v: _num(v) and v >= 0, "a number >= 0")
+FINITE = (_num, "a finite number")
+COUNT = (lambda v: _int(v) and v >= 0, "an integer >= 0")
+AT_LEAST_1 = (lambda v: _int(v) and v >= 1, "an integer >= 1")
+FRACTION = (lambda v: _num(v) and 0 <= v <= 1, "a number in [0, 1]")
+
+
+def optional(rule: tuple) -> tuple:
+    return (lambda v: v is None or rule[0](v), f"{rule[1]} or null")
+
+
+def one_of(*names: str) -> tuple:
+    return (lambda v: v in names, f"one of {', '.join(names)}")
+
+
+def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
+    """A tuple of ``n`` (None: one or more) values each following ``rule``."""
+    size = f"{n}" if n else "one or more"
+    return (lambda v: isinstance(v, tuple | list) and (len(v) == n if n else len(v) > 0)
+            and all(rule[0](x) for x in v), f"{size} values, each {rule[1]}")
+
+
+#: Range of every numeric setting, by config class name (the classes live in several
+#: modules; one table keeps the rules, and their messages, in one place).
+RANGES: dict[str, dict[str, tuple]] = {
+    "SourceConfig": {
+        "source_type": optional(one_of("iplanner", "tum", "7scenes", "rosbag")),
+        "intrinsics": optional(numbers(4)), "sync_tolerance_s": NON_NEGATIVE,
+        "time_source": one_of("header", "log"), "stride": AT_LEAST_1,
+        "max_frames": optional(AT_LEAST_1), "min_translation_m": NON_NEGATIVE,
+        "min_rotation_deg": NON_NEGATIVE,
+        "extrinsic": (lambda v: v is None or isinstance(v, str | Path)
+                      or numbers(7)[0](v), "7 numbers x,y,z,qx,qy,qz,qw or a file"),
+    },
+    "FusionConfig": {
+        "voxel_size_m": POSITIVE, "min_depth_m": NON_NEGATIVE, "max_depth_m": POSITIVE,
+        "min_points_per_voxel": AT_LEAST_1, "outlier_nb_neighbors": COUNT,
+        "outlier_std_ratio": POSITIVE, "tsdf_trunc_voxels": POSITIVE,
+    },
+    "ExportConfig": {
+        "shard_frames": AT_LEAST_1, "lookahead_frames": numbers(None, AT_LEAST_1),
+        "goal_distance_m": numbers(2, POSITIVE), "goals_per_frame": AT_LEAST_1,
+        "goal_max_bearing_deg": (lambda v: _num(v) and 0 < v <= 180, "a number in (0, 180]"),
+        "val_fraction": (lambda v: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
+        "segment_frames": AT_LEAST_1, "guard_frames": COUNT, "seed": COUNT,
+        "image_size": optional(numbers(2, (lambda v: _int(v) and 1 <= v <= 16384,
+                                           "an integer pixel count in [1, 16384]"))),
+    },
+    "TerrainConfig": {
+        "mode": one_of("relative", "absolute"), "obstacle_height_m": NON_NEGATIVE,
+        "robot_height_m": POSITIVE, "ground_quantile": FRACTION,
+        "ground_window_m": POSITIVE, "max_slope": NON_NEGATIVE,
+        "ground_tolerance_m": NON_NEGATIVE, "ground_band_m": POSITIVE,
+        "base_height_m": optional(FINITE),
+    },
+    "CostConfig": {
+        "model": one_of("esdf", "iplanner"), "resolution_m": POSITIVE,
+        "robot_radius_m": NON_NEGATIVE, "clear_distance_m": NON_NEGATIVE,
+        "inflation_m": POSITIVE, "obstacle_cost": POSITIVE, "unknown_cost": NON_NEGATIVE,
+        "unknown_blur_m": NON_NEGATIVE, "iplanner_sigma_cells": NON_NEGATIVE,
+        "iplanner_outlier_neighbors": COUNT, "iplanner_outlier_std": POSITIVE,
+        "min_obstacle_points": AT_LEAST_1,
+    },
+    "MapConfig": {
+        "esdf_3d_voxel_m": optional(POSITIVE), "esdf_3d_margin_m": NON_NEGATIVE,
+        "frame": (lambda v: isinstance(v, str) and 0 < len(v) <= 256, "a frame name"),
+    },
+}
+
+
+def check_ranges(cfg: Any, origin: str = "config") -> None:
+    """Raise a ConfigError naming ``origin`` and the field when a setting of ``cfg`` (or of
+    a config nested in it) is out of its range in :data:`RANGES`."""
+    rules = RANGES.get(type(cfg).__name__, {})
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            check_ranges(value, f"{origin}: {f.name}")
+        elif f.name in rules:
+            ok, what = rules[f.name]
+            if not ok(value):
+                raise ConfigError(f"{origin}: {f.name} must be {what}, got {short_repr(value)}")
+
+
+__all__ = ["RANGES", "ExportConfig", "FusionConfig", "SourceConfig", "apply_overrides",
+           "check_ranges", "expanded_size", "load_config_file", "to_dict"]

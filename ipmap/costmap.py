@@ -194,6 +194,9 @@ class CostMap:
 
     @staticmethod
     def load(path: Path | str) -> CostMap:
+        """Read and check a map file (or a map directory's ``map.h5``): the one loader of
+        validate, info, render, export-dataset and training. Every field is checked here, and
+        anything wrong is an InputError naming the file and the field."""
         import h5py
 
         path = Path(path)
@@ -210,24 +213,112 @@ class CostMap:
     @staticmethod
     def read_h5(f, where: str) -> CostMap:
         """Read a map from an open HDF5 file or group; ``where`` names it in errors."""
-        if f.attrs.get("format") != "ipmap.costmap":
-            raise InputError(f"{where}: not an ipmap cost map")
         try:
-            grid = Grid2D(np.asarray(f.attrs["origin_xy"], float),
-                          float(f.attrs["resolution_m"]),
-                          tuple(int(v) for v in f.attrs["shape"]))
-            layers = {k: f["layers"][k][()] for k in f["layers"]}
-            cm = CostMap(grid, layers, frame=str(f.attrs["frame"]),
-                         metadata=json.loads(f.attrs["metadata"]))
-            if "esdf3d" in f:
-                cm.esdf3d = f["esdf3d"][()]
-                cm.esdf3d_origin = np.asarray(f["esdf3d"].attrs["origin_xyz"])
-                cm.esdf3d_voxel_m = float(f["esdf3d"].attrs["voxel_m"])
-            if "trajectory_xyz" in f:
-                cm.trajectory_xyz = f["trajectory_xyz"][()]
-        except KeyError as exc:
-            raise InputError(f"{where}: cost map is missing {exc}") from None
-        for name, arr in cm.layers.items():
-            if arr.shape != grid.shape:
-                raise InputError(f"{where}: layer {name} has shape {arr.shape}, grid {grid.shape}")
-        return cm
+            return _read_checked(f, where)
+        except (KeyError, ValueError, TypeError, OSError) as exc:
+            # h5py's answers to objects of the wrong kind; every expected case is named above
+            raise InputError(f"{where}: unreadable cost map ({str(exc)[:120]})") from None
+
+
+#: Layers every map has, and which of them must be finite everywhere.
+REQUIRED_LAYERS = ("cost", "esdf", "occupancy", "ground_height")
+FINITE_LAYERS = ("cost", "esdf", "occupancy")
+
+
+def _bad(where: str, field: str, what: str, value=None) -> InputError:
+    from ipmap.dataset.schema import short_repr
+
+    got = "" if value is None else f", got {short_repr(value)}"
+    return InputError(f"{where}: {field} {what}{got}")
+
+
+def _attr_array(f, name: str, where: str, length: int | None, kind: str = "f") -> np.ndarray:
+    """A numeric attribute as a 1-D (``length``) or scalar (None) array of finite numbers."""
+    if name not in f.attrs:
+        raise _bad(where, name, "missing")
+    raw = f.attrs[name]
+    a = np.asarray(raw)
+    if a.dtype.kind not in ("iuf" if kind == "f" else "iu"):
+        raise _bad(where, name, "is not " + ("a number" if kind == "f" else "an integer"), raw)
+    if length is None:
+        if a.size != 1:
+            raise _bad(where, name, "must be one number", raw)
+    elif a.shape != (length,):
+        raise _bad(where, name, f"must be {length} numbers", raw)
+    if not np.isfinite(a.astype(np.float64)).all():
+        raise _bad(where, name, "must be finite", raw)
+    return a
+
+
+def _layer(d, where: str, name: str, shape: tuple | None, ndim: int) -> np.ndarray:
+    if not hasattr(d, "dtype") or not hasattr(d, "shape"):
+        raise _bad(where, name, "is not an array (an HDF5 group?)")
+    if len(d.shape) != ndim or (shape is not None and tuple(d.shape) != tuple(shape)):
+        want = "x".join(map(str, shape)) if shape is not None else f"{ndim}-D"
+        raise _bad(where, name, f"has shape {tuple(d.shape)}, expected {want}")
+    if d.dtype.kind not in "iubf":
+        raise _bad(where, name, f"has dtype {d.dtype}, not numbers")
+    if int(np.prod(d.shape, dtype=np.float64)) * d.dtype.itemsize > MAX_GRID_BYTES:
+        raise _bad(where, name, f"{tuple(d.shape)} is larger than any map ipmap writes")
+    return d[()]
+
+
+def _read_checked(f, where: str) -> CostMap:
+    fmt = f.attrs.get("format")
+    if isinstance(fmt, bytes):
+        fmt = fmt.decode(errors="replace")
+    if fmt != "ipmap.costmap":
+        raise InputError(f"{where}: not an ipmap cost map")
+    origin = _attr_array(f, "origin_xy", where, 2).astype(np.float64)
+    res = float(_attr_array(f, "resolution_m", where, None).reshape(()))
+    if not res > 0:
+        raise _bad(where, "resolution_m", "must be positive", res)
+    shape_a = _attr_array(f, "shape", where, 2, kind="i")
+    shape = (int(shape_a[0]), int(shape_a[1]))
+    if min(shape) < 1:
+        raise _bad(where, "shape", "must be two positive cell counts", shape)
+    frame = f.attrs.get("frame", "world")
+    if isinstance(frame, bytes):
+        frame = frame.decode(errors="replace")
+    if not isinstance(frame, str):
+        raise _bad(where, "frame", "must be a string", frame)
+    raw_meta = f.attrs.get("metadata", "{}")
+    if isinstance(raw_meta, bytes):
+        raw_meta = raw_meta.decode(errors="replace")
+    if not isinstance(raw_meta, str):
+        raise _bad(where, "metadata", "must be JSON text", raw_meta)
+    try:
+        metadata = json.loads(raw_meta)
+    except (ValueError, RecursionError):
+        raise _bad(where, "metadata", "is not JSON") from None
+    if not isinstance(metadata, dict):
+        raise _bad(where, "metadata", "must be a JSON object", type(metadata).__name__)
+    g = f.get("layers")
+    if g is None or not hasattr(g, "keys") or hasattr(g, "dtype"):
+        raise _bad(where, "layers", "must be a group of 2-D arrays")
+    layers = {k: _layer(g[k], where, f"layers/{k}", shape, 2) for k in g}
+    for name in REQUIRED_LAYERS:
+        if name not in layers:
+            raise _bad(where, f"layers/{name}", "missing")
+    for name in FINITE_LAYERS:
+        if not np.isfinite(layers[name]).all():
+            raise _bad(where, f"layers/{name}", "has non-finite values")
+    cm = CostMap(Grid2D(origin, res, shape), layers, frame=frame, metadata=metadata)
+    if "esdf3d" in f:
+        cm.esdf3d = _layer(f["esdf3d"], where, "esdf3d", None, 3)
+        cm.esdf3d_origin = _attr_array(f["esdf3d"], "origin_xyz", f"{where}:esdf3d", 3
+                                       ).astype(np.float64)
+        voxel = float(_attr_array(f["esdf3d"], "voxel_m", f"{where}:esdf3d", None).reshape(()))
+        if not voxel > 0:
+            raise _bad(f"{where}:esdf3d", "voxel_m", "must be positive", voxel)
+        cm.esdf3d_voxel_m = voxel
+    if "trajectory_xyz" in f:
+        d = f["trajectory_xyz"]
+        if not hasattr(d, "shape") or len(d.shape) != 2 or d.shape[1] != 3:
+            raise _bad(where, "trajectory_xyz", "must be an (N, 3) array",
+                       getattr(d, "shape", None))
+        traj = _layer(d, where, "trajectory_xyz", None, 2).astype(np.float64)
+        if not np.isfinite(traj).all():
+            raise _bad(where, "trajectory_xyz", "has non-finite values")
+        cm.trajectory_xyz = traj
+    return cm

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ipmap import __version__
-from ipmap.config import to_dict
+from ipmap.config import check_ranges, to_dict
 from ipmap.cost_models import CostConfig, esdf_cost, iplanner_cost, iplanner_prepare_obstacles
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
@@ -66,6 +66,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
                    metadata: dict | None = None) -> tuple[CostMap, dict]:
     """Build every layer from a world point cloud. Returns (map, summary with timings)."""
     cfg = cfg or MapConfig()
+    check_ranges(cfg, "map config")
     cc = cfg.cost
     pts = np.asarray(points, dtype=np.float64)
     finite = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # one pass, not a row reduction

@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from ipmap import __version__
-from ipmap.config import FusionConfig, SourceConfig, to_dict
+from ipmap.config import FusionConfig, SourceConfig, check_ranges, to_dict
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
 from ipmap.iplanner_io import write_text_atomic
@@ -161,6 +161,8 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     map_cfg = map_cfg or MapConfig()
+    check_ranges(map_cfg, "map config")  # before any fusion work, not after
+    src_cfg.validate()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     cloud_path = out_dir / "cloud.ply"

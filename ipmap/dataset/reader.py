@@ -56,28 +56,99 @@ class Environment:
     env_file: Path
 
 
+BASE_KINDS = ("base", "camera_heading")
+
+
+def read_camera(f, where: str) -> Camera:
+    """The stored images' camera of an open ``env.h5`` (InputError naming the field)."""
+    if "camera" not in f:
+        raise InputError(f"{where}: camera group missing")
+    c = f["camera"].attrs
+    values = {}
+    for key, kind in (("width", int), ("height", int), ("fx", float), ("fy", float),
+                      ("cx", float), ("cy", float), ("depth_scale_m", float)):
+        v = c.get(key)
+        arr = np.asarray(v) if v is not None else None
+        if arr is None or arr.shape != () or arr.dtype.kind not in ("iuf" if kind is float
+                                                                      else "iu"):
+            raise InputError(f"{where}: camera/{key} missing or not a number "
+                             f"({schema.short_repr(v)})")
+        values[key] = kind(arr)
+    try:
+        return Camera(**values)
+    except ConfigError as exc:
+        raise InputError(f"{where}: camera: {exc}") from None
+
+
+def read_base_kind(f, where: str) -> str:
+    kind = f.attrs.get("base_kind")
+    if isinstance(kind, bytes):
+        kind = kind.decode(errors="replace")
+    if kind not in BASE_KINDS:
+        raise InputError(f"{where}: base_kind must be one of {', '.join(BASE_KINDS)}, got "
+                         f"{schema.short_repr(kind)}")
+    return kind
+
+
+def _array(group, name: str, where: str, shape: tuple, kind: str) -> np.ndarray:
+    """``group[name]``, which must be a dataset of ``shape`` (-1: any length) and dtype kind."""
+    d = group.get(name) if hasattr(group, "get") else None
+    if d is None or not hasattr(d, "shape"):
+        raise InputError(f"{where}/{name}: missing")
+    if len(d.shape) != len(shape) or any(w not in (-1, g) for w, g in zip(shape, d.shape,
+                                                                         strict=True)):
+        raise InputError(f"{where}/{name}: shape {d.shape}, expected "
+                         f"{tuple('N' if w == -1 else w for w in shape)}")
+    if d.dtype.kind not in kind:
+        raise InputError(f"{where}/{name}: dtype {d.dtype} is not "
+                         f"{'a float' if kind == 'f' else 'an integer'}")
+    a = d[()]
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
+        raise InputError(f"{where}/{name}: non-finite values")
+    return a
+
+
 def load_environment(root: Path, entry: dict) -> Environment:
+    """One environment of a manifest (whose entry :func:`schema.read_manifest` checked), with
+    its index arrays checked against each other."""
     import h5py
 
     path = root / entry["env_file"]
+    w = str(path)
+    n = int(entry["frames"])
     try:
         with h5py.File(path, "r") as f:
-            c = f["camera"].attrs
-            camera = Camera(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]),
-                            float(c["cx"]), float(c["cy"]), float(c["depth_scale_m"]))
-            fr, sm = f["frames"], f["samples"]
-            return Environment(
-                name=entry["name"], camera=camera, frames=int(entry["frames"]),
+            camera = read_camera(f, w)
+            base_kind = read_base_kind(f, w)
+            fr, sm = f.get("frames"), f.get("samples")
+            if fr is None or sm is None:
+                raise InputError(f"{w}: {'frames' if fr is None else 'samples'} group missing")
+            shard = _array(fr, "shard", f"{w}:frames", (n,), "iu")
+            row = _array(fr, "row", f"{w}:frames", (n,), "iu")
+            start = _array(sm, "start_frame", f"{w}:samples", (-1,), "iu")
+            m = len(start)
+            goal_frame = _array(sm, "goal_frame", f"{w}:samples", (m,), "iu")
+            env = Environment(
+                name=entry["name"], camera=camera, frames=n,
                 shards=[str(root / s["file"]) for s in entry["shards"]],
-                frame_shard=fr["shard"][()], frame_row=fr["row"][()],
-                T_world_cam=fr["T_world_cam"][()], T_world_base=fr["T_world_base"][()],
-                start_frame=sm["start_frame"][()], goal_frame=sm["goal_frame"][()],
-                goal_start=sm["goal_start"][()], goal_world=sm["goal_world"][()],
-                sample_split=sm["split"][()], base_kind=str(f.attrs["base_kind"]),
-                env_file=path,
+                frame_shard=shard, frame_row=row,
+                T_world_cam=_array(fr, "T_world_cam", f"{w}:frames", (n, 4, 4), "f"),
+                T_world_base=_array(fr, "T_world_base", f"{w}:frames", (n, 4, 4), "f"),
+                start_frame=start, goal_frame=goal_frame,
+                goal_start=_array(sm, "goal_start", f"{w}:samples", (m, 3), "f"),
+                goal_world=_array(sm, "goal_world", f"{w}:samples", (m, 3), "f"),
+                sample_split=_array(sm, "split", f"{w}:samples", (m,), "iu"),
+                base_kind=base_kind, env_file=path,
             )
-    except (OSError, KeyError) as exc:
-        raise InputError(f"{path}: unreadable environment file ({exc})") from None
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        raise InputError(f"{path}: unreadable environment file ({schema.short_repr(str(exc))})"
+                         ) from None
+    if m and (start.min() < 0 or start.max() >= n or goal_frame.min() < -1
+              or goal_frame.max() >= n):
+        raise InputError(f"{w}: sample frames out of range [0, {n})")
+    if n and (shard.min() < 0 or shard.max() >= len(env.shards) or row.min() < 0):
+        raise InputError(f"{w}: frames/shard points outside the {len(env.shards)} shards")
+    return env
 
 
 class DatasetReader:
@@ -176,8 +247,13 @@ class DatasetReader:
 
         if env_id not in self._maps:
             path = self.envs[env_id].env_file
-            with h5py.File(path, "r") as f:
-                self._maps[env_id] = CostMap.read_h5(f["map"], f"{path}:map")
+            try:
+                with h5py.File(path, "r") as f:
+                    if "map" not in f:
+                        raise InputError(f"{path}: map group missing")
+                    self._maps[env_id] = CostMap.read_h5(f["map"], f"{path}:map")
+            except OSError as exc:
+                raise InputError(f"{path}: unreadable environment file ({exc})") from None
         return self._maps[env_id]
 
     def close(self) -> None:

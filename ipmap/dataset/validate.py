@@ -12,31 +12,24 @@ from ipmap.errors import InputError
 MAP_LAYERS = ("cost", "esdf", "occupancy", "ground_height")
 
 
-def _check_map(cm, where: str) -> list[str]:
-    problems = []
-    for name in MAP_LAYERS:
-        if name not in cm.layers:
-            problems.append(f"{where}: map layer {name!r} missing")
-        elif name != "ground_height" and not np.isfinite(cm.layers[name]).all():
-            problems.append(f"{where}: map layer {name!r} has non-finite values")
-    return problems
-
-
 def validate_map(path: Path) -> tuple[list[str], dict]:
+    """A map file is checked by the loader every command uses (:meth:`CostMap.load`)."""
     from ipmap.costmap import CostMap
 
     try:
         cm = CostMap.load(path)
     except InputError as exc:
         return [str(exc)], {}
-    return _check_map(cm, str(path)), {"kind": "map", "cells": list(cm.grid.shape),
-                                       "layers": sorted(cm.layers)}
+    return [], {"kind": "map", "cells": list(cm.grid.shape), "layers": sorted(cm.layers)}
 
 
 def _check_array(problems: list, where: str, f, name: str, n: int, dtype_kind: str,
                  tail: tuple = ()) -> np.ndarray | None:
     if name not in f:
         problems.append(f"{where}: dataset {name!r} missing")
+        return None
+    if not hasattr(f[name], "dtype"):
+        problems.append(f"{where}: {name} is not a dataset")
         return None
     a = f[name][()]
     if a.shape != (n, *tail):
@@ -51,15 +44,22 @@ def _check_array(problems: list, where: str, f, name: str, n: int, dtype_kind: s
 
 
 def _validate_env(root: Path, entry: dict, problems: list) -> None:
+    """Check one environment (its entry already passed the manifest schema)."""
+    try:
+        _validate_env_files(root, entry, problems)
+    except (OSError, KeyError, ValueError, TypeError) as exc:
+        # h5py raises these for objects of the wrong kind (a group where a dataset belongs)
+        problems.append(f"{root / entry['env_file']}: unreadable "
+                        f"({schema.short_repr(str(exc), 120)})")
+
+
+def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
     h5py = schema.h5py_filters()
 
     from ipmap.costmap import CostMap
+    from ipmap.dataset.reader import read_base_kind, read_camera
     from ipmap.dataset.writer import file_sha256
 
-    for key in ("name", "env_file", "env_sha256", "frames", "shards", "samples"):
-        if key not in entry:
-            problems.append(f"{root / schema.MANIFEST}: environment entry lacks {key!r}")
-            return
     n = int(entry["frames"])
     env_path = root / entry["env_file"]
     if not env_path.is_file():
@@ -76,21 +76,30 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
     with f:
         w = str(env_path)
         try:
-            cam = f["camera"].attrs
-            H, W = int(cam["height"]), int(cam["width"])
-        except KeyError:
-            problems.append(f"{w}: camera group missing")
+            cam = read_camera(f, w)
+            H, W = cam.height, cam.width
+        except InputError as exc:
+            problems.append(str(exc))
             return
+        if entry["image_size"] != [H, W]:
+            problems.append(f"{w}: camera is {H}x{W}, manifest image_size "
+                            f"{entry['image_size'][0]}x{entry['image_size'][1]}")
+        try:
+            read_base_kind(f, w)
+        except InputError as exc:
+            problems.append(str(exc))
         fr = f.get("frames", {})
         shard_of = _check_array(problems, f"{w}:frames", fr, "shard", n, "i")
         row_of = _check_array(problems, f"{w}:frames", fr, "row", n, "i")
         T_cam = _check_array(problems, f"{w}:frames", fr, "T_world_cam", n, "f", (4, 4))
         _check_array(problems, f"{w}:frames", fr, "T_world_base", n, "f", (4, 4))
         sm = f.get("samples", {})
-        m = len(sm["start_frame"]) if "start_frame" in sm else 0
+        sf = sm.get("start_frame") if hasattr(sm, "get") else None
+        m = len(sf) if sf is not None and hasattr(sf, "shape") and sf.shape else 0
         start = _check_array(problems, f"{w}:samples", sm, "start_frame", m, "i")
         goal_frame = _check_array(problems, f"{w}:samples", sm, "goal_frame", m, "i")
         _check_array(problems, f"{w}:samples", sm, "goal_start", m, "f", (3,))
+        _check_array(problems, f"{w}:samples", sm, "goal_world", m, "f", (3,))
         split = _check_array(problems, f"{w}:samples", sm, "split", m, "i")
         if start is not None and len(start) and (start.min() < 0 or start.max() >= n):
             problems.append(f"{w}: sample start frames out of range [0, {n})")
@@ -111,7 +120,7 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
             problems.append(f"{w}: map missing")
         else:
             try:
-                problems += _check_map(CostMap.read_h5(f["map"], f"{w}:map"), f"{w}:map")
+                CostMap.read_h5(f["map"], f"{w}:map")
             except InputError as exc:
                 problems.append(str(exc))
     expected_first = 0
@@ -129,7 +138,7 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
         if file_sha256(path) != sh.get("sha256"):
             problems.append(f"{path}: checksum does not match the manifest")
             continue
-        first, k = int(sh["first_frame"]), int(sh["frames"])
+        first, k = sh["first_frame"], sh["frames"]
         if first != expected_first:
             problems.append(f"{path}: starts at frame {first}, expected {expected_first}")
         expected_first = first + k
@@ -146,7 +155,7 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
                 if Tc is not None and T_cam is not None and not np.array_equal(
                         Tc, T_cam[first:first + k]):
                     problems.append(f"{path}: poses differ from the environment index")
-                if shard_of is not None and not (
+                if shard_of is not None and row_of is not None and not (
                         np.all(shard_of[first:first + k] == s_idx)
                         and np.array_equal(row_of[first:first + k], np.arange(k))):
                     problems.append(f"{path}: frame index does not point into this shard")
@@ -163,14 +172,21 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
 def validate_dataset(root: Path) -> tuple[list[str], dict]:
     root = Path(root)
     try:
-        manifest = schema.read_manifest(root)
+        data, path = schema.parse_manifest(root)
     except InputError as exc:
         return [str(exc)], {}
-    problems: list[str] = []
+    problems = schema.manifest_problems(root, data, path)
+    problems += [f"{p}: an unfinished manifest write (left by an interrupted export?)"
+                 for p in schema.stale_manifest_temps(root)]
+    if not isinstance(data, dict) or not isinstance(data.get("environments"), list) or any(
+            "environments[" in p or "not an ipmap" in p or "schema version" in p
+            for p in problems):
+        return problems, {}  # the files cannot be checked against a broken manifest
+    manifest = data
     names = []
     for entry in manifest["environments"]:
         _validate_env(root, entry, problems)
-        names.append(entry.get("name"))
+        names.append(entry["name"])
     envs_dir = root / schema.ENVS
     if envs_dir.is_dir():
         for p in sorted(envs_dir.iterdir()):
@@ -178,7 +194,7 @@ def validate_dataset(root: Path) -> tuple[list[str], dict]:
                 problems.append(f"{p}: not an environment of the manifest (left by an "
                                 f"interrupted export?)")
     totals = manifest.get("totals", {})
-    frames = sum(int(e.get("frames", 0)) for e in manifest["environments"])
+    frames = sum(e["frames"] for e in manifest["environments"])
     if totals.get("frames") != frames:
         problems.append(f"{root / schema.MANIFEST}: totals say {totals.get('frames')} frames, "
                         f"environments {frames}")

@@ -14,6 +14,11 @@ from ipmap.sources.rosbag import is_bag
 
 FOLDER_KINDS = ("iplanner", "tum", "7scenes")
 KINDS = (*FOLDER_KINDS, rosbag.KIND)
+#: SourceConfig fields only a bag reader uses -> the option that sets them.
+BAG_ONLY = {"depth_topic": "--depth-topic", "camera_info_topic": "--camera-info-topic",
+            "pose_topic": "--pose-topic", "world_frame": "--world-frame",
+            "camera_frame": "--camera-frame", "base_frame": "--base-frame",
+            "extrinsic": "--extrinsic"}
 
 
 def detect(path: Path) -> str:
@@ -44,6 +49,14 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
         raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
     if cfg.stride < 1:
         raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
+    cfg.validate()
+    if kind != rosbag.KIND:  # silently ignoring them would hide a wrong recording or option
+        given = [opt for name, opt in BAG_ONLY.items() if getattr(cfg, name) is not None]
+        if cfg.time_source != "header":
+            given.append("--sync-by log")
+        if given:
+            raise ConfigError(f"{paths[0]}: {', '.join(given)} only apply to ROS bags, and "
+                              f"this is a {kind} source")
     if kind == rosbag.KIND:
         seq = rosbag.open_bag(paths, cfg)
         return _thin(seq, cfg)
