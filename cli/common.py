@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import click
 
@@ -138,6 +140,17 @@ def fusion_config(kw: dict) -> FusionConfig:
     return cfg
 
 
+def png_output(output: Path) -> Path:
+    """An ``-o`` that names a PNG file (not a folder, not another format)."""
+    from ipmap.errors import ConfigError
+
+    if output.is_dir():
+        raise ConfigError(f"-o {output}: is a folder; give a .png file name")
+    if output.suffix.lower() != ".png":
+        raise ConfigError(f"-o {output}: the image is written as PNG; name it *.png")
+    return output
+
+
 def handle_errors(f: Callable) -> Callable:
     """Turn IpmapError (and OS errors) into one line on stderr and exit status 2."""
 
@@ -145,11 +158,66 @@ def handle_errors(f: Callable) -> Callable:
     def wrapper(*args, **kwargs):
         try:
             return f(*args, **kwargs)
-        except (IpmapError, OSError, MemoryError) as exc:
+        except MemoryError as exc:
+            click.echo(f"error: {_input_name(kwargs)}{user_message(exc)}", err=True)
+            sys.exit(2)
+        except IpmapError as exc:
             click.echo(f"error: {user_message(exc)}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            click.echo(f"error: {_os_message(exc, kwargs)}", err=True)
+            if _hdf5_cannot_close(exc):
+                # HDF5 keeps a file it cannot flush open, and freeing it (now or at exit)
+                # crashes the process; the output's temporary files are already removed.
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(2)
             sys.exit(2)
 
     return wrapper
+
+
+def _os_message(exc: OSError, kwargs: dict) -> str:
+    """One line for an OS error: the file, and the reason (HDF5 puts both, and newlines, in
+    its message); a full disk names the output being written."""
+    import errno
+    import re
+
+    text = " ".join(str(exc).split())
+    m = re.search(r"filename = '([^']*)'", text)
+    name = exc.filename or (m.group(1) if m else None)
+    if exc.errno == errno.ENOSPC or "errno = 28" in text:
+        out = kwargs.get("output")
+        where = f"{out}: " if out else ""
+        return (f"{where}no space left on device"
+                + (f" (while writing {name})" if name else ""))
+    reason = exc.strerror or text
+    if exc.errno:
+        reason = os.strerror(exc.errno) if not exc.strerror else reason
+    return f"{name}: {' '.join(str(reason).split())}" if name else " ".join(reason.split())
+
+
+def _hdf5_cannot_close(exc: OSError) -> bool:
+    """An HDF5 write that failed for want of space: h5py then holds a file it cannot close."""
+    import errno
+
+    text = str(exc)
+    return (exc.errno == errno.ENOSPC or "errno = 28" in text) and "file write failed" in text
+
+
+#: The argument names of the commands' inputs, in the order they are looked for.
+INPUT_ARGS = ("source", "path", "dataset", "project_file", "run", "bag")
+
+
+def _input_name(kwargs: dict) -> str:
+    """``"<input>: "`` for the command's input argument (the file a message is about), or ""."""
+    for name in INPUT_ARGS:
+        value = kwargs.get(name)
+        if isinstance(value, list | tuple):
+            value = ", ".join(map(str, value)) if value else None
+        if value:
+            return f"{value}: "
+    return ""
 
 
 def progress(total: int, desc: str, unit: str = "frame"):

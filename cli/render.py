@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from cli.common import handle_errors
+from cli.common import handle_errors, png_output
 from ipmap.costmap import CostMap
 from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write_png
 
@@ -18,16 +18,18 @@ from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write
                                             "esdf3d"]),
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
-@click.option("--max-px", type=int, default=1400, show_default=True, help="Largest image side.")
+@click.option("--max-px", type=click.IntRange(64, 20000), default=1400, show_default=True,
+              help="Largest image side.")
 @click.option("--env", "env_name", help="Dataset: the environment to draw (with its trajectory "
                                         "and a sample of start/goal pairs).")
-@click.option("--pairs", "n_pairs", type=int, default=40, show_default=True,
+@click.option("--pairs", "n_pairs", type=click.IntRange(min=0), default=40, show_default=True,
               help="Dataset: how many start/goal pairs to draw.")
 @handle_errors
 def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: int,
                env_name: str | None, n_pairs: int):
     """Render the map in PATH (a map directory, map.h5, or a dataset with --env) top-down,
     north up."""
+    png_output(output)
     pairs = None
     if (path / "manifest.json").is_file():
         from ipmap.dataset.render import environment_overlay

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from cli.common import echo_summary, handle_errors, progress
+from cli.common import echo_summary, handle_errors, png_output, progress
 from cli.dataset import parse_size
 
 
@@ -64,12 +64,29 @@ def train_cmd(dataset, output, image_size, **kw):
     from ipmap.train import require_torch
 
     require_torch()
-    from ipmap.train.config import TrainConfig
     from ipmap.train.loop import train
 
-    cfg = TrainConfig(image_size=parse_size(image_size), **kw)
+    cfg = _train_config(output, image_size, kw)
     summary = train(dataset, output, cfg, progress_factory=progress, log=click.echo)
     echo_summary(f"trained: {output}", summary)
+
+
+def _train_config(output: Path, image_size: str, kw: dict):
+    """The options as a TrainConfig; with --resume, the run's recorded settings with only
+    the options given on the command line applied (those that change the network must
+    agree with the run's)."""
+    from click.core import ParameterSource
+
+    from ipmap.train.config import TrainConfig
+    from ipmap.train.loop import resume_config
+
+    values = {**kw, "image_size": parse_size(image_size)}
+    if not kw.get("resume"):
+        return TrainConfig(**values)
+    ctx = click.get_current_context()
+    given = {k: v for k, v in values.items() if k != "resume"
+             and ctx.get_parameter_source(k) not in (ParameterSource.DEFAULT, None)}
+    return resume_config(output, given)
 
 
 @click.command("predict")
@@ -95,6 +112,7 @@ def predict_cmd(run, dataset, index, split, checkpoint, output, device):
     from ipmap.train.loop import load_planner
     from ipmap.train.preview import draw_prediction
 
+    png_output(output)
     planner, ds, _ = load_planner(run, dataset, checkpoint, device,
                                   None if split == "all" else split)
     if not 0 <= index < len(ds):

@@ -158,13 +158,27 @@ class CostMap:
     # -- HDF5 ----------------------------------------------------------------------------
     def save(self, path: Path | str) -> None:
         """Write every layer with its geometry, units and provenance (atomically)."""
+        import io
+
         import h5py
 
         path = Path(path)
-        tmp = temp_path(path)
-        with h5py.File(tmp, "w") as f:
+        # HDF5 writes into memory and Python writes the bytes: a full disk is then a plain
+        # OSError (HDF5 itself cannot close a file it failed to flush, and crashes later).
+        buf = io.BytesIO()
+        with h5py.File(buf, "w") as f:
             self.write_h5(f)
-        os.replace(tmp, path)
+        tmp = temp_path(path)
+        try:
+            with open(tmp, "wb") as out:
+                out.write(buf.getbuffer())
+            os.replace(tmp, path)
+        except OSError as exc:  # a full disk: the old map stays, no temporary file
+            tmp.unlink(missing_ok=True)
+            raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
     def write_h5(self, f, with_3d: bool = True) -> None:
         """Write the map into an open HDF5 file or group (``with_3d``: the 3-D ESDF too)."""

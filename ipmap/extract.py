@@ -10,6 +10,7 @@ from ipmap import __version__
 from ipmap.config import SourceConfig, to_dict
 from ipmap.iplanner_io import AtomicFolder, write_frames
 from ipmap.sources import open_source
+from ipmap.sources.iplanner import TIMESTAMPS
 
 
 def extract(source, out_dir: Path, cfg: SourceConfig | None = None, overwrite: bool = False,
@@ -28,7 +29,8 @@ def extract(source, out_dir: Path, cfg: SourceConfig | None = None, overwrite: b
         finally:
             if bar is not None:
                 bar.close()
-        (tmp / "timestamps.txt").write_text("".join(f"{t!r}\n" for t in seq.timestamps_s))
+        # Plain numbers (repr of a Python float: shortest exact form), one per frame.
+        (tmp / TIMESTAMPS).write_text("".join(f"{float(t)!r}\n" for t in seq.timestamps_s))
         summary = {
             "output": str(out_dir),
             "frames": len(seq),

@@ -654,9 +654,12 @@ def write_ply(path, points: np.ndarray) -> None:
         raise DataError(f"{path}: no points to write (all depth invalid or out of range?)")
     tmp = temp_path(path, keep_suffix=True)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    if not o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False):
+    ok = o3d.io.write_point_cloud(str(tmp), pcd, write_ascii=False)
+    # Open3D reports a write that ran out of space as success: check the size (3 doubles
+    # a point after the header) before the file takes the final name.
+    if not ok or not tmp.is_file() or tmp.stat().st_size < 24 * len(points):
         tmp.unlink(missing_ok=True)
-        raise DataError(f"{path}: Open3D could not write the PLY")
+        raise DataError(f"{path}: could not write the PLY (disk full?)")
     os.replace(tmp, path)
 
 

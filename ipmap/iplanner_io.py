@@ -83,8 +83,12 @@ def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
     tmp = temp_path(path)
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:  # a full disk: leave the old file, and no temporary one
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def intrinsics_from_numbers(values: np.ndarray) -> tuple[float, float, float, float]:

@@ -178,7 +178,11 @@ def test_touched_file_keeps_its_hash_and_digest_ignores_the_folder_location(tmp_
     (a / "x.txt").write_text("hello")
     t1 = file_table([a / "x.txt"])
     os.utime(a / "x.txt", ns=(0, 10**9))
+    # The quick check hashes a touched file too: same content is unchanged (as for the build).
+    assert file_table([a / "x.txt"], t1, hash_changed=False) is not None
+    (a / "x.txt").write_text("hellO")
     assert file_table([a / "x.txt"], t1, hash_changed=False) is None
+    (a / "x.txt").write_text("hello")
     t2 = file_table([a / "x.txt"], t1)
     assert list(t2.values())[0][2] == list(t1.values())[0][2]
     shutil.copytree(a, tmp_path / "b")

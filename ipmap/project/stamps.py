@@ -27,8 +27,10 @@ def _key(obj) -> str:
 def file_table(files: list[Path], previous: dict | None = None,
                hash_changed: bool = True) -> dict[str, list] | None:
     """``{path: [size, mtime_ns, sha256]}`` of ``files``; hashes are taken over from
-    ``previous`` where size and time are the same. With ``hash_changed=False`` returns None
-    as soon as any file would need hashing (the quick "is anything different?" check)."""
+    ``previous`` where size and time are the same, and files whose time changed are hashed.
+    With ``hash_changed=False`` (the quick "is anything different?" check) returns None as
+    soon as a file is new, gone, resized or has other content; a file that was only touched
+    still counts as the same, as it does for the build itself."""
     previous = previous or {}
     table: dict[str, list] = {}
     for f in files:
@@ -37,10 +39,13 @@ def file_table(files: list[Path], previous: dict | None = None,
         old = previous.get(key)
         if old is not None and old[0] == st.st_size and old[1] == st.st_mtime_ns:
             table[key] = list(old)
-        elif not hash_changed:
-            return None
+        elif not hash_changed and (old is None or old[0] != st.st_size):
+            return None  # new or resized: different without reading it
         else:
-            table[key] = [st.st_size, st.st_mtime_ns, file_sha256(Path(f))]
+            digest = file_sha256(Path(f))
+            if not hash_changed and digest != old[2]:
+                return None
+            table[key] = [st.st_size, st.st_mtime_ns, digest]
     if not hash_changed and set(table) != set(previous):
         return None
     return table

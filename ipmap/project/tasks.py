@@ -118,6 +118,7 @@ def out_of_date(task: EnvTask) -> tuple[str | None, EnvResult | None]:
     if task.staging_dir is not None and ek != task.previous_export_key:
         return ("not in the dataset" if task.previous_export_key is None
                 else "export settings changed"), None
+    _refresh_stamp(task.map_dir, stamp, table)  # touched, same contents: stat-only next time
     return None, EnvResult(task.spec.name, UNCHANGED, map_key=mk, export_key=ek)
 
 

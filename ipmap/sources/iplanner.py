@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +17,22 @@ from ipmap.camera import Camera
 from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import FormatError, InputError
 from ipmap.frames import Sequence
-from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_single_line
+from ipmap.iplanner_io import (
+    intrinsics_from_numbers,
+    parse_number_line,
+    read_number_lines,
+    read_single_line,
+    read_text,
+)
 from ipmap.transforms import pose_matrix, quat_is_unit
 
 KIND = "iplanner"
 ODOM = "odom_ground_truth.txt"
 INTRINSIC = "depth_intrinsic.txt"
 EXTRINSIC = "camera_extrinsic.txt"
+#: Not part of iPlanner's layout: ``ipmap extract`` writes each frame's time (s) here.
+TIMESTAMPS = "timestamps.txt"
+_LEGACY_STAMP = re.compile(r"^\s*np\.float64\((.*)\)\s*$")
 
 
 def looks_like(path: Path) -> bool:
@@ -50,6 +60,24 @@ def read_extrinsic(path: Path) -> np.ndarray:
     row = read_single_line(path, (7,))
     quat = _check_quats(row[None, :4], path)[0]
     return pose_matrix(row[4:7], quat)
+
+
+def read_timestamps(path: Path, n: int) -> np.ndarray:
+    """(n,) frame times of a ``timestamps.txt`` (one number a line; the ``np.float64(...)``
+    lines ipmap 0.x's extract wrote are read too)."""
+    values = []
+    for no, line in enumerate(read_text(path).splitlines(), start=1):
+        if not line.strip() or line.lstrip().startswith("#"):
+            continue
+        m = _LEGACY_STAMP.match(line)
+        values.append(parse_number_line(m.group(1) if m else line, path, no, (1,))[0])
+    if len(values) != n:
+        raise FormatError(f"{path}: {len(values)} timestamps for {n} frames")
+    t = np.asarray(values, dtype=np.float64)
+    if n > 1 and np.any(np.diff(t) < 0):
+        frame = int(np.flatnonzero(np.diff(t) < 0)[0]) + 1
+        raise FormatError(f"{path}: timestamps go backwards at frame {frame}")
+    return t
 
 
 def iplanner_reference_poses(T_world_base: np.ndarray, T_base_cam: np.ndarray,
@@ -93,7 +121,11 @@ def open_folder(path: Path, *, iplanner_compat: bool = False,
     first = read_depth_image(path / "depth" / "0.png")
     h, w = first.shape
     camera = Camera(w, h, fx, fy, cx, cy, 0.001 if first.dtype == np.uint16 else 1.0)
-    notes = ["no timestamps in an iPlanner folder: timestamp = frame index (s)"]
+    if (path / TIMESTAMPS).is_file():
+        stamps, notes = read_timestamps(path / TIMESTAMPS, n), []
+    else:
+        stamps = np.arange(n, dtype=np.float64)
+        notes = ["no timestamps in an iPlanner folder: timestamp = frame index (s)"]
     if iplanner_compat:
         flat = True if flat_ground is None else flat_ground
         T_world_cam = iplanner_reference_poses(T_world_base, T_base_cam, flat)
@@ -106,7 +138,7 @@ def open_folder(path: Path, *, iplanner_compat: bool = False,
 
     read = DepthFileReader(tuple(str(path / "depth" / f"{i}.png") for i in range(n)), (w, h))
     return Sequence(
-        kind=KIND, path=str(path), camera=camera, timestamps_s=np.arange(n, dtype=np.float64),
+        kind=KIND, path=str(path), camera=camera, timestamps_s=stamps,
         T_world_cam=T_world_cam, read_depth=read, source_indices=np.arange(n),
         T_world_base=T_world_base, T_base_cam=T_base_cam, notes=notes,
     )

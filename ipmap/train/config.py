@@ -95,7 +95,26 @@ class TrainConfig:
         return BevGrid(self.bev_cell_m, self.bev_forward_m, self.bev_lateral_m)
 
     def validate(self) -> None:
+        """Every range, up front; the message names the field."""
+        import math
+
+        def finite(*names: str, low: float = 0.0, strict: bool = False) -> list:
+            out = []
+            for name in names:
+                v = getattr(self, name)
+                ok = (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+                      and (v > low if strict else v >= low))
+                out.append((ok, f"{name} must be a finite number {'>' if strict else '>='} "
+                                f"{low:g}, got {v!r}"))
+            return out
+
         checks = [
+            *finite("lr", "max_depth_m", "fear_horizon_m", strict=True),
+            *finite("weight_decay", "alpha", "delta", "gamma", "epsilon", "lr_min_ratio"),
+            (self.collision_cost is None or finite("collision_cost", strict=True)[0][0],
+             f"collision_cost must be a positive number, got {self.collision_cost!r}"),
+            (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
+            (self.preview_samples >= 0, "preview samples must be >= 0"),
             (self.epochs >= 1, "epochs must be >= 1"),
             (self.batch_size >= 1, "batch size must be >= 1"),
             (self.lr > 0, "learning rate must be positive"),
@@ -103,7 +122,8 @@ class TrainConfig:
             (0 <= self.lr_min_ratio <= 1, "lr min ratio must be in [0, 1]"),
             (self.warmup_steps >= 0, "warm-up steps must be >= 0"),
             (self.hard_weight >= 1, "hard-sample weight must be >= 1"),
-            (len(self.image_size) == 2 and min(self.image_size) >= 32,
+            (len(self.image_size) == 2 and all(isinstance(v, int) for v in self.image_size)
+             and min(self.image_size) >= 32,
              f"image size must be at least 32x32, got {self.image_size}"),
             (self.device in ("auto", "cpu", "cuda"), f"device {self.device!r}: auto, cpu or cuda"),
             (self.workers >= 0, "workers must be >= 0"),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -142,21 +143,133 @@ def lr_factor(cfg: TrainConfig, step: int, progress: float) -> float:
     return warm * (lo + (1 - lo) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
+CHECKPOINT_FORMAT = "ipmap.checkpoint/1"
+
+
+def state_digest(obj) -> str:
+    """SHA-256 of a checkpoint's content (every tensor's dtype, shape and bytes, every number
+    and string, in a fixed order), stored in the checkpoint and checked when it is loaded: a
+    damaged file must not train on silently."""
+    h = hashlib.sha256()
+
+    def walk(o) -> None:
+        if isinstance(o, torch.Tensor):
+            t = o.detach().cpu().contiguous().reshape(-1)
+            h.update(f"T{t.dtype}{tuple(o.shape)}".encode())
+            h.update(t.view(torch.uint8).numpy().tobytes())
+        elif isinstance(o, dict):
+            h.update(f"D{len(o)}".encode())
+            for k in sorted(o, key=lambda k: (type(k).__name__, str(k))):
+                h.update(f"K{type(k).__name__}:{k!s}".encode())
+                walk(o[k])
+        elif isinstance(o, list | tuple):
+            h.update(f"L{len(o)}".encode())
+            for v in o:
+                walk(v)
+        else:
+            h.update(f"V{type(o).__name__}:{o!r}".encode())
+
+    walk(obj)
+    return h.hexdigest()
+
+
 def _save(path: Path, state: dict) -> None:
+    state = {**state, "format": CHECKPOINT_FORMAT}
+    state["sha256"] = state_digest(state)
     tmp = temp_path(path)
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _first_line(exc: BaseException) -> str:
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    return lines[0][:160] if lines else type(exc).__name__
 
 
 def load_checkpoint(path: Path, device: torch.device) -> dict:
-    """A checkpoint (plain tensors, numbers and strings): never unpickles objects."""
+    """A checkpoint ipmap wrote (plain tensors, numbers and strings: never unpickles objects),
+    checked against its stored SHA-256 and for the keys training and prediction use."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no checkpoint")
+    if path.stat().st_size == 0:
+        raise DataError(f"{path}: empty file, not a checkpoint")
     try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no checkpoint") from None
+        state = torch.load(path, map_location=device, weights_only=True)
     except Exception as exc:  # torch raises several types for damaged or foreign files
-        raise DataError(f"{path}: not a loadable checkpoint ({str(exc).splitlines()[0]})") \
-            from None
+        raise DataError(f"{path}: not a loadable checkpoint ({_first_line(exc)})") from None
+    if not isinstance(state, dict):
+        raise DataError(f"{path}: not an ipmap checkpoint (a {type(state).__name__}, not a "
+                        f"mapping)")
+    if state.get("format") != CHECKPOINT_FORMAT or not isinstance(state.get("sha256"), str):
+        raise DataError(f"{path}: not an ipmap checkpoint (no {CHECKPOINT_FORMAT} format and "
+                        f"checksum)")
+    stored = state.pop("sha256")
+    if state_digest(state) != stored:
+        raise DataError(f"{path}: checksum does not match the content (the file is damaged)")
+    model, opt = state.get("model"), state.get("optimizer")
+    if not isinstance(model, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in model.items()):
+        raise DataError(f"{path}: 'model' is not a mapping of parameter names to tensors")
+    if not (isinstance(opt, dict) and isinstance(opt.get("state"), dict)
+            and isinstance(opt.get("param_groups"), list)):
+        raise DataError(f"{path}: 'optimizer' is not an optimizer state")
+    for key, kind in (("epoch", int), ("step", int), ("best_val", float), ("config", str)):
+        if not isinstance(state.get(key), kind) or isinstance(state.get(key), bool):
+            raise DataError(f"{path}: {key!r} missing or not a {kind.__name__}")
+    return state
+
+
+def load_weights(module: torch.nn.Module | torch.optim.Optimizer, state: dict, path: Path,
+                 what: str) -> None:
+    """``module.load_state_dict(state)`` with a one-line error naming the checkpoint."""
+    try:
+        module.load_state_dict(state)
+    except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
+        raise DataError(f"{path}: the {what} state does not fit this run's network "
+                        f"({_first_line(exc)})") from None
+
+
+def resume_config(run_dir: Path, given: dict) -> TrainConfig:
+    """The settings of the run in ``run_dir`` (its ``config.json``), with ``given`` (the
+    options the user named) applied; an option that would change the network is refused."""
+    recorded = read_run_config(Path(run_dir))
+    for name, value in given.items():
+        if name in ARCHITECTURE:
+            mine = json.loads(json.dumps(value))
+            theirs = json.loads(json.dumps(getattr(recorded, name)))
+            if mine != theirs:
+                raise ConfigError(f"{run_dir}: --resume with {name}={mine}, but the run was "
+                                  f"trained with {theirs}; leave the option out")
+    return replace(recorded, **given, resume=True)
+
+
+def read_run_config(run_dir: Path) -> TrainConfig:
+    """The TrainConfig a run recorded in ``config.json``, type- and range-checked."""
+    from dataclasses import fields
+
+    from ipmap.config import apply_overrides
+
+    path = run_dir / "config.json"
+    try:
+        run_config = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as exc:
+        raise ConfigError(f"{run_dir}: not a training run ({_first_line(exc)})") from None
+    raw = run_config.get("train_config") if isinstance(run_config, dict) else None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: 'train_config' missing or not a mapping")
+    known = {f.name for f in fields(TrainConfig)}
+    cfg = apply_overrides(TrainConfig(), {k: v for k, v in raw.items() if k in known},
+                          f"{path}: train_config")
+    try:
+        cfg.validate()
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: train_config: {exc}") from None
+    return cfg
 
 
 @torch.no_grad()
@@ -226,16 +339,20 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
         if not last.is_file():
             raise ConfigError(f"{run_dir}: --resume but there is no last.pt")
         state = load_checkpoint(last, device)
-        saved = json.loads(state.get("config", "{}"))
+        try:
+            saved = json.loads(state["config"])
+        except ValueError:
+            saved = None
+        if not isinstance(saved, dict):
+            raise DataError(f"{last}: 'config' is not a JSON mapping")
         for name in ARCHITECTURE:
             mine = json.loads(json.dumps(getattr(cfg, name)))
             if name in saved and saved[name] != mine:
                 raise ConfigError(f"{run_dir}: --resume with {name}={mine}, but the run was "
                                   f"trained with {saved[name]}; give the same option")
-        planner.net.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        start_epoch, step, best = int(state["epoch"]) + 1, int(state["step"]), float(
-            state["best_val"])
+        load_weights(planner.net, state["model"], last, "model")
+        load_weights(opt, state["optimizer"], last, "optimizer")
+        start_epoch, step, best = state["epoch"] + 1, state["step"], state["best_val"]
     elif metrics_path.exists():
         metrics_path.unlink()  # a fresh run does not append to an old one's metrics
     run_config = {"ipmap_version": __version__, "dataset": str(dataset_dir),
@@ -323,16 +440,7 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
                  ) -> tuple[Planner, PlannerDataset, TrainConfig]:
     """A trained planner from RUN_DIR (config + checkpoint) on the maps of DATASET_DIR."""
     run_dir = Path(run_dir)
-    try:
-        run_config = json.loads((run_dir / "config.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"{run_dir}: not a training run ({exc})") from None
-    from dataclasses import fields
-
-    known = {f.name for f in fields(TrainConfig)}
-    raw = {k: v for k, v in run_config.get("train_config", {}).items() if k in known}
-    raw["image_size"] = tuple(raw.get("image_size", TrainConfig.image_size))
-    cfg = TrainConfig(**raw)
+    cfg = read_run_config(run_dir)
     dev = pick_device(device)
     path = run_dir / f"{checkpoint}.pt"
     if checkpoint == "best" and not path.is_file():
@@ -344,9 +452,10 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
     fields = [CostField(ds.reader.cost_map(k), dev, cfg.sampling)
               for k in range(len(ds.reader.envs))]
     planner = Planner(cfg, dev, fields)
-    planner.net.load_state_dict(state["model"])
+    load_weights(planner.net, state["model"], path, "model")
     planner.net.eval()
     return planner, ds, cfg
 
 
-__all__ = ["Planner", "evaluate", "load_checkpoint", "load_planner", "lr_factor", "train"]
+__all__ = ["Planner", "evaluate", "load_checkpoint", "load_planner", "lr_factor",
+           "read_run_config", "resume_config", "state_digest", "train"]
