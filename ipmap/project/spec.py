@@ -140,13 +140,10 @@ def _resolve_env(raw, defaults: dict[str, dict], root: Path, origin: str) -> Env
         raise ConfigError(f"{origin}: an environment must be a mapping with name and input")
     raw = dict(raw)
     name = raw.pop("name", None)
-    if not isinstance(name, str):
+    if name is None:
         raise ConfigError(f"{origin}: environment needs a 'name'")
+    check_env_name(name, origin)  # before the name goes into any message
     origin = f"{origin} ({name})"
-    try:
-        check_env_name(name)
-    except ConfigError as exc:
-        raise ConfigError(f"{origin}: {exc}") from None
     inputs = raw.pop("input", None)
     if inputs is None:
         raise ConfigError(f"{origin}: environment needs an 'input' (a folder or bag)")
