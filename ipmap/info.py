@@ -63,8 +63,11 @@ def describe_ply(path: Path) -> dict:
         "bounds_max_m": [round(float(v), 4) for v in pts.max(0)],
     }
     side = Path(str(path) + ".json")
-    if side.is_file():
-        meta = json.loads(side.read_text())
+    try:
+        meta = json.loads(side.read_text()) if side.is_file() else None
+    except (OSError, ValueError, RecursionError):
+        meta, out["notes"] = None, [f"{side}: unreadable sidecar, ignored"]
+    if isinstance(meta, dict) and isinstance(meta.get("source", {}), dict):
         out["made_by"] = f"ipmap {meta.get('ipmap_version')}"
         out["fusion_config"] = meta.get("fusion_config")
         out["source"] = meta.get("source", {}).get("path")

@@ -148,8 +148,8 @@ def _check_entry(root: Path, e: object, where: str) -> list[str]:
     if not (isinstance(size, list) and len(size) == 2 and all(_int(v) and v > 0 for v in size)):
         out.append(f"{where}: image_size must be [height, width], got {short_repr(size)}")
     for key in ("goals", "base_kind"):
-        if key in e and not isinstance(e[key], str):
-            out.append(f"{where}: {key} must be a string, got {short_repr(e[key])}")
+        if (key in e or key == "goals") and not isinstance(e.get(key), str):
+            out.append(f"{where}: {key} must be a string, got {short_repr(e.get(key))}")
     shards = e.get("shards")
     if not isinstance(shards, list):
         return [*out, f"{where}: shards must be a list, got {short_repr(shards)}"]
@@ -173,9 +173,10 @@ def _check_entry(root: Path, e: object, where: str) -> list[str]:
     return out
 
 
-def manifest_problems(root: Path, data: object, path: Path) -> list[str]:
+def manifest_problems(root: Path, data: object, path: Path, totals: bool = True) -> list[str]:
     """Everything wrong with a parsed manifest's structure (the schema, once): types,
-    ranges, names and that every listed file lies inside the dataset folder."""
+    ranges, names and that every listed file lies inside the dataset folder (``totals``:
+    and the totals' types)."""
     if not isinstance(data, dict) or data.get("schema") != SCHEMA:
         return [f"{path}: not an ipmap dataset manifest"]
     if data.get("schema_version") != SCHEMA_VERSION:
@@ -193,9 +194,9 @@ def manifest_problems(root: Path, data: object, path: Path) -> list[str]:
             if name in seen:
                 out.append(f"{path}: environment {name!r} is listed twice")
             seen.add(name)
-    totals = data.get("totals", {})
-    if not isinstance(totals, dict) or not all(_int(v) for v in totals.values()):
-        out.append(f"{path}: totals must be a mapping of counts, got {short_repr(totals)}")
+    sums = data.get("totals", {})
+    if totals and (not isinstance(sums, dict) or not all(_int(v) for v in sums.values())):
+        out.append(f"{path}: totals must be a mapping of counts, got {short_repr(sums)}")
     return out
 
 

@@ -9,8 +9,6 @@ import numpy as np
 from ipmap.dataset import schema
 from ipmap.errors import InputError
 
-MAP_LAYERS = ("cost", "esdf", "occupancy", "ground_height")
-
 
 def validate_map(path: Path) -> tuple[list[str], dict]:
     """A map file is checked by the loader every command uses (:meth:`CostMap.load`)."""
@@ -175,13 +173,12 @@ def validate_dataset(root: Path) -> tuple[list[str], dict]:
         data, path = schema.parse_manifest(root)
     except InputError as exc:
         return [str(exc)], {}
-    problems = schema.manifest_problems(root, data, path)
-    problems += [f"{p}: an unfinished manifest write (left by an interrupted export?)"
-                 for p in schema.stale_manifest_temps(root)]
-    if not isinstance(data, dict) or not isinstance(data.get("environments"), list) or any(
-            "environments[" in p or "not an ipmap" in p or "schema version" in p
-            for p in problems):
-        return problems, {}  # the files cannot be checked against a broken manifest
+    stale = [f"{p}: an unfinished manifest write (left by an interrupted export?)"
+             for p in schema.stale_manifest_temps(root)]
+    problems = schema.manifest_problems(root, data, path, totals=False)
+    if problems:  # the files cannot be checked against a broken manifest
+        return problems + stale, {}
+    problems = stale
     manifest = data
     names = []
     for entry in manifest["environments"]:
@@ -195,9 +192,10 @@ def validate_dataset(root: Path) -> tuple[list[str], dict]:
                                 f"interrupted export?)")
     totals = manifest.get("totals", {})
     frames = sum(e["frames"] for e in manifest["environments"])
-    if totals.get("frames") != frames:
-        problems.append(f"{root / schema.MANIFEST}: totals say {totals.get('frames')} frames, "
-                        f"environments {frames}")
+    if not isinstance(totals, dict) or totals.get("frames") != frames:
+        said = totals.get("frames") if isinstance(totals, dict) else totals
+        problems.append(f"{root / schema.MANIFEST}: totals say {schema.short_repr(said)} "
+                        f"frames, environments {frames}")
     return problems, {"kind": "dataset", "environments": names, "frames": frames}
 
 

@@ -81,7 +81,7 @@ def read_stamp(map_dir: Path) -> dict | None:
     then the map is simply rebuilt)."""
     try:
         stamp = json.loads((Path(map_dir) / STAMP).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):
         return None
     if not isinstance(stamp, dict) or stamp.get("format") != STAMP_FORMAT:
         return None
