@@ -17,7 +17,7 @@ from ipmap.pipeline import MAP_SHORTHANDS, build_map, map_configs, map_sections
 def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, FusionConfig | None]:
     """Defaults <- config file (sections terrain / cost / fusion / top level) <- options."""
     data = load_config_file(config_file) if config_file else {}
-    origin = str(config_file)
+    origin = str(config_file) if config_file else "options"
     sections, rest = map_sections(data, origin)
     if rest:
         raise ConfigError(f"{origin}: unknown option {next(iter(rest))!r}")

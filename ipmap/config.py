@@ -89,11 +89,10 @@ class FusionConfig:
 
     def validate(self, origin: str = "fusion") -> None:
         if not self.voxel_size_m > 0:
-            raise ConfigError(f"voxel size must be positive, got {self.voxel_size_m}")
+            raise ConfigError(f"{origin}: voxel size must be positive, got {self.voxel_size_m}")
         if not 0 <= self.min_depth_m < self.max_depth_m:
-            raise ConfigError(
-                f"need 0 <= min depth < max depth, got {self.min_depth_m}, {self.max_depth_m}"
-            )
+            raise ConfigError(f"{origin}: need 0 <= min depth < max depth, got "
+                              f"{self.min_depth_m}, {self.max_depth_m}")
         check_ranges(self, origin)
 
 
@@ -166,7 +165,7 @@ class ExportConfig:
             raise
         for ok, msg in checks:
             if not ok:
-                raise ConfigError(msg)
+                raise ConfigError(f"{origin}: {msg}")
         check_ranges(self, origin)
 
 

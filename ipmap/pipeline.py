@@ -135,7 +135,7 @@ def map_configs(sections: dict[str, dict], origin: str):
     if sections.get("fusion"):
         fus = apply_overrides(default_fusion_config(cfg), sections["fusion"],
                               f"{origin}: fusion")
-        fus.validate()
+        fus.validate(f"{origin}: fusion")
     return cfg, fus
 
 

@@ -160,7 +160,7 @@ def _resolve_env(raw, defaults: dict[str, dict], root: Path, origin: str) -> Env
     fusion = fusion or default_fusion_config(map_cfg)
     export = apply_overrides(ExportConfig(env_name=name), sections["export"],
                              f"{origin}: export")
-    export.validate()
+    export.validate(f"{origin}: export")
     return EnvSpec(name, paths, source, fusion, map_cfg, export)
 
 
