@@ -412,21 +412,30 @@ def _damage_checkpoint(path: Path, case: str) -> None:
         data[at:at + 4096] = bytes(b ^ 0x5A for b in data[at:at + 4096])
         path.write_bytes(bytes(data))
         return
-    if case == "a_list":
+    kind, _, signed = case.partition("+")
+    if kind == "a_list":
         state = [1, 2, 3]
-    elif case == "no_model":
+    elif kind == "no_model":
         del state["model"]
-    elif case == "no_optimizer":
+    elif kind == "no_optimizer":
         del state["optimizer"]
-    elif case == "wrong_shapes":
+    elif kind == "wrong_shapes":
         state["model"] = {k: torch.zeros(1) for k in state["model"]}
+    elif kind == "optimizer_junk":
+        state["optimizer"] = {"state": {}, "param_groups": [{"params": [10**6]}]}
     else:
         raise AssertionError(case)
+    if signed:  # a consistent checksum: the content checks must still refuse it
+        from ipmap.train.loop import state_digest
+
+        state.pop("sha256", None)
+        state["sha256"] = state_digest(state)
     torch.save(state, path)
 
 
 CKPT_CASES = ["empty", "flipped_optimizer", "a_list", "no_model", "no_optimizer",
-              "wrong_shapes"]
+              "wrong_shapes", "no_model+signed", "no_optimizer+signed", "wrong_shapes+signed",
+              "optimizer_junk+signed"]
 
 
 @pytest.mark.parametrize("case", CKPT_CASES)
@@ -434,8 +443,11 @@ def test_damaged_checkpoint_is_refused_by_predict_and_resume(dataset, run_dir, t
     run = _copy(run_dir, tmp_path, "run")
     _damage_checkpoint(run / "last.pt", case)
     r = run_cli("predict", run, dataset, "--checkpoint", "last", "-o", tmp_path / "p.png")
-    assert_clean_error(r, "last.pt")
-    r = run_cli("train", dataset, "-o", run, "--resume", "--max-steps", "4")
+    if case.startswith("optimizer_junk"):  # prediction needs only the model
+        assert r.exit_code == 0, r.output
+    else:
+        assert_clean_error(r, "last.pt")
+    r = run_cli("train", dataset, "-o", run, "--resume", "--max-steps", "4", "--epochs", "2")
     assert_clean_error(r, "last.pt")
 
 
