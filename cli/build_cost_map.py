@@ -24,7 +24,7 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
     from ipmap.pipeline import MAP_SHORTHANDS, map_configs, map_sections
 
     data = load_config_file(config_file) if config_file else {}
-    origin = str(config_file)
+    origin = str(config_file) if config_file else "options"
     sections, rest = map_sections(data, origin)
     if rest:
         raise ConfigError(f"{origin}: unknown option {next(iter(rest))!r}")

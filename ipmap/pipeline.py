@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from ipmap import __version__
-from ipmap.config import FusionConfig, SourceConfig, to_dict
+from ipmap.config import FusionConfig, SourceConfig, check_ranges, to_dict
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
 from ipmap.iplanner_io import write_text_atomic
@@ -135,7 +135,7 @@ def map_configs(sections: dict[str, dict], origin: str):
     if sections.get("fusion"):
         fus = apply_overrides(default_fusion_config(cfg), sections["fusion"],
                               f"{origin}: fusion")
-        fus.validate()
+        fus.validate(f"{origin}: fusion")
     return cfg, fus
 
 
@@ -213,6 +213,8 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     map_cfg = map_cfg or MapConfig()
+    check_ranges(map_cfg, "map config")  # before any fusion work, not after
+    src_cfg.validate()
     out_dir = Path(out_dir)
     check_map_folder(out_dir)
     if iplanner_out is not None:
