@@ -358,12 +358,12 @@ def test_bag_only_options_are_refused_for_a_folder(demo_scene):
 
 
 def test_out_of_memory_names_the_input(demo_scene, monkeypatch):
-    import cli.info
+    import ipmap.info
 
     def boom(*_a, **_k):
         raise MemoryError
 
-    monkeypatch.setattr(cli.info, "describe", boom)
+    monkeypatch.setattr(ipmap.info, "describe", boom)
     assert_clean_error(run_cli("info", demo_scene), str(demo_scene), "out of memory")
 
 
@@ -509,7 +509,11 @@ def test_full_disk_while_saving_a_map_keeps_the_old_one(scene_map, tmp_path, mon
     r = run_cli("build-cost-map", out / "cloud.ply", "-o", out, "--resolution", "0.1")
     assert_clean_error(r, "no space left on device", "map.h5")
     assert (out / "map.h5").read_bytes() == before
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]
+    assert not [p.name for p in out.iterdir() if p.name.startswith(".") and p.name not in OWN]
+
+
+# ipmap's own records, not leftovers: the owner list of what ipmap wrote in a folder.
+OWN = {".ipmap-owned.json"}
 
 
 def _tmpfs(path: Path, size: str) -> bool:
@@ -544,8 +548,8 @@ def test_full_disk_on_a_real_small_filesystem(demo_scene, scene_map, dataset, tm
                  if ln.strip() and not ln.startswith("RPly")]  # Open3D's own complaints
         assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
         assert len(lines) == 1 and lines[0].startswith("error:"), lines
-        assert "no space left on device" in lines[0] or "disk full" in lines[0], lines
-        leftovers = [str(p) for p in disk.rglob(".*")]
+        assert "no space left on device" in lines[0].lower() or "disk full" in lines[0], lines
+        leftovers = [str(p) for p in disk.rglob(".*") if p.name not in OWN]
         assert not leftovers, leftovers
         if command == "export-dataset":
             assert validate(disk / "ds")[0] == []
