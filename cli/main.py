@@ -19,13 +19,15 @@ def _register() -> None:
     from cli.build_cost_map import build_cost_map_cmd
     from cli.dataset import export_dataset_cmd, validate_cmd
     from cli.demo import demo_cmd
+    from cli.evaluate import evaluate_cmd
     from cli.fuse import fuse_cmd
     from cli.info import info_cmd
     from cli.render import render_cmd
     from cli.train import predict_cmd, train_cmd
 
     for cmd in (build_cmd, build_cost_map_cmd, demo_cmd, export_dataset_cmd, extract_cmd, fuse_cmd,
-                info_cmd, inspect_cmd, predict_cmd, render_cmd, train_cmd, validate_cmd):
+                info_cmd, inspect_cmd, predict_cmd, render_cmd, train_cmd, validate_cmd,
+                evaluate_cmd):
         cli.add_command(cmd)
 
 

@@ -1,0 +1,580 @@
+"""``ipmap evaluate``: closed-loop evaluation of a trained planner in a world given as geometry.
+
+Each episode starts the robot on the floor facing its goal. At every step the depth image is
+ray-cast at the camera pose (the run's camera), the planner predicts a path, and the base
+moves along its first ``replan_distance_m``; the motion is checked against the world's exact
+obstacle footprints with the robot's radius. An episode succeeds within ``goal_tolerance_m``
+of the goal and fails on a collision, on leaving the floor, or after ``max_steps``. The same
+episodes are driven by two baselines: the straight line to the goal, and an oracle that sees
+the true map and follows the shortest free path (Dijkstra on the world's grid, see
+:mod:`ipmap.world`). The totals are the success rate and SPL (success weighted by the ratio
+of the shortest path's length to the driven one, Anderson et al. 2018), as iPlanner reports.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from ipmap import __version__
+from ipmap.camera import Camera
+from ipmap.errors import ConfigError, InputError
+from ipmap.iplanner_io import AtomicFolder, write_text_atomic
+from ipmap.world import Episode, FreeSpace, World, WorldConfig, load_world, path_length, \
+    sample_episodes
+
+PLANNERS = ("planner", "straight", "oracle")
+RESULTS = ("success", "collision", "left_floor", "timeout")
+KIND = "ipmap-evaluate"
+#: BGR drawing colours per planner, and the shortest path's.
+COLOURS = {"planner": (230, 100, 0), "straight": (0, 140, 255), "oracle": (0, 170, 0)}
+SHORTEST_COLOUR = (150, 150, 150)
+DRAW_ORDER = ("oracle", "straight", "planner")
+
+
+@dataclass
+class EvalConfig:
+    episodes: int = 20
+    seed: int = 0
+    replan_distance_m: float = 0.5
+    """The base moves this far along each predicted path before planning again."""
+    goal_tolerance_m: float = 0.5
+    max_steps: int = 100
+    """Planning steps before an episode times out."""
+    distance_m: tuple[float, float] = (3.0, 15.0)
+    """Straight-line distance between start and goal."""
+    require_obstacle: bool = False
+    """Only episodes whose straight line to the goal hits an obstacle."""
+    robot_radius_m: float | None = None
+    """Collision radius (default: the run's training maps', else 0.3)."""
+    obstacle_height_m: float | None = None
+    """Geometry above the floor higher than this ... (default: the training maps', else 0.2)"""
+    robot_height_m: float | None = None
+    """... and lower than this is an obstacle (default: the training maps', else 0.7)."""
+    resolution_m: float = 0.05
+    """Cell size of the world's free-space grid."""
+    floor_z_m: float | None = None
+    """Floor height of a mesh or box world (estimated when None)."""
+    plan_margin_m: float = 0.05
+    """The oracle's shortest paths keep this much clearance beyond the robot radius."""
+    goal_horizon_m: float = 8.0
+    """The goal is given to the network at most this far away, along its direction (the
+    benchmark trains on goals up to 8 m); 0 = the true goal."""
+    depth_noise: float = 0.0
+    """Gaussian depth noise, standard deviation as a fraction of the depth."""
+    dropout: float = 0.0
+    """Fraction of depth pixels dropped (no return)."""
+    base_height_m: float | None = None
+    """Base frame height above the floor (default: from the run's dataset)."""
+    checkpoint: str = "best"
+    figures: int = 3
+    """Episodes drawn in detail (depth, predicted path, map)."""
+
+    def validate(self) -> None:
+        checks = [
+            (self.episodes >= 1, "episodes must be >= 1"),
+            (self.replan_distance_m > 0, "replan distance must be > 0"),
+            (self.goal_tolerance_m > 0, "goal tolerance must be > 0"),
+            (self.max_steps >= 1, "max steps must be >= 1"),
+            (0 < self.distance_m[0] <= self.distance_m[1],
+             f"goal distances must be 0 < min <= max, got {self.distance_m}"),
+            (self.robot_radius_m is None or self.robot_radius_m > 0,
+             "robot radius must be > 0"),
+            (self.plan_margin_m >= 0, "plan margin must be >= 0"),
+            (self.goal_horizon_m >= 0, "goal horizon must be >= 0"),
+            (self.depth_noise >= 0, "depth noise must be >= 0"),
+            (0 <= self.dropout < 1, "dropout must be in [0, 1)"),
+            (self.checkpoint in ("best", "last"), "checkpoint: best or last"),
+            (self.figures >= 0, "figures must be >= 0"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(msg)
+
+
+# the run ---------------------------------------------------------------------------------
+@dataclass
+class RunCamera:
+    """What the robot of a run carries: its camera, where the camera sits on the base and
+    the base's height above the floor, read from the run's training dataset."""
+
+    camera: Camera
+    T_base_cam: np.ndarray
+    base_height_m: float
+    dataset: str
+    map_settings: dict = field(default_factory=dict)
+
+    def describe(self) -> dict:
+        c = self.camera
+        return {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy, "cx": c.cx,
+                "cy": c.cy, "T_base_cam": np.round(self.T_base_cam, 6).tolist(),
+                "base_height_m": round(self.base_height_m, 4), "dataset": self.dataset}
+
+
+def run_camera(dataset: Path) -> RunCamera:
+    """The camera, its pose on the base and the base height of the first environment of
+    ``dataset`` (median over its frames)."""
+    from ipmap.dataset import DatasetReader
+
+    reader = DatasetReader(dataset, split=None)
+    if not reader.envs:
+        raise InputError(f"{dataset}: the dataset has no environment")
+    env = reader.envs[0]
+    T_bc = np.linalg.inv(env.T_world_base[0]) @ env.T_world_cam[0]
+    cm = reader.cost_map(0)
+    xy = env.T_world_base[:, :2, 3]
+    ground = cm.sample("ground_height", xy, outside=np.nan) if "ground_height" in cm.layers \
+        else np.full(len(xy), np.nan)
+    above = env.T_world_base[:, 2, 3] - ground
+    if not np.isfinite(above).any():
+        raise InputError(f"{dataset}: the map has no ground height under the base; give the "
+                         "base height")
+    settings = {k: cm.setting(s, k) for s, k in (("cost", "robot_radius_m"),
+                                                 ("terrain", "obstacle_height_m"),
+                                                 ("terrain", "robot_height_m"))}
+    reader.close()
+    return RunCamera(env.camera, T_bc, float(np.nanmedian(above)), str(dataset),
+                     {k: v for k, v in settings.items() if v is not None})
+
+
+def load_run(run_dir: Path, checkpoint: str = "best", device: str = "cpu",
+             dataset: Path | None = None):
+    """(planner, train config, run camera) of a training run, without its cost maps."""
+    from ipmap.train.config import TrainConfig
+    from ipmap.train.loop import Planner, load_checkpoint, pick_device
+
+    run_dir = Path(run_dir)
+    try:
+        run_config = json.loads((run_dir / "config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{run_dir}: not a training run ({exc})") from None
+    known = {f.name for f in fields(TrainConfig)}
+    raw = {k: v for k, v in run_config.get("train_config", {}).items() if k in known}
+    raw["image_size"] = tuple(raw.get("image_size", TrainConfig.image_size))
+    cfg = TrainConfig(**raw)
+    dev = pick_device(device)
+    path = run_dir / f"{checkpoint}.pt"
+    if checkpoint == "best" and not path.is_file():
+        path = run_dir / "last.pt"
+    state = load_checkpoint(path, dev)
+    ds = Path(dataset) if dataset is not None else Path(run_config.get("dataset", ""))
+    if not (ds / "manifest.json").is_file():
+        raise InputError(f"{run_dir}: the run's dataset {ds} (its camera) is not there; give "
+                         "--dataset")
+    planner = Planner(cfg, dev, [])
+    try:
+        planner.net.load_state_dict(state["model"])
+    except (KeyError, RuntimeError) as exc:
+        raise InputError(f"{path}: the checkpoint does not fit the run's network "
+                         f"({str(exc).splitlines()[0]})") from None
+    planner.net.eval()
+    return planner, cfg, run_camera(ds)
+
+
+# motion ----------------------------------------------------------------------------------
+def base_pose(world: World, xy: np.ndarray, yaw: float, base_height_m: float) -> np.ndarray:
+    """World-from-base pose at ``xy`` heading ``yaw``, on the floor (pitched with its slope,
+    as the synthetic recordings are)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    eps = 0.05
+    ahead = world.ground_z(np.array([[xy[0] + eps * c, xy[1] + eps * s],
+                                     [xy[0] - eps * c, xy[1] - eps * s]]))
+    pitch = -math.atan2(float(ahead[0] - ahead[1]), 2 * eps)
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.array(
+        [[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = (xy[0], xy[1], float(world.ground_z(np.asarray(xy)[None])[0]) + base_height_m)
+    return T
+
+
+def advance(path: np.ndarray, distance_m: float, step_m: float = 0.02) -> np.ndarray:
+    """Points (K, 2) every ``step_m`` along ``path`` (N, 2) from its start, up to
+    ``distance_m`` of arc length (or its end), the last one exactly there."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-9])
+    path = path[keep]
+    s = np.concatenate([[0.0], np.cumsum(seg[seg > 1e-9])])
+    end = min(distance_m, float(s[-1]))
+    t = np.append(np.arange(0.0, end, step_m), end)
+    return np.column_stack([np.interp(t, s, path[:, 0]), np.interp(t, s, path[:, 1])])
+
+
+@dataclass
+class Outcome:
+    result: str
+    path_length_m: float
+    steps: int
+    driven: np.ndarray
+    """(K, 2) the base's positions."""
+    record: list = field(default_factory=list)
+    """Per step, what the planner saw and predicted (figure episodes only)."""
+
+
+def run_episode(world: World, ep: Episode, policy, cfg: EvalConfig, radius_m: float,
+                record: bool = False) -> Outcome:
+    xy, yaw = ep.start.astype(np.float64), ep.start_yaw
+    driven, length = [xy], 0.0
+    rng = np.random.default_rng([cfg.seed, ep.index])
+    records = []
+    for step in range(1, cfg.max_steps + 1):
+        path, extra = policy.plan(xy, yaw, ep, rng)
+        if record and extra is not None:
+            records.append(extra)
+        pts = advance(np.vstack([xy[None], path[1:]]) if len(path) > 1 else xy[None],
+                      cfg.replan_distance_m)
+        hit = np.flatnonzero(world.obstacle_distance(pts) < radius_m)
+        off = np.flatnonzero(~world.on_ground(pts))
+        home = np.flatnonzero(np.linalg.norm(pts - ep.goal, axis=1) <= cfg.goal_tolerance_m)
+        events = [(int(v[0]), name) for v, name in ((home, "success"), (hit, "collision"),
+                                                    (off, "left_floor")) if len(v)]
+        if events:
+            k, name = min(events)  # the goal first wins a tie: it is reached at that point
+            pts = pts[:k + 1]
+        length += path_length(pts)
+        driven.append(pts[1:])
+        if events:
+            return Outcome(name, length, step, np.vstack(driven), records)
+        if len(pts) > 1 and np.linalg.norm(pts[-1] - pts[-2]) > 1e-6:
+            d = pts[-1] - pts[-2]
+            yaw = math.atan2(d[1], d[0])
+        xy = pts[-1]
+    return Outcome("timeout", length, cfg.max_steps, np.vstack(driven), records)
+
+
+# planners --------------------------------------------------------------------------------
+class StraightLine:
+    name = "straight"
+
+    def plan(self, xy, yaw, ep, rng):
+        return np.vstack([xy, ep.goal]), None
+
+
+class Oracle:
+    """Sees the true map: the shortest free path from where it is (one Dijkstra tree per
+    episode, from the goal)."""
+
+    name = "oracle"
+
+    def plan(self, xy, yaw, ep, rng):
+        path = ep.tree.path(xy, ep.goal)
+        return (xy[None] if path is None else path), None
+
+
+class TrainedPlanner:
+    """The run's network on depth images ray-cast at the camera pose."""
+
+    name = "planner"
+
+    def __init__(self, planner, cfg, rc: RunCamera, world: World, ecfg: EvalConfig):
+        self.planner, self.cfg, self.rc, self.world, self.ecfg = planner, cfg, rc, world, ecfg
+        self.base_height_m = ecfg.base_height_m if ecfg.base_height_m is not None \
+            else rc.base_height_m
+        h, w = cfg.image_size
+        self.input_camera = rc.camera.with_size(w, h)
+        self.grid = cfg.bev_grid()
+        self.rays = None
+        self.seconds = self.cpu_seconds = 0.0
+        self.calls = 0
+
+    def depth(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """As the training data had it: millimetre steps, 0 beyond the range, nearest
+        resize to the network input."""
+        from ipmap.synth import render_depth
+
+        d = render_depth(self.world.scene, self.rc.camera, T_world_cam,
+                         max_range_m=self.cfg.max_depth_m)
+        if self.ecfg.depth_noise > 0:
+            d = d * (1.0 + self.ecfg.depth_noise * rng.standard_normal(d.shape)).astype(
+                np.float32)
+            d[(d < 0) | (d > self.cfg.max_depth_m)] = 0.0
+        if self.ecfg.dropout > 0:
+            d[rng.random(d.shape) < self.ecfg.dropout] = 0.0
+        d = np.round(d * 1000.0).astype(np.float32) / 1000.0
+        h, w = self.cfg.image_size
+        if d.shape != (h, w):
+            d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
+        return d
+
+    def _goal_angle(self, goal: np.ndarray) -> np.ndarray:
+        if self.rays is None:
+            rx, ry = self.input_camera.ray_grid()
+            rays = np.dstack([rx, ry, np.ones_like(rx)]) @ self.rc.T_base_cam[:3, :3].T
+            self.rays = np.arctan2(rays[..., 1], rays[..., 0])
+        a = self.rays - math.atan2(goal[1], goal[0])
+        return np.angle(np.exp(1j * a)).astype(np.float32)
+
+    @torch.no_grad()
+    def plan(self, xy, yaw, ep, rng):
+        from ipmap.train.bev import bev_image
+
+        t0, c0 = time.perf_counter(), time.process_time()
+        T_wb = base_pose(self.world, xy, yaw, self.base_height_m)
+        T_wc = T_wb @ self.rc.T_base_cam
+        depth = self.depth(T_wc, rng)
+        goal_w = np.array([ep.goal[0], ep.goal[1],
+                           float(self.world.ground_z(ep.goal[None])[0]) + self.base_height_m])
+        T_bw = np.linalg.inv(T_wb)
+        goal = T_bw[:3, :3] @ goal_w + T_bw[:3, 3]
+        far = float(np.linalg.norm(goal[:2]))
+        if self.ecfg.goal_horizon_m > 0 and far > self.ecfg.goal_horizon_m:
+            goal = goal * (self.ecfg.goal_horizon_m / far)
+        dev = self.planner.device
+        depth_t = torch.from_numpy(depth)[None, None].to(dev)
+        goal_t = torch.from_numpy(goal.astype(np.float32))[None].to(dev)
+        angle = bev = None
+        if self.cfg.goal_channel:
+            angle = torch.from_numpy(self._goal_angle(goal))[None, None].to(dev)
+        bev_np = None
+        if self.grid is not None:
+            bev_np = bev_image(self.grid, depth, self.input_camera, self.rc.T_base_cam, goal)
+            bev = torch.from_numpy(bev_np)[None].to(dev)
+        kp, fear = self.planner.net(depth_t, goal_t, angle, bev)
+        path_b = self.planner.spline(kp)[0].cpu().numpy().astype(np.float64)
+        path_w = path_b @ T_wb[:3, :3].T + T_wb[:3, 3]
+        self.seconds += time.perf_counter() - t0
+        self.cpu_seconds += time.process_time() - c0
+        self.calls += 1
+        extra = {"depth": depth, "bev": bev_np, "path_base": path_b, "path_world": path_w,
+                 "T_world_cam": T_wc, "fear": float(fear[0])}
+        return path_w[:, :2], extra
+
+
+# totals ----------------------------------------------------------------------------------
+def spl(success: np.ndarray, shortest_m: np.ndarray, driven_m: np.ndarray) -> float:
+    """Success weighted by path length: mean of S_i * l_i / max(p_i, l_i)."""
+    s = np.asarray(success, np.float64)
+    if len(s) == 0:
+        return float("nan")
+    l, p = np.asarray(shortest_m, np.float64), np.asarray(driven_m, np.float64)
+    return float(np.mean(s * l / np.maximum(np.maximum(p, l), 1e-12)))
+
+
+def totals(rows: list[dict]) -> dict:
+    n = len(rows)
+    res = np.array([r["result"] for r in rows])
+    out = {"episodes": n}
+    if n == 0:
+        return out
+    for name in RESULTS:
+        out[f"{name}_rate" if name != "success" else "success_rate"] = round(
+            float((res == name).mean()), 4)
+    out["spl"] = round(spl(res == "success", [r["shortest_length_m"] for r in rows],
+                           [r["path_length_m"] for r in rows]), 4)
+    out["mean_steps"] = round(float(np.mean([r["steps"] for r in rows])), 2)
+    return out
+
+
+# pictures --------------------------------------------------------------------------------
+def _map_view(cm, max_px: int, min_px: int):
+    """The occupancy picture of ``cm`` (render_layer) and world xy -> its pixels."""
+    from ipmap.render import View, render_layer
+
+    img = render_layer(cm, "occupancy", max_px=max_px, min_px=min_px)
+    nx, ny = cm.grid.shape
+    scale = max(1, int(math.ceil(min_px / max(nx, ny))))
+    big = max(nx, ny) * scale
+    f = max_px / big if big > max_px else 1.0
+    view = View(cm, scale)
+
+    def px(xy: np.ndarray) -> np.ndarray:
+        return np.round(view.px(np.asarray(xy)[..., :2]) * f).astype(np.int32)
+
+    return img, px
+
+
+def _draw_paths(img, px, ep: Episode, driven: dict, thick: int = 2) -> None:
+    cv2.polylines(img, [px(ep.shortest).reshape(-1, 1, 2)], False, SHORTEST_COLOUR, 1,
+                  cv2.LINE_AA)
+    # Widest first, so that paths driven alike stay visible one over the other.
+    for k, name in enumerate(sorted(driven, key=DRAW_ORDER.index)):
+        out = driven[name]
+        p = px(out.driven).reshape(-1, 1, 2)
+        cv2.polylines(img, [p], False, COLOURS[name], thick + 2 - k, cv2.LINE_AA)
+        if out.result in ("collision", "left_floor"):
+            cv2.drawMarker(img, tuple(int(v) for v in p[-1, 0]), COLOURS[name],
+                           cv2.MARKER_TILTED_CROSS, 12, 2)
+    cv2.circle(img, tuple(int(v) for v in px(ep.start)), 5, (0, 200, 0), -1)
+    cv2.drawMarker(img, tuple(int(v) for v in px(ep.goal)), (0, 0, 230), cv2.MARKER_CROSS,
+                   14, 2)
+
+
+def _key(img: np.ndarray) -> np.ndarray:
+    """A bar naming the planners' colours."""
+    from ipmap.render import FONT
+
+    bar = np.full((28, img.shape[1], 3), 255, np.uint8)
+    x = 8
+    for name, col in (*COLOURS.items(), ("shortest", SHORTEST_COLOUR)):
+        cv2.line(bar, (x, 14), (x + 24, 14), col, 3)
+        cv2.putText(bar, name, (x + 30, 19), FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 40 + 11 * len(name)
+    return np.vstack([img, bar])
+
+
+def overview(world: World, cm, episodes: list[Episode], outcomes: dict) -> np.ndarray:
+    """The top-down world with every episode's driven paths."""
+    from ipmap.render import titled
+
+    img, px = _map_view(cm, 1400, 700)
+    for ep in episodes:
+        _draw_paths(img, px, ep, {n: outcomes[n][ep.index] for n in outcomes})
+    rates = ", ".join(f"{n} {np.mean([o.result == 'success' for o in outcomes[n]]):.0%}"
+                      for n in outcomes)
+    return titled(_key(img), f"{Path(world.source).name}: {len(episodes)} episodes, success "
+                             f"{rates}")
+
+
+def episode_figure(cm, ep: Episode, outs: dict, tp: TrainedPlanner) -> np.ndarray:
+    """One episode: its map with the driven paths, then the depth image (predicted path
+    projected) and the bird's-eye input of the planner at its first, middle and last steps."""
+    from ipmap.render import titled
+    from ipmap.train.preview import _bev_panel, _crop, _depth_panel, _fit
+
+    pts = np.vstack([ep.shortest, *(o.driven for o in outs.values())])
+    sub = _crop(cm, pts.min(0) - 2.0, pts.max(0) + 2.0)
+    m, px = _map_view(sub, 480, 480)
+    _draw_paths(m, px, ep, outs)
+    text = "; ".join(f"{n} {o.result} {o.path_length_m:.1f} m in {o.steps}" for n, o in
+                     outs.items())
+    rows = [titled(_key(m), f"episode {ep.index}: shortest {ep.shortest_length_m:.1f} m; "
+                            f"{text}")]
+    rec = outs["planner"].record
+    if rec:
+        picks = sorted({0, len(rec) // 2, len(rec) - 1})
+        tiles = []
+        for k in picks:
+            r = rec[k]
+            d = _fit(_depth_panel(r["depth"], r["path_world"], r["T_world_cam"],
+                                  tp.input_camera, tp.cfg.max_depth_m), 200)
+            if r["bev"] is not None:
+                d = np.hstack([d, _fit(_bev_panel(r["bev"], tp.grid, r["path_base"]), 200)])
+            tiles.append(titled(d, f"step {k + 1}: fear {r['fear']:.2f}"))
+        strip = np.hstack(tiles)
+        rows.append(strip)
+    w = max(r.shape[1] for r in rows)
+    rows = [cv2.copyMakeBorder(r, 0, 0, 0, w - r.shape[1], cv2.BORDER_CONSTANT,
+                               value=(255, 255, 255)) for r in rows]
+    return np.vstack(rows)
+
+
+# output ----------------------------------------------------------------------------------
+def check_output(out: Path) -> None:
+    """Refuse to replace anything but an earlier evaluation (never through a symlink)."""
+    if out.is_symlink():
+        raise ConfigError(f"{out}: is a symbolic link; give a plain folder")
+    if not out.exists():
+        return
+    try:
+        mine = json.loads((out / "eval.json").read_text()).get("kind") == KIND
+    except (OSError, ValueError, AttributeError):
+        mine = False
+    if not mine:
+        raise ConfigError(f"{out}: exists and is not an ipmap evaluation; give another -o")
+
+
+def evaluate_run(run_dir: Path | str, world_path: Path | str, out_dir: Path | str,
+                 cfg: EvalConfig | None = None, dataset: Path | str | None = None,
+                 device: str = "cpu", progress_factory=None, log=None) -> dict:
+    """Evaluate RUN_DIR's planner and both baselines in WORLD; write OUT_DIR (eval.json,
+    episodes.png, episode_*.png) and return a summary (with timing.json's figures)."""
+    from ipmap.render import write_png
+
+    cfg = cfg or EvalConfig()
+    cfg.validate()
+    run_dir, out = Path(run_dir), Path(out_dir)
+    check_output(out)
+    planner, tcfg, rc = load_run(run_dir, cfg.checkpoint, device,
+                                 None if dataset is None else Path(dataset))
+    ms = rc.map_settings
+
+    def pick(mine, key, default):
+        return mine if mine is not None else float(ms.get(key, default))
+
+    radius = pick(cfg.robot_radius_m, "robot_radius_m", 0.3)
+    wcfg = WorldConfig(resolution_m=cfg.resolution_m, floor_z_m=cfg.floor_z_m,
+                       obstacle_height_m=pick(cfg.obstacle_height_m, "obstacle_height_m", 0.2),
+                       robot_height_m=pick(cfg.robot_height_m, "robot_height_m", 0.7))
+    t0 = time.perf_counter()
+    world = load_world(world_path, wcfg)
+    space = FreeSpace(world, radius, cfg.plan_margin_m)
+    episodes = sample_episodes(space, cfg.episodes, cfg.seed, cfg.distance_m,
+                               cfg.require_obstacle)
+    setup_s = time.perf_counter() - t0
+    tp = TrainedPlanner(planner, tcfg, rc, world, cfg)
+    policies = {"planner": tp, "straight": StraightLine(), "oracle": Oracle()}
+    outcomes: dict[str, list[Outcome]] = {n: [] for n in policies}
+    bar = progress_factory(len(episodes) * len(policies), "evaluate", "episode") \
+        if progress_factory else None
+    for ep in episodes:
+        for name, policy in policies.items():
+            outcomes[name].append(run_episode(world, ep, policy, cfg, radius,
+                                              record=name == "planner"
+                                              and ep.index < cfg.figures))
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    rows = []
+    for ep in episodes:
+        row = {"index": ep.index, "start": np.round(ep.start, 4).tolist(),
+               "start_yaw": round(ep.start_yaw, 6), "goal": np.round(ep.goal, 4).tolist(),
+               "shortest_length_m": round(ep.shortest_length_m, 4),
+               "straight_line_blocked": ep.straight_line_blocked, "planners": {}}
+        for name in policies:
+            o = outcomes[name][ep.index]
+            row["planners"][name] = {
+                "result": o.result, "path_length_m": round(o.path_length_m, 4),
+                "steps": o.steps,
+                "spl": round(spl([o.result == "success"], [ep.shortest_length_m],
+                                 [o.path_length_m]), 4)}
+        rows.append(row)
+
+    def flat(name: str, sel) -> list[dict]:
+        return [{**r["planners"][name], "shortest_length_m": r["shortest_length_m"]}
+                for r in rows if sel(r)]
+
+    summary = {name: totals(flat(name, lambda r: True)) for name in policies}
+    blocked = {name: totals(flat(name, lambda r: r["straight_line_blocked"]))
+               for name in policies}
+    doc = {"kind": KIND, "ipmap_version": __version__, "run": str(run_dir),
+           "checkpoint": cfg.checkpoint, "world": world.describe(),
+           "config": asdict(cfg) | {"robot_radius_m": radius,
+                                    "obstacle_height_m": wcfg.obstacle_height_m,
+                                    "robot_height_m": wcfg.robot_height_m},
+           "camera": rc.describe() | {"base_height_m": tp.base_height_m},
+           "shortest_paths": "Dijkstra on the world grid (16-connected), shortened by line of "
+                             "sight, clearance >= robot radius + plan margin",
+           "totals": summary, "totals_straight_line_blocked": blocked, "episodes": rows}
+    timing = {"setup_s": round(setup_s, 3), "planner_steps": tp.calls,
+              "planner_step_s": round(tp.seconds / max(tp.calls, 1), 5),
+              "planner_step_cpu_s": round(tp.cpu_seconds / max(tp.calls, 1), 5),
+              "planner_steps_per_s": round(tp.calls / max(tp.seconds, 1e-9), 2),
+              "torch_threads": torch.get_num_threads()}
+    with AtomicFolder(out) as tmp:
+        cm = world.cost_map(radius)
+        write_png(tmp / "episodes.png", overview(world, cm, episodes, outcomes))
+        for ep in episodes[:cfg.figures]:
+            write_png(tmp / f"episode_{ep.index:03d}.png",
+                      episode_figure(cm, ep, {n: outcomes[n][ep.index] for n in policies}, tp))
+        write_text_atomic(tmp / "timing.json", json.dumps(timing, indent=1))
+        write_text_atomic(tmp / "eval.json", json.dumps(doc, indent=1))
+    if log is not None:
+        for name, s in summary.items():
+            log(f"{name}: success {s['success_rate']:.0%}, SPL {s['spl']:.3f}, collisions "
+                f"{s['collision_rate']:.0%}, timeouts {s['timeout_rate']:.0%}")
+        log(f"planner: {timing['planner_steps_per_s']:.1f} planning steps per second")
+    return {"output": str(out), "episodes": len(episodes), "totals": summary,
+            "totals_straight_line_blocked": blocked, "rows": rows, "timing": timing}
+
+
+__all__ = ["EvalConfig", "Oracle", "StraightLine", "TrainedPlanner", "advance",
+           "evaluate_run", "load_run", "run_camera", "run_episode", "spl", "totals"]
