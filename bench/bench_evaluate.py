@@ -7,10 +7,10 @@
    of training, loading and validation, and nothing of other processes.
 3. Evaluate closed-loop (``ipmap.train.evaluate``) in unseen garages: other seeds, and a
    denser layout with more boxes and pillars, the planner against the straight line to the
-   goal and the oracle that follows the shortest path on the true map. Every episode's
-   straight line to the goal is blocked (``require_obstacle``), as the issue's target asks.
+   goal and the oracle that follows the shortest path on the true map, on episodes sampled
+   3-15 m apart; the totals are also split by whether the straight line is blocked.
 
-    python bench/bench_evaluate.py [--budget-cpu-s 600] [--envs 2] [--episodes 20]
+    python bench/bench_evaluate.py [--budget-cpu-s 600] [--envs 4] [--episodes 25]
         [--workdir /tmp/ipmap-bench-eval] [--stage all|train|eval] [--threads 1]
 """
 
@@ -90,37 +90,49 @@ def evaluate_worlds(run: Path, worlds: list[Path], work: Path, episodes: int,
                     threads: int) -> None:
     import torch
 
-    from ipmap.train.evaluate import EvalConfig, evaluate_run
+    from ipmap.train.evaluate import PLANNERS, EvalConfig, evaluate_run, totals
 
     torch.set_num_threads(threads)
-    totals: dict[str, dict[str, list[float]]] = {}
-    plan_s = plan_steps = 0.0
+    rows: list[dict] = []
+    steps = wall = cpu = 0.0
     for k, world in enumerate(worlds):
-        cfg = EvalConfig(episodes=episodes, seed=k, require_obstacle=True, figures=2)
+        cfg = EvalConfig(episodes=episodes, seed=k, figures=2)
         t0 = time.process_time()
         result = evaluate_run(run, world, work / "eval" / world.parent.name, cfg)
-        print(f"{world.parent.name}: {episodes} episodes in {time.process_time() - t0:.0f} s "
-              f"CPU")
+        rows += result["rows"]
+        blocked = sum(r["straight_line_blocked"] for r in result["rows"])
+        print(f"{world.parent.name}: {episodes} episodes ({blocked} with the straight line "
+              f"blocked) in {time.process_time() - t0:.0f} s CPU")
         for name, s in result["totals"].items():
             print(f"  {name:>9}: success {s['success_rate']:.0%}, SPL {s['spl']:.2f}, "
                   f"collisions {s['collision_rate']:.0%}, timeouts {s['timeout_rate']:.0%}")
-            acc = totals.setdefault(name, {"success": [], "spl": []})
-            acc["success"] += [e["result"] == "success" for e in result["episodes"][name]]
-            acc["spl"] += [e["spl"] for e in result["episodes"][name]]
-        plan_s += result["timing"]["planner_step_s"] * result["timing"]["planner_steps"]
-        plan_steps += result["timing"]["planner_steps"]
-    print(f"all {len(worlds)} unseen worlds, {len(worlds) * episodes} episodes, each with an "
-          "obstacle on the straight line:")
-    for name, acc in totals.items():
-        n = len(acc["success"])
-        print(f"  {name:>9}: success {sum(acc['success']) / n:.1%}, SPL "
-              f"{sum(acc['spl']) / n:.3f}")
-    s_plan = sum(totals["planner"]["success"]) / max(len(totals["planner"]["success"]), 1)
-    s_line = sum(totals["straight"]["success"]) / max(len(totals["straight"]["success"]), 1)
-    ratio = s_plan / s_line if s_line > 0 else float("inf")
-    print(f"  planner / straight-line success: {ratio:.2f}x (target >= 1.5x)")
-    print(f"  planning steps (render + network + bookkeeping): {plan_steps / plan_s:.1f} per "
-          "CPU second")
+        t = result["timing"]
+        steps += t["planner_steps"]
+        wall += t["planner_step_s"] * t["planner_steps"]
+        cpu += t["planner_step_cpu_s"] * t["planner_steps"]
+
+    def table(sel, title: str) -> dict:
+        sub = [r for r in rows if sel(r)]
+        print(f"{title} ({len(sub)} episodes):")
+        out = {}
+        for name in PLANNERS:
+            t = out[name] = totals([{**r["planners"][name],
+                                     "shortest_length_m": r["shortest_length_m"]}
+                                    for r in sub])
+            if sub:
+                print(f"  {name:>9}: success {t['success_rate']:.1%}, SPL {t['spl']:.3f}, "
+                      f"collisions {t['collision_rate']:.1%}, timeouts {t['timeout_rate']:.1%}"
+                      f", left the floor {t['left_floor_rate']:.1%}")
+        return out
+
+    every = table(lambda r: True, f"all {len(worlds)} unseen worlds")
+    table(lambda r: r["straight_line_blocked"], "episodes whose straight line is blocked")
+    table(lambda r: not r["straight_line_blocked"], "episodes whose straight line is free")
+    a, b = every["planner"]["success_rate"], every["straight"]["success_rate"]
+    print(f"planner / straight-line success: {a / b if b else float('inf'):.2f}x "
+          "(target >= 1.5x)")
+    print(f"planning steps (render, bev, network): {steps / wall:.1f} per wall second, "
+          f"{steps / cpu:.1f} per CPU second ({threads} torch thread(s), shared machine)")
 
 
 def main() -> None:
@@ -128,9 +140,12 @@ def main() -> None:
     ap.add_argument("--budget-cpu-s", type=float, default=600.0,
                     help="Training budget in process CPU seconds.")
     ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--envs", type=int, default=2, help="Training garages (seeds 0..N-1).")
+    ap.add_argument("--envs", type=int, default=4, help="Training garages (seeds 0..N-1).")
     ap.add_argument("--width", type=int, default=32, help="Encoder width.")
-    ap.add_argument("--episodes", type=int, default=20, help="Episodes per evaluation world.")
+    ap.add_argument("--train-clearance", type=float, default=1.3,
+                    help="Training garages keep their obstacles this far off the driven "
+                         "loop (1.3 m: bench_train.py's garages).")
+    ap.add_argument("--episodes", type=int, default=25, help="Episodes per evaluation world.")
     ap.add_argument("--threads", type=int, default=1, help="torch threads.")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench-eval"))
     ap.add_argument("--stage", choices=["all", "train", "eval"], default="all",
@@ -144,7 +159,7 @@ def main() -> None:
         ds = args.workdir / "ds"
         if not (ds / "manifest.json").exists():
             t0 = time.perf_counter()
-            ds = make_dataset(args.workdir, args.frames, args.envs)
+            ds = make_dataset(args.workdir, args.frames, args.envs, args.train_clearance)
             print(f"dataset: {time.perf_counter() - t0:.0f} s wall")
         train_cpu_budget(ds, run, args.budget_cpu_s, args.width, args.threads)
     if args.stage in ("all", "eval"):

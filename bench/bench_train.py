@@ -25,17 +25,19 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def make_dataset(work: Path, frames: int, envs: int) -> Path:
+def make_dataset(work: Path, frames: int, envs: int, clearance_m: float = 1.3) -> Path:
+    """Garages of seeds 0..envs-1, their obstacles ``clearance_m`` off the driven loop."""
     from ipmap.config import ExportConfig
     from ipmap.cost_models import CostConfig
     from ipmap.dataset import export_dataset
     from ipmap.mapping import MapConfig
     from ipmap.pipeline import build_map
-    from ipmap.synth import write_demo_scene
+    from ipmap.synth import make_scene, write_demo_scene
 
     ds = work / "ds"
     for seed in range(envs):
-        scene = write_demo_scene(work / f"scene{seed}", seed=seed, n_frames=frames)
+        scene = write_demo_scene(work / f"scene{seed}", seed=seed, n_frames=frames,
+                                 spec=make_scene(seed, clearance_m=clearance_m))
         build_map(scene, work / f"map{seed}", map_cfg=MapConfig(cost=CostConfig(
             resolution_m=0.1)))
         export_dataset(scene, work / f"map{seed}", ds, cfg=ExportConfig(

@@ -298,8 +298,8 @@ def load_scene(path: Path, cfg: WorldConfig, data: object | None = None) -> Worl
     if data is None:
         data = _read_json(path)
     try:
-        spec = SceneSpec.from_json(data["spec"] if "spec" in data else data)
-    except (KeyError, TypeError, ValueError) as exc:
+        spec = SceneSpec.from_json(data.get("spec", data))
+    except (AttributeError, KeyError, TypeError, ValueError) as exc:
         raise FormatError(f"{path}: not an ipmap.synth scene ({exc})") from None
     if cfg.floor_z_m is not None:
         raise ConfigError(f"{path}: a scene has its own ground; leave out the floor height")

@@ -11,8 +11,15 @@ import numpy as np
 import pytest
 
 from ipmap.errors import IpmapError
-from ipmap.world import (Episode, FreeSpace, WorldConfig, box_footprint, load_world,
-                         path_length, sample_episodes)
+from ipmap.world import (
+    Episode,
+    FreeSpace,
+    WorldConfig,
+    box_footprint,
+    load_world,
+    path_length,
+    sample_episodes,
+)
 from tests.conftest import assert_clean_error, run_cli
 
 #: A 12 x 8 m room on a floor slab, with a wall across the middle that leaves a gap at the

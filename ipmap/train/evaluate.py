@@ -27,8 +27,15 @@ from ipmap import __version__
 from ipmap.camera import Camera
 from ipmap.errors import ConfigError, InputError
 from ipmap.iplanner_io import AtomicFolder, write_text_atomic
-from ipmap.world import Episode, FreeSpace, World, WorldConfig, load_world, path_length, \
-    sample_episodes
+from ipmap.world import (
+    Episode,
+    FreeSpace,
+    World,
+    WorldConfig,
+    load_world,
+    path_length,
+    sample_episodes,
+)
 
 PLANNERS = ("planner", "straight", "oracle")
 RESULTS = ("success", "collision", "left_floor", "timeout")
@@ -354,8 +361,8 @@ def spl(success: np.ndarray, shortest_m: np.ndarray, driven_m: np.ndarray) -> fl
     s = np.asarray(success, np.float64)
     if len(s) == 0:
         return float("nan")
-    l, p = np.asarray(shortest_m, np.float64), np.asarray(driven_m, np.float64)
-    return float(np.mean(s * l / np.maximum(np.maximum(p, l), 1e-12)))
+    short, p = np.asarray(shortest_m, np.float64), np.asarray(driven_m, np.float64)
+    return float(np.mean(s * short / np.maximum(np.maximum(p, short), 1e-12)))
 
 
 def totals(rows: list[dict]) -> dict:
