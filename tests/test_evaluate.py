@@ -378,3 +378,28 @@ def test_cli_errors_are_one_line(runs, tmp_path):
                 "--dataset", tmp_path)
     assert_clean_error(r, "give --dataset")
     assert not (tmp_path / "o").exists()
+
+
+def test_the_planner_sees_what_it_was_trained_on(runs, demo_scene):
+    """Depth rendered in the scene at a training sample's camera pose is the sample's own
+    image (the export's resizing reproduced pixel for pixel), and so is the base pose."""
+    from ipmap.train.data import PlannerDataset
+    from ipmap.train.evaluate import EvalConfig, TrainedPlanner, base_pose, load_run
+
+    planner, tcfg, rc = load_run(runs["depth"])
+    assert rc.source_camera is not None and rc.source_camera.width == 640
+    assert rc.base_height_m == pytest.approx(0.5, abs=1e-3)
+    world = load_world(demo_scene, WorldConfig(resolution_m=0.1))
+    tp = TrainedPlanner(planner, tcfg, rc, world, EvalConfig())
+    ds = PlannerDataset(Path(rc.dataset), None, tcfg.image_size, tcfg.max_depth_m)
+    for i in (0, len(ds) // 2, len(ds) - 1):
+        item = ds[i]
+        T_wb = item["T_world_base"].numpy().astype(np.float64)
+        yaw = math.atan2(T_wb[1, 0], T_wb[0, 0])
+        assert np.allclose(base_pose(world, T_wb[:2, 3], yaw, rc.base_height_m), T_wb,
+                           atol=2e-3)
+        d = tp.depth(item["T_world_cam"].numpy().astype(np.float64), np.random.default_rng(0))
+        ref = item["depth"][0].numpy()
+        assert d.shape == ref.shape == tuple(tcfg.image_size)
+        # Ray-casting edges may flip a pixel between two surfaces.
+        assert (np.abs(d - ref) <= 0.0015).mean() > 0.98

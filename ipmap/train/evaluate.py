@@ -113,16 +113,36 @@ class RunCamera:
     the base's height above the floor, read from the run's training dataset."""
 
     camera: Camera
+    """The stored images' camera."""
     T_base_cam: np.ndarray
     base_height_m: float
     dataset: str
     map_settings: dict = field(default_factory=dict)
+    source_camera: Camera | None = None
+    """The recording's camera, when the dataset's images were resized from it: depth is
+    rendered at it and resized as the export did, so the network sees the same pixels."""
 
     def describe(self) -> dict:
-        c = self.camera
-        return {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy, "cx": c.cx,
-                "cy": c.cy, "T_base_cam": np.round(self.T_base_cam, 6).tolist(),
+        def cam(c: Camera) -> dict:
+            return {"width": c.width, "height": c.height, "fx": c.fx, "fy": c.fy, "cx": c.cx,
+                    "cy": c.cy}
+
+        return {**cam(self.camera), "rendered_at": cam(self.source_camera or self.camera),
+                "T_base_cam": np.round(self.T_base_cam, 6).tolist(),
                 "base_height_m": round(self.base_height_m, 4), "dataset": self.dataset}
+
+
+def _source_camera(env_file: Path) -> Camera | None:
+    """The recording's camera from an environment file's metadata, if it names one."""
+    import h5py
+
+    try:
+        with h5py.File(env_file, "r") as f:
+            c = json.loads(f.attrs["metadata"])["source"]["camera"]
+        return Camera(int(c["width"]), int(c["height"]), float(c["fx"]), float(c["fy"]),
+                      float(c["cx"]), float(c["cy"]), float(c.get("depth_scale_m", 0.001)))
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
 
 
 def run_camera(dataset: Path) -> RunCamera:
@@ -147,8 +167,13 @@ def run_camera(dataset: Path) -> RunCamera:
                                                  ("terrain", "obstacle_height_m"),
                                                  ("terrain", "robot_height_m"))}
     reader.close()
+    src = _source_camera(env.env_file)
+    if src is not None:
+        r, c = src.with_size(env.camera.width, env.camera.height), env.camera
+        if not np.allclose([r.fx, r.fy, r.cx, r.cy], [c.fx, c.fy, c.cx, c.cy], atol=1e-6):
+            src = None  # not the camera these images were resized from
     return RunCamera(env.camera, T_bc, float(np.nanmedian(above)), str(dataset),
-                     {k: v for k, v in settings.items() if v is not None})
+                     {k: v for k, v in settings.items() if v is not None}, src)
 
 
 def load_run(run_dir: Path, checkpoint: str = "best", device: str = "cpu",
@@ -289,27 +314,50 @@ class TrainedPlanner:
         self.input_camera = rc.camera.with_size(w, h)
         self.grid = cfg.bev_grid()
         self.rays = None
+        self._dirs = None
         self.seconds = self.cpu_seconds = 0.0
         self.calls = 0
 
-    def depth(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """As the training data had it: millimetre steps, 0 beyond the range, nearest
-        resize to the network input."""
-        from ipmap.synth import render_depth
+    def _stored_rays(self) -> np.ndarray:
+        """(H, W, 3) camera-frame rays (unit z) of the stored image's pixels: with a
+        recording camera, the very pixels of it that the export's nearest resize kept."""
+        if self._dirs is None:
+            stored, src = self.rc.camera, self.rc.source_camera
+            rx, ry = (src or stored).ray_grid()
+            if src is not None and (src.width, src.height) != (stored.width, stored.height):
+                index = np.arange(src.width * src.height, dtype=np.float64).reshape(
+                    src.height, src.width)
+                pick = cv2.resize(index, (stored.width, stored.height),
+                                  interpolation=cv2.INTER_NEAREST).astype(np.int64)
+                rx, ry = rx.ravel()[pick], ry.ravel()[pick]
+            self._dirs = np.dstack([rx, ry, np.ones_like(rx)]).astype(np.float32)
+        return self._dirs
 
-        d = render_depth(self.world.scene, self.rc.camera, T_world_cam,
-                         max_range_m=self.cfg.max_depth_m)
+    def depth(self, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """The network's input image made as the training data was: whole millimetres at
+        the stored image's pixels, 0 beyond the trainer's depth range, nearest-resized to
+        the network input."""
+        import open3d.core as o3c
+
+        dirs = self._stored_rays()
+        d_w = dirs.reshape(-1, 3) @ T_world_cam[:3, :3].T.astype(np.float32)
+        rays = np.concatenate([np.broadcast_to(T_world_cam[:3, 3].astype(np.float32),
+                                               d_w.shape), d_w], axis=1)
+        # Unit z in the camera: the hit distance is the depth itself.
+        d = self.world.scene.cast_rays(o3c.Tensor(rays))["t_hit"].numpy().reshape(
+            dirs.shape[:2])
+        d = np.where(np.isfinite(d), d, 0.0).astype(np.float32)
         if self.ecfg.depth_noise > 0:
-            d = d * (1.0 + self.ecfg.depth_noise * rng.standard_normal(d.shape)).astype(
+            d *= (1.0 + self.ecfg.depth_noise * rng.standard_normal(d.shape)).astype(
                 np.float32)
-            d[(d < 0) | (d > self.cfg.max_depth_m)] = 0.0
         if self.ecfg.dropout > 0:
             d[rng.random(d.shape) < self.ecfg.dropout] = 0.0
-        d = np.round(d * 1000.0).astype(np.float32) / 1000.0
+        d = np.round(d * 1000.0) * np.float32(0.001)
+        d[(d <= 0) | (d > self.cfg.max_depth_m)] = 0.0
         h, w = self.cfg.image_size
         if d.shape != (h, w):
             d = cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST)
-        return d
+        return d.astype(np.float32)
 
     def _goal_angle(self, goal: np.ndarray) -> np.ndarray:
         if self.rays is None:
