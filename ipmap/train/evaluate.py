@@ -266,10 +266,11 @@ def run_episode(world: World, ep: Episode, policy, cfg: EvalConfig, radius_m: fl
         hit = np.flatnonzero(world.obstacle_distance(pts) < radius_m)
         off = np.flatnonzero(~world.on_ground(pts))
         home = np.flatnonzero(np.linalg.norm(pts - ep.goal, axis=1) <= cfg.goal_tolerance_m)
-        events = [(int(v[0]), name) for v, name in ((home, "success"), (hit, "collision"),
-                                                    (off, "left_floor")) if len(v)]
+        # (point index, rank): the goal wins a tie, as it is reached at that very point.
+        events = [(int(v[0]), rank, name) for rank, (v, name) in enumerate(
+            ((home, "success"), (hit, "collision"), (off, "left_floor"))) if len(v)]
         if events:
-            k, name = min(events)  # the goal first wins a tie: it is reached at that point
+            k, _, name = min(events)
             pts = pts[:k + 1]
         length += path_length(pts)
         driven.append(pts[1:])
