@@ -327,7 +327,7 @@ def test_evaluate_is_deterministic_and_writes_its_outputs(runs, tmp_path):
             assert set(r) == {"result", "path_length_m", "steps", "spl"}
             assert r["steps"] <= 6
     assert a["timing"]["planner_steps"] > 0 and b["totals"] == a["totals"]
-    names = sorted(p.name for p in (tmp_path / "a").iterdir())
+    names = sorted(p.name for p in (tmp_path / "a").iterdir() if p.name != ".ipmap-owned.json")
     assert names == ["episode_000.png", "episodes.png", "eval.json", "timing.json"]
     c = evaluate_run(runs["bev"], world, tmp_path / "a", EvalConfig(
         episodes=3, seed=2, max_steps=6, resolution_m=0.1, figures=0, distance_m=(3.0, 9.0)))
