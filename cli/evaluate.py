@@ -9,14 +9,15 @@ import click
 from cli.common import echo_summary, handle_errors, parse_floats, progress
 
 
-@click.command("evaluate")
+@click.command("evaluate", short_help="A trained planner closed-loop in a world: success, SPL.")
 @click.argument("run", type=click.Path(path_type=Path))
 @click.option("--world", required=True, type=click.Path(path_type=Path),
               help="A .ply/.obj mesh, an ipmap.synth scene.json (or its folder), or a JSON box "
                    "list {\"boxes\": [[xmin, ymin, zmin, xmax, ymax, zmax], ...]}.")
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
               help="Evaluation folder (eval.json, timing.json, episodes.png, episode_*.png).")
-@click.option("--episodes", type=int, default=20, show_default=True)
+@click.option("--episodes", type=click.IntRange(1), default=20, show_default=True,
+              help="Start/goal pairs driven by every planner.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Episode sampling seed.")
 @click.option("--replan-distance", "replan_distance_m", type=float, default=0.5,
               show_default=True, help="Metres driven along each plan before replanning.")
@@ -48,14 +49,14 @@ from cli.common import echo_summary, handle_errors, parse_floats, progress
 @click.option("--base-height", "base_height_m", type=float,
               help="Base height above the floor, metres (default: the run's dataset).")
 @click.option("--checkpoint", type=click.Choice(["best", "last"]), default="best",
-              show_default=True)
+              show_default=True, help="The run's checkpoint to drive with.")
 @click.option("--figures", type=int, default=3, show_default=True,
               help="Episodes drawn in detail.")
 @click.option("--dataset", type=click.Path(path_type=Path),
               help="The run's training dataset, for its camera (default: the one the run "
                    "names).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu",
-              show_default=True)
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto",
+              show_default=True, help="Torch device for the planner (auto: cuda when present).")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors
 def evaluate_cmd(run, world, output, distance, dataset, device, as_json, **kw):

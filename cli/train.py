@@ -71,6 +71,10 @@ def train_cmd(dataset, output, image_size, overwrite, **kw):
     require_torch()
     from ipmap.train.loop import train
 
+    if overwrite and kw.get("resume"):
+        from ipmap.errors import ConfigError
+
+        raise ConfigError("--resume and --overwrite: choose one")
     cfg = _train_config(output, image_size, kw)
     summary = train(dataset, output, cfg, progress_factory=progress, log=click.echo,
                     overwrite=overwrite)

@@ -121,7 +121,7 @@ def test_example_export_config_is_accepted():
 @pytest.fixture
 def captured_export(monkeypatch):
     """export-dataset's ExportConfig, without exporting anything."""
-    import cli.dataset
+    import ipmap.dataset
 
     seen = {}
 
@@ -129,7 +129,7 @@ def captured_export(monkeypatch):
         seen["cfg"] = cfg
         return {"environment": "x"}
 
-    monkeypatch.setattr(cli.dataset, "export_dataset", fake_export)
+    monkeypatch.setattr(ipmap.dataset, "export_dataset", fake_export)
     return seen
 
 
