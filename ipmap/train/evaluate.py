@@ -527,7 +527,8 @@ def episode_figure(cm, ep: Episode, outs: dict, tp: TrainedPlanner) -> np.ndarra
             d = _fit(_depth_panel(r["depth"], r["path_world"], r["T_world_cam"],
                                   tp.input_camera, tp.cfg.max_depth_m, panel_h), 200)
             if r["bev"] is not None:
-                d = np.hstack([d, _fit(_bev_panel(r["bev"], tp.grid, r["path_base"], panel_h), 200)])
+                bev = _bev_panel(r["bev"], tp.grid, r["path_base"], panel_h)
+                d = np.hstack([d, _fit(bev, 200)])
             tiles.append(titled(d, f"step {k + 1}: fear {r['fear']:.2f}"))
         strip = np.hstack(tiles)
         rows.append(strip)
