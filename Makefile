@@ -25,7 +25,7 @@ demo: $(CORE)
 	@echo "(or call $(VENV)/bin/ipmap directly). Then, for example: ipmap --help"
 
 test: $(FULL)
-	$(PY) -m pytest tests -p no:cacheprovider --durations=5
+	$(PY) -m pytest tests -p no:cacheprovider -n 2 --durations=5
 
 lint: $(FULL)
 	$(VENV)/bin/ruff check ipmap cli tests bench examples
