@@ -33,6 +33,19 @@ def ramp_scene(tmp_path_factory) -> Path:
                             ramp=True)
 
 
+@pytest.fixture(scope="session")
+def scene_map(demo_scene, tmp_path_factory) -> Path:
+    """The demo garage's cost map at 0.1 m cells (quick to build); tests read it, never write
+    into it (copy it first)."""
+    from ipmap.cost_models import CostConfig
+    from ipmap.mapping import MapConfig
+    from ipmap.pipeline import build_map
+
+    out = tmp_path_factory.mktemp("scene_map") / "map"
+    build_map(demo_scene, out, map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
+    return out
+
+
 def run_cli(*args: str):
     from cli.main import cli
 

@@ -23,17 +23,6 @@ from tests.conftest import ROOT, assert_clean_error, run_cli
 
 
 @pytest.fixture(scope="module")
-def scene_map(demo_scene, tmp_path_factory) -> Path:
-    from ipmap.cost_models import CostConfig
-    from ipmap.mapping import MapConfig
-    from ipmap.pipeline import build_map
-
-    out = tmp_path_factory.mktemp("badmap") / "map"
-    build_map(demo_scene, out, map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
-    return out
-
-
-@pytest.fixture(scope="module")
 def dataset(demo_scene, scene_map, tmp_path_factory) -> Path:
     from ipmap.config import ExportConfig
     from ipmap.dataset import export_dataset

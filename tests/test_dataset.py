@@ -24,17 +24,6 @@ CFG = ExportConfig(segment_frames=5, shard_frames=16)
 
 
 @pytest.fixture(scope="module")
-def scene_map(demo_scene, tmp_path_factory) -> Path:
-    from ipmap.cost_models import CostConfig
-    from ipmap.mapping import MapConfig
-    from ipmap.pipeline import build_map
-
-    out = tmp_path_factory.mktemp("dsmap") / "map"
-    build_map(demo_scene, out, map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
-    return out
-
-
-@pytest.fixture(scope="module")
 def dataset(demo_scene, scene_map, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ds") / "ds"
     export_dataset(demo_scene, scene_map, out, cfg=CFG)

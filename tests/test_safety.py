@@ -28,20 +28,9 @@ EXPORT = {"segment_frames": 5, "shard_frames": 16, "image_size": [36, 64]}
 
 
 @pytest.fixture(scope="module")
-def demo_map(demo_scene, tmp_path_factory) -> Path:
-    from ipmap.cost_models import CostConfig
-    from ipmap.mapping import MapConfig
-    from ipmap.pipeline import build_map
-
-    out = tmp_path_factory.mktemp("safemap") / "m"
-    build_map(demo_scene, out, map_cfg=MapConfig(cost=CostConfig(resolution_m=0.1)))
-    return out
-
-
-@pytest.fixture(scope="module")
-def dataset(demo_scene, demo_map, tmp_path_factory) -> Path:
+def dataset(demo_scene, scene_map, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("safeds") / "ds"
-    export_dataset(demo_scene, demo_map, out, cfg=replace(CFG, env_name="a"))
+    export_dataset(demo_scene, scene_map, out, cfg=replace(CFG, env_name="a"))
     return out
 
 
@@ -112,19 +101,19 @@ def test_a_map_is_never_written_into_a_folder_that_is_not_a_map(demo_scene, tmp_
     assert sorted(os.listdir(mine)) == ["cloud.ply"]
 
 
-def test_an_unreadable_source_leaves_no_output_folder(demo_map, tmp_path):
+def test_an_unreadable_source_leaves_no_output_folder(scene_map, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     assert_clean_error(run_cli("build-cost-map", empty, "-o", tmp_path / "m"), str(empty))
     assert not (tmp_path / "m").exists()
-    r = run_cli("export-dataset", empty, "--map", demo_map, "-o", tmp_path / "d")
+    r = run_cli("export-dataset", empty, "--map", scene_map, "-o", tmp_path / "d")
     assert_clean_error(r, str(empty))
     assert not (tmp_path / "d").exists()
 
 
 # -- O, S: a project writes only into its own, separate folders ------------------------------
 
-def test_a_project_dataset_that_is_not_an_ipmap_dataset_is_refused(demo_scene, demo_map,
+def test_a_project_dataset_that_is_not_an_ipmap_dataset_is_refused(demo_scene, scene_map,
                                                                    tmp_path):
     ds = tmp_path / "photos"
     (ds / "envs" / "photos").mkdir(parents=True)
@@ -132,7 +121,7 @@ def test_a_project_dataset_that_is_not_an_ipmap_dataset_is_refused(demo_scene, d
     path = write_project(tmp_path, demo_scene, dataset=str(ds))
     assert_clean_error(run_cli("build", path, "--backend", "inline"), str(ds),
                        "not an ipmap dataset")
-    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds)
+    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds)
     assert_clean_error(r, str(ds), "not an ipmap dataset")
     assert (ds / "envs" / "photos" / "1.jpg").read_bytes() == b"jpg"
     assert sorted(p.name for p in ds.rglob("*")) == ["1.jpg", "envs", "photos"]
@@ -175,36 +164,36 @@ def test_a_build_deletes_only_environments_its_manifest_listed(project_build, tm
 
 
 def test_export_overwrite_refuses_an_environment_folder_holding_other_files(
-        demo_scene, demo_map, dataset, tmp_path):
+        demo_scene, scene_map, dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     (ds / "envs" / "a" / "notes.txt").write_text("mine")
-    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "a",
+    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "a",
                 "--overwrite")
     assert_clean_error(r, "notes.txt", "did not write")
     assert (ds / "envs" / "a" / "notes.txt").read_text() == "mine"
     assert _leftovers(ds) == []
 
 
-def test_export_never_deletes_through_a_linked_envs(demo_scene, demo_map, dataset, tmp_path):
+def test_export_never_deletes_through_a_linked_envs(demo_scene, scene_map, dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     outside = tmp_path / "outside"
     shutil.move(ds / "envs", outside)
     (outside / ".photos.tmp1").mkdir()
     (outside / ".photos.tmp1" / "f").write_text("keep")
     (ds / "envs").symlink_to(outside)
-    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "b")
     assert_clean_error(r, str(ds / "envs"), "symbolic link")
     assert (outside / ".photos.tmp1" / "f").read_text() == "keep"
     assert sorted(os.listdir(outside)) == [".photos.tmp1", "a"]
 
 
-def test_a_lock_file_planted_as_a_link_writes_nothing_outside(demo_scene, demo_map, dataset,
+def test_a_lock_file_planted_as_a_link_writes_nothing_outside(demo_scene, scene_map, dataset,
                                                               tmp_path):
     ds = _copy(dataset, tmp_path)
     victim = tmp_path / "victim.txt"
     victim.write_text("keep")
     (ds / ".ipmap.lock").symlink_to(victim)
-    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "b")
     assert_clean_error(r, ".ipmap.lock")
     assert victim.read_text() == "keep"
 
@@ -327,10 +316,10 @@ def _every_kill_point(template: Path, tmp_path: Path, ds_of, name: str, target) 
     assert len(runs) > 5 and old_sha in shas and len(shas) >= 2, (len(runs), shas)
 
 
-def test_kill_during_export_overwrite_keeps_one_complete_environment(demo_scene, demo_map,
+def test_kill_during_export_overwrite_keeps_one_complete_environment(demo_scene, scene_map,
                                                                      dataset, tmp_path):
     def overwrite(work: Path) -> None:
-        export_dataset(demo_scene, demo_map, work / "ds",
+        export_dataset(demo_scene, scene_map, work / "ds",
                        cfg=replace(CFG, env_name="a", overwrite=True, seed=1, shard_frames=12))
 
     template = _copy(dataset, tmp_path / "template")
@@ -349,12 +338,12 @@ def test_kill_during_build_commit_keeps_one_complete_environment(project_build, 
                       _build)
 
 
-def test_a_rerun_clears_temporary_manifests_and_staging(demo_scene, demo_map, dataset,
+def test_a_rerun_clears_temporary_manifests_and_staging(demo_scene, scene_map, dataset,
                                                         tmp_path):
     ds = _copy(dataset, tmp_path)
     (ds / ".manifest.json.tmp99999999").write_text("{")
     (ds / ".staging" / ".b.tmp99999999").mkdir(parents=True)
-    export_dataset(demo_scene, demo_map, ds, cfg=replace(CFG, env_name="b"))
+    export_dataset(demo_scene, scene_map, ds, cfg=replace(CFG, env_name="b"))
     assert _leftovers(ds) == []
     assert validate(ds)[0] == []
 
@@ -369,7 +358,7 @@ def _hold_lock(root: Path, conn) -> None:
         conn.recv()  # until the test kills this process
 
 
-def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scene, demo_map,
+def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scene, scene_map,
                                                                        dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     ours, theirs = mp.get_context("fork").Pipe()
@@ -379,14 +368,14 @@ def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scen
     try:
         assert ours.poll(60) and ours.recv() == "locked"
         before = (ds / "manifest.json").read_bytes()
-        r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+        r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "b")
         assert_clean_error(r, str(ds), f"in use by pid {holder.pid}")
         assert (ds / "manifest.json").read_bytes() == before
     finally:
         os.kill(holder.pid, signal.SIGKILL)  # dies holding it: the lock file stays
         holder.join()
     assert (ds / ".ipmap.lock").read_text().strip() == str(holder.pid)
-    r = run_cli("export-dataset", demo_scene, "--map", demo_map, "-o", ds, "--env-name", "b")
+    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "b")
     assert r.exit_code == 0, r.output
     names = [e["name"] for e in json.loads((ds / "manifest.json").read_text())["environments"]]
     assert names == ["a", "b"]
