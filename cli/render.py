@@ -14,8 +14,8 @@ from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write
 @click.command("render")
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="PNG file.")
-@click.option("--layer", type=click.Choice(["cost", "esdf", "occupancy", "height", "all",
-                                            "esdf3d"]),
+@click.option("--layer", type=click.Choice(["cost", "esdf", "occupancy", "height", "slope",
+                                            "step", "traversable", "all", "esdf3d"]),
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
 @click.option("--max-px", type=int, default=1400, show_default=True, help="Largest image side.")

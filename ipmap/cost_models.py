@@ -43,6 +43,10 @@ class CostConfig:
     iplanner_outlier_std: float = 2.0
     min_obstacle_points: int = 1
     """esdf: points an obstacle cell needs (raise on noisy data)."""
+    untraversable_cost: float = 1.0
+    """esdf, relative terrain: least cost of ground whose slope or step (over the robot's
+    footprint) is beyond the terrain limits; 1 is the cost at the robot radius, where the
+    robot touches an obstacle."""
 
 
 def esdf_cost(sdf_m: np.ndarray, unknown: np.ndarray, cfg: CostConfig) -> np.ndarray:

@@ -21,7 +21,8 @@ from ipmap.errors import ConfigError, InputError
 #: Occupancy codes.
 UNKNOWN, FREE, OBSTACLE = -1, 0, 1
 LAYER_UNITS = {"occupancy": "-1 unknown, 0 free, 1 obstacle", "esdf": "m", "ground_height": "m",
-               "cost": "cost", "obstacle_points": "count"}
+               "cost": "cost", "obstacle_points": "count", "slope": "rad", "step": "m",
+               "traversable": "1 traversable, 0 not"}
 SCHEMA_VERSION = 1
 #: Grids over this many bytes (all layers) are refused rather than allocated.
 MAX_GRID_BYTES = 2 * 1024**3

@@ -6,6 +6,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import ndimage
 
 from ipmap import __version__
 from ipmap.config import to_dict
@@ -78,7 +79,8 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     # Terrain analysis runs on a grid over all the data.
     data_grid = grid_around(*column_bounds(pts, 2), cc.resolution_m,
                             cc.clear_distance_m)
-    terr = classify(pts, data_grid, cfg.terrain, base_heights)
+    traj_xy = None if trajectory_xyz is None else np.asarray(trajectory_xyz)[:, :2]
+    terr = classify(pts, data_grid, cfg.terrain, base_heights, traj_xy)
     obstacle_pts, ground_pts = pts[terr.obstacle], pts[terr.ground]
     if len(obstacle_pts) == 0:
         low = ("the ground band" if cfg.terrain.mode == "absolute"
@@ -87,43 +89,62 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
             f"no obstacle points ({cfg.terrain.mode} terrain: nothing between {low} and the "
             f"robot height): check the frame's z axis and --robot-height")
     if len(ground_pts) == 0:
-        raise DataError(f"no ground points ({cfg.terrain.mode} terrain): is z up?")
+        raise DataError(f"no ground points ({cfg.terrain.mode} terrain: is z up?)")
     t = tm.lap("terrain", t)
     if cc.model == "iplanner":
         obs_f = iplanner_prepare_obstacles(obstacle_pts, cc)
         t = tm.lap("iplanner_obstacle_filter", t)
         ip = iplanner_cost(obs_f, ground_pts, cc, prepared=True)
         grid, cost = ip.grid, ip.cost
-        ground_height = _resample_ground(terr.ground_height, data_grid, grid)
+        t = tm.lap("iplanner_cost", t)
     elif cc.model == "esdf":
         grid = data_grid
-        ground_height = terr.ground_height
         cost = None
     else:
         raise DataError(f"unknown cost model {cc.model!r} (iplanner or esdf)")
-    if cc.model == "iplanner":
-        t = tm.lap("iplanner_cost", t)
     same = grid is data_grid  # then the terrain's cells are this grid's cells
+    tl = {"ground_height": terr.ground_height, "slope": terr.slope, "step": terr.step,
+          "traversable": terr.traversable, "support": terr.support, "edge": terr.edge,
+          "edge_offset": terr.edge_offset}
+    if not same:
+        tl = {k: _resample_ground(v, data_grid, grid) for k, v in tl.items()}
     occ, counts = occupancy_grid(
         grid, obstacle_pts, ground_pts, cc.min_obstacle_points,
         terr.cells[terr.obstacle] if same else None, terr.cells[terr.ground] if same else None)
+    sensed = occ == OBSTACLE
+    surface = surface_offsets(grid, obstacle_pts, counts, sensed,
+                              terr.cells[terr.obstacle] if same else None)
+    edge_only = tl["edge"] & ~sensed
+    surface[edge_only] = tl["edge_offset"][edge_only]
+    occ[tl["edge"]] = OBSTACLE
+    enclosed, hidden = solid_interiors(occ, grid.resolution_m)
+    occ[enclosed] = OBSTACLE
     t = tm.lap("occupancy", t)
-    sdf = signed_distance(occ == OBSTACLE, grid.resolution_m)
+    obstacle = occ == OBSTACLE
+    sdf = signed_distance(obstacle, grid.resolution_m, surface, obstacle | hidden)
     t = tm.lap("esdf_2d", t)
     if cost is None:
         cost = esdf_cost(sdf, occ == UNKNOWN, cc)
+        if cfg.terrain.mode == "relative":
+            # support the robot cannot stand on (slope or step over its limits)
+            steep = tl["support"].astype(bool) & ~tl["traversable"].astype(bool) & ~obstacle
+            cost[steep] = np.maximum(cost[steep], np.float32(cc.untraversable_cost))
     t = tm.lap("cost", t)
-    cm = CostMap(grid, {"occupancy": occ, "esdf": sdf, "ground_height": ground_height,
-                        "cost": cost, "obstacle_points": counts}, frame=cfg.frame)
+    cm = CostMap(grid, {"occupancy": occ, "esdf": sdf, "ground_height": tl["ground_height"],
+                        "cost": cost, "obstacle_points": counts,
+                        "slope": np.nan_to_num(tl["slope"], nan=0.0).astype(np.float32),
+                        "step": tl["step"].astype(np.float32),
+                        "traversable": tl["traversable"].astype(np.uint8)}, frame=cfg.frame)
     if cfg.esdf_3d:
-        if voxel_coords is None or voxel_m is None:
-            vm = cfg.esdf_3d_voxel_m or cc.resolution_m
-            voxel_coords = np.unique(np.floor(pts / vm).astype(np.int64), axis=0)
-            voxel_m = vm
+        vm = voxel_m if voxel_coords is not None and voxel_m is not None else \
+            (cfg.esdf_3d_voxel_m or cc.resolution_m)
         margin = cfg.esdf_3d_margin_m
         lo, hi = column_bounds(pts)
-        cm.esdf3d, cm.esdf3d_origin = esdf_3d(voxel_coords, voxel_m, lo - margin, hi + margin)
-        cm.esdf3d_voxel_m = voxel_m
+        inside_fn = _solid_columns(grid, tl["ground_height"], enclosed | hidden, sensed,
+                                   obstacle_pts, vm)
+        cm.esdf3d, cm.esdf3d_origin = esdf_3d(None, vm, lo - margin, hi + margin,
+                                              points=pts, inside_fn=inside_fn)
+        cm.esdf3d_voxel_m = vm
         t = tm.lap("esdf_3d", t)
     cm.trajectory_xyz = trajectory_xyz
     cm.metadata = {"ipmap_version": __version__, "map_config": to_dict(cfg), **(metadata or {})}
@@ -137,6 +158,8 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
         "ground_points": int(len(ground_pts)),
         "cells_obstacle_free_unknown": [int((occ == OBSTACLE).sum()), int((occ == FREE).sum()),
                                         int((occ == UNKNOWN).sum())],
+        "cells_enclosed_solid": int(enclosed.sum()),
+        "cells_traversable": int(np.count_nonzero(tl["traversable"])),
         "cost_model": cc.model,
         "terrain": cfg.terrain.mode,
         "stage_seconds": tm.seconds,
@@ -146,6 +169,164 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     return cm, summary
 
 
+def surface_offsets(grid: Grid2D, obstacle_pts: np.ndarray, counts: np.ndarray,
+                    obstacle: np.ndarray, cells: np.ndarray | None = None) -> np.ndarray:
+    """(nx, ny, 2): mean position of each obstacle cell's points, in cells from its centre
+    (where the fused surface lies inside the cell)."""
+    ij = grid.cell_of(obstacle_pts[:, :2]) if cells is None else cells
+    ok = grid.inside(ij)
+    ij = ij[ok]
+    n = grid.shape[0] * grid.shape[1]
+    lin = ij[:, 0] * grid.shape[1] + ij[:, 1]
+    c = np.maximum(counts.ravel(), 1)
+    off = np.zeros((n, 2), np.float32)
+    xy = grid.world_to_cell(obstacle_pts[ok, :2]) - ij
+    for a in range(2):
+        off[:, a] = np.bincount(lin, weights=xy[:, a], minlength=n) / c
+    off = np.clip(off, -0.5, 0.5).reshape(grid.shape + (2,))
+    off[~obstacle] = 0.0
+    return off
+
+
+def solid_interiors(occ: np.ndarray, res: float, object_max_m: float = 4.0,
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(enclosed, hidden) unobserved cells.
+
+    enclosed: pieces of unknown space bounded by obstacle cells only (not touching observed
+    free space or the map border): the sensor saw every side of what is inside, so it is
+    solid. hidden: unknown cells behind a seen surface, where a solid's inside would be:
+    those whose nearest observed cell is an obstacle cell, and those inside the smallest
+    rotated rectangle around each object's observed faces (an object: connected obstacle
+    cells at most ``object_max_m`` across; a box seen on two sides spans its whole
+    footprint). Like ESDF planners that treat unknown as occupied, the signed distance counts
+    hidden cells as inside, while the occupancy layer keeps them unknown (map edges and
+    shadows stay distinguishable from solid).
+    """
+    from ipmap.esdf import distance_and_nearest
+
+    unknown = occ == UNKNOWN
+    lab, n = ndimage.label(unknown)
+    open_ = np.zeros(n + 1, bool)
+    open_[0] = True
+    for border in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+        open_[border] = True
+    near_free = ndimage.binary_dilation(occ == FREE) & unknown
+    open_[lab[near_free]] = True
+    enclosed = ~open_[lab]
+    observed = ~unknown
+    if not observed.any():
+        return enclosed, np.zeros_like(unknown)
+    _, near = distance_and_nearest(observed)
+    hidden = unknown & ~enclosed & (occ.ravel()[near].reshape(occ.shape) == OBSTACLE)
+    hidden |= unknown & ~enclosed & _object_rectangles(occ, object_max_m / res)
+    return enclosed, hidden
+
+
+def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
+    """Cells inside the minimum-area rectangle of each object's observed faces.
+
+    An object: connected obstacle cells, joined with other such pieces when the line between
+    their centres crosses only unknown cells (two faces of one box seen from two sides, its
+    inside unseen between them), at most ``max_cells`` across. One OpenCV call per object.
+    """
+    import cv2
+
+    obstacle = occ == OBSTACLE
+    lab, n = ndimage.label(obstacle, structure=np.ones((3, 3), bool))
+    slices = ndimage.find_objects(lab)
+    keep = [k for k, sl in enumerate(slices, start=1)
+            if max(sl[0].stop - sl[0].start, sl[1].stop - sl[1].start) <= max_cells]
+    if not keep:
+        return np.zeros(obstacle.shape, bool)
+    cells = {k: np.argwhere(lab[slices[k - 1]] == k) + [slices[k - 1][0].start,
+                                                        slices[k - 1][1].start]
+             for k in keep}
+    centre = {k: c.mean(axis=0) for k, c in cells.items()}
+    lo = {k: c.min(axis=0) for k, c in cells.items()}
+    hi = {k: c.max(axis=0) for k, c in cells.items()}
+    parent = {k: k for k in keep}
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for ia, a in enumerate(keep):
+        for b in keep[ia + 1:]:
+            span = np.maximum(hi[a], hi[b]) - np.minimum(lo[a], lo[b])
+            if span.max() > max_cells:
+                continue
+            m = int(np.ceil(np.abs(centre[a] - centre[b]).max())) * 2 + 2
+            t = np.linspace(0.0, 1.0, m)[:, None]
+            line = np.rint(centre[a] + t * (centre[b] - centre[a])).astype(np.int64)
+            v = occ[line[:, 0], line[:, 1]]
+            lv = lab[line[:, 0], line[:, 1]]
+            if np.all((v == UNKNOWN) | (lv == a) | (lv == b)):
+                parent[root(b)] = root(a)
+    groups: dict[int, list[np.ndarray]] = {}
+    for k in keep:
+        groups.setdefault(root(k), []).append(cells[k])
+    out = np.zeros(obstacle.shape, np.uint8)
+    for parts in groups.values():
+        c = np.concatenate(parts).astype(np.float64)
+        ext = c.max(axis=0) - c.min(axis=0)
+        if ext.max() > max_cells or ext.min() < 1:
+            continue
+        # The rectangle's orientation is the one that puts the observed faces on its sides
+        # (most cells within 1.5 cells of them; the smaller area on ties), so that a box
+        # seen on two sides fills its footprint.
+        best = (-1.0, 0.0, np.eye(2))
+        for ang in np.deg2rad(np.arange(0.0, 90.0, 3.0)):
+            R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+            q = c @ R
+            a0, a1 = q.min(axis=0), q.max(axis=0)
+            gap = np.minimum(np.minimum(q - a0, a1 - q)[:, 0], np.minimum(q - a0, a1 - q)[:, 1])
+            score = float(np.mean(gap <= 1.5))
+            area = float(np.prod(a1 - a0))
+            if score > best[0] + 1e-9 or (abs(score - best[0]) <= 1e-9 and area < best[1]):
+                best = (score, area, R)
+        R = best[2]
+        q = c @ R
+        a0, a1 = q.min(axis=0), q.max(axis=0)
+        corners = np.array([[a0[0], a0[1]], [a1[0], a0[1]], [a1[0], a1[1]], [a0[0], a1[1]]])
+        box = corners @ R.T
+        cv2.fillConvexPoly(out, np.round(box[:, ::-1]).astype(np.int32), 1)
+    return out.astype(bool)
+
+
+def _solid_columns(grid: Grid2D, ground: np.ndarray, inside2d: np.ndarray,
+                   sensed: np.ndarray, obstacle_pts: np.ndarray, voxel_m: float):
+    """The 3-D ESDF's solid voxels: below the ground, and in the columns the 2-D map infers
+    solid (``inside2d``: unobserved cells inside obstacles) from the ground up to the top of
+    the nearest sensed obstacle."""
+    from ipmap.esdf import distance_and_nearest
+
+    ij = grid.cell_of(obstacle_pts[:, :2])
+    ok = grid.inside(ij)
+    top = np.full(grid.shape, -np.inf)
+    np.maximum.at(top, (ij[ok, 0], ij[ok, 1]), obstacle_pts[ok, 2])
+    if sensed.any():
+        _, near = distance_and_nearest(sensed)
+        top = top.ravel()[near].reshape(grid.shape)
+    interior = inside2d & ~sensed
+
+    def inside_fn(origin: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
+        xs = origin[0] + np.arange(shape[0]) * voxel_m
+        ys = origin[1] + np.arange(shape[1]) * voxel_m
+        X, Y = np.meshgrid(xs, ys, indexing="ij")
+        cij = grid.cell_of(np.stack([X, Y], -1))
+        cij[..., 0] = np.clip(cij[..., 0], 0, grid.shape[0] - 1)
+        cij[..., 1] = np.clip(cij[..., 1], 0, grid.shape[1] - 1)
+        g = ground[cij[..., 0], cij[..., 1]][..., None]
+        t = top[cij[..., 0], cij[..., 1]][..., None]
+        col = interior[cij[..., 0], cij[..., 1]][..., None]
+        zc = (origin[2] + np.arange(shape[2]) * voxel_m)[None, None, :]
+        return (zc < g - 0.5 * voxel_m) | (col & (zc <= t))
+
+    return inside_fn
+
+
 def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D) -> np.ndarray:
     """Nearest-cell transfer of a layer between two grids of the same resolution."""
     xs, ys = dst.cell_centres()
@@ -153,4 +334,5 @@ def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D) -> np.ndarray
     ij = src.cell_of(np.stack([X, Y], -1))
     ij[..., 0] = np.clip(ij[..., 0], 0, src.shape[0] - 1)
     ij[..., 1] = np.clip(ij[..., 1], 0, src.shape[1] - 1)
-    return height[ij[..., 0], ij[..., 1]].astype(np.float32)
+    out = height[ij[..., 0], ij[..., 1]]
+    return out.astype(np.float32) if out.dtype.kind == "f" else out

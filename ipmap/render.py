@@ -13,7 +13,7 @@ from ipmap.atomic import temp_path
 from ipmap.costmap import OBSTACLE, UNKNOWN, CostMap
 from ipmap.errors import ConfigError
 
-LAYERS = ("cost", "esdf", "occupancy", "height")
+LAYERS = ("cost", "esdf", "occupancy", "height", "slope", "step", "traversable")
 _LAYER_KEY = {"height": "ground_height"}
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 
@@ -62,7 +62,7 @@ def _colorize(cm: CostMap, layer: str) -> tuple[np.ndarray, tuple, str, int | No
         vmax = vmin + 1e-6
     norm = np.clip((np.where(finite, arr, vmax) - vmin) / (vmax - vmin), 0, 1)
     img = cv2.applyColorMap((norm * 255).astype(np.uint8), cmap)
-    units = {"esdf": "m", "height": "m", "cost": ""}[layer]
+    units = {"esdf": "m", "height": "m", "cost": "", "slope": "rad", "step": "m"}.get(layer, "")
     return img, (vmin, vmax), units, cmap
 
 
@@ -170,14 +170,16 @@ def titled(img: np.ndarray, title: str) -> np.ndarray:
 
 def render_panel(cm: CostMap, trajectory: np.ndarray | None = None, pairs=None,
                  max_px: int = 800) -> np.ndarray:
-    """Every layer in a labelled 2x2 panel."""
+    """Every layer of the map in a labelled panel, two per row."""
     tiles = [titled(render_layer(cm, name, trajectory, pairs, max_px=max_px), name)
-             for name in LAYERS]
+             for name in LAYERS if _LAYER_KEY.get(name, name) in cm.layers]
     h = max(t.shape[0] for t in tiles)
     w = max(t.shape[1] for t in tiles)
     tiles = [cv2.copyMakeBorder(t, 0, h - t.shape[0], 0, w - t.shape[1], cv2.BORDER_CONSTANT,
                                 value=(255, 255, 255)) for t in tiles]
-    return np.vstack([np.hstack(tiles[:2]), np.hstack(tiles[2:])])
+    if len(tiles) % 2:
+        tiles.append(np.full_like(tiles[0], 255))
+    return np.vstack([np.hstack(tiles[k:k + 2]) for k in range(0, len(tiles), 2)])
 
 
 def render_esdf3d_slices(cm: CostMap, heights_m: list[float] | None = None,

@@ -45,6 +45,32 @@ class Cylinder:
 
 
 @dataclass
+class Wedge:
+    """A ramp solid: x in [x0, x1], y in [y0, y1], from z_lo up to a top that rises linearly
+    from z_lo + h0 at x0 to z_lo + h1 at x1 (vertical sides: drop-offs)."""
+
+    x0: float
+    x1: float
+    y0: float
+    y1: float
+    z_lo: float
+    h0: float
+    h1: float
+    label: str = "ramp"
+
+    def top(self, x: np.ndarray) -> np.ndarray:
+        f = np.clip((np.asarray(x, dtype=np.float64) - self.x0) / (self.x1 - self.x0), 0, 1)
+        return self.z_lo + self.h0 + f * (self.h1 - self.h0)
+
+    def contains_xy(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return (x >= self.x0) & (x <= self.x1) & (y >= self.y0) & (y <= self.y1)
+
+
+#: Box labels whose tops a robot drives on (they are part of the support surface).
+DRIVABLE = ("platform", "stair")
+
+
+@dataclass
 class SceneSpec:
     """Primitives of a synthetic scene plus its ground and robot path."""
 
@@ -63,14 +89,34 @@ class SceneSpec:
     camera_pitch_deg: float = 10.0
     """Downward pitch of the camera."""
     seed: int = 0
+    floor_z: float = 0.0
+    """Height of the floor in the world frame (odometry whose z = 0 is not the floor)."""
+    wedges: list[Wedge] = field(default_factory=list)
+    """Ramp solids (drivable tops with vertical side drop-offs)."""
+    path_xy: tuple | None = None
+    """Waypoints ((x, y), ...) of a polyline robot path instead of the ellipse."""
 
     # ground -------------------------------------------------------------------------
     def ground_height(self, x: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         if self.ramp is None:
-            return np.zeros_like(x)
+            return np.zeros_like(x) + self.floor_z
         x0, x1, slope = self.ramp
-        return np.clip(x - x0, 0.0, x1 - x0) * slope
+        return np.clip(x - x0, 0.0, x1 - x0) * slope + self.floor_z
+
+    def support_height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Height of what a robot stands on at (x, y): the ground, or the top of a ramp,
+        platform or stair under it."""
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        h = self.ground_height(x, y)
+        for w in self.wedges:
+            h = np.where(w.contains_xy(x, y), np.maximum(h, w.top(x)), h)
+        for b in self.boxes:
+            if b.label in DRIVABLE:
+                inb = (x >= b.lo[0]) & (x <= b.hi[0]) & (y >= b.lo[1]) & (y <= b.hi[1])
+                h = np.where(inb, np.maximum(h, b.hi[2]), h)
+        return h
 
     # analytic distances --------------------------------------------------------------
     def solids(self) -> tuple[list[Box], list[Cylinder]]:
@@ -135,19 +181,31 @@ class SceneSpec:
     def base_poses(self, n_frames: int) -> np.ndarray:
         """(N, 4, 4) world-from-base poses along the loop, yaw along travel, pitch with the
         ground slope."""
-        a, b = self.path_radii_m
-        s = np.linspace(0.0, 2 * math.pi, n_frames, endpoint=False)
-        x, y = a * np.cos(s), b * np.sin(s)
-        dx, dy = -a * np.sin(s), b * np.cos(s)
+        if self.path_xy is not None:
+            wp = np.asarray(self.path_xy, dtype=np.float64)
+            seg = np.linalg.norm(np.diff(wp, axis=0), axis=1)
+            cum = np.concatenate([[0.0], np.cumsum(seg)])
+            u = np.linspace(0.0, cum[-1], n_frames)
+            x, y = np.interp(u, cum, wp[:, 0]), np.interp(u, cum, wp[:, 1])
+            k = np.clip(np.searchsorted(cum, u, side="right") - 1, 0, len(seg) - 1)
+            d = np.diff(wp, axis=0)[k]
+            dx, dy = d[:, 0], d[:, 1]
+        else:
+            a, b = self.path_radii_m
+            s = np.linspace(0.0, 2 * math.pi, n_frames, endpoint=False)
+            x, y = a * np.cos(s), b * np.sin(s)
+            dx, dy = -a * np.sin(s), b * np.cos(s)
         yaw = np.arctan2(dy, dx)
         eps = 1e-3
-        gx = (self.ground_height(x + eps * np.cos(yaw)) - self.ground_height(x - eps * np.cos(yaw)))
+        c, sn = np.cos(yaw), np.sin(yaw)
+        gx = (self.support_height(x + eps * c, y + eps * sn)
+              - self.support_height(x - eps * c, y - eps * sn))
         pitch = -np.arctan2(gx, 2 * eps)  # nose up on an ascending slope (ROS: +pitch = down)
         T = np.zeros((n_frames, 4, 4))
         ypr = np.stack([yaw, pitch, np.zeros_like(yaw)], 1)
         T[:, :3, :3] = Rotation.from_euler("ZYX", ypr).as_matrix()
         T[:, 0, 3], T[:, 1, 3] = x, y
-        T[:, 2, 3] = self.ground_height(x, y) + self.base_height_m
+        T[:, 2, 3] = self.support_height(x, y) + self.base_height_m
         T[:, 3, 3] = 1.0
         return T
 
@@ -169,9 +227,12 @@ class SceneSpec:
         data["boxes"] = [Box(tuple(b["lo"]), tuple(b["hi"]), b.get("label", "box"))
                          for b in data.get("boxes", [])]
         data["cylinders"] = [Cylinder(**c) for c in data.get("cylinders", [])]
+        data["wedges"] = [Wedge(**w) for w in data.get("wedges", [])]
         for k in ("ramp", "path_radii_m", "camera_offset_m"):
             if data.get(k) is not None:
                 data[k] = tuple(data[k])
+        if data.get("path_xy") is not None:
+            data["path_xy"] = tuple(tuple(p) for p in data["path_xy"])
         return SceneSpec(**data)
 
 
@@ -251,6 +312,71 @@ def make_scene(seed: int = 0, ramp: bool = False, n_boxes: int = 24, n_pillars: 
     return spec
 
 
+def shifted(spec: SceneSpec, dz: float) -> SceneSpec:
+    """The same scene with the floor and everything on it raised by dz (a world frame whose
+    z = 0 is not the floor)."""
+    from dataclasses import replace
+
+    return replace(
+        spec, floor_z=spec.floor_z + dz,
+        boxes=[Box((b.lo[0], b.lo[1], b.lo[2] + dz), (b.hi[0], b.hi[1], b.hi[2] + dz), b.label)
+               for b in spec.boxes],
+        cylinders=[replace(c, z_lo=c.z_lo + dz, z_hi=c.z_hi + dz) for c in spec.cylinders],
+        wedges=[replace(w, z_lo=w.z_lo + dz) for w in spec.wedges])
+
+
+def _walls(E: float, h: float, z0: float = 0.0, t: float = 0.2) -> list[Box]:
+    return [Box((-E - t, -E - t, z0), (E + t, -E, z0 + h), "wall"),
+            Box((-E - t, E, z0), (E + t, E + t, z0 + h), "wall"),
+            Box((-E - t, -E, z0), (-E, E, z0 + h), "wall"),
+            Box((E, -E, z0), (E + t, E, z0 + h), "wall")]
+
+
+def ramp_platform_scene() -> SceneSpec:
+    """A 2.4 m wide ramp rising at 5.7 degrees (slope 0.1) to 0.8 m, then a 2.4 m x 2 m
+    platform at 0.8 m, both with vertical drop-offs at their sides; tall boxes on the floor
+    beside them; the robot drives up the ramp onto the platform."""
+    spec = SceneSpec(half_extent_m=10.0, seed=0,
+                     path_xy=((-9.0, 0.0), (-6.5, 0.0), (3.3, 0.0)))
+    spec.boxes += _walls(spec.half_extent_m, 2.5)
+    spec.wedges.append(Wedge(-6.0, 2.0, -1.2, 1.2, 0.0, 0.0, 0.8))
+    spec.boxes.append(Box((2.0, -1.2, 0.0), (4.0, 1.2, 0.8), "platform"))
+    for x in (-4.0, -1.0, 2.0):
+        for y in (-2.6, 2.6):
+            spec.boxes.append(Box((x - 0.4, y - 0.4, 0.0), (x + 0.4, y + 0.4, 2.0), "box"))
+    return spec
+
+
+def stairs_scene(riser_m: float = 0.17, tread_m: float = 0.3, steps: int = 5) -> SceneSpec:
+    """A flight of stairs (risers ``riser_m``) up to a 2 m landing, seen from the floor by a
+    robot driving towards it and turning away."""
+    spec = SceneSpec(half_extent_m=8.0, seed=0,
+                     path_xy=((-6.0, -0.5), (-1.5, -0.5), (-1.5, -4.0)))
+    spec.boxes += _walls(spec.half_extent_m, 2.5)
+    for k in range(steps):
+        x0 = k * tread_m
+        spec.boxes.append(Box((x0, -1.0, 0.0), (x0 + tread_m, 1.0, (k + 1) * riser_m),
+                              "stair"))
+    xl = steps * tread_m
+    spec.boxes.append(Box((xl, -1.0, 0.0), (xl + 2.0, 1.0, steps * riser_m), "platform"))
+    return spec
+
+
+def block_scene() -> SceneSpec:
+    """Solid obstacles of exact size around an elliptical loop: a 3 m x 3 m block, tall boxes
+    0.3-1.5 m wide, pillars, and low (0.15 m) boxes the robot drives over."""
+    spec = SceneSpec(half_extent_m=9.0, seed=0, path_radii_m=(5.5, 4.0))
+    spec.boxes += _walls(spec.half_extent_m, 2.5)
+    spec.boxes.append(Box((-1.5, -1.5, 0.0), (1.5, 1.5, 2.0), "block"))
+    for (x, y, w) in ((7.3, 0.0, 1.5), (-7.3, 1.0, 1.0), (3.0, 6.8, 0.6), (-3.0, -6.8, 0.3),
+                      (0.0, 6.9, 0.8), (4.0, -6.7, 1.2), (-4.5, 6.7, 0.5)):
+        spec.boxes.append(Box((x - w / 2, y - w / 2, 0.0), (x + w / 2, y + w / 2, 1.5), "box"))
+    spec.cylinders.append(Cylinder(6.8, 4.5, 0.3, 0.0, 2.5))
+    for (x, y) in ((5.5, 0.0), (-5.5, 0.0)):
+        spec.boxes.append(Box((x - 0.4, y - 0.4, 0.0), (x + 0.4, y + 0.4, 0.15), "low"))
+    return spec
+
+
 def build_raycasting_scene(spec: SceneSpec):
     """An Open3D RaycastingScene of the ground mesh and every primitive."""
     from ipmap._o3d import o3d as _load_o3d
@@ -277,6 +403,15 @@ def build_raycasting_scene(spec: SceneSpec):
         m = o3d.geometry.TriangleMesh.create_box(*(hi - lo))
         m.translate(lo)
         meshes.append(m)
+    for w in spec.wedges:
+        v = np.array([[w.x0, w.y0, w.z_lo], [w.x1, w.y0, w.z_lo], [w.x1, w.y1, w.z_lo],
+                      [w.x0, w.y1, w.z_lo], [w.x0, w.y0, w.z_lo + w.h0],
+                      [w.x1, w.y0, w.z_lo + w.h1], [w.x1, w.y1, w.z_lo + w.h1],
+                      [w.x0, w.y1, w.z_lo + w.h0]])
+        f = np.array([[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
+                      [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
+        meshes.append(o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
+                                                o3d.utility.Vector3iVector(f)))
     for c in spec.cylinders:
         m = o3d.geometry.TriangleMesh.create_cylinder(c.radius, c.z_hi - c.z_lo, resolution=96)
         m.translate((c.x, c.y, (c.z_lo + c.z_hi) / 2))

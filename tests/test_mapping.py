@@ -206,5 +206,16 @@ def test_3d_esdf_against_analytic_plane():
     sdf, origin = esdf_3d(vox, vm, np.array([0.0, 0.0, 0.0]), np.array([1.95, 1.95, 1.0]))
     k = 7
     z_centre = origin[2] + k * vm
-    assert sdf[10, 10, k] == pytest.approx(z_centre - vm, abs=1e-6)  # to the floor voxel's top
+    # voxels without points: the surface is at their centres
+    assert sdf[10, 10, k] == pytest.approx(z_centre - 0.5 * vm, abs=1e-6)
     assert sdf[5, 5, 0] < 0
+    # with points, the distance is to the points: a plane at z = 0.033 inside voxel 0
+    g = np.arange(0.0, 2.0, 0.02)
+    X, Y = np.meshgrid(g, g)
+    pts = np.stack([X.ravel(), Y.ravel(), np.full(X.size, 0.033)], 1)
+    sdf, origin = esdf_3d(None, vm, np.array([0.0, 0.0, -0.3]), np.array([1.95, 1.95, 1.0]),
+                          points=pts)
+    kz = np.arange(sdf.shape[2])
+    zc = origin[2] + kz * vm
+    above = zc > 0.1
+    np.testing.assert_allclose(sdf[10, 10, above], zc[above] - 0.033, atol=2e-3)
