@@ -15,7 +15,7 @@ inside, less half a cell.
 
 from __future__ import annotations
 
-import warnings
+import os
 
 import numpy as np
 
@@ -27,9 +27,11 @@ try:  # numba is a hard dependency; the import is guarded only to give a clear m
 except ImportError as exc:  # pragma: no cover
     raise ImportError("ipmap.esdf needs numba (pip install numba)") from exc
 
-# numba warns at the first parallel call when the system's TBB is too old, then uses
-# another threading layer: the warning says nothing a user can act on.
-warnings.filterwarnings("ignore", message="The TBB threading layer requires")
+# numba probes TBB first and warns when the system's copy is too old; OpenMP (then numba's
+# own work queue) runs these loops as well, so try those first. An explicit
+# NUMBA_THREADING_LAYER still wins.
+if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
 
 
 @njit(cache=True, inline="always")

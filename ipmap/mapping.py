@@ -141,7 +141,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
         margin = cfg.esdf_3d_margin_m
         lo, hi = column_bounds(pts)
         inside_fn = _solid_columns(grid, tl["ground_height"], enclosed | hidden, sensed,
-                                   obstacle_pts, vm)
+                                   pts, vm)
         cm.esdf3d, cm.esdf3d_origin = esdf_3d(None, vm, lo - margin, hi + margin,
                                               points=pts, inside_fn=inside_fn)
         cm.esdf3d_voxel_m = vm
@@ -295,17 +295,41 @@ def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
     return out.astype(bool)
 
 
+def _column_tops(grid: Grid2D, points: np.ndarray, cells_mask: np.ndarray,
+                 gap_m: float = 0.3) -> np.ndarray:
+    """Per cell of ``cells_mask``: the top of the lowest vertically connected run of points
+    (no gap over ``gap_m``), i.e. how high the object standing there reaches, not a ceiling
+    above it; -inf elsewhere."""
+    ij = grid.cell_of(points[:, :2])
+    ok = grid.inside(ij)
+    ok[ok] = cells_mask[ij[ok, 0], ij[ok, 1]]
+    lin = ij[ok, 0] * grid.shape[1] + ij[ok, 1]
+    z = points[ok, 2]
+    top = np.full(grid.shape[0] * grid.shape[1], -np.inf)
+    if len(z) == 0:
+        return top.reshape(grid.shape)
+    order = np.lexsort((z, lin))
+    lin, z = lin[order], z[order]
+    new = np.concatenate(([True], lin[1:] != lin[:-1]))
+    brk = np.flatnonzero(new | np.concatenate(([True], np.diff(z) > gap_m)))
+    starts = np.flatnonzero(new)
+    nxt = np.searchsorted(brk, starts, side="right")
+    end = np.where(nxt < len(brk), brk[np.minimum(nxt, len(brk) - 1)], len(z)) - 1
+    top[lin[starts]] = z[end]
+    return top.reshape(grid.shape)
+
+
 def _solid_columns(grid: Grid2D, ground: np.ndarray, inside2d: np.ndarray,
-                   sensed: np.ndarray, obstacle_pts: np.ndarray, voxel_m: float):
+                   sensed: np.ndarray, points: np.ndarray, voxel_m: float):
     """The 3-D ESDF's solid voxels: below the ground, and in the columns the 2-D map infers
     solid (``inside2d``: unobserved cells inside obstacles) from the ground up to the top of
     the nearest sensed obstacle."""
     from ipmap.esdf import distance_and_nearest
 
-    ij = grid.cell_of(obstacle_pts[:, :2])
-    ok = grid.inside(ij)
-    top = np.full(grid.shape, -np.inf)
-    np.maximum.at(top, (ij[ok, 0], ij[ok, 1]), obstacle_pts[ok, 2])
+    # the height an object reaches: the highest top among its faces nearby (a face seen at a
+    # grazing angle only shows its foot)
+    top = ndimage.maximum_filter(_column_tops(grid, points, sensed),
+                                 size=2 * int(round(0.5 / grid.resolution_m)) + 1)
     if sensed.any():
         _, near = distance_and_nearest(sensed)
         top = top.ravel()[near].reshape(grid.shape)

@@ -178,10 +178,11 @@ def _support_surface(low: np.ndarray, observed: np.ndarray, seeds: np.ndarray,
     return observed & chosen[label]
 
 
-def _footprint_geometry(ground: np.ndarray, support: np.ndarray, cfg: TerrainConfig,
-                        res: float) -> tuple[np.ndarray, np.ndarray]:
-    """(slope rad, step m) per cell over the square footprint, from support cells only."""
-    w = 2 * max(1, int(round(cfg.footprint_radius_m / res))) + 1
+def _plane_fit(ground: np.ndarray, support: np.ndarray, w: int,
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """(gx, gy): gradient (m per cell) of the least-squares plane over the w x w window of
+    support cells around each cell, from box-filtered moments; NaN where the window has too
+    few cells or they lie on a line."""
     nx, ny = ground.shape
     wt = support.astype(np.float64)
     X = (np.arange(nx, dtype=np.float64) - nx / 2)[:, None] * np.ones((1, ny))
@@ -205,10 +206,19 @@ def _footprint_geometry(ground: np.ndarray, support: np.ndarray, cfg: TerrainCon
         det = cxx * cyy - cxy * cxy
         gx = (cyy * cxz - cxy * cyz) / det
         gy = (cxx * cyz - cxy * cxz) / det
-        slope = np.arctan(np.hypot(gx, gy) / res)
-    # a plane needs a spread of cells: a quarter of the footprint, not all in a line
+    # a plane needs a spread of cells: a quarter of the window, not all in a line
     bad = (s0 < 0.25) | ~(det > 1e-3 * s0 * s0 * w**4)
-    slope[bad] = np.nan
+    gx[bad] = np.nan
+    gy[bad] = np.nan
+    return gx, gy
+
+
+def _footprint_geometry(ground: np.ndarray, support: np.ndarray, cfg: TerrainConfig,
+                        res: float) -> tuple[np.ndarray, np.ndarray]:
+    """(slope rad, step m) per cell over the square footprint, from support cells only."""
+    w = 2 * max(1, int(round(cfg.footprint_radius_m / res))) + 1
+    gx, gy = _plane_fit(ground, support, w)
+    slope = np.arctan(np.hypot(gx, gy) / res)
     hi = ndimage.maximum_filter(np.where(support, ground, -np.inf), size=w, mode="nearest")
     lo = ndimage.minimum_filter(np.where(support, ground, np.inf), size=w, mode="nearest")
     step = np.where(np.isfinite(hi) & np.isfinite(lo), hi - lo, 0.0)
@@ -239,7 +249,8 @@ def _next_observed(observed: np.ndarray, axis: int, sgn: int) -> np.ndarray:
 
 
 def _edges(low: np.ndarray, top: np.ndarray, observed: np.ndarray, support: np.ndarray,
-           step: np.ndarray, cfg: TerrainConfig, res: float) -> tuple[np.ndarray, np.ndarray]:
+           step: np.ndarray, grad: tuple[np.ndarray, np.ndarray], cfg: TerrainConfig,
+           res: float) -> tuple[np.ndarray, np.ndarray]:
     """(edge cells, offset (nx, ny, 2) of the edge inside them towards the lower side).
 
     The lower side of a drop-off is often hidden from a sensor on the upper side (the lip
@@ -247,9 +258,10 @@ def _edges(low: np.ndarray, top: np.ndarray, observed: np.ndarray, support: np.n
     cell in each of the four directions, across up to ``dropoff_search_m`` of unobserved
     cells. A jump counts above ``max_step_m``, or above half of it where the footprint's
     step exceeds ``max_step_m`` (a flight of stairs: each riser alone is low, the flight is
-    not). A cell whose own points rise that much above its neighbour (``top``: its highest
-    point within the robot's height of its support) holds the riser's face and is an edge
-    too.
+    not). Across a gap, the descent the cell's own local slope (``grad``, m per cell)
+    explains is not a jump: a ramp continues under the gap. A cell whose own points rise that
+    much above its neighbour (``top``: its highest point within the robot's height of its
+    support) holds the riser's face and is an edge too.
     """
     nx, ny = low.shape
     edge = np.zeros((nx, ny), bool)
@@ -267,10 +279,12 @@ def _edges(low: np.ndarray, top: np.ndarray, observed: np.ndarray, support: np.n
             ok = observed & (nxt >= 0) & (nxt < n) & (np.abs(nxt - here) <= reach)
             other = np.clip(nxt, 0, n - 1)
             lb = low[other, jj] if axis == 0 else low[ii, other]
-            jump = np.where(ok, low - lb, 0.0)
+            dist = np.abs(nxt - here)
+            descent = np.maximum(0.0, -sgn * np.nan_to_num(grad[axis])) * (dist - 1)
+            jump = np.where(ok, low - lb - descent, 0.0)
             e = ok & (jump > limit) & (support | (jump < cfg.robot_height_m))
-            rise = np.where(ok, top - lb, 0.0)
-            face = ok & ~e & (rise > limit) & (rise < cfg.robot_height_m)
+            rise = np.where(ok & (dist == 1), top - lb, 0.0)
+            face = ~e & (rise > limit) & (rise < cfg.robot_height_m)
             edge |= e | face
             off[..., axis] += np.where(e, 0.5 * sgn, 0.0).astype(np.float32)
     np.clip(off, -0.5, 0.5, out=off)
@@ -310,7 +324,8 @@ def analyse(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig, cells: np.ndar
     ground, _ = _nearest_fill(np.where(support, low, 0.0), support)
     slope, step = _footprint_geometry(ground, support, cfg, res)
     trav = support & ~(slope > cfg.max_slope_rad) & (step <= cfg.max_step_m)
-    edge, off = _edges(low, top, observed, support, step, cfg, res)
+    grad = _plane_fit(ground, support, 5)
+    edge, off = _edges(low, top, observed, support, step, grad, cfg, res)
     edge &= ~on_path
     trav |= on_path
     return {"low": low, "observed": observed, "support": support, "ground": ground,
