@@ -3,9 +3,13 @@
 Fuses the garage (default 1000 frames), tiles the cloud 2x2 to cover a >= 40 m x 40 m map,
 then times terrain analysis + 2-D layers at 0.05 m, and the 3-D ESDF of a 20 m x 20 m x 4 m
 volume at 0.05 m. A naive scipy-only pipeline (binned_statistic_2d per-cell minimum with a
-generic_filter neighbourhood, the same EDT) runs in the same process for the ratio.
+generic_filter neighbourhood, the same EDT) runs in the same process for the ratio, and so
+does the previous 3-D ESDF (two scipy EDTs over the whole box).
 
-    python bench/bench_costmap.py [--frames 1000]
+``--baseline DIR`` also times the same map build with another ipmap checkout (e.g. the
+previous release) in a subprocess, alternating with this one, and prints the ratio.
+
+    python bench/bench_costmap.py [--frames 1000] [--baseline ../ipmap-old] [--repeats 3]
 """
 
 from __future__ import annotations
@@ -40,10 +44,46 @@ def naive_pipeline(pts: np.ndarray, res: float) -> float:
     return time.perf_counter() - t0
 
 
+_TIME_BUILD = """
+import sys, time, numpy as np
+from ipmap.mapping import MapConfig, build_cost_map
+pts = np.load(sys.argv[1])
+build_cost_map(pts, MapConfig())  # first map in the process: fresh pages, compiled kernels
+t = time.perf_counter()
+build_cost_map(pts, MapConfig())
+print(time.perf_counter() - t)
+"""
+
+
+def time_build(pythonpath: Path, cloud: Path) -> float:
+    """Seconds of one (second-in-process) esdf map build with the ipmap found at
+    ``pythonpath``, in a fresh interpreter."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": str(pythonpath)}
+    out = subprocess.run([sys.executable, "-c", _TIME_BUILD, str(cloud)], env=env, check=True,
+                         capture_output=True, text=True).stdout
+    return float(out.strip().splitlines()[-1])
+
+
+def scipy_esdf_3d(occ: np.ndarray, voxel_m: float) -> np.ndarray:
+    """The previous 3-D ESDF: two scipy EDTs over the whole box, centre-to-centre minus half
+    a voxel."""
+    from scipy import ndimage
+
+    outside = ndimage.distance_transform_edt(~occ, sampling=voxel_m)
+    inside = ndimage.distance_transform_edt(occ, sampling=voxel_m)
+    return np.where(occ, -(inside - voxel_m / 2), outside - voxel_m / 2).astype(np.float32)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
+    ap.add_argument("--baseline", type=Path, help="another ipmap checkout to compare with")
+    ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     from ipmap.config import FusionConfig
     from ipmap.esdf import esdf_3d
@@ -80,14 +120,35 @@ def main() -> None:
     t_ours = time.perf_counter() - t
     print(f"  naive scipy-only terrain + ESDF: {t_naive:.3f} s; ipmap esdf pipeline "
           f"{t_ours:.3f} s; ratio naive / ipmap = {t_naive / t_ours:.1f}")
-    # 3-D ESDF of a 20 x 20 x 4 m volume at 0.05 m
+    if args.baseline is not None:
+        root = Path(__file__).resolve().parents[1]
+        cloud = args.workdir / f"tiled_{args.frames}.npy"
+        np.save(cloud, big)
+        ours, base = [], []
+        for _ in range(args.repeats):  # alternate, so that load on the machine hits both
+            base.append(time_build(args.baseline, cloud))
+            ours.append(time_build(root, cloud))
+        print(f"  esdf map build, fresh process, best of {args.repeats}: this checkout "
+              f"{min(ours):.3f} s, baseline {min(base):.3f} s, ratio {min(ours) / min(base):.2f}"
+              f" (all: {', '.join(f'{v:.2f}' for v in ours)} / "
+              f"{', '.join(f'{v:.2f}' for v in base)})")
+    # 3-D ESDF of a 20 x 20 x 4 m volume at 0.05 m, to the fused points' surface
     lo = np.array([-10.0, -10.0, -0.5])
     hi = lo + [20.0, 20.0, 4.0]
-    vox = res.voxel_coords
+    esdf_3d(None, 0.05, lo, lo + 1.0, points=res.points)  # compile the kernels once
     t = time.perf_counter()
-    sdf, _ = esdf_3d(vox, 0.05, lo, hi)
+    sdf, _ = esdf_3d(None, 0.05, lo, hi, points=res.points)
+    t_ours = time.perf_counter() - t
+    occ = np.zeros(sdf.shape, bool)
+    v = res.voxel_coords - np.floor(lo / 0.05).astype(np.int64)
+    ok = np.all((v >= 0) & (v < sdf.shape), axis=1)
+    occ[v[ok, 0], v[ok, 1], v[ok, 2]] = True
+    t = time.perf_counter()
+    scipy_esdf_3d(occ, 0.05)
+    t_scipy = time.perf_counter() - t
     print(f"3-D ESDF {sdf.shape[0]}x{sdf.shape[1]}x{sdf.shape[2]} "
-          f"({sdf.size / 1e6:.1f} M voxels): {time.perf_counter() - t:.2f} s")
+          f"({sdf.size / 1e6:.1f} M voxels): {t_ours:.2f} s "
+          f"(previous: two scipy EDTs {t_scipy:.2f} s)")
 
 
 if __name__ == "__main__":

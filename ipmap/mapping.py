@@ -222,6 +222,12 @@ def solid_interiors(occ: np.ndarray, res: float, object_max_m: float = 4.0,
     return enclosed, hidden
 
 
+_ANGLES = np.deg2rad(np.arange(0.0, 90.0, 3.0))
+#: rotation matrices of the candidate rectangle orientations, side by side (2, 2 * angles)
+_ROT = np.concatenate([[[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]] for a in _ANGLES],
+                      axis=1)
+
+
 def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
     """Cells inside the minimum-area rectangle of each object's observed faces.
 
@@ -241,9 +247,13 @@ def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
     cells = {k: np.argwhere(lab[slices[k - 1]] == k) + [slices[k - 1][0].start,
                                                         slices[k - 1][1].start]
              for k in keep}
-    centre = {k: c.mean(axis=0) for k, c in cells.items()}
-    lo = {k: c.min(axis=0) for k, c in cells.items()}
-    hi = {k: c.max(axis=0) for k, c in cells.items()}
+    K = np.array(keep)
+    centre = np.array([cells[k].mean(axis=0) for k in keep])
+    lo = np.array([[slices[k - 1][0].start, slices[k - 1][1].start] for k in keep])
+    hi = np.array([[slices[k - 1][0].stop, slices[k - 1][1].stop] for k in keep]) - 1
+    # candidate pairs: together no larger than an object (one vectorised test for all)
+    span = (np.maximum(hi[:, None], hi[None]) - np.minimum(lo[:, None], lo[None])).max(-1)
+    ia, ib = np.nonzero(np.triu(span <= max_cells, 1))
     parent = {k: k for k in keep}
 
     def root(k: int) -> int:
@@ -252,18 +262,15 @@ def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
             k = parent[k]
         return k
 
-    for ia, a in enumerate(keep):
-        for b in keep[ia + 1:]:
-            span = np.maximum(hi[a], hi[b]) - np.minimum(lo[a], lo[b])
-            if span.max() > max_cells:
-                continue
-            m = int(np.ceil(np.abs(centre[a] - centre[b]).max())) * 2 + 2
-            t = np.linspace(0.0, 1.0, m)[:, None]
-            line = np.rint(centre[a] + t * (centre[b] - centre[a])).astype(np.int64)
-            v = occ[line[:, 0], line[:, 1]]
-            lv = lab[line[:, 0], line[:, 1]]
-            if np.all((v == UNKNOWN) | (lv == a) | (lv == b)):
-                parent[root(b)] = root(a)
+    for x, y in zip(ia, ib, strict=True):
+        a, b = int(K[x]), int(K[y])
+        m = int(np.ceil(np.abs(centre[x] - centre[y]).max())) * 2 + 2
+        t = np.linspace(0.0, 1.0, m)[:, None]
+        line = np.rint(centre[x] + t * (centre[y] - centre[x])).astype(np.int64)
+        v = occ[line[:, 0], line[:, 1]]
+        lv = lab[line[:, 0], line[:, 1]]
+        if np.all((v == UNKNOWN) | (lv == a) | (lv == b)):
+            parent[root(b)] = root(a)
     groups: dict[int, list[np.ndarray]] = {}
     for k in keep:
         groups.setdefault(root(k), []).append(cells[k])
@@ -276,19 +283,14 @@ def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
         # The rectangle's orientation is the one that puts the observed faces on its sides
         # (most cells within 1.5 cells of them; the smaller area on ties), so that a box
         # seen on two sides fills its footprint.
-        best = (-1.0, 0.0, np.eye(2))
-        for ang in np.deg2rad(np.arange(0.0, 90.0, 3.0)):
-            R = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
-            q = c @ R
-            a0, a1 = q.min(axis=0), q.max(axis=0)
-            gap = np.minimum(np.minimum(q - a0, a1 - q)[:, 0], np.minimum(q - a0, a1 - q)[:, 1])
-            score = float(np.mean(gap <= 1.5))
-            area = float(np.prod(a1 - a0))
-            if score > best[0] + 1e-9 or (abs(score - best[0]) <= 1e-9 and area < best[1]):
-                best = (score, area, R)
-        R = best[2]
-        q = c @ R
-        a0, a1 = q.min(axis=0), q.max(axis=0)
+        q = c @ _ROT  # (n, 2 * angles): both rotated coordinates for every angle at once
+        q0, q1 = q.min(axis=0), q.max(axis=0)
+        near_side = np.minimum(q - q0, q1 - q) <= 1.5
+        score = (near_side[:, 0::2] | near_side[:, 1::2]).mean(axis=0)
+        area = (q1 - q0)[0::2] * (q1 - q0)[1::2]
+        k = np.lexsort((area, -score))[0]
+        R = _ROT[:, 2 * k:2 * k + 2]
+        a0, a1 = q0[2 * k:2 * k + 2], q1[2 * k:2 * k + 2]
         corners = np.array([[a0[0], a0[1]], [a1[0], a0[1]], [a1[0], a1[1]], [a0[0], a1[1]]])
         box = corners @ R.T
         cv2.fillConvexPoly(out, np.round(box[:, ::-1]).astype(np.int32), 1)

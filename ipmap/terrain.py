@@ -43,6 +43,7 @@ from scipy import ndimage
 
 from ipmap.costmap import Grid2D
 from ipmap.errors import DataError
+from ipmap.esdf import njit, prange
 
 
 @dataclass
@@ -101,6 +102,22 @@ class TerrainResult:
     """Grid (nx, ny, 2): where in an edge cell the edge lies, in cells from its centre."""
 
 
+@njit(cache=True)
+def _run_top(keys, starts, counts, pick, mask, span):
+    """Per run of sorted keys (one cell): the highest z within ``span`` of its quantile."""
+    out = np.empty(len(starts), np.int64)
+    for r in range(len(starts)):
+        limit = (keys[pick[r]] & mask) + span
+        best = keys[pick[r]] & mask
+        for k in range(pick[r], starts[r] + counts[r]):
+            z = keys[k] & mask
+            if z > limit:
+                break
+            best = z
+        out[r] = best
+    return out
+
+
 def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
                        q: float, span_m: float | None = None):
     """Per-cell q-quantile of z (NaN for empty cells), vectorised with one integer sort;
@@ -128,10 +145,9 @@ def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
     out[cell[starts]] = (keys[pick] & mask) / 1000.0 + z0
     if span_m is None:
         return out.reshape(shape)
-    limit = np.minimum((keys[pick] & mask) + int(round(span_m * 1000.0)), mask)
-    last = np.searchsorted(keys, (cell[starts] << bits) | limit, side="right") - 1
     top = np.full(shape[0] * shape[1], np.nan)
-    top[cell[starts]] = (keys[last] & mask) / 1000.0 + z0
+    top[cell[starts]] = _run_top(keys, starts, counts, pick, mask,
+                                 int(round(span_m * 1000.0))) / 1000.0 + z0
     return out.reshape(shape), top.reshape(shape)
 
 
@@ -143,109 +159,197 @@ def _nearest_fill(values: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.
     return values.ravel()[near].reshape(values.shape), dist
 
 
-def _support_surface(low: np.ndarray, observed: np.ndarray, seeds: np.ndarray,
-                     cfg: TerrainConfig, res: float) -> np.ndarray:
-    """Observed cells of the support surface (see the module docstring, step 2), among
-    ``observed``: cells without a wall in them."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+@njit(cache=True)
+def _find(parent, k):
+    root = k
+    while parent[root] != root:
+        root = parent[root]
+    while parent[k] != root:
+        nxt = parent[k]
+        parent[k] = root
+        k = nxt
+    return root
 
-    nx, ny = low.shape
-    filled, dist = _nearest_fill(low, observed)
+
+@njit(cache=True)
+def _link_labels(filled, linkable, max_step):
+    """Connected pieces of ``linkable`` cells, 4-neighbours joined where their heights
+    differ by at most max_step (union-find); each other cell is a piece of its own. Returns
+    the root cell index of every cell."""
+    nx, ny = filled.shape
+    parent = np.arange(nx * ny)
+    for i in range(nx):
+        for j in range(ny):
+            if not linkable[i, j]:
+                continue
+            k = i * ny + j
+            if i + 1 < nx and linkable[i + 1, j] and abs(filled[i + 1, j] - filled[i, j]) \
+                    <= max_step:
+                a, b = _find(parent, k), _find(parent, k + ny)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+            if j + 1 < ny and linkable[i, j + 1] and abs(filled[i, j + 1] - filled[i, j]) \
+                    <= max_step:
+                a, b = _find(parent, k), _find(parent, k + 1)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+    for k in range(nx * ny):
+        parent[k] = _find(parent, k)
+    return parent.reshape(nx, ny)
+
+
+def _support_surface(low: np.ndarray, flat: np.ndarray, seeds: np.ndarray,
+                     cfg: TerrainConfig, res: float, filled: np.ndarray, dist: np.ndarray,
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(support cells, support elevation everywhere): the support surface (see the module
+    docstring, step 2) among ``flat``, observed cells without a wall in them; ``filled``,
+    ``dist``: the nearest flat cell's elevation and distance (cells)."""
     linkable = dist <= cfg.gap_bridge_m / res
-    idx = np.arange(nx * ny).reshape(nx, ny)
-    rows, cols = [], []
-    for a, b in (((slice(1, None), slice(None)), (slice(None, -1), slice(None))),
-                 ((slice(None), slice(1, None)), (slice(None), slice(None, -1)))):
-        ok = linkable[a] & linkable[b] & (np.abs(filled[a] - filled[b]) <= cfg.max_step_m)
-        rows.append(idx[a][ok])
-        cols.append(idx[b][ok])
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(len(r), np.int8), (r, c)), shape=(nx * ny, nx * ny))
-    _, label = connected_components(graph, directed=False)
-    label = label.reshape(nx, ny)
-    lab_obs = label[observed]
-    counts = np.bincount(lab_obs, minlength=label.max() + 1)
+    label = _link_labels(filled, linkable, cfg.max_step_m)
+    lab_obs = label[flat]
+    counts = np.bincount(lab_obs, minlength=label.size)
     chosen = np.zeros(len(counts), bool)
     chosen[np.argmax(counts)] = True
     chosen[label[seeds]] = True
-    support = observed & chosen[label]
+    support = flat & chosen[label]
     # Pieces cut off from the trajectory's ground but at its height are ground too.
     gs, _ = _nearest_fill(low, support)
     level = np.abs(low - gs) <= 0.5 * cfg.max_step_m
-    at_level = np.bincount(lab_obs, weights=level[observed], minlength=len(counts))
-    chosen |= at_level >= 0.5 * np.maximum(counts, 1)
-    return observed & chosen[label]
+    at_level = np.bincount(lab_obs, weights=level[flat], minlength=len(counts))
+    chosen |= (at_level >= 0.5 * np.maximum(counts, 1)) & (counts > 0)
+    support = flat & chosen[label]
+    # the support elevation everywhere: its own where it is support, else the nearest
+    # support cell's (those added last are at that height anyway)
+    return support, np.where(support, low, gs)
 
 
-def _plane_fit(ground: np.ndarray, support: np.ndarray, w: int,
-               ) -> tuple[np.ndarray, np.ndarray]:
-    """(gx, gy): gradient (m per cell) of the least-squares plane over the w x w window of
-    support cells around each cell, from box-filtered moments; NaN where the window has too
-    few cells or they lie on a line."""
+@njit(cache=True, parallel=True)
+def _plane_fit_kernel(ground, support, halves):
+    """Plane-fit gradients for several window half-widths from one set of prefix sums."""
     nx, ny = ground.shape
-    wt = support.astype(np.float64)
-    X = (np.arange(nx, dtype=np.float64) - nx / 2)[:, None] * np.ones((1, ny))
-    Y = np.ones((nx, 1)) * (np.arange(ny, dtype=np.float64) - ny / 2)[None, :]
-    z0 = float(np.mean(ground[support]))
-    Z = np.where(support, ground - z0, 0.0)
-
-    def box(a: np.ndarray) -> np.ndarray:
-        return ndimage.uniform_filter(a, size=w, mode="constant", cval=0.0)
-
-    s0 = box(wt)
-    sx, sy, sz = box(wt * X), box(wt * Y), box(Z)
-    sxx, syy, sxy = box(wt * X * X), box(wt * Y * Y), box(wt * X * Y)
-    sxz, syz = box(X * Z), box(Y * Z)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cxx = sxx - sx * sx / s0
-        cyy = syy - sy * sy / s0
-        cxy = sxy - sx * sy / s0
-        cxz = sxz - sx * sz / s0
-        cyz = syz - sy * sz / s0
-        det = cxx * cyy - cxy * cxy
-        gx = (cyy * cxz - cxy * cyz) / det
-        gy = (cxx * cyz - cxy * cxz) / det
-    # a plane needs a spread of cells: a quarter of the window, not all in a line
-    bad = (s0 < 0.25) | ~(det > 1e-3 * s0 * s0 * w**4)
-    gx[bad] = np.nan
-    gy[bad] = np.nan
+    # prefix sums of the plane-fit moments: w, wx, wy, wxx, wyy, wxy, wz, wxz, wyz
+    P = np.zeros((nx + 1, ny + 1, 9))
+    z0 = 0.0
+    n0 = 0
+    for i in range(nx):
+        for j in range(ny):
+            if support[i, j]:
+                z0 += ground[i, j]
+                n0 += 1
+    z0 = z0 / max(n0, 1)
+    for i in prange(nx):
+        x = float(i)
+        for j in range(ny):
+            if support[i, j]:
+                y = float(j)
+                z = ground[i, j] - z0
+                P[i + 1, j + 1, 0] = 1.0
+                P[i + 1, j + 1, 1] = x
+                P[i + 1, j + 1, 2] = y
+                P[i + 1, j + 1, 3] = x * x
+                P[i + 1, j + 1, 4] = y * y
+                P[i + 1, j + 1, 5] = x * y
+                P[i + 1, j + 1, 6] = z
+                P[i + 1, j + 1, 7] = x * z
+                P[i + 1, j + 1, 8] = y * z
+    for i in prange(nx + 1):
+        for j in range(1, ny + 1):
+            for m in range(9):
+                P[i, j, m] += P[i, j - 1, m]
+    for j in prange(ny + 1):
+        for i in range(1, nx + 1):
+            for m in range(9):
+                P[i, j, m] += P[i - 1, j, m]
+    nh = len(halves)
+    gx = np.full((nh, nx, ny), np.nan)
+    gy = np.full((nh, nx, ny), np.nan)
+    for h in range(nh):
+        half = halves[h]
+        w = 2 * half + 1
+        area = float(w * w)
+        for i in prange(nx):
+            i0 = max(i - half, 0)
+            i1 = min(i + half + 1, nx)
+            S = np.empty(9)
+            for j in range(ny):
+                j0 = max(j - half, 0)
+                j1 = min(j + half + 1, ny)
+                for m in range(9):
+                    S[m] = (P[i1, j1, m] - P[i0, j1, m] - P[i1, j0, m] + P[i0, j0, m]) / area
+                s0 = S[0]
+                if s0 < 0.25:
+                    continue
+                cxx = S[3] - S[1] * S[1] / s0
+                cyy = S[4] - S[2] * S[2] / s0
+                cxy = S[5] - S[1] * S[2] / s0
+                cxz = S[7] - S[1] * S[6] / s0
+                cyz = S[8] - S[2] * S[6] / s0
+                det = cxx * cyy - cxy * cxy
+                # a plane needs a spread of cells: a quarter of the window, not in a line
+                if not det > 1e-3 * s0 * s0 * w ** 4:
+                    continue
+                gx[h, i, j] = (cyy * cxz - cxy * cyz) / det
+                gy[h, i, j] = (cxx * cyz - cxy * cxz) / det
     return gx, gy
 
 
+def _plane_fit(ground: np.ndarray, support: np.ndarray, widths: tuple[int, ...],
+               ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per window width w: (gx, gy), the gradient (m per cell) of the least-squares plane
+    over the w x w window of support cells around each cell (window sums from prefix sums);
+    NaN where the window has too few cells (under a quarter) or they lie on a line."""
+    gx, gy = _plane_fit_kernel(np.ascontiguousarray(ground, dtype=np.float64),
+                               np.ascontiguousarray(support, dtype=np.bool_),
+                               np.array([w // 2 for w in widths], dtype=np.int64))
+    return [(gx[k], gy[k]) for k in range(len(widths))]
+
+
 def _footprint_geometry(ground: np.ndarray, support: np.ndarray, cfg: TerrainConfig,
-                        res: float) -> tuple[np.ndarray, np.ndarray]:
-    """(slope rad, step m) per cell over the square footprint, from support cells only."""
+                        res: float) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """(slope rad, step m) per cell over the square footprint, from support cells only, and
+    the gradient of a 5 x 5 plane fit (the local slope)."""
     w = 2 * max(1, int(round(cfg.footprint_radius_m / res))) + 1
-    gx, gy = _plane_fit(ground, support, w)
+    (gx, gy), local = _plane_fit(ground, support, (w, 5))
     slope = np.arctan(np.hypot(gx, gy) / res)
     hi = ndimage.maximum_filter(np.where(support, ground, -np.inf), size=w, mode="nearest")
     lo = ndimage.minimum_filter(np.where(support, ground, np.inf), size=w, mode="nearest")
     step = np.where(np.isfinite(hi) & np.isfinite(lo), hi - lo, 0.0)
-    return slope.astype(np.float32), step.astype(np.float32)
+    return slope.astype(np.float32), step.astype(np.float32), local
 
 
-def _next_observed(observed: np.ndarray, axis: int, sgn: int) -> np.ndarray:
-    """Index along ``axis`` of the nearest observed cell strictly beyond each cell in
-    direction ``sgn`` (n or -1 when there is none)."""
-    n = observed.shape[axis]
-    pos = np.arange(n).reshape((-1, 1) if axis == 0 else (1, -1))
-    pos = np.broadcast_to(pos, observed.shape)
-    if sgn > 0:
-        cand = np.where(observed, pos, n)
-        nxt = np.minimum.accumulate(cand[::-1] if axis == 0 else cand[:, ::-1], axis=axis)
-        nxt = nxt[::-1] if axis == 0 else nxt[:, ::-1]
-        out = np.full(observed.shape, n)
-        sl = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
-        sh = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
-    else:
-        cand = np.where(observed, pos, -1)
-        nxt = np.maximum.accumulate(cand, axis=axis)
-        out = np.full(observed.shape, -1)
-        sl = (slice(1, None), slice(None)) if axis == 0 else (slice(None), slice(1, None))
-        sh = (slice(None, -1), slice(None)) if axis == 0 else (slice(None), slice(None, -1))
-    out[sl] = nxt[sh]
-    return out
+@njit(cache=True)
+def _edges_kernel(low, top, observed, support, limit, gx, gy, robot_h, reach, edge, off):
+    nx, ny = low.shape
+    for axis in range(2):
+        n_lines = ny if axis == 0 else nx
+        n = nx if axis == 0 else ny
+        for line in range(n_lines):
+            for sgn in (1, -1):
+                nxt = -1  # the nearest observed cell beyond the current one, towards sgn
+                start = n - 1 if sgn > 0 else 0
+                stop = -1 if sgn > 0 else n
+                for q in range(start, stop, -sgn):
+                    i = q if axis == 0 else line
+                    j = line if axis == 0 else q
+                    if not observed[i, j]:
+                        continue
+                    if nxt >= 0 and abs(nxt - q) <= reach:
+                        bi = nxt if axis == 0 else line
+                        bj = line if axis == 0 else nxt
+                        dist = abs(nxt - q)
+                        g = gx[i, j] if axis == 0 else gy[i, j]
+                        if g != g:
+                            g = 0.0
+                        descent = max(0.0, -sgn * g) * (dist - 1)
+                        jump = low[i, j] - low[bi, bj] - descent
+                        if jump > limit[i, j] and (support[i, j] or jump < robot_h):
+                            edge[i, j] = True
+                            off[i, j, axis] += 0.5 * sgn
+                        elif dist == 1:
+                            rise = top[i, j] - low[bi, bj]
+                            if rise > limit[i, j] and rise < robot_h:
+                                edge[i, j] = True
+                    nxt = q
 
 
 def _edges(low: np.ndarray, top: np.ndarray, observed: np.ndarray, support: np.ndarray,
@@ -267,26 +371,11 @@ def _edges(low: np.ndarray, top: np.ndarray, observed: np.ndarray, support: np.n
     edge = np.zeros((nx, ny), bool)
     off = np.zeros((nx, ny, 2), np.float32)
     reach = max(1, int(round(cfg.dropoff_search_m / res)))
-    ii, jj = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     # one cell wider than the footprint, so that the flight's first riser is in it
     flight = ndimage.maximum_filter(step, size=3) > cfg.max_step_m
     limit = np.where(flight, 0.5 * cfg.max_step_m, cfg.max_step_m)
-    for axis in (0, 1):
-        for sgn in (1, -1):
-            nxt = _next_observed(observed, axis, sgn)
-            here = ii if axis == 0 else jj
-            n = observed.shape[axis]
-            ok = observed & (nxt >= 0) & (nxt < n) & (np.abs(nxt - here) <= reach)
-            other = np.clip(nxt, 0, n - 1)
-            lb = low[other, jj] if axis == 0 else low[ii, other]
-            dist = np.abs(nxt - here)
-            descent = np.maximum(0.0, -sgn * np.nan_to_num(grad[axis])) * (dist - 1)
-            jump = np.where(ok, low - lb - descent, 0.0)
-            e = ok & (jump > limit) & (support | (jump < cfg.robot_height_m))
-            rise = np.where(ok & (dist == 1), top - lb, 0.0)
-            face = ~e & (rise > limit) & (rise < cfg.robot_height_m)
-            edge |= e | face
-            off[..., axis] += np.where(e, 0.5 * sgn, 0.0).astype(np.float32)
+    _edges_kernel(np.nan_to_num(low), np.nan_to_num(top), observed, support, limit,
+                  grad[0], grad[1], cfg.robot_height_m, reach, edge, off)
     np.clip(off, -0.5, 0.5, out=off)
     return edge, off
 
@@ -303,6 +392,15 @@ def analyse(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig, cells: np.ndar
     low, top = _cell_low_quantile(ij[ok], points[ok, 2], grid.shape, cfg.ground_quantile,
                                   cfg.robot_height_m)
     observed = np.isfinite(low)
+    # A cell holding a face higher than a step (a wall, a box's side) is not ground: its low
+    # quantile would sit part-way up the face.
+    flat = observed & (top - low <= cfg.max_step_m)
+    if not flat.any():
+        raise DataError("no ground found: every observed cell holds a wall")
+    from ipmap.esdf import distance_and_nearest
+
+    dist, near = distance_and_nearest(flat)
+    filled = low.ravel()[near].reshape(low.shape)
     seeds = np.zeros(grid.shape, bool)
     on_path = np.zeros(grid.shape, bool)
     if trajectory_xy is not None and len(trajectory_xy):
@@ -310,21 +408,13 @@ def analyse(points: np.ndarray, grid: Grid2D, cfg: TerrainConfig, cells: np.ndar
         tij = tij[grid.inside(tij)]
         on_path[tij[:, 0], tij[:, 1]] = True
         # the floor right under a forward-looking camera is rarely seen: seed from the
-        # nearest observed cell within a metre
-        from ipmap.esdf import distance_and_nearest
-
-        dist, near = distance_and_nearest(observed)
+        # nearest observed ground within a metre
         lin = near[tij[:, 0], tij[:, 1]]
         lin = lin[dist[tij[:, 0], tij[:, 1]] <= 1.0 / res]
         seeds.ravel()[lin] = True
-    # A cell holding a face higher than a step (a wall, a box's side) is not ground: its low
-    # quantile would sit part-way up the face.
-    flat = observed & (top - low <= cfg.max_step_m)
-    support = _support_surface(low, flat, seeds, cfg, res)
-    ground, _ = _nearest_fill(np.where(support, low, 0.0), support)
-    slope, step = _footprint_geometry(ground, support, cfg, res)
+    support, ground = _support_surface(low, flat, seeds, cfg, res, filled, dist)
+    slope, step, grad = _footprint_geometry(ground, support, cfg, res)
     trav = support & ~(slope > cfg.max_slope_rad) & (step <= cfg.max_step_m)
-    grad = _plane_fit(ground, support, 5)
     edge, off = _edges(low, top, observed, support, step, grad, cfg, res)
     edge &= ~on_path
     trav |= on_path

@@ -204,17 +204,17 @@ def _ramp_figures(cm, spec):
     seen_top = top & (occ != UNKNOWN)
     g_err = np.abs(cm.layer("ground_height")[seen_top]
                    - spec.support_height(X[seen_top], Y[seen_top]))
-    return ratio, dropoffs, g_err, cm.layer("traversable")[seen_top].mean(), occ[seen_top]
+    return ratio, dropoffs, g_err, seen_top
 
 
 def test_ramp_and_platform_are_ground_with_obstacle_drop_offs(ramp):
     cm, spec, _ = ramp
-    ratio, dropoffs, g_err, trav, occ_top = _ramp_figures(cm, spec)
+    ratio, dropoffs, g_err, seen_top = _ramp_figures(cm, spec)
     assert ratio <= 0.25, ratio
     assert dropoffs >= 0.9, dropoffs
     assert np.percentile(g_err, 95) <= 0.03
-    assert trav >= 0.9
-    assert np.mean(occ_top == OBSTACLE) <= 0.02
+    assert np.mean(cm.layer("occupancy")[seen_top] == OBSTACLE) <= 0.02
+    assert cm.layer("traversable")[seen_top].mean() >= 0.9
 
 
 @pytest.mark.parametrize("dz", [-0.5, 1.3])
@@ -226,7 +226,7 @@ def test_floor_offset_gives_the_same_map(ramp, dz):
     np.testing.assert_allclose(cm.layer("ground_height"), cm0.layer("ground_height") + dz,
                                atol=2e-3)
     ratio, dropoffs, *_ = _ramp_figures(cm, spec)
-    assert ratio <= 0.25 and dropoffs >= 0.9
+    assert ratio <= 0.25 and dropoffs >= 0.9, (ratio, dropoffs)
 
 
 def test_each_stair_riser_is_an_obstacle_edge(stairs):
