@@ -25,6 +25,10 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
         value = kw.pop(opt)
         if value is not None:
             sections[section][name] = value
+    for opt, name in (("max_step", "max_step_m"), ("max_slope", "max_slope_rad")):
+        value = kw.pop(opt)
+        if value is not None:
+            sections["terrain"][name] = value
     if kw.pop("esdf_3d"):
         sections["map"]["esdf_3d"] = True
     return map_configs(sections, origin)
@@ -40,6 +44,10 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
 @click.option("--robot-radius", type=float, help="Robot radius, m (default 0.3).")
 @click.option("--robot-height", type=float, help="Robot height, m (default 0.7).")
 @click.option("--obstacle-height", type=float, help="relative terrain: obstacle threshold, m.")
+@click.option("--max-step", type=float,
+              help="relative terrain: highest step or drop-off driven over, m (default 0.2).")
+@click.option("--max-slope", type=float,
+              help="relative terrain: steepest traversable slope, rad (default 0.35).")
 @click.option("--clear-distance", type=float, help="Grid margin around the data, m (default 1).")
 @click.option("--terrain", type=click.Choice(["absolute", "relative"]),
               help="Terrain analysis (default relative).")

@@ -83,8 +83,7 @@ def _envelope(f, n, out_d, out_arg, v, z):
         out_arg[q] = p
 
 
-@njit(cache=True, parallel=True)
-def _feature_transform(occ):
+def _feature_transform_py(occ):
     """Squared distance (cells) and linear index of the nearest True cell, for a 3-D bool
     array (a 2-D one is passed with a trailing axis of 1)."""
     nx, ny, nz = occ.shape
@@ -147,8 +146,7 @@ def _feature_transform(occ):
     return d, feat
 
 
-@njit(cache=True, parallel=True)
-def _surface_distance(d2, feat, occ, sub, band2):
+def _surface_distance_py(d2, feat, occ, sub, band2):
     """Distance (cells) from each cell centre to the surface points ``sub`` (cell offsets,
     (nx, ny, nz, 3), of the occupied cells): the nearest occupied cell's point, and within
     ``band2`` (squared cells) of the surface the best of the occupied cells around it."""
@@ -191,6 +189,27 @@ def _surface_distance(d2, feat, occ, sub, band2):
                                 best = e
                 out[i, j, k] = np.sqrt(best)
     return out
+
+
+# Each kernel is compiled twice: serial for map-sized grids, where thread start-up and a
+# loaded machine's contention cost more than they bring, and parallel over grid lines for
+# volumes (the 3-D ESDF), where the second core pays.
+_PARALLEL_CELLS = 4_000_000
+_ft_serial = njit(cache=True)(_feature_transform_py)
+_ft_parallel = njit(cache=True, parallel=True)(_feature_transform_py)
+_sd_serial = njit(cache=True)(_surface_distance_py)
+_sd_parallel = njit(cache=True, parallel=True)(_surface_distance_py)
+
+
+def _feature_transform(occ: np.ndarray):
+    """Squared distance (cells, float32) and linear index (int32) of the nearest True cell of
+    a 3-D bool array."""
+    return (_ft_parallel if occ.size > _PARALLEL_CELLS else _ft_serial)(occ)
+
+
+def _surface_distance(d2, feat, occ, sub, band2):
+    return (_sd_parallel if occ.size > _PARALLEL_CELLS else _sd_serial)(d2, feat, occ, sub,
+                                                                         band2)
 
 
 def distance_and_nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -240,8 +240,11 @@ def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
     obstacle = occ == OBSTACLE
     lab, n = ndimage.label(obstacle, structure=np.ones((3, 3), bool))
     slices = ndimage.find_objects(lab)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
+    # pieces of one or two cells are noise or a pillar's sliver: they do not outline a solid
     keep = [k for k, sl in enumerate(slices, start=1)
-            if max(sl[0].stop - sl[0].start, sl[1].stop - sl[1].start) <= max_cells]
+            if max(sl[0].stop - sl[0].start, sl[1].stop - sl[1].start) <= max_cells
+            and sizes[k] >= 3]
     if not keep:
         return np.zeros(obstacle.shape, bool)
     cells = {k: np.argwhere(lab[slices[k - 1]] == k) + [slices[k - 1][0].start,
@@ -262,15 +265,18 @@ def _object_rectangles(occ: np.ndarray, max_cells: float) -> np.ndarray:
             k = parent[k]
         return k
 
-    for x, y in zip(ia, ib, strict=True):
-        a, b = int(K[x]), int(K[y])
-        m = int(np.ceil(np.abs(centre[x] - centre[y]).max())) * 2 + 2
-        t = np.linspace(0.0, 1.0, m)[:, None]
-        line = np.rint(centre[x] + t * (centre[y] - centre[x])).astype(np.int64)
-        v = occ[line[:, 0], line[:, 1]]
-        lv = lab[line[:, 0], line[:, 1]]
-        if np.all((v == UNKNOWN) | (lv == a) | (lv == b)):
-            parent[root(b)] = root(a)
+    # the line between the two centres, sampled at half-cell steps for every pair at once
+    # (in chunks, so that memory stays bounded on noisy maps with many small pieces)
+    m = int(np.ceil(max_cells)) * 2 + 2
+    t = np.linspace(0.0, 1.0, m)[None, :, None]
+    for s0 in range(0, len(ia), 20000):
+        a, b = ia[s0:s0 + 20000], ib[s0:s0 + 20000]
+        line = np.rint(centre[a][:, None] + t * (centre[b] - centre[a])[:, None]).astype(np.int64)
+        v = occ[line[..., 0], line[..., 1]]
+        lv = lab[line[..., 0], line[..., 1]]
+        clear = np.all((v == UNKNOWN) | (lv == K[a][:, None]) | (lv == K[b][:, None]), axis=1)
+        for x, y in zip(K[a][clear], K[b][clear], strict=True):
+            parent[root(int(y))] = root(int(x))
     groups: dict[int, list[np.ndarray]] = {}
     for k in keep:
         groups.setdefault(root(k), []).append(cells[k])

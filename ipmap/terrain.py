@@ -43,7 +43,7 @@ from scipy import ndimage
 
 from ipmap.costmap import Grid2D
 from ipmap.errors import DataError
-from ipmap.esdf import njit, prange
+from ipmap.esdf import njit
 
 
 @dataclass
@@ -223,7 +223,7 @@ def _support_surface(low: np.ndarray, flat: np.ndarray, seeds: np.ndarray,
     return support, np.where(support, low, gs)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def _plane_fit_kernel(ground, support, halves):
     """Plane-fit gradients for several window half-widths from one set of prefix sums."""
     nx, ny = ground.shape
@@ -237,7 +237,7 @@ def _plane_fit_kernel(ground, support, halves):
                 z0 += ground[i, j]
                 n0 += 1
     z0 = z0 / max(n0, 1)
-    for i in prange(nx):
+    for i in range(nx):
         x = float(i)
         for j in range(ny):
             if support[i, j]:
@@ -252,11 +252,11 @@ def _plane_fit_kernel(ground, support, halves):
                 P[i + 1, j + 1, 6] = z
                 P[i + 1, j + 1, 7] = x * z
                 P[i + 1, j + 1, 8] = y * z
-    for i in prange(nx + 1):
+    for i in range(nx + 1):
         for j in range(1, ny + 1):
             for m in range(9):
                 P[i, j, m] += P[i, j - 1, m]
-    for j in prange(ny + 1):
+    for j in range(ny + 1):
         for i in range(1, nx + 1):
             for m in range(9):
                 P[i, j, m] += P[i - 1, j, m]
@@ -267,7 +267,7 @@ def _plane_fit_kernel(ground, support, halves):
         half = halves[h]
         w = 2 * half + 1
         area = float(w * w)
-        for i in prange(nx):
+        for i in range(nx):
             i0 = max(i - half, 0)
             i1 = min(i + half + 1, nx)
             S = np.empty(9)
