@@ -48,16 +48,17 @@ _TIME_BUILD = """
 import sys, time, numpy as np
 from ipmap.mapping import MapConfig, build_cost_map
 pts = np.load(sys.argv[1])
-build_cost_map(pts, MapConfig())  # first map in the process: fresh pages, compiled kernels
 t = time.perf_counter()
+build_cost_map(pts, MapConfig())  # first map in the process: fresh pages, kernels loaded
+t1 = time.perf_counter()
 build_cost_map(pts, MapConfig())
-print(time.perf_counter() - t)
+print(t1 - t, time.perf_counter() - t1)
 """
 
 
-def time_build(pythonpath: Path, cloud: Path) -> float:
-    """Seconds of one (second-in-process) esdf map build with the ipmap found at
-    ``pythonpath``, in a fresh interpreter."""
+def time_build(pythonpath: Path, cloud: Path) -> tuple[float, float]:
+    """Seconds of the first and the second esdf map build in a fresh interpreter with the
+    ipmap found at ``pythonpath``."""
     import os
     import subprocess
     import sys
@@ -65,7 +66,8 @@ def time_build(pythonpath: Path, cloud: Path) -> float:
     env = {**os.environ, "PYTHONPATH": str(pythonpath)}
     out = subprocess.run([sys.executable, "-c", _TIME_BUILD, str(cloud)], env=env, check=True,
                          capture_output=True, text=True).stdout
-    return float(out.strip().splitlines()[-1])
+    first, second = out.strip().splitlines()[-1].split()
+    return float(first), float(second)
 
 
 def scipy_esdf_3d(occ: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -128,10 +130,12 @@ def main() -> None:
         for _ in range(args.repeats):  # alternate, so that load on the machine hits both
             base.append(time_build(args.baseline, cloud))
             ours.append(time_build(root, cloud))
-        print(f"  esdf map build, fresh process, best of {args.repeats}: this checkout "
-              f"{min(ours):.3f} s, baseline {min(base):.3f} s, ratio {min(ours) / min(base):.2f}"
-              f" (all: {', '.join(f'{v:.2f}' for v in ours)} / "
-              f"{', '.join(f'{v:.2f}' for v in base)})")
+        for k, what in ((0, "first map in a fresh process"), (1, "second map")):
+            o, b = min(v[k] for v in ours), min(v[k] for v in base)
+            print(f"  esdf map build, {what}, best of {args.repeats}: this checkout {o:.3f} s, "
+                  f"baseline {b:.3f} s, ratio {o / b:.2f} (all: "
+                  f"{', '.join(f'{v[k]:.2f}' for v in ours)} / "
+                  f"{', '.join(f'{v[k]:.2f}' for v in base)})")
     # 3-D ESDF of a 20 x 20 x 4 m volume at 0.05 m, to the fused points' surface
     lo = np.array([-10.0, -10.0, -0.5])
     hi = lo + [20.0, 20.0, 4.0]

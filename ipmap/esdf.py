@@ -15,27 +15,37 @@ inside, less half a cell.
 
 from __future__ import annotations
 
+import functools
 import os
+from types import SimpleNamespace
 
 import numpy as np
 
 from ipmap.errors import ConfigError
 
-try:  # numba is a hard dependency; the import is guarded only to give a clear message.
-    import numba
-    from numba import njit, prange
-except ImportError as exc:  # pragma: no cover
-    raise ImportError("ipmap.esdf needs numba (pip install numba)") from exc
-
-# numba probes TBB first and warns when the system's copy is too old; OpenMP (then numba's
-# own work queue) runs these loops as well, so try those first. An explicit
-# NUMBA_THREADING_LAYER still wins.
-if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
-    numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+#: numba.prange once the kernels are compiled (see :func:`numba_module`); plain range before,
+#: so that importing this module does not import numba (0.5-1 s).
+prange = range
 
 
-@njit(cache=True, inline="always")
-def _envelope(f, n, out_d, out_arg, v, z):
+@functools.cache
+def numba_module():
+    """numba, imported on first use and set up for ipmap's kernels."""
+    try:
+        import numba
+    except ImportError as exc:  # pragma: no cover - a hard dependency
+        raise ImportError("ipmap needs numba (pip install numba)") from exc
+    # numba probes TBB first and warns when the system's copy is too old; OpenMP (then
+    # numba's own work queue) runs these loops as well, so try those first, with OpenMP's
+    # threads sleeping rather than spinning when idle (spinning threads starve a busy 2-core
+    # machine). Explicit NUMBA_THREADING_LAYER(_PRIORITY) / OMP_WAIT_POLICY settings win.
+    if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+        numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    return numba
+
+
+def _envelope_py(f, n, out_d, out_arg, v, z):
     """1-D squared distance transform of sampled function f (lower envelope of parabolas
     rooted at the finite samples). Writes the squared distance and the sample it comes from;
     no finite sample leaves +inf and -1."""
@@ -81,6 +91,9 @@ def _envelope(f, n, out_d, out_arg, v, z):
         p = v[k]
         out_d[q] = (q - p) * (q - p) + f[p]
         out_arg[q] = p
+
+
+_envelope = _envelope_py  # the compiled version once _kernels() ran
 
 
 def _feature_transform_py(occ):
@@ -195,21 +208,27 @@ def _surface_distance_py(d2, feat, occ, sub, band2):
 # loaded machine's contention cost more than they bring, and parallel over grid lines for
 # volumes (the 3-D ESDF), where the second core pays.
 _PARALLEL_CELLS = 4_000_000
-_ft_serial = njit(cache=True)(_feature_transform_py)
-_ft_parallel = njit(cache=True, parallel=True)(_feature_transform_py)
-_sd_serial = njit(cache=True)(_surface_distance_py)
-_sd_parallel = njit(cache=True, parallel=True)(_surface_distance_py)
+
+
+@functools.cache
+def _kernels() -> SimpleNamespace:
+    numba = numba_module()
+    g = globals()
+    g["prange"] = numba.prange
+    g["_envelope"] = numba.njit(cache=True, inline="always")(_envelope_py)
+    jit, par = numba.njit(cache=True), numba.njit(cache=True, parallel=True)
+    return SimpleNamespace(ft=(jit(_feature_transform_py), par(_feature_transform_py)),
+                           sd=(jit(_surface_distance_py), par(_surface_distance_py)))
 
 
 def _feature_transform(occ: np.ndarray):
     """Squared distance (cells, float32) and linear index (int32) of the nearest True cell of
     a 3-D bool array."""
-    return (_ft_parallel if occ.size > _PARALLEL_CELLS else _ft_serial)(occ)
+    return _kernels().ft[occ.size > _PARALLEL_CELLS](occ)
 
 
 def _surface_distance(d2, feat, occ, sub, band2):
-    return (_sd_parallel if occ.size > _PARALLEL_CELLS else _sd_serial)(d2, feat, occ, sub,
-                                                                         band2)
+    return _kernels().sd[occ.size > _PARALLEL_CELLS](d2, feat, occ, sub, band2)
 
 
 def distance_and_nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -313,4 +332,5 @@ def esdf_3d(voxel_coords: np.ndarray | None, voxel_m: float, lo_xyz: np.ndarray,
     return sdf, origin
 
 
-__all__ = ["distance_and_nearest", "esdf_3d", "numba", "signed_distance", "voxel_surface"]
+__all__ = ["distance_and_nearest", "esdf_3d", "numba_module", "signed_distance",
+           "voxel_surface"]

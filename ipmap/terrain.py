@@ -36,14 +36,15 @@ Two modes:
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 from scipy import ndimage
 
 from ipmap.costmap import Grid2D
 from ipmap.errors import DataError
-from ipmap.esdf import njit
 
 
 @dataclass
@@ -102,8 +103,7 @@ class TerrainResult:
     """Grid (nx, ny, 2): where in an edge cell the edge lies, in cells from its centre."""
 
 
-@njit(cache=True)
-def _run_top(keys, starts, counts, pick, mask, span):
+def _run_top_py(keys, starts, counts, pick, mask, span):
     """Per run of sorted keys (one cell): the highest z within ``span`` of its quantile."""
     out = np.empty(len(starts), np.int64)
     for r in range(len(starts)):
@@ -116,6 +116,18 @@ def _run_top(keys, starts, counts, pick, mask, span):
             best = z
         out[r] = best
     return out
+
+
+@functools.cache
+def _kernels() -> SimpleNamespace:
+    """The numba-compiled kernels of this module (compiled, or loaded from numba's cache, on
+    first use: importing ipmap does not import numba)."""
+    from ipmap.esdf import numba_module
+
+    jit = numba_module().njit(cache=True)
+    globals()["_find"] = jit(_find_py)
+    return SimpleNamespace(run_top=jit(_run_top_py), link_labels=jit(_link_labels_py),
+                           plane_fit=jit(_plane_fit_py), edges=jit(_edges_py))
 
 
 def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
@@ -146,7 +158,7 @@ def _cell_low_quantile(ij: np.ndarray, z: np.ndarray, shape: tuple[int, int],
     if span_m is None:
         return out.reshape(shape)
     top = np.full(shape[0] * shape[1], np.nan)
-    top[cell[starts]] = _run_top(keys, starts, counts, pick, mask,
+    top[cell[starts]] = _kernels().run_top(keys, starts, counts, pick, mask,
                                  int(round(span_m * 1000.0))) / 1000.0 + z0
     return out.reshape(shape), top.reshape(shape)
 
@@ -159,8 +171,7 @@ def _nearest_fill(values: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.
     return values.ravel()[near].reshape(values.shape), dist
 
 
-@njit(cache=True)
-def _find(parent, k):
+def _find_py(parent, k):
     root = k
     while parent[root] != root:
         root = parent[root]
@@ -171,8 +182,10 @@ def _find(parent, k):
     return root
 
 
-@njit(cache=True)
-def _link_labels(filled, linkable, max_step):
+_find = _find_py  # the compiled version once _kernels() ran
+
+
+def _link_labels_py(filled, linkable, max_step):
     """Connected pieces of ``linkable`` cells, 4-neighbours joined where their heights
     differ by at most max_step (union-find); each other cell is a piece of its own. Returns
     the root cell index of every cell."""
@@ -205,7 +218,7 @@ def _support_surface(low: np.ndarray, flat: np.ndarray, seeds: np.ndarray,
     docstring, step 2) among ``flat``, observed cells without a wall in them; ``filled``,
     ``dist``: the nearest flat cell's elevation and distance (cells)."""
     linkable = dist <= cfg.gap_bridge_m / res
-    label = _link_labels(filled, linkable, cfg.max_step_m)
+    label = _kernels().link_labels(filled, linkable, cfg.max_step_m)
     lab_obs = label[flat]
     counts = np.bincount(lab_obs, minlength=label.size)
     chosen = np.zeros(len(counts), bool)
@@ -223,8 +236,7 @@ def _support_surface(low: np.ndarray, flat: np.ndarray, seeds: np.ndarray,
     return support, np.where(support, low, gs)
 
 
-@njit(cache=True)
-def _plane_fit_kernel(ground, support, halves):
+def _plane_fit_py(ground, support, halves):
     """Plane-fit gradients for several window half-widths from one set of prefix sums."""
     nx, ny = ground.shape
     # prefix sums of the plane-fit moments: w, wx, wy, wxx, wyy, wxy, wz, wxz, wyz
@@ -298,7 +310,7 @@ def _plane_fit(ground: np.ndarray, support: np.ndarray, widths: tuple[int, ...],
     """Per window width w: (gx, gy), the gradient (m per cell) of the least-squares plane
     over the w x w window of support cells around each cell (window sums from prefix sums);
     NaN where the window has too few cells (under a quarter) or they lie on a line."""
-    gx, gy = _plane_fit_kernel(np.ascontiguousarray(ground, dtype=np.float64),
+    gx, gy = _kernels().plane_fit(np.ascontiguousarray(ground, dtype=np.float64),
                                np.ascontiguousarray(support, dtype=np.bool_),
                                np.array([w // 2 for w in widths], dtype=np.int64))
     return [(gx[k], gy[k]) for k in range(len(widths))]
@@ -317,8 +329,7 @@ def _footprint_geometry(ground: np.ndarray, support: np.ndarray, cfg: TerrainCon
     return slope.astype(np.float32), step.astype(np.float32), local
 
 
-@njit(cache=True)
-def _edges_kernel(low, top, observed, support, limit, gx, gy, robot_h, reach, edge, off):
+def _edges_py(low, top, observed, support, limit, gx, gy, robot_h, reach, edge, off):
     nx, ny = low.shape
     for axis in range(2):
         n_lines = ny if axis == 0 else nx
@@ -374,7 +385,7 @@ def _edges(low: np.ndarray, top: np.ndarray, observed: np.ndarray, support: np.n
     # one cell wider than the footprint, so that the flight's first riser is in it
     flight = ndimage.maximum_filter(step, size=3) > cfg.max_step_m
     limit = np.where(flight, 0.5 * cfg.max_step_m, cfg.max_step_m)
-    _edges_kernel(np.nan_to_num(low), np.nan_to_num(top), observed, support, limit,
+    _kernels().edges(np.nan_to_num(low), np.nan_to_num(top), observed, support, limit,
                   grad[0], grad[1], cfg.robot_height_m, reach, edge, off)
     np.clip(off, -0.5, 0.5, out=off)
     return edge, off

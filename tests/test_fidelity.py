@@ -266,3 +266,20 @@ def test_terrain_layers_are_saved_and_rendered(ramp, tmp_path):
     X, Y = _centres(cm)
     on_ramp = (X > -5.0) & (X < 1.0) & (np.abs(Y) < 0.8) & (cm.layer("occupancy") == FREE)
     assert np.median(cm.layer("slope")[on_ramp]) == pytest.approx(np.arctan(0.1), abs=0.01)
+
+
+def test_terrain_options_from_the_cli(ramp, tmp_path):
+    from ipmap.fusion import write_ply
+    from tests.conftest import run_cli
+
+    _, _, pts = ramp
+    write_ply(tmp_path / "cloud.ply", pts[::4])
+    res = run_cli("build-cost-map", tmp_path / "cloud.ply", "-o", tmp_path / "map",
+                  "--max-step", "0.5", "--max-slope", "0.2")
+    assert res.exit_code == 0, res.output
+    cm = CostMap.load(tmp_path / "map")
+    assert cm.setting("terrain", "max_step_m") == 0.5
+    assert cm.setting("terrain", "max_slope_rad") == 0.2
+    res = run_cli("render", tmp_path / "map", "-o", tmp_path / "t.png", "--layer", "traversable")
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "t.png").stat().st_size > 1000
