@@ -48,24 +48,29 @@ _TIME_BUILD = """
 import sys, time, numpy as np
 from ipmap.mapping import MapConfig, build_cost_map
 pts = np.load(sys.argv[1])
+cfg = MapConfig()
+cfg.cost.model = sys.argv[2]
+if cfg.cost.model == "iplanner":
+    cfg.terrain.mode = "absolute"
 t = time.perf_counter()
-build_cost_map(pts, MapConfig())  # first map in the process: fresh pages, kernels loaded
+build_cost_map(pts, cfg)  # first map in the process: fresh pages, kernels loaded
 t1 = time.perf_counter()
-build_cost_map(pts, MapConfig())
+build_cost_map(pts, cfg)
 print(t1 - t, time.perf_counter() - t1)
 """
 
 
-def time_build(pythonpath: Path, cloud: Path) -> tuple[float, float]:
-    """Seconds of the first and the second esdf map build in a fresh interpreter with the
-    ipmap found at ``pythonpath``."""
+def time_build(pythonpath: Path, cloud: Path, model: str) -> tuple[float, float]:
+    """Seconds of the first and the second map build (``esdf`` with relative terrain, or
+    ``iplanner`` with absolute terrain) in a fresh interpreter with the ipmap found at
+    ``pythonpath``."""
     import os
     import subprocess
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(pythonpath)}
-    out = subprocess.run([sys.executable, "-c", _TIME_BUILD, str(cloud)], env=env, check=True,
-                         capture_output=True, text=True).stdout
+    out = subprocess.run([sys.executable, "-c", _TIME_BUILD, str(cloud), model], env=env,
+                         check=True, capture_output=True, text=True).stdout
     first, second = out.strip().splitlines()[-1].split()
     return float(first), float(second)
 
@@ -126,16 +131,17 @@ def main() -> None:
         root = Path(__file__).resolve().parents[1]
         cloud = args.workdir / f"tiled_{args.frames}.npy"
         np.save(cloud, big)
-        ours, base = [], []
-        for _ in range(args.repeats):  # alternate, so that load on the machine hits both
-            base.append(time_build(args.baseline, cloud))
-            ours.append(time_build(root, cloud))
-        for k, what in ((0, "first map in a fresh process"), (1, "second map")):
-            o, b = min(v[k] for v in ours), min(v[k] for v in base)
-            print(f"  esdf map build, {what}, best of {args.repeats}: this checkout {o:.3f} s, "
-                  f"baseline {b:.3f} s, ratio {o / b:.2f} (all: "
-                  f"{', '.join(f'{v[k]:.2f}' for v in ours)} / "
-                  f"{', '.join(f'{v[k]:.2f}' for v in base)})")
+        for model in ("esdf", "iplanner"):
+            ours, base = [], []
+            for _ in range(args.repeats):  # alternate, so that load on the machine hits both
+                base.append(time_build(args.baseline, cloud, model))
+                ours.append(time_build(root, cloud, model))
+            for k, what in ((0, "first map in a fresh process"), (1, "second map")):
+                o, b = min(v[k] for v in ours), min(v[k] for v in base)
+                print(f"  {model} map build, {what}, best of {args.repeats}: this checkout "
+                      f"{o:.3f} s, baseline {b:.3f} s, ratio {o / b:.2f} (all: "
+                      f"{', '.join(f'{v[k]:.2f}' for v in ours)} / "
+                      f"{', '.join(f'{v[k]:.2f}' for v in base)})")
     # 3-D ESDF of a 20 x 20 x 4 m volume at 0.05 m, to the fused points' surface
     lo = np.array([-10.0, -10.0, -0.5])
     hi = lo + [20.0, 20.0, 4.0]

@@ -112,8 +112,12 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
         grid, obstacle_pts, ground_pts, cc.min_obstacle_points,
         terr.cells[terr.obstacle] if same else None, terr.cells[terr.ground] if same else None)
     sensed = occ == OBSTACLE
+    # obstacle points up to 0.15 m above the obstacle threshold: the foot of each face
+    band_lo = (cfg.terrain.ground_band_m if cfg.terrain.mode == "absolute"
+               else cfg.terrain.obstacle_height_m)
+    foot = terr.height_above_ground[terr.obstacle] < band_lo + 0.15
     surface = surface_offsets(grid, obstacle_pts, counts, sensed,
-                              terr.cells[terr.obstacle] if same else None)
+                              terr.cells[terr.obstacle] if same else None, foot)
     edge_only = tl["edge"] & ~sensed
     surface[edge_only] = tl["edge_offset"][edge_only]
     occ[tl["edge"]] = OBSTACLE
@@ -170,19 +174,27 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
 
 
 def surface_offsets(grid: Grid2D, obstacle_pts: np.ndarray, counts: np.ndarray,
-                    obstacle: np.ndarray, cells: np.ndarray | None = None) -> np.ndarray:
-    """(nx, ny, 2): mean position of each obstacle cell's points, in cells from its centre
-    (where the fused surface lies inside the cell)."""
+                    obstacle: np.ndarray, cells: np.ndarray | None = None,
+                    near_ground: np.ndarray | None = None) -> np.ndarray:
+    """(nx, ny, 2): where the fused surface lies inside each obstacle cell, in cells from its
+    centre: the mean position of its points, of those ``near_ground`` when it has any (the
+    foot of a face is on the footprint's outline; an object's top seen from above is
+    inside it)."""
     ij = grid.cell_of(obstacle_pts[:, :2]) if cells is None else cells
     ok = grid.inside(ij)
     ij = ij[ok]
     n = grid.shape[0] * grid.shape[1]
     lin = ij[:, 0] * grid.shape[1] + ij[:, 1]
-    c = np.maximum(counts.ravel(), 1)
-    off = np.zeros((n, 2), np.float32)
     xy = grid.world_to_cell(obstacle_pts[ok, :2]) - ij
+    w = np.ones(len(lin)) if near_ground is None else near_ground[ok].astype(np.float64)
+    c_low = np.bincount(lin, weights=w, minlength=n)
+    c_all = np.maximum(counts.ravel(), 1).astype(np.float64)
+    use_low = c_low > 0
+    off = np.zeros((n, 2), np.float32)
     for a in range(2):
-        off[:, a] = np.bincount(lin, weights=xy[:, a], minlength=n) / c
+        s_low = np.bincount(lin, weights=xy[:, a] * w, minlength=n)
+        s_all = np.bincount(lin, weights=xy[:, a], minlength=n)
+        off[:, a] = np.where(use_low, s_low / np.maximum(c_low, 1e-12), s_all / c_all)
     off = np.clip(off, -0.5, 0.5).reshape(grid.shape + (2,))
     off[~obstacle] = 0.0
     return off

@@ -76,7 +76,9 @@ def test_esdf_matches_analytic_footprint_distance(garage, garage_map):
     one_cell = cm.resolution_m + 1e-6
     assert np.mean(err <= one_cell) >= 0.95, (np.mean(err <= one_cell), err.max())
     assert err.max() <= 1.25 * one_cell
-    assert np.median(err) < 0.5 * cm.resolution_m
+    # measured to the surface, not to cell centres (before: 3 cm short); the sample also holds
+    # cells whose nearest pillar face was only partly seen, which read long
+    assert np.median(err) <= 0.3 * cm.resolution_m
     # and it is not trivially satisfied: the distances span metres
     assert truth[free].max() > 1.5
 
