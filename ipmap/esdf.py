@@ -242,7 +242,8 @@ def distance_and_nearest(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def signed_distance(obstacle: np.ndarray, spacing_m: float,
                     surface_offset: np.ndarray | None = None,
-                    inside: np.ndarray | None = None, band_cells: float = 4.0) -> np.ndarray:
+                    inside: np.ndarray | None = None, band_cells: float = 4.0,
+                    depth_to_surface: bool = False) -> np.ndarray:
     """Signed distance (metres) in a 2-D or 3-D grid of cubic cells.
 
     ``obstacle``: cells holding surface. ``surface_offset`` (shape + (ndim,)): where in each
@@ -251,7 +252,10 @@ def signed_distance(obstacle: np.ndarray, spacing_m: float,
     a superset of ``obstacle`` (solid interiors). Outside: the distance from the cell centre to
     the nearest surface point (refined over the obstacle cells around the nearest one, within
     ``band_cells`` of the surface). Inside: minus the distance to the nearest cell that is not
-    inside, less half a cell. No obstacle at all gives +inf everywhere.
+    inside, less half a cell; with ``depth_to_surface``, minus the distance to the surface
+    points (half a cell in obstacle cells), which saves the second transform (the 3-D ESDF,
+    where the solid below the ground is most of the inside). No obstacle at all gives +inf
+    everywhere.
     """
     obstacle = np.ascontiguousarray(obstacle, dtype=np.bool_)
     if obstacle.ndim not in (2, 3):
@@ -270,6 +274,10 @@ def signed_distance(obstacle: np.ndarray, spacing_m: float,
     outside = outside.reshape(obstacle.shape)
     sdf = outside
     sdf *= res
+    if depth_to_surface:
+        sdf[inside] *= -1.0
+        sdf[obstacle] = -0.5 * res
+        return sdf
     if inside.all():
         sdf[:] = -np.inf
         return sdf
@@ -328,7 +336,7 @@ def esdf_3d(voxel_coords: np.ndarray | None, voxel_m: float, lo_xyz: np.ndarray,
         occ[v[ok, 0], v[ok, 1], v[ok, 2]] = True
         off = None
     inside = inside_fn(origin, tuple(int(s) for s in shape)) | occ if inside_fn else None
-    sdf = signed_distance(occ, voxel_m, off, inside)
+    sdf = signed_distance(occ, voxel_m, off, inside, depth_to_surface=True)
     return sdf, origin
 
 
