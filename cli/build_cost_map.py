@@ -32,6 +32,10 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
         value = kw.pop(opt)
         if value is not None:
             sections[section][name] = value
+    for opt, name in (("max_step", "max_step_m"), ("max_slope", "max_slope_rad")):
+        value = kw.pop(opt)
+        if value is not None:
+            sections["terrain"][name] = value
     if kw.pop("esdf_3d"):
         sections["map"]["esdf_3d"] = True
     return map_configs(sections, origin)
@@ -60,6 +64,11 @@ def _D(value) -> str:  # noqa: N802 (reads like click's own "[default: ...]" suf
 @click.option("--obstacle-height", type=float,
               help="relative terrain: points higher above ground are obstacles, m."
                    f"{_D(_TER.obstacle_height_m)}")
+@click.option("--max-step", type=float,
+              help="relative terrain: highest step or drop-off driven over, m."
+                   f"{_D(_TER.max_step_m)}")
+@click.option("--max-slope", type=float,
+              help=f"relative terrain: steepest traversable slope, rad.{_D(_TER.max_slope_rad)}")
 @click.option("--clear-distance", type=float,
               help=f"Grid margin around the data, m.{_D(_COST.clear_distance_m)}")
 @click.option("--terrain", type=click.Choice(["absolute", "relative"]),

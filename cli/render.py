@@ -10,7 +10,7 @@ from cli.common import handle_errors, png_output
 
 # The layer names of ipmap.render.LAYERS, written out so that `ipmap --help` need not import
 # OpenCV; tests/test_render.py checks that the two agree.
-LAYER_CHOICES = ("cost", "esdf", "occupancy", "height")
+LAYER_CHOICES = ("cost", "esdf", "occupancy", "height", "slope", "step", "traversable")
 
 
 @click.command("render", short_help="A map or dataset environment as a PNG.")

@@ -142,6 +142,16 @@ def _esdf_marks(cm: CostMap) -> list[tuple[float, str]]:
     return [(0.0, "edge")] + ([(float(r), "radius")] if r else [])
 
 
+def _slope_marks(cm: CostMap) -> list[tuple[float, str]]:
+    v = cm.setting("terrain", "max_slope_rad")
+    return [(float(v), "max slope")] if v else []
+
+
+def _step_marks(cm: CostMap) -> list[tuple[float, str]]:
+    v = cm.setting("terrain", "max_step_m")
+    return [(float(v), "max step")] if v else []
+
+
 @dataclass(frozen=True)
 class LayerStyle:
     """How one layer is coloured.
@@ -177,6 +187,12 @@ LAYER_STYLES: dict[str, LayerStyle] = {
                                                   (OBSTACLE, "obstacle", OBSTACLE_BGR),
                                                   (UNKNOWN, "unknown", UNKNOWN_BGR))),
     "height": LayerStyle("ground_height", "m", cv2.COLORMAP_VIRIDIS, ground_only=True),
+    "slope": LayerStyle("slope", "rad", cv2.COLORMAP_VIRIDIS, range="fixed", limits=(0.0, 0.7),
+                        ground_only=True, marks=_slope_marks),
+    "step": LayerStyle("step", "m", cv2.COLORMAP_VIRIDIS, range="fixed", limits=(0.0, 0.4),
+                       ground_only=True, marks=_step_marks),
+    "traversable": LayerStyle("traversable", classes=((0, "not traversable", OBSTACLE_BGR),
+                                                      (1, "traversable", WHITE))),
 }
 LAYERS = tuple(LAYER_STYLES)
 
