@@ -9,9 +9,7 @@ from typing import TYPE_CHECKING
 import click
 
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
-from ipmap.config import FusionConfig
-from ipmap.cost_models import CostConfig
-from ipmap.terrain import TerrainConfig
+from ipmap.config import CostConfig, FusionConfig, TerrainConfig
 
 if TYPE_CHECKING:
     from ipmap.mapping import MapConfig
@@ -32,10 +30,6 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
         value = kw.pop(opt)
         if value is not None:
             sections[section][name] = value
-    for opt, name in (("max_step", "max_step_m"), ("max_slope", "max_slope_rad")):
-        value = kw.pop(opt)
-        if value is not None:
-            sections["terrain"][name] = value
     if kw.pop("esdf_3d"):
         sections["map"]["esdf_3d"] = True
     return map_configs(sections, origin)

@@ -6,7 +6,7 @@ import dataclasses
 import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +94,88 @@ class FusionConfig:
             raise ConfigError(f"{origin}: need 0 <= min depth < max depth, got "
                               f"{self.min_depth_m}, {self.max_depth_m}")
         check_ranges(self, origin)
+
+
+# The map configs live here, beside the others, so that the command line can show their
+# defaults without importing numpy or scipy.
+@dataclass
+class TerrainConfig:
+    """Obstacle / ground classification."""
+
+    mode: str = "relative"
+    """``relative`` (elevation map, default) or ``absolute`` (iPlanner's rule)."""
+    obstacle_height_m: float = 0.2
+    """relative: points higher than this above local ground are obstacles ..."""
+    robot_height_m: float = 0.7
+    """... up to this height; higher points (ceilings, overhangs) are not obstacles."""
+    ground_quantile: float = 0.1
+    """relative: the low quantile of z in a cell taken as its support elevation."""
+    max_step_m: float = 0.2
+    """relative: largest height difference the robot drives over (between neighbouring
+    cells and within its footprint); larger risers and drop-offs are obstacle edges."""
+    max_slope_rad: float = 0.35
+    """relative: steepest support plane (over the footprint) that is traversable."""
+    footprint_radius_m: float = 0.3
+    """relative: half-width of the square footprint of the slope and step filters."""
+    gap_bridge_m: float = 0.15
+    """relative: unobserved gaps up to this wide do not split the support surface."""
+    dropoff_search_m: float = 2.0
+    """relative: a drop-off is found across up to this much unobserved ground below its lip
+    (which the lip hides from a sensor above it)."""
+    ground_band_m: float = 0.25
+    """absolute: |z| below this is ground, obstacles start above it."""
+    base_height_m: float | None = None
+    """absolute: mean base height h (from odometry when None and known, else robot height)."""
+
+
+@dataclass
+class CostConfig:
+    """Cost layer parameters."""
+
+    model: str = "esdf"
+    """``esdf`` (default, smooth function of the signed distance) or ``iplanner``."""
+    resolution_m: float = 0.05
+    """Cell size of the 2-D grid."""
+    robot_radius_m: float = 0.3
+    """Robot radius r: cost rises steeply for d < r."""
+    clear_distance_m: float = 1.0
+    """Grid extent = data bounds grown by this."""
+    inflation_m: float = 0.5
+    """esdf: cost decays from 1 at d = r to 0 at d = r + inflation."""
+    obstacle_cost: float = 10.0
+    """esdf: cost at an obstacle edge (d = 0); it keeps rising inside obstacles."""
+    unknown_cost: float = 5.0
+    """esdf: cost of unobserved cells."""
+    unknown_blur_m: float = 0.1
+    """esdf: the unknown mask is blurred by this sigma so the cost has no steps."""
+    iplanner_sigma_cells: float = 2.5
+    """iplanner: Gaussian sigma of the free-space and final blurs (cells)."""
+    iplanner_outlier_neighbors: int = 50
+    """iplanner: statistical outlier removal on the obstacle points."""
+    iplanner_outlier_std: float = 2.0
+    """iplanner: the outlier removal's distance threshold, in standard deviations."""
+    min_obstacle_points: int = 1
+    """esdf: points an obstacle cell needs (raise on noisy data)."""
+    untraversable_cost: float = 1.0
+    """esdf, relative terrain: least cost of ground whose slope or step (over the robot's
+    footprint) is beyond the terrain limits; 1 is the cost at the robot radius, where the
+    robot touches an obstacle."""
+
+
+@dataclass
+class MapConfig:
+    """Everything that shapes a cost map."""
+
+    terrain: TerrainConfig = field(default_factory=TerrainConfig)
+    cost: CostConfig = field(default_factory=CostConfig)
+    esdf_3d: bool = False
+    """Also compute the 3-D signed distance over the fused voxel grid."""
+    esdf_3d_voxel_m: float | None = None
+    """3-D ESDF voxel size (default: the 2-D resolution)."""
+    esdf_3d_margin_m: float = 0.5
+    """3-D ESDF volume = cloud bounds grown by this."""
+    frame: str = "world"
+    """Name of the frame the map is expressed in (recorded in map.h5)."""
 
 
 @dataclass

@@ -12,42 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from ipmap.config import CostConfig
 from ipmap.costmap import Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
-
-
-@dataclass
-class CostConfig:
-    """Cost layer parameters."""
-
-    model: str = "esdf"
-    """``esdf`` (default, smooth function of the signed distance) or ``iplanner``."""
-    resolution_m: float = 0.05
-    """Cell size of the 2-D grid."""
-    robot_radius_m: float = 0.3
-    """Robot radius r: cost rises steeply for d < r."""
-    clear_distance_m: float = 1.0
-    """Grid extent = data bounds grown by this."""
-    inflation_m: float = 0.5
-    """esdf: cost decays from 1 at d = r to 0 at d = r + inflation."""
-    obstacle_cost: float = 10.0
-    """esdf: cost at an obstacle edge (d = 0); it keeps rising inside obstacles."""
-    unknown_cost: float = 5.0
-    """esdf: cost of unobserved cells."""
-    unknown_blur_m: float = 0.1
-    """esdf: the unknown mask is blurred by this sigma so the cost has no steps."""
-    iplanner_sigma_cells: float = 2.5
-    """iplanner: Gaussian sigma of the free-space and final blurs (cells)."""
-    iplanner_outlier_neighbors: int = 50
-    """iplanner: statistical outlier removal on the obstacle points."""
-    iplanner_outlier_std: float = 2.0
-    """iplanner: the outlier removal's distance threshold, in standard deviations."""
-    min_obstacle_points: int = 1
-    """esdf: points an obstacle cell needs (raise on noisy data)."""
-    untraversable_cost: float = 1.0
-    """esdf, relative terrain: least cost of ground whose slope or step (over the robot's
-    footprint) is beyond the terrain limits; 1 is the cost at the robot radius, where the
-    robot touches an obstacle."""
 
 
 def esdf_cost(sdf_m: np.ndarray, unknown: np.ndarray, cfg: CostConfig) -> np.ndarray:

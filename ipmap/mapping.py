@@ -9,28 +9,12 @@ import numpy as np
 from scipy import ndimage
 
 from ipmap import __version__
-from ipmap.config import check_ranges, to_dict
-from ipmap.cost_models import CostConfig, esdf_cost, iplanner_cost, iplanner_prepare_obstacles
+from ipmap.config import MapConfig, check_ranges, to_dict
+from ipmap.cost_models import esdf_cost, iplanner_cost, iplanner_prepare_obstacles
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
 from ipmap.esdf import esdf_3d, signed_distance
-from ipmap.terrain import TerrainConfig, classify
-
-
-@dataclass
-class MapConfig:
-    """Everything that shapes a cost map."""
-
-    terrain: TerrainConfig = field(default_factory=TerrainConfig)
-    cost: CostConfig = field(default_factory=CostConfig)
-    esdf_3d: bool = False
-    """Also compute the 3-D signed distance over the fused voxel grid."""
-    esdf_3d_voxel_m: float | None = None
-    """3-D ESDF voxel size (default: the 2-D resolution)."""
-    esdf_3d_margin_m: float = 0.5
-    """3-D ESDF volume = cloud bounds grown by this."""
-    frame: str = "world"
-    """Name of the frame the map is expressed in (recorded in map.h5)."""
+from ipmap.terrain import classify
 
 
 def occupancy_grid(grid: Grid2D, obstacle_pts: np.ndarray, ground_pts: np.ndarray,

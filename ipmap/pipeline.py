@@ -81,6 +81,8 @@ MAP_SHORTHANDS = {
     "cost_model": ("cost", "model"),
     "robot_height": ("terrain", "robot_height_m"),
     "obstacle_height": ("terrain", "obstacle_height_m"),
+    "max_step": ("terrain", "max_step_m"),
+    "max_slope": ("terrain", "max_slope_rad"),
     "terrain": ("terrain", "mode"),
     "voxel_size": ("fusion", "voxel_size_m"),
     "min_depth": ("fusion", "min_depth_m"),

@@ -43,38 +43,9 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import ndimage
 
+from ipmap.config import TerrainConfig
 from ipmap.costmap import Grid2D
 from ipmap.errors import DataError
-
-
-@dataclass
-class TerrainConfig:
-    """Obstacle / ground classification."""
-
-    mode: str = "relative"
-    """``relative`` (elevation map, default) or ``absolute`` (iPlanner's rule)."""
-    obstacle_height_m: float = 0.2
-    """relative: points higher than this above local ground are obstacles ..."""
-    robot_height_m: float = 0.7
-    """... up to this height; higher points (ceilings, overhangs) are not obstacles."""
-    ground_quantile: float = 0.1
-    """relative: the low quantile of z in a cell taken as its support elevation."""
-    max_step_m: float = 0.2
-    """relative: largest height difference the robot drives over (between neighbouring
-    cells and within its footprint); larger risers and drop-offs are obstacle edges."""
-    max_slope_rad: float = 0.35
-    """relative: steepest support plane (over the footprint) that is traversable."""
-    footprint_radius_m: float = 0.3
-    """relative: half-width of the square footprint of the slope and step filters."""
-    gap_bridge_m: float = 0.15
-    """relative: unobserved gaps up to this wide do not split the support surface."""
-    dropoff_search_m: float = 2.0
-    """relative: a drop-off is found across up to this much unobserved ground below its lip
-    (which the lip hides from a sensor above it)."""
-    ground_band_m: float = 0.25
-    """absolute: |z| below this is ground, obstacles start above it."""
-    base_height_m: float | None = None
-    """absolute: mean base height h (from odometry when None and known, else robot height)."""
 
 
 @dataclass

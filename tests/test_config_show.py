@@ -12,11 +12,11 @@ import pytest
 import yaml
 
 from ipmap.config import ExportConfig, apply_overrides
+from ipmap.pipeline import MAP_SHORTHANDS
 from tests.conftest import ROOT, assert_clean_error, run_cli
 
-MAP_OPTIONS = dict(resolution=None, robot_radius=None, robot_height=None, obstacle_height=None,
-                   clear_distance=None, terrain=None, cost_model=None, voxel_size=None,
-                   min_depth=None, max_depth=None, esdf_3d=False)
+# build-cost-map's options, all left unset.
+MAP_OPTIONS = {**dict.fromkeys(MAP_SHORTHANDS), "esdf_3d": False}
 
 
 def _show(which: str) -> str:
