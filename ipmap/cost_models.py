@@ -1,7 +1,6 @@
 """Cost models: iPlanner's exact recipe, and a smooth ESDF-based cost.
 
-``iplanner`` (FORMATS.md section 2, steps 1-6) reproduces the map iPlanner's data generation
-builds. ``esdf`` is a documented function of the signed distance d to the nearest obstacle
+``iplanner`` reproduces the map iPlanner's data generation builds (see :func:`iplanner_cost`). ``esdf`` is a documented function of the signed distance d to the nearest obstacle
 edge and the robot radius r (see :func:`esdf_cost`).
 """
 
@@ -76,7 +75,9 @@ def iplanner_prepare_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.
 
 def iplanner_cost(obstacle_pts: np.ndarray, free_pts: np.ndarray, cfg: CostConfig,
                   prepared: bool = False) -> IPlannerMap:
-    """iPlanner's cost recipe (steps 1-6 of FORMATS.md section 2)."""
+    """iPlanner's cost recipe: obstacle voxel downsampling and statistical outlier removal, a
+    grid from the obstacle bounds, Gaussian inflation by the robot radius, the blurred
+    free-space grid, the EDT, a final blur and ln(x + 1.00001)."""
     if len(obstacle_pts) == 0:
         raise DataError("no obstacle points: iPlanner's map is defined by the obstacles' bounds")
     obs = obstacle_pts if prepared else iplanner_prepare_obstacles(obstacle_pts, cfg)
