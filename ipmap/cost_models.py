@@ -1,6 +1,7 @@
 """Cost models: iPlanner's exact recipe, and a smooth ESDF-based cost.
 
-``iplanner`` reproduces the map iPlanner's data generation builds (see :func:`iplanner_cost`). ``esdf`` is a documented function of the signed distance d to the nearest obstacle
+``iplanner`` reproduces the map iPlanner's data generation builds (see :func:`iplanner_cost`).
+``esdf`` is a documented function of the signed distance d to the nearest obstacle
 edge and the robot radius r (see :func:`esdf_cost`).
 """
 

@@ -13,7 +13,7 @@ from ipmap.cost_models import CostConfig, iplanner_cost
 
 def straightforward_recipe(obstacle_pts, free_pts, voxel=0.05, radius=0.3, clear=1.0,
                            sigma=2.5):
-    """FORMATS.md section 2, written out step by step with plain loops."""
+    """iPlanner's data-generation recipe, written out step by step with plain loops."""
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(obstacle_pts))
     pcd = pcd.voxel_down_sample(voxel)
     pcd, _ = pcd.remove_statistical_outlier(nb_neighbors=50, std_ratio=2.0)
