@@ -403,3 +403,19 @@ def test_the_planner_sees_what_it_was_trained_on(runs, demo_scene):
         assert d.shape == ref.shape == tuple(tcfg.image_size)
         # Ray-casting edges may flip a pixel between two surfaces.
         assert (np.abs(d - ref) <= 0.0015).mean() > 0.98
+
+
+def test_episode_figures_draw_world_points_where_the_map_shows_them():
+    """The figures' world -> pixel mapping agrees with the rendered map (margins included)."""
+    from ipmap.costmap import FREE, OBSTACLE, CostMap, Grid2D
+    from ipmap.render import OBSTACLE_BGR
+    from ipmap.train.evaluate import _map_view
+
+    occ = np.full((80, 60), FREE, np.int8)
+    occ[50:53, 10:13] = OBSTACLE
+    cm = CostMap(Grid2D(np.array([-2.0, 1.0]), 0.1, occ.shape), {"occupancy": occ})
+    img, px = _map_view(cm, 700, 400)
+    u, v = px(np.array([-2.0 + 51 * 0.1, 1.0 + 11 * 0.1]))
+    assert tuple(int(c) for c in img[v, u]) == tuple(OBSTACLE_BGR)
+    u, v = px(np.array([-2.0 + 20 * 0.1, 1.0 + 40 * 0.1]))
+    assert tuple(int(c) for c in img[v, u]) != tuple(OBSTACLE_BGR)

@@ -431,18 +431,16 @@ def totals(rows: list[dict]) -> dict:
 
 # pictures --------------------------------------------------------------------------------
 def _map_view(cm, max_px: int, min_px: int):
-    """The occupancy picture of ``cm`` (render_layer) and world xy -> its pixels."""
-    from ipmap.render import View, render_layer
+    """The occupancy picture of ``cm`` (render_layer) and world xy -> its pixels: the same
+    cell scale as render_layer, offset by its margins (title line above, ticks at the left)."""
+    from ipmap.render import LEFT_PX, TITLE_PX, View, cell_scale, render_layer
 
     img = render_layer(cm, "occupancy", max_px=max_px, min_px=min_px)
-    nx, ny = cm.grid.shape
-    scale = max(1, int(math.ceil(min_px / max(nx, ny))))
-    big = max(nx, ny) * scale
-    f = max_px / big if big > max_px else 1.0
-    view = View(cm, scale)
+    view = View(cm, cell_scale(cm.grid.shape, max_px, min_px))
+    offset = np.array([LEFT_PX, TITLE_PX], np.float64)
 
     def px(xy: np.ndarray) -> np.ndarray:
-        return np.round(view.px(np.asarray(xy)[..., :2]) * f).astype(np.int32)
+        return np.round(view.px(np.asarray(xy)[..., :2]) + offset).astype(np.int32)
 
     return img, px
 
