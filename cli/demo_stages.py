@@ -18,8 +18,9 @@ TRAIN_EXPORT = ExportConfig(env_name="garage", goals="costmap", goal_distance_m=
 
 
 def run_later_stages(output: Path, scene_dir: Path) -> None:
+    # The demo's folders are its own: a second run replaces them (only what ipmap wrote).
     summary = build_map(scene_dir, output / "map", iplanner_out=output / "iplanner_env",
-                        progress_factory=progress)
+                        progress_factory=progress, overwrite=True)
     summary.pop("fusion", None)
     echo_summary(f"cost map: {output / 'map'} (preview.png shows every layer); "
                  f"iPlanner TrainingData folder: {output / 'iplanner_env'}", summary)

@@ -10,6 +10,9 @@ def test_demo_runs_end_to_end(tmp_path):
     assert r.exit_code == 0, r.output
     assert (tmp_path / "d" / "cloud.ply").is_file()
     assert (tmp_path / "d" / "scene" / "depth" / "11.png").is_file()
+    # A second run into its own folder replaces its own outputs (make demo twice works).
+    r = run_cli("demo", "-o", tmp_path / "d", "--frames", "12")
+    assert r.exit_code == 0, r.output
 
 
 def test_info_json_for_source(demo_scene):
