@@ -419,3 +419,11 @@ def test_episode_figures_draw_world_points_where_the_map_shows_them():
     assert tuple(int(c) for c in img[v, u]) == tuple(OBSTACLE_BGR)
     u, v = px(np.array([-2.0 + 20 * 0.1, 1.0 + 40 * 0.1]))
     assert tuple(int(c) for c in img[v, u]) != tuple(OBSTACLE_BGR)
+
+
+def test_the_example_box_world_loads():
+    from ipmap.world import load_world
+
+    w = load_world(Path(__file__).resolve().parents[1] / "examples" / "boxes.json")
+    assert w.floor_z_m == 0.0
+    assert 0.02 < float(np.mean(w.blocked)) < 0.5  # the four boxes above the floor slab
