@@ -22,13 +22,21 @@ from cli.common import (
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
               help="Output PLY file.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @source_options
 @fusion_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors
-def fuse_cmd(source, output, as_json, **kw):
+def fuse_cmd(source, output, overwrite, as_json, **kw):
     """Fuse depth frames of SOURCE into a world point cloud (one point per voxel)."""
+    from ipmap.errors import ConfigError
     from ipmap.pipeline import fuse_source
+
+    # Checked before any work: a cloud that a map was built from is not silently replaced.
+    if output.is_dir():
+        raise ConfigError(f"{output}: is a folder; give the PLY file to write")
+    if (output.exists() or output.is_symlink()) and not overwrite:
+        raise ConfigError(f"{output}: already exists (use --overwrite to replace it)")
 
     src_cfg = source_config(kw)
     fus_cfg = fusion_config(kw)

@@ -8,7 +8,7 @@ from ipmap.fusion import FrameIntegrator, fuse, pack_keys, read_ply, unpack_keys
 from ipmap.pipeline import fuse_source
 from ipmap.sources import open_source
 from ipmap.synth import load_scene_spec
-from tests.conftest import run_cli, shared
+from tests.conftest import assert_clean_error, run_cli, shared
 
 
 def naive_voxels(seq, cfg):
@@ -182,6 +182,13 @@ def test_fuse_cli_writes_ply_and_sidecar(demo_scene, tmp_path):
     meta = json.loads((tmp_path / "cloud.ply.json").read_text())
     assert meta["fusion_config"]["voxel_size_m"] == 0.1
     assert meta["ipmap_version"]
+    # An existing cloud is replaced only when asked.
+    before = out.read_bytes()
+    again = ("fuse", demo_scene, "-o", out, "--max-frames", "2", "--voxel-size", "0.1")
+    assert_clean_error(run_cli(*again), str(out), "--overwrite")
+    assert out.read_bytes() == before
+    assert run_cli(*again, "--overwrite").exit_code == 0
+    assert out.read_bytes() != before
 
 
 def test_tsdf_mode_surface(demo_scene, tmp_path):
