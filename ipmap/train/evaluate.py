@@ -462,7 +462,7 @@ def _draw_paths(img, px, ep: Episode, driven: dict, thick: int = 2) -> None:
 
 
 def _key(img: np.ndarray) -> np.ndarray:
-    """A bar naming the planners' colours."""
+    """A bar naming the planners' colours and the markers of :func:`_draw_paths`."""
     from ipmap.render import FONT
 
     bar = np.full((28, img.shape[1], 3), 255, np.uint8)
@@ -471,6 +471,14 @@ def _key(img: np.ndarray) -> np.ndarray:
         cv2.line(bar, (x, 14), (x + 24, 14), col, 3)
         cv2.putText(bar, name, (x + 30, 19), FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
         x += 40 + 11 * len(name)
+    marks = (("start", lambda c: cv2.circle(bar, c, 5, (0, 200, 0), -1)),
+             ("goal", lambda c: cv2.drawMarker(bar, c, (0, 0, 230), cv2.MARKER_CROSS, 14, 2)),
+             ("collision / left floor",
+              lambda c: cv2.drawMarker(bar, c, (60, 60, 60), cv2.MARKER_TILTED_CROSS, 12, 2)))
+    for name, draw in marks:
+        draw((x + 7, 14))
+        cv2.putText(bar, name, (x + 18, 19), FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        x += 30 + 10 * len(name)
     return np.vstack([img, bar])
 
 

@@ -11,6 +11,7 @@ import torch
 
 from ipmap.render import (
     LEGEND_PX,
+    PATH_BGR,
     TITLE_PX,
     LayerStyle,
     LinearNorm,
@@ -52,20 +53,19 @@ def _depth_panel(depth_m: np.ndarray, path_world: np.ndarray, T_world_cam: np.nd
         v = camera.fy * p[front, 1] / p[front, 2] + camera.cy
         pts = np.round(np.stack([u, v], 1)).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(img, [pts], False, (255, 255, 255), 3, cv2.LINE_AA)
-        cv2.polylines(img, [pts], False, (0, 0, 255), 1, cv2.LINE_AA)
+        cv2.polylines(img, [pts], False, PATH_BGR, 1, cv2.LINE_AA)
     img = _fit(img, MAP_PX)
     out = np.full((height, img.shape[1] + LEGEND_PX, 3), 255, np.uint8)
     out[TITLE_PX:TITLE_PX + img.shape[0], :img.shape[1]] = img
     out[TITLE_PX:, img.shape[1]:] = legend(height - TITLE_PX, sc, "depth", north=False)
-    titled_line(out, "depth image, predicted path (red)")
+    titled_line(out, "depth image, predicted path (blue, as on the map)")
     return out
 
 
 def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, height: int,
                scale: int = 6) -> np.ndarray:
     """The bird's-eye input as the network sees it (points per cell, all height bands, in
-    grey; the goal line in blue) with the predicted path (red); forward is up, left is
-    left."""
+    grey; the goal line in blue) with the predicted path (red); forward is up, left is left."""
     h, w = grid.shape
     occ = np.log1p(np.expm1(bev[:-1]).sum(0))
     grey = (255 * occ / max(float(occ.max()), 1e-6)).astype(np.uint8)
@@ -79,7 +79,7 @@ def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, height: int,
     img = _fit(img, MAP_PX)
     out = np.full((height, img.shape[1] + 10, 3), 255, np.uint8)
     out[TITLE_PX:TITLE_PX + img.shape[0], :img.shape[1]] = img
-    titled_line(out, f"bird's-eye input, {grid.cell_m:g} m cells, forward up")
+    titled_line(out, f"bird's-eye input, {grid.cell_m:g} m cells, forward up, path red")
     return out
 
 
