@@ -435,7 +435,10 @@ def _map_view(cm, max_px: int, min_px: int):
     cell scale as render_layer, offset by its margins (title line above, ticks at the left)."""
     from ipmap.render import LEFT_PX, TITLE_PX, View, cell_scale, render_layer
 
-    img = render_layer(cm, "occupancy", max_px=max_px, min_px=min_px)
+    ex, ey = cm.grid.extent_m
+    title = (f"the world's free space at the robot's height | {cm.resolution_m:g} m cells | "
+             f"{ex:.1f} x {ey:.1f} m")
+    img = render_layer(cm, "occupancy", max_px=max_px, min_px=min_px, title=title)
     view = View(cm, cell_scale(cm.grid.shape, max_px, min_px))
     offset = np.array([LEFT_PX, TITLE_PX], np.float64)
 
@@ -462,24 +465,31 @@ def _draw_paths(img, px, ep: Episode, driven: dict, thick: int = 2) -> None:
 
 
 def _key(img: np.ndarray) -> np.ndarray:
-    """A bar naming the planners' colours and the markers of :func:`_draw_paths`."""
+    """Bars naming the planners' colours and the markers of :func:`_draw_paths`, wrapped to
+    the image's width."""
     from ipmap.render import FONT
 
-    bar = np.full((28, img.shape[1], 3), 255, np.uint8)
-    x = 8
-    for name, col in (*COLOURS.items(), ("shortest", SHORTEST_COLOUR)):
-        cv2.line(bar, (x, 14), (x + 24, 14), col, 3)
-        cv2.putText(bar, name, (x + 30, 19), FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-        x += 40 + 11 * len(name)
-    marks = (("start", lambda c: cv2.circle(bar, c, 5, (0, 200, 0), -1)),
-             ("goal", lambda c: cv2.drawMarker(bar, c, (0, 0, 230), cv2.MARKER_CROSS, 14, 2)),
-             ("collision / left floor",
-              lambda c: cv2.drawMarker(bar, c, (60, 60, 60), cv2.MARKER_TILTED_CROSS, 12, 2)))
-    for name, draw in marks:
-        draw((x + 7, 14))
-        cv2.putText(bar, name, (x + 18, 19), FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-        x += 30 + 10 * len(name)
-    return np.vstack([img, bar])
+    def line(col):
+        return lambda b, x: cv2.line(b, (x, 14), (x + 24, 14), col, 3)
+
+    items = [(name, line(col), 30) for name, col in (*COLOURS.items(),
+                                                      ("shortest", SHORTEST_COLOUR))]
+    items += [("start", lambda b, x: cv2.circle(b, (x + 7, 14), 5, (0, 200, 0), -1), 18),
+              ("goal", lambda b, x: cv2.drawMarker(b, (x + 7, 14), (0, 0, 230),
+                                                   cv2.MARKER_CROSS, 14, 2), 18),
+              ("collision / left floor",
+               lambda b, x: cv2.drawMarker(b, (x + 7, 14), (60, 60, 60),
+                                           cv2.MARKER_TILTED_CROSS, 12, 2), 18)]
+    rows, bar, x = [], np.full((28, img.shape[1], 3), 255, np.uint8), 8
+    for name, draw, text_dx in items:
+        w = text_dx + cv2.getTextSize(name, FONT, 0.5, 1)[0][0] + 16
+        if x + w > img.shape[1] and x > 8:
+            rows.append(bar)
+            bar, x = np.full((28, img.shape[1], 3), 255, np.uint8), 8
+        draw(bar, x)
+        cv2.putText(bar, name, (x + text_dx, 19), FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        x += w
+    return np.vstack([img, *rows, bar])
 
 
 def overview(world: World, cm, episodes: list[Episode], outcomes: dict) -> np.ndarray:
@@ -520,7 +530,7 @@ def episode_figure(cm, ep: Episode, outs: dict, tp: TrainedPlanner) -> np.ndarra
     sub = _crop(cm, pts.min(0) - 2.0, pts.max(0) + 2.0)
     m, px = _map_view(sub, 480, 480)
     _draw_paths(m, px, ep, outs)
-    text = "; ".join(f"{n} {o.result} {o.path_length_m:.1f} m in {o.steps}" for n, o in
+    text = "; ".join(f"{n} {o.result} {o.path_length_m:.1f} m in {o.steps} steps" for n, o in
                      outs.items())
     rows = [titled(_key(m), f"episode {ep.index}: shortest {ep.shortest_length_m:.1f} m; "
                             f"{text}")]
