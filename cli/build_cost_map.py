@@ -87,7 +87,7 @@ def _D(value) -> str:  # noqa: N802 (reads like click's own "[default: ...]" suf
 @handle_errors
 def build_cost_map_cmd(source, output, config_file, iplanner_out, name, overwrite, as_json,
                        **kw):
-    """Build the cost map of SOURCE (a recording or a fused .ply) into OUTPUT."""
+    """Build the cost map of SOURCE (a recording or a fused .ply) into the folder given by -o."""
     from ipmap.pipeline import build_map
 
     map_cfg, fus_cfg = map_config_from(config_file, kw)

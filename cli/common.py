@@ -181,6 +181,11 @@ def handle_errors(f: Callable) -> Callable:
         except IpmapError as exc:
             click.echo(f"error: {user_message(exc)}", err=True)
             sys.exit(2)
+        except BrokenPipeError:
+            # The reader went away (`ipmap ... | head`): nothing to report. Point stdout at
+            # /dev/null so that the interpreter's final flush does not fail again.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            sys.exit(1)
         except OSError as exc:
             click.echo(f"error: {_os_message(exc, kwargs)}", err=True)
             if _hdf5_cannot_close(exc):

@@ -120,7 +120,8 @@ SHOW = {"map": map_yaml, "export": export_yaml, "train": train_yaml}
 @click.group("config", short_help="Every setting with its default, as a config file.")
 def config_cmd() -> None:
     """Settings files: 'ipmap config show [map|export|train]' prints every setting with its
-    default and meaning, in the form --config FILE reads."""
+    default and meaning (map and export in the form their --config FILE reads; train for
+    reference, as its options)."""
 
 
 @config_cmd.command("show", short_help="Print the default settings as commented YAML.")

@@ -71,7 +71,8 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
 def export_dataset_cmd(source, map_dir, output, config_file, env_name, shard_frames, compression,
                        goals, goals_per_frame, goal_distance, goal_max_bearing, val_fraction,
                        split_by, segment_frames, seed, image_size, fmt, overwrite, as_json, **kw):
-    """Export SOURCE with its cost map as one environment of the training set OUTPUT."""
+    """Export SOURCE with its cost map (--map) as one environment of the training set given
+    by -o."""
     from ipmap.config import ExportConfig
     from ipmap.dataset import export_dataset
 

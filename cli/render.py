@@ -20,7 +20,8 @@ LAYER_CHOICES = ("cost", "esdf", "occupancy", "height", "slope", "step", "traver
               default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
 @click.option("--max-px", type=click.IntRange(64, 20000), default=1400, show_default=True,
-              help="Largest image side, pixels (single layers; the map is scaled to fit).")
+              help="Largest side of the map area, pixels (single layers; the title, ticks and "
+                   "colour bar are added around it; small maps are enlarged to 500 px).")
 @click.option("--env", "env_name", help="Dataset: the environment to draw (with its trajectory "
                                         "and a sample of start/goal pairs).")
 @click.option("--pairs", "n_pairs", type=click.IntRange(min=0), default=40, show_default=True,
