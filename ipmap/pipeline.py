@@ -169,9 +169,11 @@ def _cached_cloud(cloud: Path, side: Path, fingerprint: str) -> bool:
 
 
 def check_map_folder(out_dir: Path) -> None:
-    """A map is written into a new or empty folder or one ipmap made; never into another
-    folder, where ``map.h5`` or ``cloud.ply`` could be the user's."""
-    from ipmap.atomic import OWNER_FILE, is_empty, refuse_link
+    """A map is written into a new or empty folder or a map folder ipmap made: one whose
+    owner record is a map's and lists every map file now in it. Never into another folder,
+    where ``map.h5`` or ``cloud.ply`` could be the user's, nor into a dataset or another
+    ipmap tool's folder."""
+    from ipmap.atomic import is_empty, read_owner, refuse_link
     from ipmap.errors import InputError
 
     out_dir = Path(out_dir)
@@ -180,10 +182,34 @@ def check_map_folder(out_dir: Path) -> None:
         return
     if not out_dir.is_dir():
         raise InputError(f"{out_dir}: exists and is not a folder")
-    if not is_empty(out_dir) and not any((out_dir / n).is_file()
-                                         for n in (OWNER_FILE, "map.h5", "cloud.ply.json")):
-        raise InputError(f"{out_dir}: exists and is not an ipmap map folder; choose a new or "
-                         f"empty folder")
+    if is_empty(out_dir):
+        return
+    record = read_owner(out_dir)
+    if record is not None and record.get("kind") != "map":
+        raise InputError(f"{out_dir}: exists and is not an ipmap map folder (it is an ipmap "
+                         f"{record.get('kind')} folder); choose a new or empty folder")
+    listed = record.get("files") if record is not None else None
+    listed = set(listed) if isinstance(listed, list) else set()
+    mine = [n for n in MAP_FILES
+            if ((out_dir / n).exists() or (out_dir / n).is_symlink()) and n not in listed]
+    if record is None or mine:
+        what = f" ({mine[0]!r} is not ipmap's)" if record is not None else ""
+        raise InputError(f"{out_dir}: exists and is not an ipmap map folder{what}; choose a "
+                         f"new or empty folder")
+
+
+def _remove_own_files(out_dir: Path) -> None:
+    """Undo a failed build in a folder it created: its map files, owner record and
+    temporary files (this process's), nothing else."""
+    import os
+
+    from ipmap.atomic import OWNER_FILE, leftover_of, remove_tree
+
+    for p in out_dir.iterdir():
+        info = leftover_of(p.name)
+        if p.name in (*MAP_FILES, OWNER_FILE) or (info is not None
+                                                  and info[2] == os.getpid()):
+            remove_tree(p)
 
 
 def _nested(a: Path, b: Path) -> bool:
@@ -204,13 +230,9 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     """
     import time
 
-    import numpy as np
-
-    from ipmap.atomic import add_owned, check_replaceable, temp_path
+    from ipmap.atomic import DirLock, check_replaceable
     from ipmap.errors import ConfigError
-    from ipmap.fusion import read_ply
-    from ipmap.mapping import MapConfig, build_cost_map
-    from ipmap.render import render_panel, write_png
+    from ipmap.mapping import MapConfig
 
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
@@ -224,6 +246,31 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
             raise ConfigError(f"--iplanner-out {iplanner_out}: must be a folder of its own, "
                               f"outside the map folder {out_dir}")
         check_replaceable(iplanner_out, overwrite)
+    created = not out_dir.exists()
+    # One writer at a time: two runs into one folder would mix their map and cloud.
+    with DirLock(out_dir, "map folder"):
+        check_map_folder(out_dir)  # again, now that no other run can change it
+        try:
+            return _build_map_locked(source, out_dir, src_cfg, fus_cfg, map_cfg,
+                                     iplanner_out, name, progress_factory, t0)
+        except BaseException:
+            if created:  # leave no half-built map (and no unowned files) behind
+                _remove_own_files(out_dir)
+            raise
+
+
+def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map_cfg,
+                      iplanner_out, name: str, progress_factory, t0: float) -> dict:
+    import time
+
+    import numpy as np
+
+    from ipmap.atomic import add_owned, temp_path
+    from ipmap.errors import ConfigError
+    from ipmap.fusion import read_ply
+    from ipmap.mapping import build_cost_map
+    from ipmap.render import render_panel, write_png
+
     cloud_path = out_dir / "cloud.ply"
     side = cloud_path.with_suffix(".ply.json")
     seq = None

@@ -474,3 +474,108 @@ def test_a_worker_exits_when_its_coordinator_dies():
         assert ready and os.read(r, 1) == b"", "the worker outlived its coordinator"
     finally:
         os.close(r)
+
+
+# -- map folders: only ipmap's own, one writer, nothing half-built left ------------------------
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
+            if p.is_file()}
+
+
+def test_a_users_map_h5_and_cloud_are_never_overwritten(scene_map, tmp_path):
+    user = tmp_path / "U"
+    user.mkdir()
+    for name, text in (("map.h5", "mine"), ("cloud.ply", "mine"), ("thesis.tex", "t")):
+        (user / name).write_text(text)
+    before = _tree(user)
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", user)
+    assert_clean_error(r, str(user), "not an ipmap map folder")
+    assert _tree(user) == before
+    # An owner record that does not list the user's file is not enough.
+    from ipmap.atomic import write_owner
+
+    write_owner(user, "map", ["preview.png"])
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", user)
+    assert_clean_error(r, str(user), "not an ipmap map folder", "map.h5")
+    assert (user / "map.h5").read_text() == "mine" and (user / "cloud.ply").read_text() == "mine"
+    # A map folder this version wrote is rewritten in place.
+    mine = _copy(scene_map, tmp_path, "m")
+    (mine / "notes.txt").write_text("kept")
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", mine)
+    assert r.exit_code == 0, r.output
+    assert (mine / "notes.txt").read_text() == "kept"
+
+
+def test_a_failed_environment_keeps_its_previous_copy_in_the_dataset(demo_scene, tmp_path):
+    path = tmp_path / "p" / "project.yaml"
+    path.parent.mkdir()
+    path.write_text(yaml.safe_dump({
+        "defaults": {"resolution": 0.1, "export": EXPORT},
+        "environments": [{"name": n, "input": str(demo_scene)} for n in ("a", "b")]}))
+    r = run_cli("build", path, "--backend", "inline")
+    assert r.exit_code == 0, r.output
+    ds = path.parent / "build" / "dataset"
+    old = json.loads((ds / "manifest.json").read_text())["environments"][0]
+    old_a = _tree(ds / "envs" / "a")
+    (path.parent / "build" / "maps" / "a" / "notes.txt").write_text("mine")  # a now fails
+    r = run_cli("build", path, "--force", "--backend", "inline")
+    assert r.exit_code == 1, r.output
+    report = json.loads((path.parent / "build" / "build-report.json").read_text())
+    assert [e["status"] for e in report["environments"]] == ["failed", "built"]
+    manifest = json.loads((ds / "manifest.json").read_text())
+    assert [e["name"] for e in manifest["environments"]] == ["a", "b"]
+    assert manifest["environments"][0] == old
+    assert _tree(ds / "envs" / "a") == old_a
+    assert validate(ds)[0] == []
+
+
+def test_a_second_map_writer_is_refused(scene_map, tmp_path):
+    m = _copy(scene_map, tmp_path, "m9")
+    before = _tree(m)
+    ours, theirs = mp.get_context("fork").Pipe()
+    holder = mp.get_context("fork").Process(target=_hold_lock, args=(m, theirs))
+    holder.start()
+    theirs.close()
+    try:
+        assert ours.poll(60) and ours.recv() == "locked"
+        r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", m, "--resolution", "0.2")
+        assert_clean_error(r, str(m), f"in use by pid {holder.pid}")
+        assert {k: v for k, v in _tree(m).items() if k != ".ipmap.lock"} == before
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.join()
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", m, "--resolution", "0.2")
+    assert r.exit_code == 0, r.output
+    assert not (m / ".ipmap.lock").exists()
+
+
+def test_a_dataset_is_never_taken_for_a_map_or_run_folder(scene_map, dataset, tmp_path):
+    ds = _copy(dataset, tmp_path)
+    before = _tree(ds)
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", ds)
+    assert_clean_error(r, str(ds), "not an ipmap map folder", "dataset")
+    assert _tree(ds) == before
+    pytest.importorskip("torch")
+    args = ("--image-size", "32x48", "--encoder-width", "8", "--batch-size", "4",
+            "--workers", "0", "--max-steps", "1", "--epochs", "1")
+    r = run_cli("train", ds, "-o", ds, "--overwrite", *args)
+    assert_clean_error(r, str(ds), "dataset")
+    assert _tree(ds) == before
+    m = _copy(scene_map, tmp_path, "m")
+    assert_clean_error(run_cli("train", ds, "-o", m, *args), str(m), "map")
+
+
+def test_a_map_build_failing_late_leaves_no_new_folder(scene_map, tmp_path, monkeypatch):
+    import ipmap.render
+    from ipmap.pipeline import build_map
+
+    def full(*_a, **_k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ipmap.render, "write_png", full)
+    out = tmp_path / "new" / "m"
+    with pytest.raises(OSError, match="No space"):
+        build_map(scene_map / "cloud.ply", out)
+    assert not out.exists()
+    assert sorted(os.listdir(tmp_path / "new")) == []

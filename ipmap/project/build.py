@@ -5,8 +5,7 @@ writer of the dataset's manifest: workers write their environment's folder under
 ``<dataset>/.staging/``; once all are done the new folders are swapped into ``envs/`` by
 rename and the manifest is written once, atomically, before any old copy is deleted. The
 maps folder and the dataset are locked for the whole build. Environments that failed are
-left out of the dataset (their inputs changed and the new ones are unusable); the report
-says why.
+not exported again: the dataset keeps their previous copy, if any; the report says why.
 """
 
 from __future__ import annotations
@@ -204,6 +203,10 @@ def _build_locked(project: Project, jobs: int, only: list[str] | None, backend: 
         for spec in project.environments:
             r = results.get(spec.name)
             if r is not None and r.status == FAILED:
+                # Its previous export stays, as its previous map folder does: a failed
+                # rebuild never costs the dataset an environment it had.
+                if spec.name in previous:
+                    entries.append(previous[spec.name])
                 continue
             if r is not None and r.entry is not None:
                 entries.append(r.entry)

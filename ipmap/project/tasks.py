@@ -129,7 +129,7 @@ def _map_complete(map_dir: Path) -> bool:
 def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
     """Build into a temporary folder and rename it over the old map only when complete, so
     a failed build leaves the previous map (and its stamp) as they were."""
-    from ipmap.atomic import AtomicFolder
+    from ipmap.atomic import AtomicFolder, add_owned
     from ipmap.iplanner_io import write_text_atomic
     from ipmap.pipeline import MAP_FILES, build_map
 
@@ -143,6 +143,8 @@ def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
                     os.link(old, tmp / name)
                 except OSError:
                     shutil.copyfile(old, tmp / name)
+        # build_map writes only into a map folder ipmap owns: these copies are ipmap's.
+        add_owned(tmp, "map", [n for n in ("cloud.ply", "cloud.ply.json") if (tmp / n).exists()])
         summary = build_map(spec.source_arg, tmp, spec.source, spec.fusion, spec.map,
                             progress_factory=progress_factory)
         summary["map"] = str(task.map_dir / "map.h5")

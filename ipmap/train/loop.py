@@ -306,10 +306,26 @@ RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 _PREVIEW = re.compile(r"^epoch_\d{3,}\.png$")
 
 
+def _check_not_other_output(run_dir: Path) -> None:
+    """A run never goes into a dataset or a folder another ipmap command owns (a map, an
+    iPlanner folder): its files would be mixed with theirs, and --overwrite delete them."""
+    from ipmap.atomic import read_owner
+    from ipmap.dataset.writer import is_dataset
+
+    if not run_dir.is_dir():
+        return
+    record = read_owner(run_dir)
+    kind = "dataset" if is_dataset(run_dir) else (record or {}).get("kind")
+    if record is not None or kind is not None:
+        raise ConfigError(f"{run_dir}: is an ipmap {kind or 'output'} folder; write the "
+                          f"training run into a folder of its own")
+
+
 def _claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """Refuse to train over an existing run unless it is resumed or ``overwrite`` is given;
     then remove only the old run's own files (a new run must not inherit its best.pt or
     previews), never anything else, never through a link."""
+    _check_not_other_output(run_dir)
     previews = run_dir / "previews"
     old = [run_dir / n for n in RUN_FILES if (run_dir / n).exists()]
     if previews.is_dir() and not previews.is_symlink():
