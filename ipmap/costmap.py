@@ -26,6 +26,10 @@ LAYER_UNITS = {"occupancy": "-1 unknown, 0 free, 1 obstacle", "esdf": "m", "grou
 SCHEMA_VERSION = 1
 #: Grids over this many bytes (all layers) are refused rather than allocated.
 MAX_GRID_BYTES = 2 * 1024**3
+#: Cell sizes and coordinates a map may have: finer than 0.1 mm or coarser than 100 m is no
+#: robot's map, and coordinates beyond 10 000 km overflow the renderers' pixel arithmetic.
+MIN_RESOLUTION_M, MAX_RESOLUTION_M = 1e-4, 100.0
+MAX_COORD_M = 1e7
 
 
 def column_bounds(points: np.ndarray, columns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -296,19 +300,35 @@ def _layer(d, where: str, name: str, shape: tuple | None, ndim: int) -> np.ndarr
 
 
 def _read_checked(f, where: str) -> CostMap:
+    from ipmap.dataset.schema import check_hdf5_links
+
     fmt = f.attrs.get("format")
     if isinstance(fmt, bytes):
         fmt = fmt.decode(errors="replace")
     if fmt != "ipmap.costmap":
         raise InputError(f"{where}: not an ipmap cost map")
+    version = f.attrs.get("schema_version")
+    if not (np.asarray(version).dtype.kind in "iu" and np.asarray(version).shape == ()
+            and int(version) == SCHEMA_VERSION):
+        raise _bad(where, "schema_version", f"must be {SCHEMA_VERSION} (the version this ipmap "
+                   f"reads and writes)", version)
+    check_hdf5_links(f, where)
     origin = _attr_array(f, "origin_xy", where, 2).astype(np.float64)
+    if not (np.abs(origin) < MAX_COORD_M).all():
+        raise _bad(where, "origin_xy", f"must lie within {MAX_COORD_M:g} m of 0", origin)
     res = float(_attr_array(f, "resolution_m", where, None).reshape(()))
     if not res > 0:
         raise _bad(where, "resolution_m", "must be positive", res)
+    if not MIN_RESOLUTION_M < res <= MAX_RESOLUTION_M:
+        raise _bad(where, "resolution_m", f"must be in ({MIN_RESOLUTION_M:g}, "
+                   f"{MAX_RESOLUTION_M:g}] m", res)
     shape_a = _attr_array(f, "shape", where, 2, kind="i")
     shape = (int(shape_a[0]), int(shape_a[1]))
     if min(shape) < 1:
         raise _bad(where, "shape", "must be two positive cell counts", shape)
+    if not (np.abs(origin) + np.asarray(shape, dtype=np.float64) * res < MAX_COORD_M).all():
+        raise _bad(where, "shape", f"times resolution_m reaches beyond {MAX_COORD_M:g} m",
+                   shape)
     frame = f.attrs.get("frame", "world")
     if isinstance(frame, bytes):
         frame = frame.decode(errors="replace")
@@ -335,6 +355,14 @@ def _read_checked(f, where: str) -> CostMap:
     for name in FINITE_LAYERS:
         if not np.isfinite(layers[name]).all():
             raise _bad(where, f"layers/{name}", "has non-finite values")
+    if layers["cost"].size and layers["cost"].min() < 0:
+        raise _bad(where, "layers/cost", "has negative values", float(layers["cost"].min()))
+    occ = layers["occupancy"]
+    if occ.dtype.kind not in "iu":
+        raise _bad(where, "layers/occupancy", f"has dtype {occ.dtype}, not integer codes")
+    if not np.isin(occ, (UNKNOWN, FREE, OBSTACLE)).all():
+        bad = occ[~np.isin(occ, (UNKNOWN, FREE, OBSTACLE))].flat[0]
+        raise _bad(where, "layers/occupancy", "has values other than -1, 0, 1", int(bad))
     cm = CostMap(Grid2D(origin, res, shape), layers, frame=frame, metadata=metadata)
     if "esdf3d" in f:
         cm.esdf3d = _layer(f["esdf3d"], where, "esdf3d", None, 3)

@@ -61,7 +61,7 @@ def _refuses_everywhere(ds: Path, tmp_path: Path, *fragments: str) -> None:
 
 # -- L / M: manifest paths stay inside the dataset ----------------------------------------
 @pytest.mark.parametrize("case", ["dotdot_env", "absolute_shard", "symlinked_shard",
-                                  "symlinked_envs"])
+                                  "symlinked_envs", "symlinked_manifest"])
 def test_manifest_paths_never_lead_outside(dataset, tmp_path, case):
     ds = _copy(dataset, tmp_path)
     secret = tmp_path / "secret"
@@ -78,11 +78,26 @@ def test_manifest_paths_never_lead_outside(dataset, tmp_path, case):
         shard = ds / env["shards"][0]["file"]
         shutil.move(shard, secret / "s.h5")
         shard.symlink_to(secret / "s.h5")
-    else:
+    elif case == "symlinked_envs":
         shutil.move(ds / "envs", secret / "envs")
         (ds / "envs").symlink_to(secret / "envs")
+    else:
+        shutil.move(ds / "manifest.json", secret / "manifest.json")
+        (ds / "manifest.json").symlink_to(secret / "manifest.json")
     _write_manifest(ds, m)
     _refuses_everywhere(ds, tmp_path, "outside" if "symlinked" in case else "not a file of")
+
+
+def test_export_never_replaces_a_symlinked_manifest(demo_scene, scene_map, dataset, tmp_path):
+    ds = _copy(dataset, tmp_path)
+    secret = tmp_path / "secret.json"
+    shutil.move(ds / "manifest.json", secret)
+    (ds / "manifest.json").symlink_to(secret)
+    before = secret.read_bytes()
+    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds,
+                "--env-name", "garage", "--overwrite")
+    assert_clean_error(r, "manifest.json", "link")
+    assert (ds / "manifest.json").is_symlink() and secret.read_bytes() == before
 
 
 # -- N: one name grammar --------------------------------------------------------------------
@@ -132,7 +147,8 @@ def _edit_map(f: h5py.File, case: str) -> None:
     elif case.startswith("resolution_"):
         f.attrs["resolution_m"] = {"resolution_abc": "abc", "resolution_0": 0.0,
                                    "resolution_neg": -0.1,
-                                   "resolution_nan": float("nan")}[case]
+                                   "resolution_nan": float("nan"),
+                                   "resolution_huge": 1e300, "resolution_tiny": 1e-9}[case]
     elif case == "origin_nan":
         f.attrs["origin_xy"] = np.array([np.nan, 0.0])
     elif case == "origin_short":
@@ -150,6 +166,27 @@ def _edit_map(f: h5py.File, case: str) -> None:
     elif case == "trajectory_1d":
         del f["trajectory_xyz"]
         f["trajectory_xyz"] = np.zeros(10)
+    elif case == "origin_huge":
+        f.attrs["origin_xy"] = np.array([1e300, 0.0])
+    elif case == "schema_99":
+        f.attrs["schema_version"] = 99
+    elif case == "cost_external_link":
+        other = Path(f.filename).parent.parent / "outside.h5"
+        with h5py.File(other, "w") as o:
+            o["layers/cost"] = f["layers/cost"][()]
+        del f["layers/cost"]
+        f["layers/cost"] = h5py.ExternalLink(str(other), "/layers/cost")
+    elif case == "cost_soft_link":
+        f["layers/zz"] = f["layers/cost"][()]
+        del f["layers/cost"]
+        f["layers/cost"] = h5py.SoftLink("/layers/zz")
+    elif case == "cost_negative":
+        f["layers/cost"][...] = -5.0
+    elif case == "occupancy_float":
+        del f["layers/occupancy"]
+        f["layers/occupancy"] = np.full(shape, 0.5)
+    elif case == "occupancy_code_7":
+        f["layers/occupancy"][0, 0] = 7
     else:
         raise AssertionError(case)
 
@@ -160,7 +197,11 @@ MAP_CASES = {  # case -> the field the message must name
     "resolution_neg": "resolution_m", "resolution_nan": "resolution_m",
     "origin_nan": "origin_xy", "origin_short": "origin_xy", "layers_dataset": "layers",
     "cost_text": "layers/cost", "cost_nan": "layers/cost", "cost_missing": "layers/cost",
-    "trajectory_1d": "trajectory_xyz",
+    "trajectory_1d": "trajectory_xyz", "resolution_huge": "resolution_m",
+    "resolution_tiny": "resolution_m", "origin_huge": "origin_xy",
+    "schema_99": "schema_version", "cost_external_link": "layers/cost",
+    "cost_soft_link": "layers/cost", "cost_negative": "layers/cost",
+    "occupancy_float": "layers/occupancy", "occupancy_code_7": "layers/occupancy",
 }
 
 
@@ -215,6 +256,10 @@ def _break_manifest(ds: Path, case: str) -> None:
         env["samples"] = "many"
     elif case == "image_size_junk":
         env["image_size"] = ["a"]
+    elif case == "goals_bogus":
+        env["goals"] = "bogus"
+    elif case == "goals_huge":
+        env["goals"] = "x" * 5_000_000
     else:
         raise AssertionError(case)
     _write_manifest(ds, m)
@@ -223,7 +268,8 @@ def _break_manifest(ds: Path, case: str) -> None:
 @pytest.mark.parametrize("case", ["deep", "nan", "frames_text", "env_file_null",
                                   "env_file_int", "shard_file_null", "shards_text",
                                   "entries_junk", "name_null", "shard_frames_huge",
-                                  "samples_text", "image_size_junk"])
+                                  "samples_text", "image_size_junk", "goals_bogus",
+                                  "goals_huge"])
 def test_malformed_manifest_is_one_line_error_everywhere(dataset, tmp_path, case):
     ds = _copy(dataset, tmp_path)
     _break_manifest(ds, case)
@@ -235,7 +281,12 @@ def test_malformed_manifest_is_one_line_error_everywhere(dataset, tmp_path, case
 
 # -- E: damaged env.h5 with a fresh checksum ------------------------------------------------
 @pytest.mark.parametrize("case,field", [("fx0", "fx"), ("no_base_kind", "base_kind"),
-                                        ("goal_nan", "goal_world")])
+                                        ("goal_nan", "goal_world"),
+                                        ("goals_other", "goals"),
+                                        ("environment_other", "environment"),
+                                        ("K_wrong", "camera/K"),
+                                        ("map_external_link", "map/layers/cost"),
+                                        ("samples_soft_link", "samples/goal_world")])
 def test_damaged_environment_file_fails_validation(dataset, tmp_path, case, field):
     ds = _copy(dataset, tmp_path)
     env = ds / "envs" / "garage" / "env.h5"
@@ -244,6 +295,22 @@ def test_damaged_environment_file_fails_validation(dataset, tmp_path, case, fiel
             f["camera"].attrs["fx"] = 0.0
         elif case == "no_base_kind":
             del f.attrs["base_kind"]
+        elif case == "goals_other":
+            f.attrs["goals"] = "costmap" if f.attrs["goals"] == "iplanner" else "iplanner"
+        elif case == "environment_other":
+            f.attrs["environment"] = "office"
+        elif case == "K_wrong":
+            f["camera/K"][0, 0] = 2.0 * f["camera/K"][0, 0]
+        elif case == "map_external_link":
+            other = tmp_path / "outside.h5"
+            with h5py.File(other, "w") as o:
+                o["layers/cost"] = f["map/layers/cost"][()]
+            del f["map/layers/cost"]
+            f["map/layers/cost"] = h5py.ExternalLink(str(other), "/layers/cost")
+        elif case == "samples_soft_link":
+            f["samples/zz"] = f["samples/goal_world"][()]
+            del f["samples/goal_world"]
+            f["samples/goal_world"] = h5py.SoftLink("/samples/zz")
         else:
             f["samples/goal_world"][0, 0] = np.nan
     m = _manifest(ds)
@@ -254,6 +321,32 @@ def test_damaged_environment_file_fails_validation(dataset, tmp_path, case, fiel
     assert any(field in p and "env.h5" in p for p in problems), problems
     with pytest.raises(InputError, match=field):
         DatasetReader(ds, split=None)
+
+
+@pytest.mark.parametrize("link", ["external", "soft"])
+def test_linked_shard_depth_is_refused(dataset, tmp_path, link):
+    ds = _copy(dataset, tmp_path)
+    m = _manifest(ds)
+    sh = m["environments"][0]["shards"][0]
+    path = ds / sh["file"]
+    with h5py.File(path, "r+") as f:
+        depth = f["depth"][()]
+        del f["depth"]
+        if link == "external":
+            other = tmp_path / "outside.h5"
+            with h5py.File(other, "w") as o:
+                o["depth"] = depth
+            f["depth"] = h5py.ExternalLink(str(other), "/depth")
+        else:
+            f["zz"] = depth
+            f["depth"] = h5py.SoftLink("/zz")
+    sh["sha256"], sh["bytes"] = file_sha256(path), path.stat().st_size
+    _write_manifest(ds, m)
+    problems, _ = validate(ds)
+    assert any("depth" in p and "link" in p and path.name in p for p in problems), problems
+    reader = DatasetReader(ds, split=None)
+    with pytest.raises(InputError, match="depth"):
+        reader[0]
 
 
 # -- V: an interrupted manifest write -------------------------------------------------------

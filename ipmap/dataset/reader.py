@@ -75,9 +75,32 @@ def read_camera(f, where: str) -> Camera:
                              f"({schema.short_repr(v)})")
         values[key] = kind(arr)
     try:
-        return Camera(**values)
+        cam = Camera(**values)
     except ConfigError as exc:
         raise InputError(f"{where}: camera: {exc}") from None
+    if "K" in f["camera"]:  # written for other tools; it must say what the attributes say
+        K = f["camera"]["K"]
+        if (not hasattr(K, "shape") or K.shape != (3, 3) or K.dtype.kind not in "iuf"
+                or not np.allclose(K[()], cam.K, rtol=1e-6, atol=1e-9)):
+            raise InputError(f"{where}: camera/K disagrees with the camera attributes fx, fy, "
+                             f"cx, cy")
+    return cam
+
+
+def _text_attr(f, name: str):
+    v = f.attrs.get(name)
+    return v.decode(errors="replace") if isinstance(v, bytes) else v
+
+
+def check_env_header(f, entry: dict, where: str) -> None:
+    """An open ``env.h5`` belongs to its manifest entry: no HDF5 link leads out of it, and
+    its ``environment`` and ``goals`` attributes are the entry's (InputError naming them)."""
+    schema.check_hdf5_links(f, where)
+    for attr, key in (("environment", "name"), ("goals", "goals")):
+        v = _text_attr(f, attr)
+        if v != entry.get(key):
+            raise InputError(f"{where}: {attr} is {schema.short_repr(v)}, the manifest says "
+                             f"{schema.short_repr(entry.get(key))}")
 
 
 def read_base_kind(f, where: str) -> str:
@@ -118,6 +141,7 @@ def load_environment(root: Path, entry: dict) -> Environment:
     n = int(entry["frames"])
     try:
         with h5py.File(path, "r") as f:
+            check_env_header(f, entry, w)
             camera = read_camera(f, w)
             base_kind = read_base_kind(f, w)
             fr, sm = f.get("frames"), f.get("samples")
@@ -203,9 +227,15 @@ class DatasetReader:
         if h is None:
             path = self.envs[env_id].shards[shard]
             try:
-                h = self._handles[key] = h5py.File(path, "r")
+                h = h5py.File(path, "r")
             except OSError as exc:
                 raise InputError(f"{path}: cannot open shard ({exc})") from None
+            try:
+                schema.check_hdf5_links(h, str(path))
+            except InputError:
+                h.close()
+                raise
+            self._handles[key] = h
         return h
 
     def depth_mm(self, env_id: int, frame: int) -> np.ndarray:

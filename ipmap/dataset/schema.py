@@ -33,6 +33,8 @@ MAX_MANIFEST_BYTES = 256 * 1024**2
 #: Counts above this are not real (frames, bytes): refuse rather than allocate.
 MAX_COUNT = 2**48
 _SHA256 = re.compile(r"[0-9a-f]{64}")
+#: How an export samples goals (``ExportConfig.goals``); recorded in the manifest and env.h5.
+GOAL_KINDS = ("iplanner", "costmap")
 
 #: Depth compressions: name -> how to build the h5py filter arguments. ``zstd`` and ``lz4``
 #: are standard registered HDF5 filters (32015, 32004) from hdf5plugin; a reader outside
@@ -119,6 +121,34 @@ def check_member(root: Path, rel: object, folder: str, where: str) -> Path:
     return path
 
 
+#: ipmap's HDF5 files nest at most three groups deep (env.h5 map/layers/cost); a walk for
+#: links stops below this, so a hard-link cycle cannot make it run forever.
+_MAX_H5_DEPTH = 8
+
+
+def check_hdf5_links(group, where: str, prefix: str = "", depth: int = 0) -> None:
+    """Refuse soft and external links anywhere under an open HDF5 ``group``: an external link
+    reads another file (outside the dataset), a soft link another object than the one named.
+    ipmap writes neither. Raises InputError naming ``where`` and the field."""
+    import h5py
+
+    if depth > _MAX_H5_DEPTH:
+        return
+    for name in group:
+        link = group.get(name, getlink=True)
+        field = f"{prefix}{name}"
+        if isinstance(link, h5py.ExternalLink):
+            raise InputError(f"{where}: {field} is an HDF5 external link (to "
+                             f"{short_repr(link.filename)}:{short_repr(link.path)}); refusing "
+                             f"to read outside the file")
+        if isinstance(link, h5py.SoftLink):
+            raise InputError(f"{where}: {field} is an HDF5 soft link (to "
+                             f"{short_repr(link.path)}); ipmap writes none, refusing it")
+        obj = group.get(name)
+        if isinstance(obj, h5py.Group):
+            check_hdf5_links(obj, where, f"{field}/", depth + 1)
+
+
 def _check_entry(root: Path, e: object, where: str) -> list[str]:
     """Problems with one environment entry of a manifest (types, ranges, paths)."""
     if not isinstance(e, dict):
@@ -147,9 +177,11 @@ def _check_entry(root: Path, e: object, where: str) -> list[str]:
     size = e.get("image_size")
     if not (isinstance(size, list) and len(size) == 2 and all(_int(v) and v > 0 for v in size)):
         out.append(f"{where}: image_size must be [height, width], got {short_repr(size)}")
-    for key in ("goals", "base_kind"):
-        if (key in e or key == "goals") and not isinstance(e.get(key), str):
-            out.append(f"{where}: {key} must be a string, got {short_repr(e.get(key))}")
+    if e.get("goals") not in GOAL_KINDS:
+        out.append(f"{where}: goals must be one of {', '.join(GOAL_KINDS)}, got "
+                   f"{short_repr(e.get('goals'))}")
+    if "base_kind" in e and not isinstance(e.get("base_kind"), str):
+        out.append(f"{where}: base_kind must be a string, got {short_repr(e.get('base_kind'))}")
     shards = e.get("shards")
     if not isinstance(shards, list):
         return [*out, f"{where}: shards must be a list, got {short_repr(shards)}"]
@@ -207,6 +239,14 @@ def _no_constant(name: str):
 def parse_manifest(root: Path) -> tuple[object, Path]:
     """The manifest's JSON, parsed with bounds (size, nesting, no NaN / Infinity)."""
     path = Path(root) / MANIFEST
+    if path.is_symlink():
+        try:
+            inside = path.resolve().is_relative_to(Path(root).resolve())
+        except (OSError, RuntimeError):  # a symlink loop
+            inside = False
+        if not inside:
+            raise InputError(f"{path}: leads outside the dataset folder {root} (through a "
+                             f"symlink); refusing to read it")
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_MANIFEST_BYTES + 1)
@@ -250,6 +290,7 @@ def stale_manifest_temps(root: Path) -> list[Path]:
 
 
 __all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "MANIFEST", "NAME_PATTERN",
-           "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_member", "compression_args",
+           "GOAL_KINDS", "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_hdf5_links",
+           "check_member", "compression_args",
            "h5py_filters", "manifest_problems", "parse_manifest", "read_manifest", "shard_name",
            "short_repr", "stale_manifest_temps"]

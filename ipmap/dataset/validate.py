@@ -55,7 +55,7 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
     h5py = schema.h5py_filters()
 
     from ipmap.costmap import CostMap
-    from ipmap.dataset.reader import read_base_kind, read_camera
+    from ipmap.dataset.reader import check_env_header, read_base_kind, read_camera
     from ipmap.dataset.writer import file_sha256
 
     n = int(entry["frames"])
@@ -74,6 +74,7 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
     with f:
         w = str(env_path)
         try:
+            check_env_header(f, entry, w)
             cam = read_camera(f, w)
             H, W = cam.height, cam.width
         except InputError as exc:
@@ -142,6 +143,11 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
         expected_first = first + k
         try:
             with h5py.File(path, "r") as g:
+                try:
+                    schema.check_hdf5_links(g, str(path))
+                except InputError as exc:
+                    problems.append(str(exc))
+                    continue
                 d = g.get("depth")
                 if d is None or d.dtype != np.uint16 or d.shape != (k, H, W):
                     got = None if d is None else (d.dtype, d.shape)

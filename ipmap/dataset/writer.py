@@ -251,7 +251,7 @@ def check_dataset_folder(root: Path) -> None:
     if not is_empty(root) and not is_dataset(root):
         raise InputError(f"{root}: exists and is not an ipmap dataset (no readable "
                          f"{schema.MANIFEST}); choose a new or empty folder")
-    for sub in (schema.ENVS, STAGING):
+    for sub in (schema.ENVS, STAGING, schema.MANIFEST):
         refuse_link(root / sub)
 
 
