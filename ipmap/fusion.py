@@ -447,6 +447,73 @@ def _read_own_ply(path) -> np.ndarray | None:
     return pts.reshape(n, 3).astype(np.float64, copy=False)
 
 
+#: Byte sizes of the PLY scalar types.
+_PLY_SIZES = {"char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2,
+              "ushort": 2, "uint16": 2, "int": 4, "int32": 4, "uint": 4, "uint32": 4,
+              "float": 4, "float32": 4, "double": 8, "float64": 8}
+#: A header longer than this is not a point cloud's.
+_PLY_MAX_HEADER = 64 * 1024
+
+
+def check_ply_body(path) -> None:
+    """Parse a PLY header (ascii, binary little or big endian: elements, counts, property
+    types) and check the body holds every declared vertex, before any reader sees the file:
+    Open3D reads a truncated file's missing points as garbage. InputError naming the file."""
+    import os
+
+    from ipmap.errors import InputError
+
+    with open(path, "rb") as fh:
+        head = fh.read(_PLY_MAX_HEADER)
+    end = head.find(b"end_header")
+    nl = head.find(b"\n", end) if end >= 0 else -1
+    if nl < 0:
+        raise InputError(f"{path}: PLY header has no end_header line in its first "
+                         f"{_PLY_MAX_HEADER // 1024} KB")
+    offset = nl + 1
+    fmt = None
+    elements: list[list] = []  # [name, count, row bytes or None (has a list property)]
+    for raw in head[:end].decode("ascii", "replace").replace("\r", "").split("\n")[1:]:
+        parts = raw.split()
+        if not parts or parts[0] in ("comment", "obj_info"):
+            continue
+        if parts[0] == "format" and len(parts) == 3:
+            fmt = parts[1]
+        elif parts[0] == "element" and len(parts) == 3 and parts[2].isdigit():
+            elements.append([parts[1], int(parts[2]), 0])
+        elif parts[0] == "property" and elements and len(parts) in (3, 5):
+            size = None if parts[1] == "list" else _PLY_SIZES.get(parts[1])
+            if parts[1] != "list" and size is None:
+                raise InputError(f"{path}: PLY property type {parts[1]!r} unknown")
+            e = elements[-1]
+            e[2] = None if size is None or e[2] is None else e[2] + size
+        else:
+            raise InputError(f"{path}: PLY header line {raw.strip()[:60]!r} not understood")
+    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
+        raise InputError(f"{path}: PLY format {fmt!r} is not ascii or binary")
+    vertex = next((i for i, e in enumerate(elements) if e[0] == "vertex"), None)
+    if vertex is None:
+        raise InputError(f"{path}: PLY header declares no vertex element")
+    n = elements[vertex][1]
+    if fmt == "ascii":
+        lines, last = 0, b"\n"
+        with open(path, "rb") as fh:  # counted in blocks: one row per line
+            fh.seek(offset)
+            while block := fh.read(1 << 24):
+                lines, last = lines + block.count(b"\n"), block[-1:]
+        lines += last != b"\n"
+        have = lines - sum(e[1] for e in elements[:vertex])
+    else:
+        before = elements[:vertex]
+        row = elements[vertex][2]
+        if row is None or any(e[2] is None for e in before):
+            return  # rows of variable length before or in the vertices: cannot size them
+        body = os.path.getsize(path) - offset - sum(e[1] * e[2] for e in before)
+        have = body // row if row else n
+    if have < n:
+        raise InputError(f"{path}: truncated ({max(have, 0)} of {n} vertices)")
+
+
 def read_ply(path) -> np.ndarray:
     """Points (N, 3) float64 of a PLY file; a clear error when unreadable or empty. Files
     in ipmap's own layout are read directly, any other PLY through Open3D."""
@@ -464,11 +531,16 @@ def read_ply(path) -> np.ndarray:
     if pts is None:
         from ipmap._o3d import o3d as _load_o3d
 
+        check_ply_body(path)
+
         pcd = _load_o3d().io.read_point_cloud(str(path), format="ply")
         pts = np.asarray(pcd.points, dtype=np.float64)
     if len(pts) == 0:
         raise InputError(f"{path}: PLY holds no points (or could not be parsed)")
-    pts = pts[np.all(np.isfinite(pts), axis=1)]
-    if len(pts) == 0:
+    finite = np.all(np.isfinite(pts), axis=1)
+    if not finite.any():
         raise InputError(f"{path}: PLY holds no points with finite coordinates")
+    if not finite.all():  # refused, not dropped: such a cloud is damaged, not just noisy
+        raise InputError(f"{path}: {int((~finite).sum())} of {len(pts)} points have "
+                         f"non-finite coordinates (NaN or infinity)")
     return pts

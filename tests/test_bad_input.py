@@ -669,3 +669,41 @@ def test_dry_run_agrees_with_the_build_after_a_touch(demo_scene, tmp_path):
     (scene / "odom_ground_truth.txt").write_text(
         (scene / "odom_ground_truth.txt").read_text().replace("0", "1", 1))
     assert run_cli("build", p, "--dry-run").exit_code == 1
+
+
+# -- truncated and damaged PLY clouds -------------------------------------------------------
+def _ply(path: Path, fmt: str, n_declared: int, n_written: int, extra: str = "") -> None:
+    head = (f"ply\nformat {fmt} 1.0\ncomment hostile\nelement vertex {n_declared}\n"
+            f"property float x\nproperty float y\nproperty float z\n{extra}end_header\n")
+    pts = np.random.default_rng(0).uniform(-1, 1, (n_written, 3)).astype(np.float32)
+    if fmt == "ascii":
+        body = "".join(f"{x} {y} {z}\n" for x, y, z in pts).encode()
+    else:
+        body = pts.astype("<f4" if fmt == "binary_little_endian" else ">f4").tobytes()
+    path.write_bytes(head.encode() + body)
+
+
+@pytest.mark.parametrize("fmt", ["binary_little_endian", "binary_big_endian", "ascii"])
+def test_truncated_ply_is_refused_before_open3d(tmp_path, fmt):
+    from ipmap.fusion import read_ply
+
+    p = tmp_path / "c.ply"
+    _ply(p, fmt, 1000, 300)
+    with pytest.raises(InputError, match=r"c\.ply: truncated \(300 of 1000 vertices\)"):
+        read_ply(p)
+    assert_clean_error(run_cli("build-cost-map", p, "-o", tmp_path / "m"),
+                       "c.ply", "truncated (300 of 1000 vertices)")
+    assert not (tmp_path / "m" / "map.h5").exists()
+    _ply(p, fmt, 1000, 1000)  # the complete file reads
+    assert read_ply(p).shape == (1000, 3)
+
+
+def test_ply_with_some_non_finite_points_is_refused(tmp_path):
+    from ipmap.fusion import read_ply, write_ply
+
+    pts = np.random.default_rng(1).uniform(-1, 1, (50, 3))
+    pts[[3, 7], 1] = [np.nan, np.inf]
+    p = tmp_path / "c.ply"
+    write_ply(p, pts)
+    with pytest.raises(InputError, match=r"c\.ply: 2 of 50 points have non-finite"):
+        read_ply(p)
