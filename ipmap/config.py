@@ -453,6 +453,12 @@ def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
 
 #: Range of every numeric setting, by config class name (the classes live in several
 #: modules; one table keeps the rules, and their messages, in one place).
+#: Map cell sizes ipmap makes and reads (``CostMap.load`` checks stored maps against them):
+#: finer than 0.1 mm or coarser than 100 m is no robot's map.
+MIN_RESOLUTION_M, MAX_RESOLUTION_M = 1e-4, 100.0
+MAP_RESOLUTION = (lambda v: _num(v) and MIN_RESOLUTION_M < v <= MAX_RESOLUTION_M,
+                  f"a cell size in ({MIN_RESOLUTION_M:g}, {MAX_RESOLUTION_M:g}] m")
+
 RANGES: dict[str, dict[str, tuple]] = {
     "SourceConfig": {
         "source_type": optional(one_of("iplanner", "tum", "7scenes", "rosbag")),
@@ -485,7 +491,7 @@ RANGES: dict[str, dict[str, tuple]] = {
         "base_height_m": optional(FINITE),
     },
     "CostConfig": {
-        "model": one_of("esdf", "iplanner"), "resolution_m": POSITIVE,
+        "model": one_of("esdf", "iplanner"), "resolution_m": MAP_RESOLUTION,
         "robot_radius_m": NON_NEGATIVE, "clear_distance_m": NON_NEGATIVE,
         "inflation_m": POSITIVE, "obstacle_cost": POSITIVE, "unknown_cost": NON_NEGATIVE,
         "unknown_blur_m": NON_NEGATIVE, "iplanner_sigma_cells": NON_NEGATIVE,

@@ -16,6 +16,7 @@ import numpy as np
 
 from ipmap import __version__
 from ipmap.atomic import temp_path
+from ipmap.config import MAX_RESOLUTION_M, MIN_RESOLUTION_M
 from ipmap.errors import ConfigError, InputError
 
 #: Occupancy codes.
@@ -26,9 +27,7 @@ LAYER_UNITS = {"occupancy": "-1 unknown, 0 free, 1 obstacle", "esdf": "m", "grou
 SCHEMA_VERSION = 1
 #: Grids over this many bytes (all layers) are refused rather than allocated.
 MAX_GRID_BYTES = 2 * 1024**3
-#: Cell sizes and coordinates a map may have: finer than 0.1 mm or coarser than 100 m is no
-#: robot's map, and coordinates beyond 10 000 km overflow the renderers' pixel arithmetic.
-MIN_RESOLUTION_M, MAX_RESOLUTION_M = 1e-4, 100.0
+#: Coordinates a map may have: beyond 10 000 km they overflow the renderers' pixel arithmetic.
 MAX_COORD_M = 1e7
 
 

@@ -365,6 +365,7 @@ def test_leftover_manifest_temp_is_flagged(dataset, tmp_path):
      "iplanner_outlier_neighbors"),
     ({"robot_radius": -1}, "robot_radius_m"),
     ({"resolution": float("inf")}, "resolution_m"),
+    ({"cost": {"resolution_m": 1e-9}}, "cost: resolution_m"),
     ({"fusion": {"min_points_per_voxel": 0}}, "min_points_per_voxel"),
 ])
 def test_config_ranges_are_checked_up_front(demo_scene, tmp_path, config, field):
@@ -373,6 +374,16 @@ def test_config_ranges_are_checked_up_front(demo_scene, tmp_path, config, field)
     r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "m", "--config", cfg)
     assert_clean_error(r, "c.yaml", field)
     assert not (tmp_path / "m" / "cloud.ply").exists()  # refused before any fusion
+
+
+def test_zero_focal_length_names_the_intrinsics_file(demo_scene, tmp_path):
+    src = _copy(demo_scene, tmp_path, "scene")
+    intr = src / "depth_intrinsic.txt"
+    text = intr.read_text()
+    start = text.index(next(c for c in text if c.isdigit()))
+    end = start + len(text[start:].split(",")[0].split()[0])
+    intr.write_text(text[:start] + "0" + text[end:])  # fx = 0
+    assert_clean_error(run_cli("info", src), "depth_intrinsic.txt", "focal")
 
 
 def test_robot_radius_option_is_range_checked(demo_scene, tmp_path):

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from ipmap.camera import Camera
 from ipmap.depth_io import DepthFileReader, read_depth_image
-from ipmap.errors import FormatError, InputError
+from ipmap.errors import ConfigError, FormatError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import (
     intrinsics_from_numbers,
@@ -120,7 +120,10 @@ def open_folder(path: Path, *, iplanner_compat: bool = False,
         )
     first = read_depth_image(path / "depth" / "0.png")
     h, w = first.shape
-    camera = Camera(w, h, fx, fy, cx, cy, 0.001 if first.dtype == np.uint16 else 1.0)
+    try:
+        camera = Camera(w, h, fx, fy, cx, cy, 0.001 if first.dtype == np.uint16 else 1.0)
+    except ConfigError as exc:  # the focal lengths come from the intrinsics file
+        raise InputError(f"{path / INTRINSIC}: {exc}") from None
     if (path / TIMESTAMPS).is_file():
         stamps, notes = read_timestamps(path / TIMESTAMPS, n), []
     else:

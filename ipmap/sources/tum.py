@@ -124,7 +124,10 @@ def open_folder(path: Path, *, intrinsics: tuple[float, ...] | None = None,
     first = read_depth_image(path / names[keep[0]])
     h, w = first.shape
     scale = 1.0 / 5000.0 if first.dtype == np.uint16 else 1.0
-    camera = Camera(w, h, fx, fy, cx, cy, scale)
+    try:
+        camera = Camera(w, h, fx, fy, cx, cy, scale)
+    except ConfigError as exc:  # name where the intrinsics came from
+        raise InputError(f"{path} (intrinsics: {origin}): {exc}") from None
 
     read = DepthFileReader(tuple(str(path / name) for name in names), (w, h))
 
