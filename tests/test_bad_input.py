@@ -544,6 +544,39 @@ def test_damaged_checkpoint_is_refused_by_predict_and_resume(dataset, run_dir, t
     assert_clean_error(r, "last.pt")
 
 
+@pytest.mark.parametrize("case", ["random_bytes", "random_zip", "pickled_object"])
+def test_foreign_checkpoint_is_named_not_a_pytorch_checkpoint(dataset, run_dir, tmp_path,
+                                                               case):
+    import torch
+
+    run = _copy(run_dir, tmp_path, "run")
+    ckpt = run / "last.pt"
+    if case == "random_bytes":
+        ckpt.write_bytes(np.random.default_rng(0).bytes(4096))
+        want = "not a PyTorch checkpoint ("
+    elif case == "random_zip":
+        import zipfile
+
+        with zipfile.ZipFile(ckpt, "w") as z:
+            z.writestr("x/data.pkl", np.random.default_rng(1).bytes(512))
+        want = "not a PyTorch checkpoint ("
+    else:
+        torch.save({"model": Path("/")}, ckpt)  # any object weights_only refuses
+        want = "Python objects"
+    r = run_cli("predict", run, dataset, "--checkpoint", "last", "-o", tmp_path / "p.png")
+    assert_clean_error(r, "last.pt", want)
+    assert "Weights only load failed" not in r.output, r.output
+
+
+def test_best_checkpoint_that_is_a_folder_is_refused(dataset, run_dir, tmp_path):
+    run = _copy(run_dir, tmp_path, "run")
+    (run / "best.pt").unlink(missing_ok=True)
+    (run / "best.pt").mkdir()
+    r = run_cli("predict", run, dataset, "-o", tmp_path / "p.png")
+    assert_clean_error(r, "best.pt", "not a file")
+    assert not (tmp_path / "p.png").exists()
+
+
 @pytest.mark.parametrize("edit", [{"epochs": "x"}, {"image_size": "big"}, {"lr": -1.0}])
 def test_run_config_with_wrong_types_is_refused(dataset, run_dir, tmp_path, edit):
     run = _copy(run_dir, tmp_path, "run")

@@ -304,7 +304,7 @@ def test_cli_train_predict_and_refusals(train_dataset, tmp_path):
     assert not (tmp_path / "run2").exists()
     (run / "last.pt").write_bytes(b"not a checkpoint")
     r = run_cli("predict", run, train_dataset, "--checkpoint", "last", "-o", tmp_path / "z.png")
-    assert_clean_error(r, "last.pt", "not a loadable checkpoint")
+    assert_clean_error(r, "last.pt", "not a PyTorch checkpoint")
 
 
 def test_core_never_imports_torch():

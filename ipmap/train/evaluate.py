@@ -180,7 +180,7 @@ def load_run(run_dir: Path, checkpoint: str = "best", device: str = "cpu",
              dataset: Path | None = None):
     """(planner, train config, run camera) of a training run, without its cost maps."""
     from ipmap.train.config import TrainConfig
-    from ipmap.train.loop import Planner, load_checkpoint, pick_device
+    from ipmap.train.loop import Planner, checkpoint_path, load_checkpoint, pick_device
 
     run_dir = Path(run_dir)
     try:
@@ -192,9 +192,7 @@ def load_run(run_dir: Path, checkpoint: str = "best", device: str = "cpu",
     raw["image_size"] = tuple(raw.get("image_size", TrainConfig.image_size))
     cfg = TrainConfig(**raw)
     dev = pick_device(device)
-    path = run_dir / f"{checkpoint}.pt"
-    if checkpoint == "best" and not path.is_file():
-        path = run_dir / "last.pt"
+    path = checkpoint_path(run_dir, checkpoint)
     state = load_checkpoint(path, dev)
     ds = Path(dataset) if dataset is not None else Path(run_config.get("dataset", ""))
     if not (ds / "manifest.json").is_file():

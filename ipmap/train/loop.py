@@ -191,18 +191,38 @@ def _first_line(exc: BaseException) -> str:
     return lines[0][:160] if lines else type(exc).__name__
 
 
+def checkpoint_path(run_dir: Path, checkpoint: str) -> Path:
+    """RUN_DIR/<checkpoint>.pt; ``best`` falls back to last.pt only where no best.pt exists
+    (a run stopped before its first validation), never past something else of that name."""
+    path = Path(run_dir) / f"{checkpoint}.pt"
+    if checkpoint == "best" and not path.exists() and not path.is_symlink():
+        return Path(run_dir) / "last.pt"
+    return path
+
+
 def load_checkpoint(path: Path, device: torch.device) -> dict:
     """A checkpoint ipmap wrote (plain tensors, numbers and strings: never unpickles objects),
     checked against its stored SHA-256 and for the keys training and prediction use."""
+    import zipfile
+
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: not a file (a checkpoint is one file torch.save wrote)")
     if not path.is_file():
         raise ConfigError(f"{path}: no checkpoint")
     if path.stat().st_size == 0:
         raise DataError(f"{path}: empty file, not a checkpoint")
+    if not zipfile.is_zipfile(path):
+        raise DataError(f"{path}: not a PyTorch checkpoint (not the zip archive torch.save "
+                        f"writes)")
     try:
         state = torch.load(path, map_location=device, weights_only=True)
     except Exception as exc:  # torch raises several types for damaged or foreign files
-        raise DataError(f"{path}: not a loadable checkpoint ({_first_line(exc)})") from None
+        if "Weights only load failed" in str(exc):  # torch's long advice, cut mid-sentence
+            raise DataError(f"{path}: not an ipmap checkpoint (it holds Python objects other "
+                            f"than tensors and plain values; ipmap never unpickles them)"
+                            ) from None
+        raise DataError(f"{path}: not a PyTorch checkpoint ({_first_line(exc)})") from None
     if not isinstance(state, dict):
         raise DataError(f"{path}: not an ipmap checkpoint (a {type(state).__name__}, not a "
                         f"mapping)")
@@ -473,9 +493,7 @@ def load_planner(run_dir: Path, dataset_dir: Path, checkpoint: str = "best",
     run_dir = Path(run_dir)
     cfg = read_run_config(run_dir)
     dev = pick_device(device)
-    path = run_dir / f"{checkpoint}.pt"
-    if checkpoint == "best" and not path.is_file():
-        path = run_dir / "last.pt"
+    path = checkpoint_path(run_dir, checkpoint)
     state = load_checkpoint(path, dev)
     check_dataset(Path(dataset_dir))
     ds = PlannerDataset(dataset_dir, split, cfg.image_size, cfg.max_depth_m, cfg.goal_channel,
