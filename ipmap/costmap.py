@@ -260,6 +260,36 @@ REQUIRED_LAYERS = ("cost", "esdf", "occupancy", "ground_height")
 FINITE_LAYERS = ("cost", "esdf", "occupancy")
 
 
+#: ipmap's HDF5 files nest at most three groups deep (env.h5 map/layers/cost); a walk for
+#: links stops below this, so a hard-link cycle cannot make it run forever.
+_MAX_H5_DEPTH = 8
+
+
+def check_hdf5_links(group, where: str, prefix: str = "", depth: int = 0) -> None:
+    """Refuse soft and external links anywhere under an open HDF5 ``group``: an external link
+    reads another file (outside the dataset), a soft link another object than the one named.
+    ipmap writes neither. Raises InputError naming ``where`` and the field."""
+    import h5py
+
+    if depth > _MAX_H5_DEPTH:
+        return
+    for name in group:
+        link = group.get(name, getlink=True)
+        member = f"{prefix}{name}"
+        if isinstance(link, h5py.ExternalLink | h5py.SoftLink):
+            from ipmap.dataset.schema import short_repr  # only on the error path: heavy
+
+            if isinstance(link, h5py.ExternalLink):
+                raise InputError(f"{where}: {member} is an HDF5 external link (to "
+                                 f"{short_repr(link.filename)}:{short_repr(link.path)}); "
+                                 f"refusing to read outside the file")
+            raise InputError(f"{where}: {member} is an HDF5 soft link (to "
+                             f"{short_repr(link.path)}); ipmap writes none, refusing it")
+        obj = group.get(name)
+        if isinstance(obj, h5py.Group):
+            check_hdf5_links(obj, where, f"{member}/", depth + 1)
+
+
 def _bad(where: str, field: str, what: str, value=None) -> InputError:
     from ipmap.dataset.schema import short_repr
 
@@ -299,8 +329,6 @@ def _layer(d, where: str, name: str, shape: tuple | None, ndim: int) -> np.ndarr
 
 
 def _read_checked(f, where: str) -> CostMap:
-    from ipmap.dataset.schema import check_hdf5_links
-
     fmt = f.attrs.get("format")
     if isinstance(fmt, bytes):
         fmt = fmt.decode(errors="replace")

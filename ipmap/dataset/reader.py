@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.camera import Camera
+from ipmap.costmap import check_hdf5_links
 from ipmap.dataset import schema
 from ipmap.dataset.split import TRAIN, VAL
 from ipmap.errors import ConfigError, InputError
@@ -95,7 +96,7 @@ def _text_attr(f, name: str):
 def check_env_header(f, entry: dict, where: str) -> None:
     """An open ``env.h5`` belongs to its manifest entry: no HDF5 link leads out of it, and
     its ``environment`` and ``goals`` attributes are the entry's (InputError naming them)."""
-    schema.check_hdf5_links(f, where)
+    check_hdf5_links(f, where)
     for attr, key in (("environment", "name"), ("goals", "goals")):
         v = _text_attr(f, attr)
         if v != entry.get(key):
@@ -231,7 +232,7 @@ class DatasetReader:
             except OSError as exc:
                 raise InputError(f"{path}: cannot open shard ({exc})") from None
             try:
-                schema.check_hdf5_links(h, str(path))
+                check_hdf5_links(h, str(path))
             except InputError:
                 h.close()
                 raise

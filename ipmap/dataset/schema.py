@@ -121,34 +121,6 @@ def check_member(root: Path, rel: object, folder: str, where: str) -> Path:
     return path
 
 
-#: ipmap's HDF5 files nest at most three groups deep (env.h5 map/layers/cost); a walk for
-#: links stops below this, so a hard-link cycle cannot make it run forever.
-_MAX_H5_DEPTH = 8
-
-
-def check_hdf5_links(group, where: str, prefix: str = "", depth: int = 0) -> None:
-    """Refuse soft and external links anywhere under an open HDF5 ``group``: an external link
-    reads another file (outside the dataset), a soft link another object than the one named.
-    ipmap writes neither. Raises InputError naming ``where`` and the field."""
-    import h5py
-
-    if depth > _MAX_H5_DEPTH:
-        return
-    for name in group:
-        link = group.get(name, getlink=True)
-        field = f"{prefix}{name}"
-        if isinstance(link, h5py.ExternalLink):
-            raise InputError(f"{where}: {field} is an HDF5 external link (to "
-                             f"{short_repr(link.filename)}:{short_repr(link.path)}); refusing "
-                             f"to read outside the file")
-        if isinstance(link, h5py.SoftLink):
-            raise InputError(f"{where}: {field} is an HDF5 soft link (to "
-                             f"{short_repr(link.path)}); ipmap writes none, refusing it")
-        obj = group.get(name)
-        if isinstance(obj, h5py.Group):
-            check_hdf5_links(obj, where, f"{field}/", depth + 1)
-
-
 def _check_entry(root: Path, e: object, where: str) -> list[str]:
     """Problems with one environment entry of a manifest (types, ranges, paths)."""
     if not isinstance(e, dict):
@@ -289,8 +261,7 @@ def stale_manifest_temps(root: Path) -> list[Path]:
                   if is_temp_name(p.name) and p.name.startswith(f".{MANIFEST}"))
 
 
-__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "MANIFEST", "NAME_PATTERN",
-           "GOAL_KINDS", "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_hdf5_links",
-           "check_member", "compression_args",
-           "h5py_filters", "manifest_problems", "parse_manifest", "read_manifest", "shard_name",
-           "short_repr", "stale_manifest_temps"]
+__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "GOAL_KINDS", "MANIFEST",
+           "NAME_PATTERN", "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_member",
+           "compression_args", "h5py_filters", "manifest_problems", "parse_manifest",
+           "read_manifest", "shard_name", "short_repr", "stale_manifest_temps"]

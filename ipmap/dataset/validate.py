@@ -54,7 +54,7 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
 def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
     h5py = schema.h5py_filters()
 
-    from ipmap.costmap import CostMap
+    from ipmap.costmap import CostMap, check_hdf5_links
     from ipmap.dataset.reader import check_env_header, read_base_kind, read_camera
     from ipmap.dataset.writer import file_sha256
 
@@ -144,7 +144,7 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
         try:
             with h5py.File(path, "r") as g:
                 try:
-                    schema.check_hdf5_links(g, str(path))
+                    check_hdf5_links(g, str(path))
                 except InputError as exc:
                     problems.append(str(exc))
                     continue
