@@ -16,6 +16,7 @@ import numpy as np
 
 from ipmap import __version__
 from ipmap.atomic import temp_path
+from ipmap.config import MAX_RESOLUTION_M, MIN_RESOLUTION_M
 from ipmap.errors import ConfigError, InputError
 
 #: Occupancy codes.
@@ -26,6 +27,8 @@ LAYER_UNITS = {"occupancy": "-1 unknown, 0 free, 1 obstacle", "esdf": "m", "grou
 SCHEMA_VERSION = 1
 #: Grids over this many bytes (all layers) are refused rather than allocated.
 MAX_GRID_BYTES = 2 * 1024**3
+#: Coordinates a map may have: beyond 10 000 km they overflow the renderers' pixel arithmetic.
+MAX_COORD_M = 1e7
 
 
 def column_bounds(points: np.ndarray, columns: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -257,6 +260,36 @@ REQUIRED_LAYERS = ("cost", "esdf", "occupancy", "ground_height")
 FINITE_LAYERS = ("cost", "esdf", "occupancy")
 
 
+#: ipmap's HDF5 files nest at most three groups deep (env.h5 map/layers/cost); a walk for
+#: links stops below this, so a hard-link cycle cannot make it run forever.
+_MAX_H5_DEPTH = 8
+
+
+def check_hdf5_links(group, where: str, prefix: str = "", depth: int = 0) -> None:
+    """Refuse soft and external links anywhere under an open HDF5 ``group``: an external link
+    reads another file (outside the dataset), a soft link another object than the one named.
+    ipmap writes neither. Raises InputError naming ``where`` and the field."""
+    import h5py
+
+    if depth > _MAX_H5_DEPTH:
+        return
+    for name in group:
+        link = group.get(name, getlink=True)
+        member = f"{prefix}{name}"
+        if isinstance(link, h5py.ExternalLink | h5py.SoftLink):
+            from ipmap.dataset.schema import short_repr  # only on the error path: heavy
+
+            if isinstance(link, h5py.ExternalLink):
+                raise InputError(f"{where}: {member} is an HDF5 external link (to "
+                                 f"{short_repr(link.filename)}:{short_repr(link.path)}); "
+                                 f"refusing to read outside the file")
+            raise InputError(f"{where}: {member} is an HDF5 soft link (to "
+                             f"{short_repr(link.path)}); ipmap writes none, refusing it")
+        obj = group.get(name)
+        if isinstance(obj, h5py.Group):
+            check_hdf5_links(obj, where, f"{member}/", depth + 1)
+
+
 def _bad(where: str, field: str, what: str, value=None) -> InputError:
     from ipmap.dataset.schema import short_repr
 
@@ -301,14 +334,28 @@ def _read_checked(f, where: str) -> CostMap:
         fmt = fmt.decode(errors="replace")
     if fmt != "ipmap.costmap":
         raise InputError(f"{where}: not an ipmap cost map")
+    version = f.attrs.get("schema_version")
+    if not (np.asarray(version).dtype.kind in "iu" and np.asarray(version).shape == ()
+            and int(version) == SCHEMA_VERSION):
+        raise _bad(where, "schema_version", f"must be {SCHEMA_VERSION} (the version this ipmap "
+                   f"reads and writes)", version)
+    check_hdf5_links(f, where)
     origin = _attr_array(f, "origin_xy", where, 2).astype(np.float64)
+    if not (np.abs(origin) < MAX_COORD_M).all():
+        raise _bad(where, "origin_xy", f"must lie within {MAX_COORD_M:g} m of 0", origin)
     res = float(_attr_array(f, "resolution_m", where, None).reshape(()))
     if not res > 0:
         raise _bad(where, "resolution_m", "must be positive", res)
+    if not MIN_RESOLUTION_M < res <= MAX_RESOLUTION_M:
+        raise _bad(where, "resolution_m", f"must be in ({MIN_RESOLUTION_M:g}, "
+                   f"{MAX_RESOLUTION_M:g}] m", res)
     shape_a = _attr_array(f, "shape", where, 2, kind="i")
     shape = (int(shape_a[0]), int(shape_a[1]))
     if min(shape) < 1:
         raise _bad(where, "shape", "must be two positive cell counts", shape)
+    if not (np.abs(origin) + np.asarray(shape, dtype=np.float64) * res < MAX_COORD_M).all():
+        raise _bad(where, "shape", f"times resolution_m reaches beyond {MAX_COORD_M:g} m",
+                   shape)
     frame = f.attrs.get("frame", "world")
     if isinstance(frame, bytes):
         frame = frame.decode(errors="replace")
@@ -335,6 +382,14 @@ def _read_checked(f, where: str) -> CostMap:
     for name in FINITE_LAYERS:
         if not np.isfinite(layers[name]).all():
             raise _bad(where, f"layers/{name}", "has non-finite values")
+    if layers["cost"].size and layers["cost"].min() < 0:
+        raise _bad(where, "layers/cost", "has negative values", float(layers["cost"].min()))
+    occ = layers["occupancy"]
+    if occ.dtype.kind not in "iu":
+        raise _bad(where, "layers/occupancy", f"has dtype {occ.dtype}, not integer codes")
+    if not np.isin(occ, (UNKNOWN, FREE, OBSTACLE)).all():
+        bad = occ[~np.isin(occ, (UNKNOWN, FREE, OBSTACLE))].flat[0]
+        raise _bad(where, "layers/occupancy", "has values other than -1, 0, 1", int(bad))
     cm = CostMap(Grid2D(origin, res, shape), layers, frame=frame, metadata=metadata)
     if "esdf3d" in f:
         cm.esdf3d = _layer(f["esdf3d"], where, "esdf3d", None, 3)

@@ -33,6 +33,8 @@ MAX_MANIFEST_BYTES = 256 * 1024**2
 #: Counts above this are not real (frames, bytes): refuse rather than allocate.
 MAX_COUNT = 2**48
 _SHA256 = re.compile(r"[0-9a-f]{64}")
+#: How an export samples goals (``ExportConfig.goals``); recorded in the manifest and env.h5.
+GOAL_KINDS = ("iplanner", "costmap")
 
 #: Depth compressions: name -> how to build the h5py filter arguments. ``zstd`` and ``lz4``
 #: are standard registered HDF5 filters (32015, 32004) from hdf5plugin; a reader outside
@@ -147,9 +149,11 @@ def _check_entry(root: Path, e: object, where: str) -> list[str]:
     size = e.get("image_size")
     if not (isinstance(size, list) and len(size) == 2 and all(_int(v) and v > 0 for v in size)):
         out.append(f"{where}: image_size must be [height, width], got {short_repr(size)}")
-    for key in ("goals", "base_kind"):
-        if (key in e or key == "goals") and not isinstance(e.get(key), str):
-            out.append(f"{where}: {key} must be a string, got {short_repr(e.get(key))}")
+    if e.get("goals") not in GOAL_KINDS:
+        out.append(f"{where}: goals must be one of {', '.join(GOAL_KINDS)}, got "
+                   f"{short_repr(e.get('goals'))}")
+    if "base_kind" in e and not isinstance(e.get("base_kind"), str):
+        out.append(f"{where}: base_kind must be a string, got {short_repr(e.get('base_kind'))}")
     shards = e.get("shards")
     if not isinstance(shards, list):
         return [*out, f"{where}: shards must be a list, got {short_repr(shards)}"]
@@ -207,6 +211,14 @@ def _no_constant(name: str):
 def parse_manifest(root: Path) -> tuple[object, Path]:
     """The manifest's JSON, parsed with bounds (size, nesting, no NaN / Infinity)."""
     path = Path(root) / MANIFEST
+    if path.is_symlink():
+        try:
+            inside = path.resolve().is_relative_to(Path(root).resolve())
+        except (OSError, RuntimeError):  # a symlink loop
+            inside = False
+        if not inside:
+            raise InputError(f"{path}: leads outside the dataset folder {root} (through a "
+                             f"symlink); refusing to read it")
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_MANIFEST_BYTES + 1)
@@ -249,7 +261,7 @@ def stale_manifest_temps(root: Path) -> list[Path]:
                   if is_temp_name(p.name) and p.name.startswith(f".{MANIFEST}"))
 
 
-__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "MANIFEST", "NAME_PATTERN",
-           "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_member", "compression_args",
-           "h5py_filters", "manifest_problems", "parse_manifest", "read_manifest", "shard_name",
-           "short_repr", "stale_manifest_temps"]
+__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "GOAL_KINDS", "MANIFEST",
+           "NAME_PATTERN", "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_member",
+           "compression_args", "h5py_filters", "manifest_problems", "parse_manifest",
+           "read_manifest", "shard_name", "short_repr", "stale_manifest_temps"]
