@@ -95,8 +95,8 @@ def cli_fuse(folder: Path, n: int, out: Path) -> float:
     """Wall seconds of ``ipmap fuse`` from the command line (start-up included)."""
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "cli.main", "fuse", str(folder), "-o", str(out),
-                    "--max-frames", str(n)], check=True, capture_output=True, cwd=ROOT,
-                   env={**os.environ, "PYTHONPATH": str(ROOT)})
+                    "--max-frames", str(n), "--overwrite"], check=True, capture_output=True,
+                   cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
     return time.perf_counter() - t0
 
 
