@@ -280,6 +280,14 @@ def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map
     if len(srcs) == 1 and Path(srcs[0]).suffix.lower() == ".ply":
         if iplanner_out is not None:
             raise ConfigError("--iplanner-out needs the frames: give a source, not a .ply")
+        if src_cfg is not None:
+            import dataclasses
+
+            set_fields = [f.name for f in dataclasses.fields(src_cfg)
+                          if getattr(src_cfg, f.name) != getattr(SourceConfig(), f.name)]
+            if set_fields:
+                raise ConfigError(f"{srcs[0]}: source settings ({', '.join(set_fields)}) do "
+                                  f"not apply to an already fused .ply")
         points = read_ply(srcs[0])
         fusion_summary = {"input_cloud": str(srcs[0]), "points": int(len(points))}
         source_desc = {"kind": "ply", "path": str(srcs[0])}

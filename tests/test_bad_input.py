@@ -751,3 +751,12 @@ def test_ply_with_some_non_finite_points_is_refused(tmp_path):
     write_ply(p, pts)
     with pytest.raises(InputError, match=r"c\.ply: 2 of 50 points have non-finite"):
         read_ply(p)
+
+
+def test_source_options_for_a_fused_cloud_are_refused(scene_map, tmp_path):
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m", "--stride", "3")
+    assert_clean_error(r, "cloud.ply", "stride", "already fused")
+    assert not (tmp_path / "m").exists()
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m",
+                "--resolution", "0.2")
+    assert r.exit_code == 0, r.output

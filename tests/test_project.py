@@ -297,3 +297,11 @@ def test_example_project_file_loads():
     assert classic.map.cost.model == "iplanner" and classic.map.terrain.mode == "absolute"
     assert classic.fusion.voxel_size_m == pytest.approx(0.045)  # iPlanner fuses at 0.9 x
     assert project.dataset_dir == root / "demo_out" / "project" / "dataset"
+
+
+def test_dry_run_names_a_missing_input(tmp_path):
+    path = write_project(tmp_path / "p", tmp_path / "no_scenes")
+    dry = run_cli("build", path, "--dry-run", "--json")
+    assert dry.exit_code == 1, dry.output
+    reasons = json.loads(dry.output)["out_of_date"]
+    assert all("not found" in r and "no_scenes" in r for r in reasons.values()), reasons

@@ -96,6 +96,10 @@ def out_of_date(task: EnvTask) -> tuple[str | None, EnvResult | None]:
 
     if task.force:
         return "forced", None
+    arg = task.spec.source_arg
+    missing = [p for p in (arg if isinstance(arg, list) else [arg]) if not Path(p).exists()]
+    if missing:
+        return f"input {missing[0]} not found (the build will fail)", None
     stamp = stamps.read_stamp(task.map_dir)
     if stamp is None:
         return "never built", None
