@@ -486,8 +486,9 @@ RANGES: dict[str, dict[str, tuple]] = {
     "TerrainConfig": {
         "mode": one_of("relative", "absolute"), "obstacle_height_m": NON_NEGATIVE,
         "robot_height_m": POSITIVE, "ground_quantile": FRACTION,
-        "ground_window_m": POSITIVE, "max_slope": NON_NEGATIVE,
-        "ground_tolerance_m": NON_NEGATIVE, "ground_band_m": POSITIVE,
+        "max_step_m": NON_NEGATIVE, "max_slope_rad": NON_NEGATIVE,
+        "footprint_radius_m": POSITIVE, "gap_bridge_m": NON_NEGATIVE,
+        "dropoff_search_m": NON_NEGATIVE, "ground_band_m": POSITIVE,
         "base_height_m": optional(FINITE),
     },
     "CostConfig": {
@@ -496,7 +497,7 @@ RANGES: dict[str, dict[str, tuple]] = {
         "inflation_m": POSITIVE, "obstacle_cost": POSITIVE, "unknown_cost": NON_NEGATIVE,
         "unknown_blur_m": NON_NEGATIVE, "iplanner_sigma_cells": NON_NEGATIVE,
         "iplanner_outlier_neighbors": COUNT, "iplanner_outlier_std": POSITIVE,
-        "min_obstacle_points": AT_LEAST_1,
+        "min_obstacle_points": AT_LEAST_1, "untraversable_cost": NON_NEGATIVE,
     },
     "MapConfig": {
         "esdf_3d_voxel_m": optional(POSITIVE), "esdf_3d_margin_m": NON_NEGATIVE,
@@ -519,5 +520,6 @@ def check_ranges(cfg: Any, origin: str = "config") -> None:
                 raise ConfigError(f"{origin}: {f.name} must be {what}, got {short_repr(value)}")
 
 
-__all__ = ["RANGES", "ExportConfig", "FusionConfig", "SourceConfig", "apply_overrides",
+__all__ = ["RANGES", "CostConfig", "ExportConfig", "FusionConfig", "MapConfig", "SourceConfig",
+           "TerrainConfig", "apply_overrides",
            "check_ranges", "expanded_size", "load_config_file", "to_dict"]

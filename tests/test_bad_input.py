@@ -760,3 +760,19 @@ def test_source_options_for_a_fused_cloud_are_refused(scene_map, tmp_path):
     r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m",
                 "--resolution", "0.2")
     assert r.exit_code == 0, r.output
+
+
+def test_range_table_names_real_fields_and_covers_the_numbers():
+    """RANGES stays in step with the config classes: no rule for a field that is gone, and
+    every numeric field of the map, fusion, source and export configs has a rule."""
+    import dataclasses
+
+    import ipmap.config as config
+
+    for cls_name, rules in config.RANGES.items():
+        cls = getattr(config, cls_name)
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        assert set(rules) <= set(fields), (cls_name, set(rules) - set(fields))
+        numeric = {n for n, f in fields.items() if f.type in ("float", "int", "float | None",
+                                                               "int | None")}
+        assert numeric <= set(rules), (cls_name, numeric - set(rules))
