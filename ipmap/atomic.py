@@ -181,16 +181,22 @@ def is_empty(folder: Path) -> bool:
         return not any(e.name != LOCK_FILE for e in it)
 
 
+def holds_something(path: Path) -> bool:
+    """Whether ``path`` is an existing folder with something in it (its lock file aside);
+    False when it is absent or empty. A link or a file there is refused."""
+    refuse_link(path)
+    if not path.exists():
+        return False
+    if not path.is_dir():
+        raise InputError(f"{path}: exists and is not a folder")
+    return not is_empty(path)
+
+
 def check_replaceable(path: Path | str, overwrite: bool, own: Own | None = None) -> None:
     """Refuse to replace ``path`` unless it is absent or empty, or ``overwrite`` is given and
     everything in it is ipmap's own (see :func:`foreign_entries`)."""
     path = Path(path)
-    refuse_link(path)
-    if not path.exists():
-        return
-    if not path.is_dir():
-        raise InputError(f"{path}: exists and is not a folder")
-    if is_empty(path):
+    if not holds_something(path):
         return
     if not overwrite:
         raise InputError(f"{path}: already exists (use --overwrite to replace it)")
@@ -356,6 +362,6 @@ class DirLock:
 
 
 __all__ = ["LOCK_FILE", "OWNER_FILE", "AtomicFolder", "DirLock", "add_owned", "aside_path",
-           "check_replaceable", "foreign_entries", "is_temp_name", "leftover_of", "pid_alive",
-           "read_owner", "recover_siblings", "refuse_link", "remove_tree", "swap_in",
-           "temp_path", "write_owner"]
+           "check_replaceable", "foreign_entries", "holds_something", "is_temp_name",
+           "leftover_of", "pid_alive", "read_owner", "recover_siblings", "refuse_link",
+           "remove_tree", "swap_in", "temp_path", "write_owner"]

@@ -173,16 +173,11 @@ def check_map_folder(out_dir: Path) -> None:
     owner record is a map's and lists every map file now in it. Never into another folder,
     where ``map.h5`` or ``cloud.ply`` could be the user's, nor into a dataset or another
     ipmap tool's folder."""
-    from ipmap.atomic import is_empty, read_owner, refuse_link
+    from ipmap.atomic import holds_something, read_owner
     from ipmap.errors import InputError
 
     out_dir = Path(out_dir)
-    refuse_link(out_dir)
-    if not out_dir.exists():
-        return
-    if not out_dir.is_dir():
-        raise InputError(f"{out_dir}: exists and is not a folder")
-    if is_empty(out_dir):
+    if not holds_something(out_dir):
         return
     record = read_owner(out_dir)
     if record is not None and record.get("kind") != "map":
