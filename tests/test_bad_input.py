@@ -134,6 +134,23 @@ def test_good_names_pass():
 
 
 # -- A / B / C: hand-edited map.h5 ---------------------------------------------------------
+def _to_external_link(f, key: str, other: Path) -> None:
+    """Moves dataset ``key`` of the open HDF5 file ``f`` to the file ``other`` and leaves an
+    external link to it in its place."""
+    with h5py.File(other, "w") as o:
+        o["data"] = f[key][()]
+    del f[key]
+    f[key] = h5py.ExternalLink(str(other), "/data")
+
+
+def _to_soft_link(f, key: str) -> None:
+    """Moves dataset ``key`` beside itself and leaves a soft link to it in its place."""
+    moved = key + "_moved"
+    f[moved] = f[key][()]
+    del f[key]
+    f[key] = h5py.SoftLink("/" + moved)
+
+
 def _edit_map(f: h5py.File, case: str) -> None:
     shape = tuple(int(v) for v in f.attrs["shape"])
     if case == "metadata_not_json":
@@ -171,15 +188,9 @@ def _edit_map(f: h5py.File, case: str) -> None:
     elif case == "schema_99":
         f.attrs["schema_version"] = 99
     elif case == "cost_external_link":
-        other = Path(f.filename).parent.parent / "outside.h5"
-        with h5py.File(other, "w") as o:
-            o["layers/cost"] = f["layers/cost"][()]
-        del f["layers/cost"]
-        f["layers/cost"] = h5py.ExternalLink(str(other), "/layers/cost")
+        _to_external_link(f, "layers/cost", Path(f.filename).parent.parent / "outside.h5")
     elif case == "cost_soft_link":
-        f["layers/zz"] = f["layers/cost"][()]
-        del f["layers/cost"]
-        f["layers/cost"] = h5py.SoftLink("/layers/zz")
+        _to_soft_link(f, "layers/cost")
     elif case == "cost_negative":
         f["layers/cost"][...] = -5.0
     elif case == "occupancy_float":
@@ -302,15 +313,9 @@ def test_damaged_environment_file_fails_validation(dataset, tmp_path, case, fiel
         elif case == "K_wrong":
             f["camera/K"][0, 0] = 2.0 * f["camera/K"][0, 0]
         elif case == "map_external_link":
-            other = tmp_path / "outside.h5"
-            with h5py.File(other, "w") as o:
-                o["layers/cost"] = f["map/layers/cost"][()]
-            del f["map/layers/cost"]
-            f["map/layers/cost"] = h5py.ExternalLink(str(other), "/layers/cost")
+            _to_external_link(f, "map/layers/cost", tmp_path / "outside.h5")
         elif case == "samples_soft_link":
-            f["samples/zz"] = f["samples/goal_world"][()]
-            del f["samples/goal_world"]
-            f["samples/goal_world"] = h5py.SoftLink("/samples/zz")
+            _to_soft_link(f, "samples/goal_world")
         else:
             f["samples/goal_world"][0, 0] = np.nan
     m = _manifest(ds)

@@ -3,6 +3,7 @@ kill, a second writer or another source's cached cloud (issue 16, "Deletes or lo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -358,23 +359,31 @@ def _hold_lock(root: Path, conn) -> None:
         conn.recv()  # until the test kills this process
 
 
-def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scene, scene_map,
-                                                                       dataset, tmp_path):
-    ds = _copy(dataset, tmp_path)
+@contextlib.contextmanager
+def _lock_held_elsewhere(folder: Path):
+    """Another process holds ``folder``'s lock while the block runs (its pid is yielded);
+    it is then killed holding it, so the lock file stays behind."""
     ours, theirs = mp.get_context("fork").Pipe()
-    holder = mp.get_context("fork").Process(target=_hold_lock, args=(ds, theirs))
+    holder = mp.get_context("fork").Process(target=_hold_lock, args=(folder, theirs))
     holder.start()
     theirs.close()
     try:
         assert ours.poll(60) and ours.recv() == "locked"
+        yield holder.pid
+    finally:
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.join()
+
+
+def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scene, scene_map,
+                                                                       dataset, tmp_path):
+    ds = _copy(dataset, tmp_path)
+    with _lock_held_elsewhere(ds) as pid:
         before = (ds / "manifest.json").read_bytes()
         r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "b")
-        assert_clean_error(r, str(ds), f"in use by pid {holder.pid}")
+        assert_clean_error(r, str(ds), f"in use by pid {pid}")
         assert (ds / "manifest.json").read_bytes() == before
-    finally:
-        os.kill(holder.pid, signal.SIGKILL)  # dies holding it: the lock file stays
-        holder.join()
-    assert (ds / ".ipmap.lock").read_text().strip() == str(holder.pid)
+    assert (ds / ".ipmap.lock").read_text().strip() == str(pid)
     r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "b")
     assert r.exit_code == 0, r.output
     names = [e["name"] for e in json.loads((ds / "manifest.json").read_text())["environments"]]
@@ -385,18 +394,9 @@ def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scen
 
 def test_a_second_build_of_a_project_is_refused(project_build, tmp_path):
     proj = _copy(project_build, tmp_path, "p")
-    ours, theirs = mp.get_context("fork").Pipe()
-    holder = mp.get_context("fork").Process(target=_hold_lock,
-                                            args=(proj / "build" / "maps", theirs))
-    holder.start()
-    theirs.close()
-    try:
-        assert ours.poll(60) and ours.recv() == "locked"
+    with _lock_held_elsewhere(proj / "build" / "maps"):
         r = run_cli("build", proj / "project.yaml", "--backend", "inline")
         assert_clean_error(r, "in use by pid")
-    finally:
-        os.kill(holder.pid, signal.SIGKILL)
-        holder.join()
 
 
 # -- Y, Z: a cached cloud is reused only when it is this source's ------------------------------
@@ -533,18 +533,10 @@ def test_a_failed_environment_keeps_its_previous_copy_in_the_dataset(demo_scene,
 def test_a_second_map_writer_is_refused(scene_map, tmp_path):
     m = _copy(scene_map, tmp_path, "m9")
     before = _tree(m)
-    ours, theirs = mp.get_context("fork").Pipe()
-    holder = mp.get_context("fork").Process(target=_hold_lock, args=(m, theirs))
-    holder.start()
-    theirs.close()
-    try:
-        assert ours.poll(60) and ours.recv() == "locked"
+    with _lock_held_elsewhere(m) as pid:
         r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", m, "--resolution", "0.2")
-        assert_clean_error(r, str(m), f"in use by pid {holder.pid}")
+        assert_clean_error(r, str(m), f"in use by pid {pid}")
         assert {k: v for k, v in _tree(m).items() if k != ".ipmap.lock"} == before
-    finally:
-        os.kill(holder.pid, signal.SIGKILL)
-        holder.join()
     r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", m, "--resolution", "0.2")
     assert r.exit_code == 0, r.output
     assert not (m / ".ipmap.lock").exists()
