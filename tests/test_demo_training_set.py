@@ -1,5 +1,5 @@
 """The demo's training set gives a planner something to learn: some straight lines from start
-to goal run into obstacles (the README's training example trains on it)."""
+to goal run into obstacles (the training example in docs/cli.md trains on it)."""
 
 from __future__ import annotations
 
