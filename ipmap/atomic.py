@@ -153,7 +153,9 @@ def write_owner(folder: Path | str, kind: str, names: list[str] | None = None) -
 def add_owned(folder: Path | str, kind: str, names: list[str]) -> None:
     """Add ``names`` to the owner record of ``folder`` (creating it)."""
     old = read_owner(folder)
-    listed = old.get("files") if old and isinstance(old.get("files"), list) else []
+    listed = old.get("files") if old else None
+    if not isinstance(listed, list):
+        listed = []
     write_owner(folder, kind, [str(n) for n in listed] + list(names))
 
 

@@ -40,7 +40,8 @@ def numba_module():
     # threads sleeping rather than spinning when idle (spinning threads starve a busy 2-core
     # machine). Explicit NUMBA_THREADING_LAYER(_PRIORITY) / OMP_WAIT_POLICY settings win.
     if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
-        numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]
+        # numba.config sets its attributes from the environment at import time: mypy sees none.
+        numba.config.THREADING_LAYER_PRIORITY = ["omp", "workqueue", "tbb"]  # type: ignore[attr-defined]
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     return numba
 
@@ -330,6 +331,8 @@ def esdf_3d(voxel_coords: np.ndarray | None, voxel_m: float, lo_xyz: np.ndarray,
     if points is not None:
         occ, off = voxel_surface(points, voxel_m, lo_v, shape)
     else:
+        if voxel_coords is None:
+            raise ValueError("esdf_3d needs voxel_coords or points")
         occ = np.zeros(tuple(shape), dtype=bool)
         v = voxel_coords - lo_v
         ok = np.all((v >= 0) & (v < shape), axis=1)

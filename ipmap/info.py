@@ -17,7 +17,8 @@ def describe_source(path, cfg: SourceConfig | None = None, sample_frames: int = 
     seq = open_source(path, cfg or SourceConfig())
     cam = seq.camera
     n = len(seq)
-    picks = np.unique(np.linspace(0, n - 1, min(sample_frames, n)).round().astype(int)) if n else []
+    picks: np.ndarray | list[int] = (
+        np.unique(np.linspace(0, n - 1, min(sample_frames, n)).round().astype(int)) if n else [])
     lo, hi, med, valid_frac = [], [], [], []
     # One pass over the sampled frames (a bag is read sequentially, not seeked per frame).
     for depth in seq.subset(np.asarray(picks, dtype=np.int64)).iter_depth():

@@ -68,7 +68,7 @@ class LinearNorm:
     lo: float
     hi: float
 
-    def __call__(self, v: np.ndarray) -> np.ndarray:
+    def __call__(self, v: np.ndarray | float) -> np.ndarray:
         v = _floats(v)
         return np.clip((v - v.dtype.type(self.lo)) / v.dtype.type(self.hi - self.lo), 0, 1)
 
@@ -91,7 +91,7 @@ class ThresholdNorm:
     band: float = 0.32
     gap: float = 0.08
 
-    def __call__(self, v: np.ndarray) -> np.ndarray:
+    def __call__(self, v: np.ndarray | float) -> np.ndarray:
         v = _floats(v)
         f = v.dtype.type
         t = f(self.threshold)
@@ -106,7 +106,7 @@ class ThresholdNorm:
                         + [self.hi])
 
 
-def _floats(v) -> np.ndarray:
+def _floats(v: np.ndarray | float) -> np.ndarray:
     """float32 arrays stay float32 (a map layer: half the memory traffic), others float64."""
     v = np.asarray(v)
     return v if v.dtype == np.float32 else v.astype(np.float64)
@@ -213,12 +213,20 @@ class Scale:
     swatches: list[tuple[str, tuple[int, int, int]]] = field(default_factory=list)
 
     @property
+    def colour_norm(self) -> LinearNorm | ThresholdNorm:
+        """The norm of a layer drawn with a colour scale (not a categorical one)."""
+        if self.norm is None:
+            raise ValueError(f"layer {self.style.key!r} has no colour scale")
+        return self.norm
+
+    @property
     def lo(self) -> float:
-        return 0.0 if isinstance(self.norm, ThresholdNorm) else self.norm.lo
+        norm = self.colour_norm
+        return 0.0 if isinstance(norm, ThresholdNorm) else norm.lo
 
     @property
     def hi(self) -> float:
-        return self.norm.hi
+        return self.colour_norm.hi
 
     # Values beyond an end by less than 1 % of the range get the end colour anyway (256
     # colours): no clip mark for those.
@@ -238,8 +246,8 @@ class Scale:
     def under_label(self) -> str | None:
         return f"< {fmt(self.lo)}" if self.clipped_low else None
 
-    def bgr(self, values: np.ndarray) -> np.ndarray:
-        return colours(lut(self.style.cmap, self.style.reverse), self.norm(values))
+    def bgr(self, values: np.ndarray | float) -> np.ndarray:
+        return colours(lut(self.style.cmap, self.style.reverse), self.colour_norm(values))
 
 
 def layer_array(cm: CostMap, layer: str) -> np.ndarray:
@@ -282,6 +290,7 @@ def layer_scale(cm: CostMap, layer: str, limits: tuple[float, float] | None = No
     if limits is not None:
         lo, hi = limits
     elif style.range == "fixed":
+        assert style.limits is not None, f"{style.key}: a fixed range needs limits"
         lo, hi = style.limits
     elif vals.size:
         p_lo, p_hi = np.percentile(vals, [1, 99])
@@ -293,8 +302,8 @@ def layer_scale(cm: CostMap, layer: str, limits: tuple[float, float] | None = No
             return sc
         # Snapped to a hundredth of the span first, so that -0.0003 gives a range from 0.
         unit = (p_hi - p_lo) / 100 if p_hi > p_lo else 1.0
-        t = nice_ticks(round(p_lo / unit) * unit, round(p_hi / unit) * unit)
-        lo, hi = float(t[0]), float(t[-1])
+        ticks = nice_ticks(round(p_lo / unit) * unit, round(p_hi / unit) * unit)
+        lo, hi = float(ticks[0]), float(ticks[-1])
     else:
         lo, hi = 0.0, 1.0
     sc.norm = LinearNorm(lo, hi if hi > lo else lo + 1e-6)
@@ -573,7 +582,7 @@ def legend(height: int, scale: Scale, layer: str, north: bool = True) -> np.ndar
     cv2.rectangle(leg, (x0 - 1, top - 1), (x1, bot), BLACK, 1)
 
     def y_of(v: float) -> int:
-        return int(round(bot - 1 - float(scale.norm(v)) * (n - 1)))
+        return int(round(bot - 1 - float(scale.colour_norm(v)) * (n - 1)))
 
     if scale.clipped_high:
         tip = [(x0 - 1, top - 2), (x1, top - 2), ((x0 + x1) // 2, top - 16)]
@@ -594,7 +603,7 @@ def legend(height: int, scale: Scale, layer: str, north: bool = True) -> np.ndar
         cv2.line(leg, (x0 - 6, yy), (x1 + 6, yy), BLACK, 1)
         _text(leg, f"{fmt(v)} {label}", (x1 + 9, yy + 4), 0.4, thick=2)
         used.append(yy)
-    for v in scale.norm.ticks():
+    for v in scale.colour_norm.ticks():
         if (scale.clipped_high and v >= scale.hi) or (scale.clipped_low and v <= scale.lo):
             continue  # the clip label names this end
         yy = y_of(float(v))
@@ -698,6 +707,7 @@ def render_esdf3d_slices(cm: CostMap, heights_m: list[float] | None = None,
     if cm.esdf3d is None:
         raise ConfigError("this map has no 3-D ESDF (build it with --esdf-3d)")
     sdf, origin, vm = cm.esdf3d, cm.esdf3d_origin, cm.esdf3d_voxel_m
+    assert origin is not None and vm is not None, "a 3-D ESDF comes with its origin and voxel"
     nz = sdf.shape[2]
     if heights_m is None:
         ks = np.linspace(0, nz - 1, 6)[1:-1].round().astype(int)

@@ -97,7 +97,8 @@ class SceneSpec:
     """Waypoints ((x, y), ...) of a polyline robot path instead of the ellipse."""
 
     # ground -------------------------------------------------------------------------
-    def ground_height(self, x: np.ndarray, y: np.ndarray | None = None) -> np.ndarray:
+    def ground_height(self, x: np.ndarray | float,
+                      y: np.ndarray | float | None = None) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         if self.ramp is None:
             return np.zeros_like(x) + self.floor_z
@@ -265,7 +266,7 @@ def make_scene(seed: int = 0, ramp: bool = False, n_boxes: int = 24, n_pillars: 
     rng = np.random.default_rng(seed)
     spec = SceneSpec(seed=seed, ramp=(1.0, 5.0, math.tan(math.radians(8.0))) if ramp else None)
     E, t = spec.half_extent_m, 0.2
-    wall_h = 2.5 + (spec.ground_height(E) if ramp else 0.0)
+    wall_h = 2.5 + (float(spec.ground_height(E)) if ramp else 0.0)
     spec.boxes += [
         Box((-E - t, -E - t, 0.0), (E + t, -E, wall_h), "wall"),
         Box((-E - t, E, 0.0), (E + t, E + t, wall_h), "wall"),
@@ -412,9 +413,10 @@ def build_raycasting_scene(spec: SceneSpec):
                       [1, 2, 6], [1, 6, 5], [2, 3, 7], [2, 7, 6], [3, 0, 4], [3, 4, 7]])
         meshes.append(o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
                                                 o3d.utility.Vector3iVector(f)))
-    for c in spec.cylinders:
-        m = o3d.geometry.TriangleMesh.create_cylinder(c.radius, c.z_hi - c.z_lo, resolution=96)
-        m.translate((c.x, c.y, (c.z_lo + c.z_hi) / 2))
+    for cyl in spec.cylinders:
+        m = o3d.geometry.TriangleMesh.create_cylinder(cyl.radius, cyl.z_hi - cyl.z_lo,
+                                                      resolution=96)
+        m.translate((cyl.x, cyl.y, (cyl.z_lo + cyl.z_hi) / 2))
         meshes.append(m)
     for m in meshes:
         scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(m))

@@ -58,19 +58,19 @@ class TerrainResult:
     """Grid-shaped ground elevation, metres (zeros in absolute mode)."""
     height_above_ground: np.ndarray
     """(N,) per point."""
-    cells: np.ndarray | None = None
+    cells: np.ndarray
     """(N, 2) each point's cell in the grid (may lie outside it)."""
-    slope: np.ndarray | None = None
+    slope: np.ndarray
     """Grid: slope of the support plane over the footprint, radians (NaN: too few cells)."""
-    step: np.ndarray | None = None
+    step: np.ndarray
     """Grid: largest support height difference within the footprint, metres."""
-    traversable: np.ndarray | None = None
+    traversable: np.ndarray
     """Grid bool: support cell whose slope and step are within the limits."""
-    support: np.ndarray | None = None
+    support: np.ndarray
     """Grid bool: observed cell of the support surface."""
-    edge: np.ndarray | None = None
+    edge: np.ndarray
     """Grid bool: upper cell of a riser or drop-off higher than max_step (relative mode)."""
-    edge_offset: np.ndarray | None = None
+    edge_offset: np.ndarray
     """Grid (nx, ny, 2): where in an edge cell the edge lies, in cells from its centre."""
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,7 +66,7 @@ def read_camera(f, where: str) -> Camera:
     if "camera" not in f:
         raise InputError(f"{where}: camera group missing")
     c = f["camera"].attrs
-    values = {}
+    values: dict[str, Any] = {}
     for key, kind in (("width", int), ("height", int), ("fx", float), ("fy", float),
                       ("cx", float), ("cy", float), ("depth_scale_m", float)):
         v = c.get(key)

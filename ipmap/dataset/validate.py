@@ -185,6 +185,7 @@ def validate_dataset(root: Path) -> tuple[list[str], dict]:
     if problems:  # the files cannot be checked against a broken manifest
         return problems + stale, {}
     problems = stale
+    assert isinstance(data, dict)  # manifest_problems found no fault in its structure
     manifest = data
     names = []
     for entry in manifest["environments"]:

@@ -137,7 +137,7 @@ def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
         elif img.shape != size:
             problems.append(f"{path}: {img.shape[1]}x{img.shape[0]}, but {indices[picks[0]]}.png "
                             f"is {size[1]}x{size[0]}")
-    out = {"frames": len(indices), "depth_images_decoded": len(picks)}
+    out: dict[str, int | str] = {"frames": len(indices), "depth_images_decoded": len(picks)}
     if size is not None:
         out["image_size"] = f"{size[1]}x{size[0]}"
     return out

@@ -28,6 +28,7 @@ from ipmap.atomic import (
     temp_path,
     write_owner,
 )
+from ipmap.camera import Camera
 from ipmap.config import ExportConfig, SourceConfig, to_dict
 from ipmap.costmap import CostMap
 from ipmap.dataset import schema
@@ -84,7 +85,7 @@ class Plan:
     frame_split: np.ndarray
     sample_split: np.ndarray
     dropped: dict
-    camera: object
+    camera: Camera
     """The stored images' camera (resized when ``image_size`` is set)."""
 
 
@@ -318,7 +319,7 @@ def open_dataset(root: Path):
 
 
 def commit_environments(root: Path, staged: dict[str, Path], manifest: dict,
-                        drop: list[str] = ()) -> None:
+                        drop: list[str] | tuple[str, ...] = ()) -> None:
     """Make ``manifest`` the dataset's, with the complete folders ``staged`` (name -> folder)
     as its environments: each is swapped in by rename, the manifest is written, and only
     then are the old copies and the ``drop`` environments (ones the old manifest listed)

@@ -123,7 +123,8 @@ def run_local(tasks: list[EnvTask], on_progress: Report, on_result: OnResult,
         for _ in range(min(jobs, len(tasks))):
             start()
         while workers:
-            for conn in wait(list(workers), timeout=0.5):
+            ready: list[Any] = wait(list(workers), timeout=0.5)
+            for conn in ready:
                 try:
                     kind, payload = conn.recv()
                 except (EOFError, OSError, pickle.UnpicklingError):

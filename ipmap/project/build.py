@@ -213,11 +213,11 @@ def _build_locked(project: Project, jobs: int, only: list[str] | None, backend: 
                 fresh.add(spec.name)
             elif spec.name in previous and (r is not None or spec.name not in chosen):
                 entries.append(previous[spec.name])
-        unchanged = (not fresh and entries == old_manifest.get("environments")
-                     and old_manifest.get("project", {}).get("sha256") == project.sha256)
+        same = (not fresh and entries == old_manifest.get("environments")
+                and old_manifest.get("project", {}).get("sha256") == project.sha256)
         if entries:
-            if not unchanged:
-                old_names = [e.get("name") for e in old_manifest.get("environments", [])
+            if not same:
+                old_names = [e["name"] for e in old_manifest.get("environments", [])
                              if isinstance(e, dict) and isinstance(e.get("name"), str)]
                 _commit_dataset(ds, project, entries, fresh, old_names)
             report.dataset = str(ds)

@@ -12,6 +12,7 @@ import hashlib
 import json
 import os
 from pathlib import Path
+from typing import Literal, overload
 
 from ipmap import __version__
 from ipmap.dataset.writer import file_sha256
@@ -24,6 +25,12 @@ def _key(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
 
 
+@overload
+def file_table(files: list[Path], previous: dict | None = None,
+               hash_changed: Literal[True] = True) -> dict[str, list]: ...
+@overload
+def file_table(files: list[Path], previous: dict | None = None,
+               hash_changed: bool = True) -> dict[str, list] | None: ...
 def file_table(files: list[Path], previous: dict | None = None,
                hash_changed: bool = True) -> dict[str, list] | None:
     """``{path: [size, mtime_ns, sha256]}`` of ``files``; hashes are taken over from
@@ -43,7 +50,7 @@ def file_table(files: list[Path], previous: dict | None = None,
             return None  # new or resized: different without reading it
         else:
             digest = file_sha256(Path(f))
-            if not hash_changed and digest != old[2]:
+            if not hash_changed and old is not None and digest != old[2]:
                 return None
             table[key] = [st.st_size, st.st_mtime_ns, digest]
     if not hash_changed and set(table) != set(previous):

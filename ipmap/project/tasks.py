@@ -189,7 +189,7 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
         stamp = stamps.read_stamp(task.map_dir)
         previous = stamp["inputs"]["files"] if stamp else None
         hashing = bar(len(files), "hash inputs")
-        table = {}
+        table: dict[str, list] = {}
         for f in files:  # one at a time, for the progress bar
             table.update(stamps.file_table([f], previous))
             hashing.update(1)
@@ -197,7 +197,7 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
         mk, ek = env_keys(spec, table)
         map_ok = (not task.force and stamp is not None and stamp.get("map_key") == mk
                   and _map_complete(task.map_dir))
-        if map_ok:
+        if map_ok and stamp is not None:
             _refresh_stamp(task.map_dir, stamp, table)
         else:
             summary["map"] = _build_map(task, table, mk, bar)

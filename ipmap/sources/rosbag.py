@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -153,7 +154,8 @@ class TopicInfo:
     last_ns: int | None = None
 
     def rate_hz(self) -> float | None:
-        if self.first_ns is None or self.count < 2 or self.last_ns == self.first_ns:
+        if (self.first_ns is None or self.last_ns is None or self.count < 2
+                or self.last_ns == self.first_ns):
             return None
         return (self.count - 1) / ((self.last_ns - self.first_ns) * 1e-9)
 
@@ -258,7 +260,7 @@ class Gathered:
     depth_stamp_ns: list = field(default_factory=list)
     depth_frames: dict = field(default_factory=dict)
     """frame_id -> number of depth messages."""
-    first_depth: tuple | None = None
+    first_depth: tuple[Any, str] | None = None
     """(message, msgtype) of the first depth message."""
     info: object | None = None
     info_changes: int = 0
@@ -301,10 +303,10 @@ def gather(reader, topics: dict[str, TopicInfo], depth: TopicInfo | None,
     conns = [c for t in (topics.values() if stats else wanted) for c in t.connections]
     if not conns:
         return g
-    role = {}
-    for t in wanted:
-        for c in t.connections:
-            role[c.id] = t
+    role: dict[int, TopicInfo] = {}
+    for want in wanted:
+        for c in want.connections:
+            role[c.id] = want
     first_info_k = None
     for conn, log_ns, raw in reader.messages(connections=conns):
         topic = topics[conn.topic]
@@ -520,13 +522,16 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
         # publisher logs with zero stamps).
         ref_ns = int(next(reader.messages(connections=depth.connections))[1])
         g = gather(reader, topics, depth, info, pose_cands, use_log, ref_ns=ref_ns)
+    if g.first_depth is None:
+        raise BagError(f"depth topic {depth.name}: no message could be read")
     notes.append(f"depth: {depth.name} ({depth.msgtype}, {g.first_depth[0].header.frame_id})")
     layout = depth_layout(*g.first_depth, depth.name)
-    camera = _camera_from(layout, g.info, cfg.intrinsics, info and info.name, notes)
+    camera = _camera_from(layout, g.info, cfg.intrinsics, info.name if info else None, notes)
     if g.info_changes:
         notes.append(f"camera info K changed {g.info_changes} times; the first one is used")
 
-    camera_frame = clean_frame(cfg.camera_frame or max(g.depth_frames, key=g.depth_frames.get))
+    camera_frame = clean_frame(cfg.camera_frame
+                               or max(g.depth_frames, key=g.depth_frames.__getitem__))
     if len(g.depth_frames) > 1 and not cfg.camera_frame:
         notes.append(f"depth frame ids differ ({', '.join(sorted(g.depth_frames))}); using "
                      f"{camera_frame}")
@@ -539,6 +544,7 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
     base_frame = clean_frame(cfg.base_frame) if cfg.base_frame else None
     world = None
     if choice.mode == "topic":
+        assert choice.topic is not None, "a pose choice of mode 'topic' names its topic"
         rec = g.poses.get(choice.topic)
         if rec is None:
             raise BagError(f"topic {choice.topic}: no messages")
@@ -702,7 +708,7 @@ def inspect_bag(paths: list[Path] | Path, cfg: SourceConfig | None = None) -> di
             "duration_s": (end - start) * 1e-9 if topics and end > start else 0.0,
             "topics": [
                 {"topic": t.name, "type": t.msgtype, "count": t.count,
-                 "rate_hz": None if t.rate_hz() is None else round(t.rate_hz(), 3),
+                 "rate_hz": None if (hz := t.rate_hz()) is None else round(hz, 3),
                  "first_s": None if t.first_ns is None else t.first_ns * 1e-9,
                  "last_s": None if t.last_ns is None else t.last_ns * 1e-9}
                 for t in sorted(topics.values(), key=lambda t: t.name)
