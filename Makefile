@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 CORE := $(VENV)/.ipmap-core
 FULL := $(VENV)/.ipmap-full
 
-.PHONY: setup setup-full demo test lint bench clean
+.PHONY: setup setup-full demo test lint typecheck bench clean
 
 $(CORE): pyproject.toml scripts/setup.sh
 	@VENV=$(VENV) bash scripts/setup.sh core
@@ -25,10 +25,15 @@ demo: $(CORE)
 	@echo "(or call $(VENV)/bin/ipmap directly). Then, for example: ipmap --help"
 
 test: $(FULL)
+	$(VENV)/bin/mypy ipmap cli
 	$(PY) -m pytest tests -p no:cacheprovider -n 2 --durations=5
 
 lint: $(FULL)
 	$(VENV)/bin/ruff check ipmap cli tests bench examples
+
+# Settings in pyproject.toml ([tool.mypy]).
+typecheck: $(FULL)
+	$(VENV)/bin/mypy ipmap cli
 
 bench: $(FULL)
 	$(PY) bench/bench_fusion.py --repeats 3
@@ -39,4 +44,4 @@ bench: $(FULL)
 	$(PY) bench/bench_project.py
 
 clean:
-	rm -rf demo_out out .pytest_cache
+	rm -rf demo_out out .pytest_cache .mypy_cache
