@@ -7,7 +7,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import click
 
@@ -35,7 +35,7 @@ class ProjectProgress:
         from tqdm import tqdm
 
         self._tqdm = tqdm
-        self.bars: dict[str, tuple[str, object]] = {}
+        self.bars: dict[str, tuple[str, Any]] = {}  # env -> (stage, tqdm bar)
         self.slots: dict[str, int] = {}
 
     def __call__(self, env: str, stage: str, done: int, total: int, finished: bool) -> None:

@@ -398,7 +398,7 @@ def write_ply(path, points: np.ndarray) -> None:
     try:
         with open(tmp, "wb") as fh:
             fh.write(_PLY_HEADER.format(n=len(pts)).encode("ascii"))
-            fh.write(memoryview(pts).cast("B"))
+            fh.write(pts.data.cast("B"))
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)

@@ -284,7 +284,7 @@ def write_training_folder(out: Path, seq, cost_map, cloud_points: np.ndarray,
                                           ("data", "ground", cost_map.layer("ground_height")))]
         write_frames(tmp, seq, progress)
         layout = own_ply_layout(cloud_file) if cloud_file is not None else None
-        if layout is not None and layout[0] == len(cloud_points):
+        if cloud_file is not None and layout is not None and layout[0] == len(cloud_points):
             _link_or_copy(cloud_file, tmp / "cloud.ply")
         else:
             write_ply(tmp / "cloud.ply", cloud_points)

@@ -331,6 +331,8 @@ def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map
     if iplanner_out is not None:
         from ipmap.iplanner_io import write_training_folder
 
+        assert seq is not None  # a .ply source was refused above
+
         occ_pts = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))]
         bar = progress_factory(len(seq), "iplanner folder") if progress_factory else None
         write_training_folder(Path(iplanner_out), seq, cm, points, occ_pts, name,

@@ -22,6 +22,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
@@ -58,7 +59,7 @@ class World:
     kind: str
     """``mesh``, ``scene`` or ``boxes``."""
     source: str
-    scene: object
+    scene: Any
     """An ``open3d.t.geometry.RaycastingScene`` of all the geometry (depth rendering)."""
     grid: Grid2D
     blocked: np.ndarray
@@ -286,12 +287,12 @@ def load_boxes(path: Path, cfg: WorldConfig, data: object | None = None) -> Worl
     c = world.centres()
     world._fields["obstacle"] = footprint(c)
     world.blocked = world._fields["obstacle"] < 0
-    world.ground = ((c >= extent_lo) & (c <= extent_hi)).all(-1)
+    world.ground = np.all((c >= extent_lo) & (c <= extent_hi), axis=-1)
     return world
 
 
 # synthetic scenes ----------------------------------------------------------------------
-def load_scene(path: Path, cfg: WorldConfig, data: object | None = None) -> World:
+def load_scene(path: Path, cfg: WorldConfig, data: Any = None) -> World:
     """An :mod:`ipmap.synth` scene: the garage's primitives, its ground (flat or a ramp)."""
     from ipmap.synth import SceneSpec, build_raycasting_scene
 
@@ -519,7 +520,7 @@ class FreeSpace:
         # Every move above also exists as 4-connected steps, so these are the graph's
         # components.
         self.labels, _ = ndimage.label(self.free)
-        self._nearest = None
+        self._nearest: np.ndarray | None = None
 
     def snap(self, xy: np.ndarray) -> np.ndarray:
         """The free cell nearest to each point (..., 2), (..., 2) int."""
@@ -547,7 +548,7 @@ class FreeSpace:
         n = int(np.ceil(np.linalg.norm(b - a, axis=1).max(initial=0.0) / step)) + 1
         t = np.linspace(0.0, 1.0, n)[None, :, None]
         pts = a[:, None] + t * (b - a)[:, None]
-        return (self.world.clearance(pts) >= self.radius_m + self.margin_m / 2).all(1)
+        return np.all(self.world.clearance(pts) >= self.radius_m + self.margin_m / 2, axis=1)
 
     def shorten(self, pts: np.ndarray) -> np.ndarray:
         """A grid path (N, 2) shortened by line of sight: from each kept point, straight to
@@ -602,7 +603,7 @@ def line_blocked(world: World, a: np.ndarray, b: np.ndarray, radius_m: float) ->
     n = int(np.ceil(np.linalg.norm(b - a, axis=1).max(initial=0.0) / 0.02)) + 1
     t = np.linspace(0.0, 1.0, n)[None, :, None]
     pts = a[:, None] + t * (b - a)[:, None]
-    return (world.obstacle_distance(pts) < radius_m).any(1)
+    return np.any(world.obstacle_distance(pts) < radius_m, axis=1)
 
 
 @dataclass

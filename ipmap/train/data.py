@@ -26,7 +26,7 @@ class PlannerDataset(Dataset):
         self.goal_channel = goal_channel
         self.bev = bev
         self._rays: dict[int, np.ndarray] = {}
-        self._cameras: dict[tuple[int, tuple[int, int]], Camera] = {}
+        self._cameras: dict[tuple[int, tuple[int, ...]], Camera] = {}
 
     def camera(self, env_id: int, shape: tuple[int, int]) -> Camera:
         """Environment ``env_id``'s camera resampled to the (H, W) ``shape``."""

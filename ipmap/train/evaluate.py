@@ -22,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from numpy.typing import ArrayLike
 
 from ipmap import __version__
 from ipmap.camera import Camera
@@ -312,8 +313,8 @@ class TrainedPlanner:
         h, w = cfg.image_size
         self.input_camera = rc.camera.with_size(w, h)
         self.grid = cfg.bev_grid()
-        self.rays = None
-        self._dirs = None
+        self.rays: np.ndarray | None = None
+        self._dirs: np.ndarray | None = None
         self.seconds = self.cpu_seconds = 0.0
         self.calls = 0
 
@@ -403,7 +404,7 @@ class TrainedPlanner:
 
 
 # totals ----------------------------------------------------------------------------------
-def spl(success: np.ndarray, shortest_m: np.ndarray, driven_m: np.ndarray) -> float:
+def spl(success: ArrayLike, shortest_m: ArrayLike, driven_m: ArrayLike) -> float:
     """Success weighted by path length: mean of S_i * l_i / max(p_i, l_i)."""
     s = np.asarray(success, np.float64)
     if len(s) == 0:
@@ -415,7 +416,7 @@ def spl(success: np.ndarray, shortest_m: np.ndarray, driven_m: np.ndarray) -> fl
 def totals(rows: list[dict]) -> dict:
     n = len(rows)
     res = np.array([r["result"] for r in rows])
-    out = {"episodes": n}
+    out: dict[str, float] = {"episodes": n}
     if n == 0:
         return out
     for name in RESULTS:
@@ -512,7 +513,7 @@ def _crop(cm, lo: np.ndarray, hi: np.ndarray):
     i1 = np.clip(np.ceil(g.world_to_cell(hi)).astype(int) + 1, i0 + 1, np.array(g.shape))
     layers = {k: v[i0[0]:i1[0], i0[1]:i1[1]] for k, v in cm.layers.items()}
     grid = Grid2D(g.origin_xy + i0 * g.resolution_m, g.resolution_m,
-                  tuple(int(v) for v in (i1 - i0)))
+                  (int(i1[0] - i0[0]), int(i1[1] - i0[1])))
     return CostMap(grid, layers, frame=cm.frame)
 
 

@@ -10,6 +10,7 @@ import re
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -63,7 +64,8 @@ class Planner:
         self.cfg, self.device, self.fields = cfg, device, fields
         grid = cfg.bev_grid()
         self.net = PlannerNet(cfg.keypoints, cfg.encoder_width, cfg.max_depth_m,
-                              cfg.straight_prior, tuple(cfg.image_size), cfg.goal_channel,
+                              cfg.straight_prior, cast(tuple[int, int], tuple(cfg.image_size)),
+                              cfg.goal_channel,
                               None if grid is None else (grid.channels, *grid.shape)
                               ).to(device)
         self.spline = Spline(cfg.keypoints, cfg.points_per_segment)
@@ -128,7 +130,9 @@ def _loader(ds: PlannerDataset, cfg: TrainConfig, shuffle: bool, epoch: int,
     gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
     sampler = None
     if shuffle and weights is not None:
-        sampler = WeightedRandomSampler(weights, len(ds), replacement=True, generator=gen)
+        # torch types its weights as Sequence[float]; it takes a Tensor as well.
+        sampler = WeightedRandomSampler(weights,  # type: ignore[arg-type]
+                                        len(ds), replacement=True, generator=gen)
         shuffle = False
     return DataLoader(ds, batch_size=cfg.batch_size, shuffle=shuffle, generator=gen,
                       sampler=sampler, num_workers=cfg.workers, drop_last=False,
@@ -472,9 +476,10 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
         if bar is not None:
             bar.close()
         val = evaluate(planner, _loader(val_ds, cfg, False, 0)) if len(val_ds) else {}
-        record = {"epoch": epoch + 1, "step": step,
-                  "train": {t: sums[t] / max(seen, 1) for t in TERMS}, "val": val,
-                  "seconds": round(time.perf_counter() - t0, 2)}
+        record: dict[str, Any] = {
+            "epoch": epoch + 1, "step": step,
+            "train": {t: sums[t] / max(seen, 1) for t in TERMS}, "val": val,
+            "seconds": round(time.perf_counter() - t0, 2)}
         with open(metrics_path, "a") as f:
             f.write(json.dumps(record) + "\n")
         score = val.get("total", record["train"]["total"])

@@ -78,7 +78,8 @@ class PlannerNet(nn.Module):
         self.straight_prior = straight_prior
         self.goal_channel = goal_channel
         self.bev = bev_shape is not None
-        if self.bev:
+        self.encoder: BevEncoder | DepthEncoder
+        if bev_shape is not None:
             self.encoder = BevEncoder(width, bev_shape[0])
             probe = torch.zeros(1, *bev_shape)
         else:
@@ -110,6 +111,7 @@ class PlannerNet(nn.Module):
         else:
             x = depth / self.max_depth_m
             if self.goal_channel:
+                assert goal_angle is not None, "a goal-channel network needs goal_angle"
                 x = torch.cat([x, goal_angle / torch.pi], dim=1)
         f = self.encoder(x)
         e = self.goal_embed(goal)[:, :, None, None].expand(-1, -1, f.shape[2], f.shape[3])
