@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 CORE := $(VENV)/.ipmap-core
 FULL := $(VENV)/.ipmap-full
 
-.PHONY: setup setup-full demo test lint bench clean
+.PHONY: setup setup-full demo test lint docs bench clean
 
 $(CORE): pyproject.toml scripts/setup.sh
 	@VENV=$(VENV) bash scripts/setup.sh core
@@ -26,9 +26,16 @@ demo: $(CORE)
 
 test: $(FULL)
 	$(PY) -m pytest tests -p no:cacheprovider -n 2 --durations=5
+	$(MAKE) --no-print-directory docs
 
 lint: $(FULL)
 	$(VENV)/bin/ruff check ipmap cli tests bench examples
+
+# The documentation site, strict: a broken link, anchor or include fails the build. `python -m`
+# puts the checkout first on the path, so the CLI reference documents this tree's commands.
+# NO_MKDOCS_2_WARNING: mkdocs-material's banner about MkDocs 2.0, which the pin below 2 avoids.
+docs: $(FULL)
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict --quiet -d build/site
 
 bench: $(FULL)
 	$(PY) bench/bench_fusion.py --repeats 3
