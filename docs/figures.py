@@ -4,7 +4,7 @@
 
 Every picture is a map ipmap builds from a synthetic scene (``ipmap.synth``, exact geometry,
 ray-cast depth frames) and draws with ``ipmap.render``, the renderer of ``ipmap render``. The
-scenes are rendered with few frames at 0.1 m cells so that this takes about a minute and
+scenes are rendered with few frames at 0.1 m cells so that this takes under a minute and
 each PNG stays small; the same input gives the same files.
 """
 
