@@ -8,8 +8,16 @@ from typing import TYPE_CHECKING
 
 import click
 
-from cli.common import echo_summary, handle_errors, progress, source_config, source_options
+from cli.common import (
+    RegistryChoice,
+    echo_summary,
+    handle_errors,
+    progress,
+    source_config,
+    source_options,
+)
 from ipmap.config import CostConfig, FusionConfig, TerrainConfig
+from ipmap.registry import COST_MODELS
 
 if TYPE_CHECKING:
     from ipmap.mapping import MapConfig
@@ -67,7 +75,7 @@ def _D(value) -> str:  # noqa: N802 (reads like click's own "[default: ...]" suf
               help=f"Grid margin around the data, m.{_D(_COST.clear_distance_m)}")
 @click.option("--terrain", type=click.Choice(["absolute", "relative"]),
               help=f"Terrain analysis.{_D(_TER.mode)}")
-@click.option("--cost-model", type=click.Choice(["iplanner", "esdf"]),
+@click.option("--cost-model", type=RegistryChoice(COST_MODELS),
               help=f"esdf: smooth in the signed distance; iplanner: iPlanner's recipe."
                    f"{_D(_COST.model)}")
 @click.option("--esdf-3d", is_flag=True, help="Also store the 3-D ESDF of the voxel grid.")

@@ -13,6 +13,7 @@ import click
 
 from ipmap.config import FusionConfig, SourceConfig
 from ipmap.errors import IpmapError, user_message
+from ipmap.registry import SOURCE_KINDS, Registry
 
 
 def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float, ...] | None:
@@ -43,12 +44,35 @@ def parse_extrinsic_option(text: str | None) -> tuple[float, ...] | str | None:
     return vals
 
 
+class RegistryChoice(click.Choice):
+    """The names of a registry of :mod:`ipmap.registry`, read when a value is parsed or the
+    help is shown (so entries registered after start-up are offered too, and nothing heavy
+    is imported); an alias is accepted and becomes its entry's name."""
+
+    def __init__(self, registry: Registry) -> None:
+        self.registry = registry
+        self.case_sensitive = True
+
+    @property  # type: ignore[override]
+    def choices(self) -> tuple[str, ...]:
+        return self.registry.names()
+
+    @choices.setter
+    def choices(self, value: object) -> None:
+        raise AttributeError("the choices are the registry's names")
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, str) and value in self.registry:
+            return self.registry.canonical(value)
+        return super().convert(value, param, ctx)
+
+
 def source_options(f: Callable | None = None, *, skip: tuple[str, ...] = ()) -> Callable:
     """Options every command that reads a SOURCE takes; they fill a SourceConfig. ``skip``:
     the parameter names of options that do not apply to a command (``source_config`` fills
     in their defaults)."""
     opts = [
-        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes", "rosbag"]),
+        click.option("--source-type", type=RegistryChoice(SOURCE_KINDS),
                      help="Force the source kind instead of auto-detecting it."),
         click.option("--intrinsics", metavar="FX,FY,CX,CY",
                      help="Intrinsics for sources without them (TUM); overrides a bag's "

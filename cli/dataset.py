@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 
 from cli.common import (
+    RegistryChoice,
     echo_summary,
     handle_errors,
     parse_floats,
@@ -17,6 +18,7 @@ from cli.common import (
     source_options,
 )
 from cli.config import config_from_file, explicit_options
+from ipmap.registry import EXPORT_FORMATS
 
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
@@ -61,7 +63,7 @@ def parse_size(text: str | None) -> tuple[int, int] | None:
               help="Frames per split segment.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Split / goal seed.")
 @click.option("--image-size", metavar="HxW", help="Resize stored depth (nearest).")
-@click.option("--format", "fmt", type=click.Choice(["hdf5", "iplanner"]), default="hdf5",
+@click.option("--format", "fmt", type=RegistryChoice(EXPORT_FORMATS), default="hdf5",
               show_default=True, help="HDF5 shards, or iPlanner TrainingData folders.")
 @click.option("--overwrite", is_flag=True,
               help="Replace this environment if it exists (only files ipmap wrote).")

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from ipmap.errors import ConfigError
+from ipmap.registry import COST_MODELS, EXPORT_FORMATS, SOURCE_KINDS, join_choices
 
 #: A config file larger than this is not a config (and could take minutes to parse).
 MAX_CONFIG_BYTES = 1024**2
@@ -24,7 +25,7 @@ class SourceConfig:
     """How to read a recording."""
 
     source_type: str | None = None
-    """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``rosbag``); auto-detect if
+    """Force a source kind (a registered source type: see docs/sources.md); auto-detect if
     None."""
     intrinsics: tuple[float, float, float, float] | None = None
     """fx, fy, cx, cy in pixels, for sources that carry none (TUM)."""
@@ -133,7 +134,8 @@ class CostConfig:
     """Cost layer parameters."""
 
     model: str = "esdf"
-    """``esdf`` (default, smooth function of the signed distance) or ``iplanner``."""
+    """A registered cost model: ``esdf`` (default, smooth function of the signed distance) or
+    ``iplanner`` (iPlanner's recipe) built in."""
     resolution_m: float = 0.05
     """Cell size of the 2-D grid."""
     robot_radius_m: float = 0.3
@@ -238,8 +240,8 @@ class ExportConfig:
                 (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
                 (0 < self.goal_max_bearing_deg <= 180,
                  f"goal max bearing must be in (0, 180] degrees, got {self.goal_max_bearing_deg}"),
-                (self.format in ("hdf5", "iplanner"), f"format must be hdf5 or iplanner, got "
-                                                      f"{self.format!r}"),
+                (self.format in EXPORT_FORMATS, f"format must be "
+                 f"{join_choices(EXPORT_FORMATS.names())}, got {self.format!r}"),
                 (self.image_size is None or (len(self.image_size) == 2
                                              and min(self.image_size) > 0),
                  f"image size must be HEIGHTxWIDTH, got {self.image_size}"),
@@ -444,6 +446,24 @@ def one_of(*names: str) -> tuple:
     return (lambda v: v in names, f"one of {', '.join(names)}")
 
 
+class _Registered:
+    """The text of a :func:`registered` rule, read when an error is raised (so that it lists
+    entries registered after this module was imported)."""
+
+    def __init__(self, registry: Any, nullable: bool) -> None:
+        self.registry, self.nullable = registry, nullable
+
+    def __str__(self) -> str:
+        return f"one of {', '.join(self.registry.names())}" + (" or null" if self.nullable
+                                                               else "")
+
+
+def registered(registry: Any, nullable: bool = False) -> tuple:
+    """A name (or alias) of an entry of ``registry`` (:mod:`ipmap.registry`); ``nullable``:
+    or None."""
+    return (lambda v: (nullable and v is None) or v in registry, _Registered(registry, nullable))
+
+
 def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
     """A tuple of ``n`` (None: one or more) values each following ``rule``."""
     size = f"{n}" if n else "one or more"
@@ -461,7 +481,7 @@ MAP_RESOLUTION = (lambda v: _num(v) and MIN_RESOLUTION_M < v <= MAX_RESOLUTION_M
 
 RANGES: dict[str, dict[str, tuple]] = {
     "SourceConfig": {
-        "source_type": optional(one_of("iplanner", "tum", "7scenes", "rosbag")),
+        "source_type": registered(SOURCE_KINDS, nullable=True),
         "intrinsics": optional(numbers(4)), "sync_tolerance_s": NON_NEGATIVE,
         "time_source": one_of("header", "log"), "stride": AT_LEAST_1,
         "max_frames": optional(AT_LEAST_1), "min_translation_m": NON_NEGATIVE,
@@ -492,7 +512,7 @@ RANGES: dict[str, dict[str, tuple]] = {
         "base_height_m": optional(FINITE),
     },
     "CostConfig": {
-        "model": one_of("esdf", "iplanner"), "resolution_m": MAP_RESOLUTION,
+        "model": registered(COST_MODELS), "resolution_m": MAP_RESOLUTION,
         "robot_radius_m": NON_NEGATIVE, "clear_distance_m": NON_NEGATIVE,
         "inflation_m": POSITIVE, "obstacle_cost": POSITIVE, "unknown_cost": NON_NEGATIVE,
         "unknown_blur_m": NON_NEGATIVE, "iplanner_sigma_cells": NON_NEGATIVE,

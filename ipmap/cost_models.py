@@ -1,20 +1,24 @@
 """Cost models: iPlanner's exact recipe, and a smooth ESDF-based cost.
 
-``iplanner`` reproduces the map iPlanner's data generation builds (see :func:`iplanner_cost`).
-``esdf`` is a documented function of the signed distance d to the nearest obstacle
-edge and the robot radius r (see :func:`esdf_cost`).
+The ``iplanner`` cost model reproduces the map iPlanner's data generation builds (see
+:func:`iplanner_recipe_cost`). ``esdf`` is a documented function of the signed distance d to
+the nearest obstacle edge and the robot radius r (see :func:`esdf_cost`). Both are entries of
+:data:`ipmap.registry.COST_MODELS` (see :class:`ipmap.registry.CostModel`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
-from ipmap.config import CostConfig
-from ipmap.costmap import Grid2D, column_bounds, grid_around
+from ipmap.config import CostConfig, MapConfig
+from ipmap.costmap import OBSTACLE, UNKNOWN, Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
+from ipmap.registry import COST_MODELS
 
 
 def esdf_cost(sdf_m: np.ndarray, unknown: np.ndarray, cfg: CostConfig) -> np.ndarray:
@@ -48,7 +52,7 @@ def esdf_cost(sdf_m: np.ndarray, unknown: np.ndarray, cfg: CostConfig) -> np.nda
 
 
 @dataclass
-class IPlannerMap:
+class IPlannerRecipeMap:
     grid: Grid2D
     cost: np.ndarray
     obstacle_points: np.ndarray
@@ -56,14 +60,14 @@ class IPlannerMap:
     inflated_obstacle: np.ndarray
 
 
-def iplanner_grid(obstacle_xy: np.ndarray, cfg: CostConfig) -> Grid2D:
+def iplanner_recipe_grid(obstacle_xy: np.ndarray, cfg: CostConfig) -> Grid2D:
     """iPlanner's grid: obstacle bounds grown by the clear distance, cell counts rounded up to
     multiples of 10, centred on the obstacles."""
     return grid_around(*column_bounds(obstacle_xy, 2), cfg.resolution_m,
                        cfg.clear_distance_m, multiple=10)
 
 
-def iplanner_prepare_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.ndarray:
+def iplanner_recipe_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.ndarray:
     """Step 1's obstacle filtering: Open3D's voxel downsampling, then its statistical
     outlier removal (re-implemented in ipmap.fusion: importing Open3D costs more than both)."""
     from ipmap.fusion import remove_outliers, voxel_down_sample
@@ -74,17 +78,17 @@ def iplanner_prepare_obstacles(obstacle_pts: np.ndarray, cfg: CostConfig) -> np.
     return pts
 
 
-def iplanner_cost(obstacle_pts: np.ndarray, free_pts: np.ndarray, cfg: CostConfig,
-                  prepared: bool = False) -> IPlannerMap:
+def iplanner_recipe_cost(obstacle_pts: np.ndarray, free_pts: np.ndarray, cfg: CostConfig,
+                  prepared: bool = False) -> IPlannerRecipeMap:
     """iPlanner's cost recipe: obstacle voxel downsampling and statistical outlier removal, a
     grid from the obstacle bounds, Gaussian inflation by the robot radius, the blurred
     free-space grid, the EDT, a final blur and ln(x + 1.00001)."""
     if len(obstacle_pts) == 0:
         raise DataError("no obstacle points: iPlanner's map is defined by the obstacles' bounds")
-    obs = obstacle_pts if prepared else iplanner_prepare_obstacles(obstacle_pts, cfg)
+    obs = obstacle_pts if prepared else iplanner_recipe_obstacles(obstacle_pts, cfg)
     if len(obs) == 0:
         raise DataError("no obstacle points left after outlier removal")
-    grid = iplanner_grid(obs[:, :2], cfg)
+    grid = iplanner_recipe_grid(obs[:, :2], cfg)
     sigma = cfg.iplanner_sigma_cells
     # 3. inflated obstacles
     obs_grid = np.zeros(grid.shape)
@@ -111,4 +115,107 @@ def iplanner_cost(obstacle_pts: np.ndarray, free_pts: np.ndarray, cfg: CostConfi
         np.full(grid.shape, float(max(grid.shape)))
     # 6. smooth and compress
     cost = np.log(ndimage.gaussian_filter(dist, sigma=sigma) + 1.00001)
-    return IPlannerMap(grid, cost.astype(np.float32), obs, free_pts, inflated)
+    return IPlannerRecipeMap(grid, cost.astype(np.float32), obs, free_pts, inflated)
+
+
+# -- the registry entries -------------------------------------------------------------------
+@dataclass
+class CostInputs:
+    """What a cost model's :meth:`~ipmap.registry.CostModel.build` sees: the classified points
+    and the grid terrain analysis ran on."""
+
+    obstacle_pts: np.ndarray
+    """(N, 3) obstacle points."""
+    ground_pts: np.ndarray
+    """(M, 3) ground points."""
+    data_grid: Grid2D
+    """The terrain's grid: the data bounds grown by ``clear_distance_m``."""
+    cfg: MapConfig
+    lap: Callable[[str], None] = field(default=lambda name: None)
+    """Ends a timed stage called ``name`` (shown in the build summary's ``stage_seconds``)."""
+
+
+@dataclass
+class CostLayers:
+    """What a cost function sees: the map's other layers, on the plan's grid."""
+
+    grid: Grid2D
+    occupancy: np.ndarray
+    """(nx, ny) int8: FREE, OBSTACLE or UNKNOWN."""
+    esdf: np.ndarray
+    """(nx, ny) signed distance to the nearest obstacle edge, m."""
+    terrain: dict[str, np.ndarray]
+    """ground_height, slope, step, traversable, support, edge, edge_offset."""
+    cfg: MapConfig
+
+
+@dataclass
+class CostPlan:
+    """A cost model's answer to :class:`CostInputs`: the grid the map is built on, and the
+    function that makes the (nx, ny) float32 cost once the other layers exist on it."""
+
+    grid: Grid2D
+    cost: Callable[[CostLayers], np.ndarray]
+
+
+class GridCostModel(ABC):
+    """The usual shape of a cost model: the terrain's grid, the fusion voxel equal to the cell
+    size, collisions above 1, and a cost made from the other layers. Subclasses set ``name``
+    and ``description`` and write :meth:`cost`."""
+
+    name: str
+    description: str
+    collision_cost = 1.0
+
+    def fusion_voxel_m(self, resolution_m: float) -> float:
+        return resolution_m
+
+    def build(self, inputs: CostInputs) -> CostPlan:
+        return CostPlan(inputs.data_grid, self.cost)
+
+    @abstractmethod
+    def cost(self, layers: CostLayers) -> np.ndarray:
+        """The (nx, ny) float32 cost."""
+
+
+class ESDFCostModel(GridCostModel):
+    """Cost model ``esdf``: :func:`esdf_cost` of the 2-D signed distance, and on relative
+    terrain at least ``untraversable_cost`` on support too steep or stepped to drive."""
+
+    name = "esdf"
+    description = "smooth in the signed distance to the nearest obstacle edge"
+    collision_cost = 1.0  # the cost at the robot radius
+
+    def cost(self, layers: CostLayers) -> np.ndarray:
+        cc, tl = layers.cfg.cost, layers.terrain
+        cost = esdf_cost(layers.esdf, layers.occupancy == UNKNOWN, cc)
+        if layers.cfg.terrain.mode == "relative":
+            # support the robot cannot stand on (slope or step over its limits)
+            obstacle = layers.occupancy == OBSTACLE
+            steep = tl["support"].astype(bool) & ~tl["traversable"].astype(bool) & ~obstacle
+            cost[steep] = np.maximum(cost[steep], np.float32(cc.untraversable_cost))
+        return cost
+
+
+class IPlannerRecipeModel:
+    """Cost model ``iplanner``: iPlanner's own cost recipe (:func:`iplanner_recipe_cost`) on
+    iPlanner's grid (not the ``iplanner`` source type, goal mode or export format)."""
+
+    name = "iplanner"
+    description = "iPlanner's cost recipe, on iPlanner's grid"
+    collision_cost = 0.5  # iPlanner's own threshold
+
+    def fusion_voxel_m(self, resolution_m: float) -> float:
+        return 0.9 * resolution_m  # iPlanner fuses its cloud at 0.9 x its map voxel
+
+    def build(self, inputs: CostInputs) -> CostPlan:
+        cc = inputs.cfg.cost
+        obs = iplanner_recipe_obstacles(inputs.obstacle_pts, cc)
+        inputs.lap("iplanner_obstacle_filter")
+        ip = iplanner_recipe_cost(obs, inputs.ground_pts, cc, prepared=True)
+        inputs.lap("iplanner_cost")
+        return CostPlan(ip.grid, lambda layers: ip.cost)
+
+
+COST_MODELS.register(ESDFCostModel())
+COST_MODELS.register(IPlannerRecipeModel())

@@ -10,10 +10,11 @@ from scipy import ndimage
 
 from ipmap import __version__
 from ipmap.config import MapConfig, check_ranges, to_dict
-from ipmap.cost_models import esdf_cost, iplanner_cost, iplanner_prepare_obstacles
+from ipmap.cost_models import CostInputs, CostLayers
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
 from ipmap.esdf import esdf_3d, signed_distance
+from ipmap.registry import COST_MODELS
 from ipmap.terrain import classify
 
 
@@ -54,6 +55,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     cfg = cfg or MapConfig()
     check_ranges(cfg, "map config")
     cc = cfg.cost
+    model = COST_MODELS.get(cc.model)  # before the work: a bad name fails at once
     pts = np.asarray(points, dtype=np.float64)
     finite = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # one pass, not a row reduction
     if not finite.all():
@@ -77,17 +79,13 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     if len(ground_pts) == 0:
         raise DataError(f"no ground points ({cfg.terrain.mode} terrain: is z up?)")
     t = tm.lap("terrain", t)
-    if cc.model == "iplanner":
-        obs_f = iplanner_prepare_obstacles(obstacle_pts, cc)
-        t = tm.lap("iplanner_obstacle_filter", t)
-        ip = iplanner_cost(obs_f, ground_pts, cc, prepared=True)
-        grid, cost = ip.grid, ip.cost
-        t = tm.lap("iplanner_cost", t)
-    elif cc.model == "esdf":
-        grid = data_grid
-        cost = None
-    else:
-        raise DataError(f"unknown cost model {cc.model!r} (iplanner or esdf)")
+
+    def lap(name: str) -> None:
+        nonlocal t
+        t = tm.lap(name, t)
+
+    plan = model.build(CostInputs(obstacle_pts, ground_pts, data_grid, cfg, lap))
+    grid = plan.grid
     same = grid is data_grid  # then the terrain's cells are this grid's cells
     tl = {"ground_height": terr.ground_height, "slope": terr.slope, "step": terr.step,
           "traversable": terr.traversable, "support": terr.support, "edge": terr.edge,
@@ -113,12 +111,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     obstacle = occ == OBSTACLE
     sdf = signed_distance(obstacle, grid.resolution_m, surface, obstacle | hidden)
     t = tm.lap("esdf_2d", t)
-    if cost is None:
-        cost = esdf_cost(sdf, occ == UNKNOWN, cc)
-        if cfg.terrain.mode == "relative":
-            # support the robot cannot stand on (slope or step over its limits)
-            steep = tl["support"].astype(bool) & ~tl["traversable"].astype(bool) & ~obstacle
-            cost[steep] = np.maximum(cost[steep], np.float32(cc.untraversable_cost))
+    cost = plan.cost(CostLayers(grid, occ, sdf, tl, cfg))
     t = tm.lap("cost", t)
     cm = CostMap(grid, {"occupancy": occ, "esdf": sdf, "ground_height": tl["ground_height"],
                         "cost": cost, "obstacle_points": counts,
@@ -150,7 +143,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
                                         int((occ == UNKNOWN).sum())],
         "cells_enclosed_solid": int(enclosed.sum()),
         "cells_traversable": int(np.count_nonzero(tl["traversable"])),
-        "cost_model": cc.model,
+        "cost_model": model.name,
         "terrain": cfg.terrain.mode,
         "stage_seconds": tm.seconds,
     }

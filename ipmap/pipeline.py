@@ -10,6 +10,7 @@ from ipmap.config import FusionConfig, SourceConfig, check_ranges, to_dict
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
 from ipmap.iplanner_io import write_text_atomic
+from ipmap.registry import COST_MODELS
 from ipmap.sources import open_source
 
 
@@ -67,10 +68,11 @@ def source_fingerprint_desc(seq: Sequence) -> dict:
 
 
 def default_fusion_config(map_cfg) -> FusionConfig:
-    """Fusion for a cost map: voxel = resolution, or 0.9 x resolution for the iplanner model
-    (iPlanner fuses its cloud at 0.9 x its map voxel)."""
-    scale = 0.9 if map_cfg.cost.model == "iplanner" else 1.0
-    return FusionConfig(voxel_size_m=round(scale * map_cfg.cost.resolution_m, 6))
+    """Fusion for a cost map: the voxel its cost model asks for at the map's resolution
+    (:meth:`ipmap.registry.CostModel.fusion_voxel_m`: the resolution, or 0.9 x it for the
+    iplanner cost model, as iPlanner fuses its cloud at 0.9 x its map voxel)."""
+    model = COST_MODELS.get(map_cfg.cost.model)
+    return FusionConfig(voxel_size_m=round(model.fusion_voxel_m(map_cfg.cost.resolution_m), 6))
 
 
 #: Short names (the command-line options) -> (section, field) of the map settings.

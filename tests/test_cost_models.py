@@ -8,7 +8,7 @@ import numpy as np
 import open3d as o3d
 from scipy import ndimage
 
-from ipmap.cost_models import CostConfig, iplanner_cost
+from ipmap.cost_models import CostConfig, iplanner_recipe_cost
 
 
 def straightforward_recipe(obstacle_pts, free_pts, voxel=0.05, radius=0.3, clear=1.0,
@@ -58,7 +58,7 @@ def test_iplanner_recipe_matches_straightforward_version():
     obstacles = np.vstack(walls + [[[9.0, 9.0, 0.5]]])  # plus an isolated outlier
     floor = np.c_[rng.uniform(-0.5, 4.5, (8000, 2)), np.zeros(8000)]
     floor = floor[np.hypot(floor[:, 0] - 2.0, floor[:, 1] - 3.5) > 0.6]
-    ours = iplanner_cost(obstacles, floor, CostConfig(model="iplanner"))
+    ours = iplanner_recipe_cost(obstacles, floor, CostConfig(model="iplanner"))
     ref, start = straightforward_recipe(obstacles, floor)
     assert ours.cost.shape == ref.shape
     assert ours.cost.shape[0] % 10 == 0 and ours.cost.shape[1] % 10 == 0

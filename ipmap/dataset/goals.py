@@ -13,6 +13,7 @@ import numpy as np
 
 from ipmap.costmap import FREE, CostMap
 from ipmap.errors import DataError
+from ipmap.registry import COST_MODELS
 from ipmap.transforms import invert
 
 
@@ -55,10 +56,10 @@ def in_frame(T_world_start: np.ndarray, p_world: np.ndarray) -> np.ndarray:
     return np.einsum("mij,mj->mi", T_inv[:, :3, :3], p_world) + T_inv[:, :3, 3]
 
 
-def iplanner_goals(T_world_plan: np.ndarray, lookaheads: tuple[int, ...]) -> Goals:
-    """iPlanner's scheme: for each frame i and look-ahead a, the goal is the position of frame
-    min(i + a, N - 1) in frame i. Pairs whose goal is the start itself (the last frame) carry
-    no direction and are left out."""
+def lookahead_goals(T_world_plan: np.ndarray, lookaheads: tuple[int, ...]) -> Goals:
+    """Goal mode ``iplanner``, iPlanner's scheme: for each frame i and look-ahead a, the goal
+    is the position of frame min(i + a, N - 1) in frame i. Pairs whose goal is the start
+    itself (the last frame) carry no direction and are left out."""
     n = len(T_world_plan)
     start = np.repeat(np.arange(n), len(lookaheads))
     goal = np.minimum(start + np.tile(np.asarray(lookaheads), n), n - 1)
@@ -121,10 +122,13 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
 
 
 def collision_cost(cm: CostMap) -> float:
-    """The cost above which a point counts as a collision on this map: 1.0 for esdf maps
-    (the cost at the robot radius), 0.5 for iplanner maps (iPlanner's own threshold)."""
-    return 0.5 if cm.setting("cost", "model", "esdf") == "iplanner" else 1.0
+    """The cost above which a point counts as a collision on this map: its cost model's
+    :attr:`~ipmap.registry.CostModel.collision_cost` (1.0 for esdf maps, the cost at the
+    robot radius; 0.5 for iplanner maps, iPlanner's own threshold). A map of a model not
+    registered here gets 1.0."""
+    model = COST_MODELS.find(cm.setting("cost", "model", "esdf"))
+    return 1.0 if model is None else float(model.collision_cost)
 
 
 __all__ = ["Goals", "collision_cost", "costmap_goals", "heading_frames", "in_frame",
-           "iplanner_goals"]
+           "lookahead_goals"]

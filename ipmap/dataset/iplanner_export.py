@@ -1,4 +1,5 @@
-"""``export-dataset --format iplanner``: iPlanner TrainingData folders and a training list."""
+"""Export format ``iplanner``: iPlanner TrainingData folders and a training list (not the
+``iplanner`` source type, which reads such folders, nor the cost model or goal mode)."""
 
 from __future__ import annotations
 
@@ -12,12 +13,13 @@ from ipmap.config import ExportConfig, SourceConfig
 from ipmap.costmap import FREE, OBSTACLE, CostMap
 from ipmap.errors import InputError
 from ipmap.iplanner_io import write_text_atomic, write_training_folder
+from ipmap.registry import EXPORT_FORMATS
 from ipmap.sources import open_source
 
 TRAINING_LIST = "training_list.txt"
 
 
-def export_iplanner(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str,
+def export_training_folder(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str,
                     src_cfg: SourceConfig, cfg: ExportConfig, progress_factory=None) -> dict:
     """Write ``out_dir/<name>/`` as an iPlanner TrainingData environment (depth, poses,
     intrinsics, cloud.ply, maps/) and list it in ``out_dir/training_list.txt``."""
@@ -55,4 +57,20 @@ def export_iplanner(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str
             "seconds": round(time.perf_counter() - t0, 3)}
 
 
-__all__ = ["TRAINING_LIST", "export_iplanner"]
+class IPlannerTrainingFolders:
+    """Export format ``iplanner``: one iPlanner TrainingData folder per environment, listed
+    in ``training_list.txt`` (iPlanner's own loader reads it)."""
+
+    name = "iplanner"
+    description = "iPlanner TrainingData folders and training_list.txt"
+
+    def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
+              cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+        # frame_hook is for the hdf5 format's shard writer; these folders are written whole
+        return export_training_folder(source, map_dir, CostMap.load(map_dir), out_dir, name,
+                                      src_cfg, cfg, progress_factory)
+
+
+EXPORT_FORMATS.register(IPlannerTrainingFolders())
+
+__all__ = ["TRAINING_LIST", "IPlannerTrainingFolders", "export_training_folder"]

@@ -36,12 +36,13 @@ from ipmap.dataset.goals import (
     collision_cost,
     costmap_goals,
     heading_frames,
-    iplanner_goals,
+    lookahead_goals,
 )
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
 from ipmap.errors import DataError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import depth_as_millimetres, write_text_atomic
+from ipmap.registry import EXPORT_FORMATS
 from ipmap.sources import open_source
 
 #: Where new environment folders wait, complete, until they are swapped into ``envs/``.
@@ -101,7 +102,7 @@ def plan_environment(seq: Sequence, cm: CostMap, cfg: ExportConfig) -> Plan:
         raise DataError(f"{seq.path}: only {inside:.0%} of the poses lie on the map; is it "
                         f"the map of this recording?")
     if cfg.goals == "iplanner":
-        goals = iplanner_goals(T_plan, cfg.lookahead_frames)
+        goals = lookahead_goals(T_plan, cfg.lookahead_frames)
     else:
         radius = float(cm.setting("cost", "robot_radius_m", 0.3))
         goals = costmap_goals(T_plan, cm, radius, cfg.goal_distance_m, cfg.goals_per_frame,
@@ -431,37 +432,49 @@ def write_manifest(out_dir: Path, environments: list[dict], extra: dict | None =
 def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig | None = None,
                    cfg: ExportConfig | None = None, progress_factory=None,
                    frame_hook=None) -> dict:
-    """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``."""
+    """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``, in
+    the export format ``cfg.format`` names (:data:`ipmap.registry.EXPORT_FORMATS`)."""
     src_cfg = src_cfg or SourceConfig()
     cfg = cfg or ExportConfig()
     cfg.validate()
-    out_dir = Path(out_dir)
+    fmt = EXPORT_FORMATS.get(cfg.format)
     name = schema.check_env_name(cfg.env_name or default_env_name(source))
-    if cfg.format == "iplanner":
-        from ipmap.dataset.iplanner_export import export_iplanner
-
-        return export_iplanner(source, map_dir, CostMap.load(map_dir), out_dir, name, src_cfg,
-                               cfg, progress_factory)
-    with open_dataset(out_dir):
-        manifest = load_manifest(out_dir)
-        if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-            raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite "
-                             f"to replace it, or --env-name for another)")
-        _check_env_replaceable(out_dir / schema.ENVS / name)
-        staging = out_dir / STAGING
-        try:
-            entry, summary = export_environment(source, map_dir, staging / name, name, src_cfg,
-                                                cfg, progress_factory, frame_hook)
-            manifest["environments"] = [e for e in manifest["environments"]
-                                        if e["name"] != name]
-            manifest["environments"].append(entry)
-            commit_environments(out_dir, {name: staging / name}, manifest)
-        finally:
-            remove_tree(staging)
-    return {"dataset": str(out_dir), **summary}
+    return fmt.write(source, map_dir, Path(out_dir), name, src_cfg, cfg, progress_factory,
+                     frame_hook)
 
 
-__all__ = ["STAGING", "check_dataset_folder", "commit_environments", "default_env_name",
-           "env_folder_own", "export_dataset", "export_environment", "file_sha256",
-           "is_dataset", "load_manifest", "new_manifest", "open_dataset", "plan_environment",
-           "recover_dataset", "write_manifest"]
+class HDF5Shards:
+    """Export format ``hdf5``: ipmap's sharded dataset (``manifest.json``, ``envs/<name>/``
+    with ``env.h5`` and depth shards)."""
+
+    name = "hdf5"
+    description = "ipmap's dataset: HDF5 depth shards and env.h5 per environment, a manifest"
+
+    def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
+              cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+        with open_dataset(out_dir):
+            manifest = load_manifest(out_dir)
+            if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
+                raise InputError(f"{out_dir}: environment {name!r} already exists (use "
+                                 f"--overwrite to replace it, or --env-name for another)")
+            _check_env_replaceable(out_dir / schema.ENVS / name)
+            staging = out_dir / STAGING
+            try:
+                entry, summary = export_environment(source, map_dir, staging / name, name,
+                                                    src_cfg, cfg, progress_factory, frame_hook)
+                manifest["environments"] = [e for e in manifest["environments"]
+                                            if e["name"] != name]
+                manifest["environments"].append(entry)
+                commit_environments(out_dir, {name: staging / name}, manifest)
+            finally:
+                remove_tree(staging)
+        return {"dataset": str(out_dir), **summary}
+
+
+EXPORT_FORMATS.register(HDF5Shards())
+
+
+__all__ = ["STAGING", "HDF5Shards", "check_dataset_folder", "commit_environments",
+           "default_env_name", "env_folder_own", "export_dataset", "export_environment",
+           "file_sha256", "is_dataset", "load_manifest", "new_manifest", "open_dataset",
+           "plan_environment", "recover_dataset", "write_manifest"]

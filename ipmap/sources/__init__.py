@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -9,70 +10,64 @@ from pathlib import Path
 from ipmap.config import SourceConfig
 from ipmap.errors import ConfigError, InputError
 from ipmap.frames import Sequence
-from ipmap.sources import iplanner, rosbag, sevenscenes, tum
+from ipmap.registry import SOURCE_KINDS, SourceKind, join_choices
+from ipmap.sources import sevenscenes
 from ipmap.sources.rosbag import is_bag
 
-FOLDER_KINDS = ("iplanner", "tum", "7scenes")
-KINDS = (*FOLDER_KINDS, rosbag.KIND)
-#: SourceConfig fields only a bag reader uses -> the option that sets them.
-BAG_ONLY = {"depth_topic": "--depth-topic", "camera_info_topic": "--camera-info-topic",
-            "pose_topic": "--pose-topic", "world_frame": "--world-frame",
-            "camera_frame": "--camera-frame", "base_frame": "--base-frame",
-            "extrinsic": "--extrinsic"}
+#: The option of a SourceConfig field where it is not the field's name with dashes.
+_OPTION_NAMES = {"time_source": "sync-by"}
+
+
+def __getattr__(name: str) -> tuple[str, ...]:
+    if name == "KINDS":  # every registered source type, also those registered after import
+        return SOURCE_KINDS.names()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def detect(path: Path) -> str:
-    """The source kind of ``path`` (raises InputError when nothing matches)."""
+    """The source kind of ``path``: the first registered kind whose ``looks_like`` accepts it
+    (raises InputError when none does)."""
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
-    if is_bag(path):
-        return rosbag.KIND
+    kinds = SOURCE_KINDS.entries()
+    for kind in kinds:
+        if kind.looks_like(path):
+            return kind.name
     if not path.is_dir():
         raise InputError(f"{path}: not a source folder")
-    for kind, module in (("iplanner", iplanner), ("tum", tum), ("7scenes", sevenscenes)):
-        if module.looks_like(path):
-            return kind
-    raise InputError(
-        f"{path}: not a known source (expected an iPlanner folder with depth/ and "
-        f"odom_ground_truth.txt, a TUM folder with depth.txt and groundtruth.txt, a 7-Scenes "
-        f"folder with frame-*.depth.png, or a ROS bag)"
-    )
+    raise InputError(f"{path}: not a known source (ipmap reads "
+                     f"{join_choices([k.description for k in kinds], 'and')})")
+
+
+def refused_options(kind: SourceKind, cfg: SourceConfig) -> dict[str, str]:
+    """The fields set in ``cfg`` that other kinds own (:attr:`SourceKind.own_fields`) and
+    ``kind`` does not -> their option (``--option value`` for a choice)."""
+    others = set().union(*(k.own_fields for k in SOURCE_KINDS.entries() if k is not kind))
+    defaults = SourceConfig()
+    given = {}
+    for f in dataclasses.fields(SourceConfig):
+        value, default = getattr(cfg, f.name), getattr(defaults, f.name)
+        if f.name in others - kind.own_fields and value != default:
+            option = "--" + _OPTION_NAMES.get(f.name, f.name.replace("_", "-"))
+            given[f.name] = option if default is None else f"{option} {value}"
+    return given
 
 
 def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Sequence:
     """Open any supported source and apply stride / keyframe / max-frame selection."""
     cfg = cfg or SourceConfig()
     paths = [Path(p) for p in path] if isinstance(path, list | tuple) else [Path(path)]
-    kind = cfg.source_type or detect(paths[0])
-    if kind not in KINDS:
-        raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
+    kind = SOURCE_KINDS.get(cfg.source_type or detect(paths[0]))
     if cfg.stride < 1:
         raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
     cfg.validate()
-    if kind != rosbag.KIND:  # silently ignoring them would hide a wrong recording or option
-        given = [opt for name, opt in BAG_ONLY.items() if getattr(cfg, name) is not None]
-        if cfg.time_source != "header":
-            given.append("--sync-by log")
-        if given:
-            raise ConfigError(f"{paths[0]}: {', '.join(given)} only apply to ROS bags, and "
-                              f"this is a {kind} source")
-    if kind == rosbag.KIND:
-        seq = rosbag.open_bag(paths, cfg)
-        return _thin(seq, cfg)
-    if len(paths) > 1:
-        raise ConfigError("give one source folder (several files only for ROS 1 bags)")
-    p = paths[0]
-    if not p.is_dir():
-        raise InputError(f"{p}: not a folder (source type {kind})")
-    if kind == "iplanner":
-        seq = iplanner.open_folder(p, iplanner_compat=cfg.iplanner_compat,
-                                   flat_ground=cfg.flat_ground)
-    elif kind == "tum":
-        seq = tum.open_folder(p, intrinsics=cfg.intrinsics, sync_tolerance_s=cfg.sync_tolerance_s)
-    else:
-        seq = sevenscenes.open_folder(p)
-    return _thin(seq, cfg)
+    given = refused_options(kind, cfg)  # silently ignoring them would hide a wrong recording
+    if given:
+        owners = [k.description for k in SOURCE_KINDS.entries() if k.own_fields & set(given)]
+        raise ConfigError(f"{paths[0]}: {', '.join(given.values())} only apply to "
+                          f"{join_choices(owners)}, and this is a {kind.name} source")
+    return _thin(kind.open(paths, cfg), cfg)
 
 
 def input_files(path: Path | str | list, cfg: SourceConfig | None = None) -> list[Path]:
@@ -107,4 +102,4 @@ def _thin(seq: Sequence, cfg: SourceConfig) -> Sequence:
     )
 
 
-__all__ = ["KINDS", "detect", "input_files", "is_bag", "open_source"]
+__all__ = ["KINDS", "detect", "input_files", "is_bag", "open_source", "refused_options"]

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ipmap.camera import Camera
+from ipmap.config import SourceConfig
 from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import ConfigError, FormatError, InputError
 from ipmap.frames import Sequence
@@ -24,6 +25,7 @@ from ipmap.iplanner_io import (
     read_single_line,
     read_text,
 )
+from ipmap.registry import SOURCE_KINDS, one_folder
 from ipmap.transforms import pose_matrix, quat_is_unit
 
 KIND = "iplanner"
@@ -145,3 +147,24 @@ def open_folder(path: Path, *, iplanner_compat: bool = False,
         T_world_cam=T_world_cam, read_depth=read, source_indices=np.arange(n),
         T_world_base=T_world_base, T_base_cam=T_base_cam, notes=notes,
     )
+
+
+class IPlannerFolderSource:
+    """Source type ``iplanner``: an iPlanner environment folder read as a recording (not the
+    ``iplanner`` cost model, goal mode or export format)."""
+
+    name = KIND
+    description = "iPlanner folders with depth/ and odom_ground_truth.txt"
+    # iplanner_compat and flat_ground are left out: the other kinds ignore them, as they did
+    # before the registry (refusing them there would change what commands accept).
+    own_fields: frozenset[str] = frozenset()
+
+    def looks_like(self, path: Path) -> bool:
+        return looks_like(path)
+
+    def open(self, paths: list[Path], cfg: SourceConfig) -> Sequence:
+        return open_folder(one_folder(paths, self.name), iplanner_compat=cfg.iplanner_compat,
+                           flat_ground=cfg.flat_ground)
+
+
+SOURCE = SOURCE_KINDS.register(IPlannerFolderSource())

@@ -23,6 +23,7 @@ from ipmap.config import SourceConfig
 from ipmap.errors import BagError, ConfigError, DataError, IpmapError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import read_single_line
+from ipmap.registry import SOURCE_KINDS
 from ipmap.sources.ros_depth import DepthLayout, decode_depth, depth_layout
 from ipmap.sources.tf_tree import Edge, TransformTree, clean_frame
 from ipmap.transforms import (
@@ -748,5 +749,23 @@ def format_inspect(report: dict) -> list[str]:
     return lines
 
 
-__all__ = ["KIND", "format_inspect", "inspect_bag", "is_bag", "open_bag", "parse_extrinsic",
-           "peek_header"]
+class RosbagSource:
+    """Source type ``rosbag``: ROS 1 ``.bag`` files (one or several of one recording), ROS 2
+    bag folders, ``.db3`` and ``.mcap`` files."""
+
+    name = KIND
+    description = "ROS bags"
+    own_fields = frozenset({"depth_topic", "camera_info_topic", "pose_topic", "world_frame",
+                            "camera_frame", "base_frame", "extrinsic", "time_source"})
+
+    def looks_like(self, path: Path) -> bool:
+        return is_bag(path)
+
+    def open(self, paths: list[Path], cfg: SourceConfig) -> Sequence:
+        return open_bag(paths, cfg)
+
+
+SOURCE = SOURCE_KINDS.register(RosbagSource())
+
+__all__ = ["KIND", "SOURCE", "RosbagSource", "format_inspect", "inspect_bag", "is_bag",
+           "open_bag", "parse_extrinsic", "peek_header"]

@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.camera import Camera
+from ipmap.config import SourceConfig
 from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import FormatError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines
+from ipmap.registry import SOURCE_KINDS, one_folder
 from ipmap.transforms import orthonormalize, rotation_error
 
 KIND = "7scenes"
@@ -93,3 +95,20 @@ def open_folder(path: Path) -> Sequence:
         T_world_cam=np.stack(poses), read_depth=read, source_indices=np.arange(len(files)),
         notes=notes,
     )
+
+
+class SevenScenesSource:
+    """Source type ``7scenes``: a 7-Scenes / 3DMatch frame folder (or a scene of ``seq-*``)."""
+
+    name = KIND
+    description = "7-Scenes folders with frame-*.depth.png"
+    own_fields: frozenset[str] = frozenset()
+
+    def looks_like(self, path: Path) -> bool:
+        return path.is_dir() and looks_like(path)
+
+    def open(self, paths: list[Path], cfg: SourceConfig) -> Sequence:
+        return open_folder(one_folder(paths, self.name))
+
+
+SOURCE = SOURCE_KINDS.register(SevenScenesSource())

@@ -8,10 +8,12 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.camera import Camera
+from ipmap.config import SourceConfig
 from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import ConfigError, FormatError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_text
+from ipmap.registry import SOURCE_KINDS, one_folder
 from ipmap.transforms import interpolate_poses, pose_matrix, quat_is_unit
 
 KIND = "tum"
@@ -139,3 +141,21 @@ def open_folder(path: Path, *, intrinsics: tuple[float, ...] | None = None,
         read_depth=read, source_indices=keep, dropped=dropped,
         notes=[f"intrinsics: {origin}", "depth scale 5000 units/m"],
     )
+
+
+class TumSource:
+    """Source type ``tum``: a TUM RGB-D sequence folder."""
+
+    name = KIND
+    description = "TUM folders with depth.txt and groundtruth.txt"
+    own_fields: frozenset[str] = frozenset()  # intrinsics, sync_tolerance_s: bags take them too
+
+    def looks_like(self, path: Path) -> bool:
+        return looks_like(path)
+
+    def open(self, paths: list[Path], cfg: SourceConfig) -> Sequence:
+        return open_folder(one_folder(paths, self.name), intrinsics=cfg.intrinsics,
+                           sync_tolerance_s=cfg.sync_tolerance_s)
+
+
+SOURCE = SOURCE_KINDS.register(TumSource())
