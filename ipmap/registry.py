@@ -80,17 +80,25 @@ class Registry(Generic[T]):
     # -- entries ------------------------------------------------------------------------------
     def register(self, entry: T, *, aliases: Iterable[str] = (), replace: bool = False) -> T:
         """Add ``entry`` under ``entry.name`` (and ``aliases``); returns it. A name already
-        taken by another entry is refused unless ``replace``."""
+        taken (also a built-in's, before its module is imported) is refused unless
+        ``replace``."""
         name = entry.name
         if not isinstance(name, str) or not name:
             raise ValueError(f"a {self.what} needs a non-empty name, got {name!r}")
-        if name in self._aliases or (name in self._entries and not replace):
+        if name in self._aliases:
+            raise ValueError(f"{self.what} {name!r} is already registered (as an alias)")
+        builtin = self._modules.get(name) == type(entry).__module__
+        if builtin and name in self._entries:  # replaced before its own module was imported
+            return entry
+        taken = name in self._entries or (name in self._modules and not builtin)
+        if taken and not replace:
             raise ValueError(f"{self.what} {name!r} is already registered")
-        self._entries[name] = entry
+        aliases = list(aliases)
         for alias in aliases:
             if alias in self and self._aliases.get(alias) != name:
                 raise ValueError(f"{self.what} {alias!r} is already registered")
-            self._aliases[alias] = name
+        self._entries[name] = entry
+        self._aliases.update(dict.fromkeys(aliases, name))
         return entry
 
     def unregister(self, name: str) -> None:
