@@ -251,3 +251,28 @@ def test_extra_export_format_unregistered_is_refused(demo_scene, scene_map, tmp_
                 "--format", "npz")
     assert r.exit_code == 2 and "'npz' is not one of 'hdf5', 'iplanner'" in r.output
     assert not (tmp_path / "out").exists()
+
+
+def test_the_guide_examples_run(npy_folder, scene_map, demo_scene, tmp_path):
+    """docs/extending.md's code blocks, run as they are: they register what they define."""
+    import re
+
+    from tests.conftest import ROOT
+
+    text = (ROOT / "docs" / "extending.md").read_text()
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if ".register(" in b]
+    assert len(blocks) == 3
+    try:
+        for block in blocks:
+            exec(compile(block, "docs/extending.md", "exec"), {})  # noqa: S102
+        assert open_source(npy_folder).kind == "npy-folder"
+        assert COST_MODELS.get("inside-radius").collision_cost == 0.5
+        from ipmap.dataset import export_dataset
+
+        out = export_dataset(demo_scene, scene_map, tmp_path / "out", None,
+                             ExportConfig(format="npz", env_name="g"))
+        assert out["frames"] == 40 and (tmp_path / "out" / "g.npz").is_file()
+    finally:
+        SOURCE_KINDS.unregister("npy-folder")
+        COST_MODELS.unregister("inside-radius")
+        EXPORT_FORMATS.unregister("npz")
