@@ -53,7 +53,7 @@ class RegistryChoice(click.Choice):
         self.registry = registry
         self.case_sensitive = True
 
-    @property  # type: ignore[override]
+    @property
     def choices(self) -> tuple[str, ...]:
         return self.registry.names()
 

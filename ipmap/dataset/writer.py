@@ -437,38 +437,45 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
     src_cfg = src_cfg or SourceConfig()
     cfg = cfg or ExportConfig()
     cfg.validate()
-    fmt = EXPORT_FORMATS.get(cfg.format)
+    out_dir = Path(out_dir)
     name = schema.check_env_name(cfg.env_name or default_env_name(source))
-    return fmt.write(source, map_dir, Path(out_dir), name, src_cfg, cfg, progress_factory,
-                     frame_hook)
+    return EXPORT_FORMATS.get(cfg.format).write(source, map_dir, out_dir, name, src_cfg, cfg,
+                                                progress_factory, frame_hook)
+
+
+def export_hdf5(source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
+                cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+    """Export format ``hdf5``: add environment ``name`` to the sharded dataset at
+    ``out_dir`` (its manifest, and ``envs/<name>/`` with ``env.h5`` and depth shards)."""
+    with open_dataset(out_dir):
+        manifest = load_manifest(out_dir)
+        if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
+            raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite "
+                             f"to replace it, or --env-name for another)")
+        _check_env_replaceable(out_dir / schema.ENVS / name)
+        staging = out_dir / STAGING
+        try:
+            entry, summary = export_environment(source, map_dir, staging / name, name, src_cfg,
+                                                cfg, progress_factory, frame_hook)
+            manifest["environments"] = [e for e in manifest["environments"]
+                                        if e["name"] != name]
+            manifest["environments"].append(entry)
+            commit_environments(out_dir, {name: staging / name}, manifest)
+        finally:
+            remove_tree(staging)
+    return {"dataset": str(out_dir), **summary}
 
 
 class HDF5Shards:
-    """Export format ``hdf5``: ipmap's sharded dataset (``manifest.json``, ``envs/<name>/``
-    with ``env.h5`` and depth shards)."""
+    """Export format ``hdf5``: ipmap's own sharded dataset (:func:`export_hdf5`)."""
 
     name = "hdf5"
     description = "ipmap's dataset: HDF5 depth shards and env.h5 per environment, a manifest"
 
     def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
               cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
-        with open_dataset(out_dir):
-            manifest = load_manifest(out_dir)
-            if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-                raise InputError(f"{out_dir}: environment {name!r} already exists (use "
-                                 f"--overwrite to replace it, or --env-name for another)")
-            _check_env_replaceable(out_dir / schema.ENVS / name)
-            staging = out_dir / STAGING
-            try:
-                entry, summary = export_environment(source, map_dir, staging / name, name,
-                                                    src_cfg, cfg, progress_factory, frame_hook)
-                manifest["environments"] = [e for e in manifest["environments"]
-                                            if e["name"] != name]
-                manifest["environments"].append(entry)
-                commit_environments(out_dir, {name: staging / name}, manifest)
-            finally:
-                remove_tree(staging)
-        return {"dataset": str(out_dir), **summary}
+        return export_hdf5(source, map_dir, out_dir, name, src_cfg, cfg, progress_factory,
+                           frame_hook)
 
 
 EXPORT_FORMATS.register(HDF5Shards())
@@ -476,5 +483,5 @@ EXPORT_FORMATS.register(HDF5Shards())
 
 __all__ = ["STAGING", "HDF5Shards", "check_dataset_folder", "commit_environments",
            "default_env_name", "env_folder_own", "export_dataset", "export_environment",
-           "file_sha256", "is_dataset", "load_manifest", "new_manifest", "open_dataset",
-           "plan_environment", "recover_dataset", "write_manifest"]
+           "export_hdf5", "file_sha256", "is_dataset", "load_manifest", "new_manifest",
+           "open_dataset", "plan_environment", "recover_dataset", "write_manifest"]
