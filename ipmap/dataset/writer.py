@@ -37,12 +37,13 @@ from ipmap.dataset.goals import (
     collision_cost,
     costmap_goals,
     heading_frames,
-    iplanner_goals,
+    lookahead_goals,
 )
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
 from ipmap.errors import DataError, InputError
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import depth_as_millimetres, write_text_atomic
+from ipmap.registry import EXPORT_FORMATS
 from ipmap.sources import open_source
 
 #: Where new environment folders wait, complete, until they are swapped into ``envs/``.
@@ -102,7 +103,7 @@ def plan_environment(seq: Sequence, cm: CostMap, cfg: ExportConfig) -> Plan:
         raise DataError(f"{seq.path}: only {inside:.0%} of the poses lie on the map; is it "
                         f"the map of this recording?")
     if cfg.goals == "iplanner":
-        goals = iplanner_goals(T_plan, cfg.lookahead_frames)
+        goals = lookahead_goals(T_plan, cfg.lookahead_frames)
     else:
         radius = float(cm.setting("cost", "robot_radius_m", 0.3))
         goals = costmap_goals(T_plan, cm, radius, cfg.goal_distance_m, cfg.goals_per_frame,
@@ -432,17 +433,21 @@ def write_manifest(out_dir: Path, environments: list[dict], extra: dict | None =
 def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig | None = None,
                    cfg: ExportConfig | None = None, progress_factory=None,
                    frame_hook=None) -> dict:
-    """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``."""
+    """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``, in
+    the export format ``cfg.format`` names (:data:`ipmap.registry.EXPORT_FORMATS`)."""
     src_cfg = src_cfg or SourceConfig()
     cfg = cfg or ExportConfig()
     cfg.validate()
     out_dir = Path(out_dir)
     name = schema.check_env_name(cfg.env_name or default_env_name(source))
-    if cfg.format == "iplanner":
-        from ipmap.dataset.iplanner_export import export_iplanner
+    return EXPORT_FORMATS.get(cfg.format).write(source, map_dir, out_dir, name, src_cfg, cfg,
+                                                progress_factory, frame_hook)
 
-        return export_iplanner(source, map_dir, CostMap.load(map_dir), out_dir, name, src_cfg,
-                               cfg, progress_factory)
+
+def export_hdf5(source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
+                cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+    """Export format ``hdf5``: add environment ``name`` to the sharded dataset at
+    ``out_dir`` (its manifest, and ``envs/<name>/`` with ``env.h5`` and depth shards)."""
     with open_dataset(out_dir):
         manifest = load_manifest(out_dir)
         if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
@@ -462,7 +467,22 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
     return {"dataset": str(out_dir), **summary}
 
 
-__all__ = ["STAGING", "check_dataset_folder", "commit_environments", "default_env_name",
-           "env_folder_own", "export_dataset", "export_environment", "file_sha256",
-           "is_dataset", "load_manifest", "new_manifest", "open_dataset", "plan_environment",
-           "recover_dataset", "write_manifest"]
+class HDF5Shards:
+    """Export format ``hdf5``: ipmap's own sharded dataset (:func:`export_hdf5`)."""
+
+    name = "hdf5"
+    description = "ipmap's dataset: HDF5 depth shards and env.h5 per environment, a manifest"
+
+    def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
+              cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+        return export_hdf5(source, map_dir, out_dir, name, src_cfg, cfg, progress_factory,
+                           frame_hook)
+
+
+EXPORT_FORMATS.register(HDF5Shards())
+
+
+__all__ = ["STAGING", "HDF5Shards", "check_dataset_folder", "commit_environments",
+           "default_env_name", "env_folder_own", "export_dataset", "export_environment",
+           "export_hdf5", "file_sha256", "is_dataset", "load_manifest", "new_manifest",
+           "open_dataset", "plan_environment", "recover_dataset", "write_manifest"]
