@@ -27,6 +27,7 @@ nav:
   - Projects and Ray: projects.md
   - Training and evaluation: training.md
   - Architecture: architecture.md
+  - Extending ipmap: extending.md
   - Benchmarks: benchmarks.md
   - Changelog: changelog.md
 exclude_docs: |
