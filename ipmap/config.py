@@ -1,14 +1,21 @@
-"""Configuration dataclasses shared by the Python API and the CLI (options map 1:1)."""
+"""Every configuration dataclass, shared by the Python API, config files and the CLI.
+
+Each setting is declared once, here: its type (``Literal`` for a choice), its default, its
+meaning (the string after the field) and its range (:data:`RANGES`). The command-line options
+are generated from these fields (``cli/options.py``), and every config's ``validate()`` checks
+the choices and ranges before any work starts."""
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
 import json
 import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ipmap.errors import ConfigError
 
@@ -19,11 +26,39 @@ MAX_CONFIG_BYTES = 1024**2
 MAX_CONFIG_NODES = 100_000
 
 
+class ConfigBase:
+    """What every config class shares: ``validate()`` checks the choices (``Literal`` fields)
+    and the ranges of :data:`RANGES`, then the rules that tie several fields together."""
+
+    #: The name messages start with when no ``origin`` is given.
+    _origin = "config"
+
+    def validate(self, origin: str | None = None) -> None:
+        """Raise a ConfigError naming ``origin`` and the field for the first bad setting."""
+        origin = origin or self._origin
+        check_ranges(self, origin)
+        self._check_across(origin)
+
+    def _check_across(self, origin: str) -> None:
+        for wrong in self._cross_checks():
+            raise ConfigError(f"{origin}: {wrong}")
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if isinstance(value, ConfigBase):
+                value._check_across(f"{origin}: {f.name}")
+
+    def _cross_checks(self) -> list[str]:
+        """Problems among several fields (each field is in its range already)."""
+        return []
+
+
 @dataclass
-class SourceConfig:
+class SourceConfig(ConfigBase):
     """How to read a recording."""
 
-    source_type: str | None = None
+    _origin = "source"
+
+    source_type: Literal["iplanner", "tum", "7scenes", "rosbag"] | None = None
     """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``rosbag``); auto-detect if
     None."""
     intrinsics: tuple[float, float, float, float] | None = None
@@ -51,7 +86,7 @@ class SourceConfig:
     extrinsic: tuple[float, ...] | str | None = None
     """Bags: camera optical frame in the base frame, ``x,y,z,qx,qy,qz,qw`` or a file (an
     iPlanner ``camera_extrinsic.txt`` line or a 4x4 matrix); replaces the recorded one."""
-    time_source: str = "header"
+    time_source: Literal["header", "log"] = "header"
     """Bags: match images and poses by ``header`` stamps or by bag ``log`` times."""
     stride: int = 1
     """Use every N-th frame."""
@@ -62,13 +97,12 @@ class SourceConfig:
     min_rotation_deg: float = 0.0
     """Keyframes: or turned this much (0 = off)."""
 
-    def validate(self, origin: str = "source") -> None:
-        check_ranges(self, origin)
-
 
 @dataclass
-class FusionConfig:
+class FusionConfig(ConfigBase):
     """How frames become a world point cloud."""
+
+    _origin = "fusion"
 
     voxel_size_m: float = 0.05
     """Edge of the accumulation voxel; the cloud has one point (centroid) per voxel."""
@@ -87,22 +121,22 @@ class FusionConfig:
     tsdf_trunc_voxels: float = 4.0
     """TSDF truncation distance in voxels."""
 
-    def validate(self, origin: str = "fusion") -> None:
-        if not self.voxel_size_m > 0:
-            raise ConfigError(f"{origin}: voxel size must be positive, got {self.voxel_size_m}")
-        if not 0 <= self.min_depth_m < self.max_depth_m:
-            raise ConfigError(f"{origin}: need 0 <= min depth < max depth, got "
-                              f"{self.min_depth_m}, {self.max_depth_m}")
-        check_ranges(self, origin)
+    def _cross_checks(self) -> list[str]:
+        if not self.min_depth_m < self.max_depth_m:
+            return [f"need min_depth_m < max_depth_m, got {self.min_depth_m}, "
+                    f"{self.max_depth_m}"]
+        return []
 
 
 # The map configs live here, beside the others, so that the command line can show their
 # defaults without importing numpy or scipy.
 @dataclass
-class TerrainConfig:
+class TerrainConfig(ConfigBase):
     """Obstacle / ground classification."""
 
-    mode: str = "relative"
+    _origin = "terrain"
+
+    mode: Literal["relative", "absolute"] = "relative"
     """``relative`` (elevation map, default) or ``absolute`` (iPlanner's rule)."""
     obstacle_height_m: float = 0.2
     """relative: points higher than this above local ground are obstacles ..."""
@@ -129,10 +163,12 @@ class TerrainConfig:
 
 
 @dataclass
-class CostConfig:
+class CostConfig(ConfigBase):
     """Cost layer parameters."""
 
-    model: str = "esdf"
+    _origin = "cost"
+
+    model: Literal["esdf", "iplanner"] = "esdf"
     """``esdf`` (default, smooth function of the signed distance) or ``iplanner``."""
     resolution_m: float = 0.05
     """Cell size of the 2-D grid."""
@@ -163,8 +199,10 @@ class CostConfig:
 
 
 @dataclass
-class MapConfig:
+class MapConfig(ConfigBase):
     """Everything that shapes a cost map."""
+
+    _origin = "map config"
 
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     cost: CostConfig = field(default_factory=CostConfig)
@@ -179,17 +217,19 @@ class MapConfig:
 
 
 @dataclass
-class ExportConfig:
+class ExportConfig(ConfigBase):
     """How a recording and its cost map become one environment of a training set."""
+
+    _origin = "export"
 
     env_name: str | None = None
     """Environment name in the dataset (default: the source's folder or file name)."""
     shard_frames: int = 1024
     """At most this many frames per shard file."""
-    compression: str = "zstd"
+    compression: Literal["zstd", "lz4", "lzf", "gzip", "none"] = "zstd"
     """Depth chunk compression: ``zstd`` (small and fast to read), ``lz4`` (fastest),
     ``lzf``, ``gzip`` (readable by plain h5py, slower), ``none``."""
-    goals: str = "iplanner"
+    goals: Literal["iplanner", "costmap"] = "iplanner"
     """``iplanner``: future trajectory poses (look-aheads); ``costmap``: sampled on the map."""
     lookahead_frames: tuple[int, ...] = (1, 6, 11, 16, 21)
     """``iplanner`` goals: frame offsets of the goal poses (iPlanner's range(1, 26, 5))."""
@@ -202,7 +242,7 @@ class ExportConfig:
     goals inside a typical depth camera's field of view: a planner avoids what it sees)."""
     val_fraction: float = 0.1
     """Share of segments (or frames) in the validation split."""
-    split_by: str = "segment"
+    split_by: Literal["segment", "frame"] = "segment"
     """``segment``: contiguous blocks of frames; ``frame``: single frames (iPlanner; leaks)."""
     segment_frames: int = 50
     """Frames per split segment."""
@@ -212,49 +252,25 @@ class ExportConfig:
     """Seed of the split and of costmap goals."""
     image_size: tuple[int, int] | None = None
     """Store depth resized to (height, width) (nearest neighbour, intrinsics scaled)."""
-    format: str = "hdf5"
+    format: Literal["hdf5", "iplanner"] = "hdf5"
     """``hdf5`` shards, or ``iplanner`` TrainingData folders with a training list."""
     overwrite: bool = False
     """Replace an environment of the same name (only that one)."""
 
-    def validate(self, origin: str = "export") -> None:
-        try:
-            checks = [
-                (self.shard_frames >= 1, f"shard frames must be >= 1, got {self.shard_frames}"),
-                (self.compression in ("zstd", "lz4", "lzf", "gzip", "none"),
-                 f"compression must be zstd, lz4, lzf, gzip or none, got {self.compression!r}"),
-                (self.goals in ("iplanner", "costmap"),
-                 f"goals must be iplanner or costmap, got {self.goals!r}"),
-                (0.0 <= self.val_fraction < 1.0,
-                 f"val fraction must be in [0, 1), got {self.val_fraction}"),
-                (self.split_by in ("segment", "frame"),
-                 f"split must be by segment or frame, got {self.split_by!r}"),
-                (self.segment_frames >= 1, "segment frames must be >= 1"),
-                (self.guard_frames >= 0, "guard frames must be >= 0"),
-                (all(a >= 1 for a in self.lookahead_frames) and len(self.lookahead_frames) > 0,
-                 "look-aheads must be positive frame counts"),
-                (0 < self.goal_distance_m[0] <= self.goal_distance_m[1],
-                 f"goal distances must be 0 < min <= max, got {self.goal_distance_m}"),
-                (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
-                (0 < self.goal_max_bearing_deg <= 180,
-                 f"goal max bearing must be in (0, 180] degrees, got {self.goal_max_bearing_deg}"),
-                (self.format in ("hdf5", "iplanner"), f"format must be hdf5 or iplanner, got "
-                                                      f"{self.format!r}"),
-                (self.image_size is None or (len(self.image_size) == 2
-                                             and min(self.image_size) > 0),
-                 f"image size must be HEIGHTxWIDTH, got {self.image_size}"),
-            ]
-        except (TypeError, IndexError, ValueError):  # values of the wrong kind: name them
-            check_ranges(self, origin)
-            raise
-        for ok, msg in checks:
-            if not ok:
-                raise ConfigError(f"{origin}: {msg}")
-        check_ranges(self, origin)
+    def _cross_checks(self) -> list[str]:
+        lo, hi = self.goal_distance_m
+        if not lo <= hi:
+            return [f"goal_distance_m must be (min, max) with min <= max, got "
+                    f"{short_repr(self.goal_distance_m)}"]
+        return []
 
 
 @dataclass
-class TrainConfig:
+class TrainConfig(ConfigBase):
+    """How ``ipmap train`` trains a planner (what a run directory's config.json records)."""
+
+    _origin = "train"
+
     epochs: int = 10
     """Passes over the training split."""
     batch_size: int = 16
@@ -263,7 +279,7 @@ class TrainConfig:
     """AdamW learning rate."""
     weight_decay: float = 1e-4
     """AdamW weight decay."""
-    lr_schedule: str = "constant"
+    lr_schedule: Literal["constant", "cosine"] = "constant"
     """``constant``, or ``cosine``: decay to ``lr_min_ratio`` x lr over the run (its length
     given by epochs, ``max_steps`` or ``max_seconds``, whichever ends it first)."""
     lr_min_ratio: float = 0.05
@@ -282,7 +298,7 @@ class TrainConfig:
     """Augment: for a random half of each batch, mirror the depth image left-right and the
     goal's y, and mirror the predicted path back before it is scored (a planner that is
     right on the mirrored world is right on this one)."""
-    input: str = "depth"
+    input: Literal["depth", "bev"] = "depth"
     """Network input: ``depth``, the depth image as in iPlanner; or ``bev``, the same depth
     points as a bird's-eye grid in the planning frame (counts per cell and height band, plus
     the straight line to the goal) read by a small CNN (see :mod:`ipmap.train.bev`)."""
@@ -294,7 +310,7 @@ class TrainConfig:
     """bev: the grid's width, centred on the start."""
     image_size: tuple[int, int] = (360, 640)
     """Network input (height, width); depth is resized with nearest neighbour."""
-    device: str = "auto"
+    device: Literal["auto", "cpu", "cuda"] = "auto"
     """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
     workers: int = 2
     """DataLoader worker processes (0 = load in the training process)."""
@@ -329,7 +345,7 @@ class TrainConfig:
     """The fear label looks at this much of the path's length."""
     max_depth_m: float = 10.0
     """Depth beyond this is treated as no return (0), and input depth is divided by it."""
-    sampling: str = "bilinear"
+    sampling: Literal["bilinear", "bicubic"] = "bilinear"
     """Cost map interpolation at path points: ``bilinear`` or ``bicubic``."""
     preview_samples: int = 4
     """Validation samples drawn in each epoch's preview image."""
@@ -342,56 +358,15 @@ class TrainConfig:
 
         return BevGrid(self.bev_cell_m, self.bev_forward_m, self.bev_lateral_m)
 
-    def validate(self) -> None:
-        """Every range, up front; the message names the field."""
-        import math
-
-        def finite(*names: str, low: float = 0.0, strict: bool = False) -> list:
-            out = []
-            for name in names:
-                v = getattr(self, name)
-                ok = (isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-                      and (v > low if strict else v >= low))
-                out.append((ok, f"{name} must be a finite number {'>' if strict else '>='} "
-                                f"{low:g}, got {v!r}"))
-            return out
-
-        checks = [
-            *finite("lr", "max_depth_m", "fear_horizon_m", strict=True),
-            *finite("weight_decay", "alpha", "delta", "gamma", "epsilon", "lr_min_ratio"),
-            (self.collision_cost is None or finite("collision_cost", strict=True)[0][0],
-             f"collision_cost must be a positive number, got {self.collision_cost!r}"),
-            (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),
-            (self.preview_samples >= 0, "preview samples must be >= 0"),
-            (self.epochs >= 1, "epochs must be >= 1"),
-            (self.batch_size >= 1, "batch size must be >= 1"),
-            (self.lr > 0, "learning rate must be positive"),
-            (self.lr_schedule in ("constant", "cosine"), "lr schedule: constant or cosine"),
-            (0 <= self.lr_min_ratio <= 1, "lr min ratio must be in [0, 1]"),
-            (self.warmup_steps >= 0, "warm-up steps must be >= 0"),
-            (self.hard_weight >= 1, "hard-sample weight must be >= 1"),
-            (len(self.image_size) == 2 and all(isinstance(v, int) for v in self.image_size)
-             and min(self.image_size) >= 32,
-             f"image size must be at least 32x32, got {self.image_size}"),
-            (self.device in ("auto", "cpu", "cuda"), f"device {self.device!r}: auto, cpu or cuda"),
-            (self.workers >= 0, "workers must be >= 0"),
-            (self.max_steps is None or self.max_steps >= 1, "max steps must be >= 1"),
-            (self.max_seconds is None or self.max_seconds > 0, "max seconds must be > 0"),
-            (self.keypoints >= 1 and self.points_per_segment >= 1,
-             "need at least one key point and one point per segment"),
-            (self.encoder_width >= 4, "encoder width must be >= 4"),
-            (self.sampling in ("bilinear", "bicubic"), "sampling: bilinear or bicubic"),
-            (self.input in ("depth", "bev"), f"input {self.input!r}: depth or bev"),
-            (self.input != "bev" or not self.goal_channel,
-             "the goal channel is for depth input (bev input draws the goal line itself)"),
-            (self.bev_cell_m > 0 and self.bev_forward_m >= 8 * self.bev_cell_m
-             and self.bev_lateral_m >= 8 * self.bev_cell_m,
-             "bev grid: cell > 0 and at least 8 cells each way"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise ConfigError(msg)
-
+    def _cross_checks(self) -> list[str]:
+        problems = []
+        if self.input == "bev" and self.goal_channel:
+            problems.append("the goal channel (goal_channel) is for depth input (bev input "
+                            "draws the goal line itself)")
+        if min(self.bev_forward_m, self.bev_lateral_m) < 8 * self.bev_cell_m:
+            problems.append(f"the bev grid needs at least 8 cells each way: bev_forward_m and "
+                            f"bev_lateral_m >= 8 x bev_cell_m ({8 * self.bev_cell_m:g})")
+        return problems
 
 
 def to_dict(cfg: Any) -> dict:
@@ -581,10 +556,6 @@ def optional(rule: tuple) -> tuple:
     return (lambda v: v is None or rule[0](v), f"{rule[1]} or null")
 
 
-def one_of(*names: str) -> tuple:
-    return (lambda v: v in names, f"one of {', '.join(names)}")
-
-
 def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
     """A tuple of ``n`` (None: one or more) values each following ``rule``."""
     size = f"{n}" if n else "one or more"
@@ -592,8 +563,9 @@ def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
             and all(rule[0](x) for x in v), f"{size} values, each {rule[1]}")
 
 
-#: Range of every numeric setting, by config class name (the classes live in several
-#: modules; one table keeps the rules, and their messages, in one place).
+#: Range of every numeric setting, by config class name: one table keeps the rules, and
+#: their messages, in one place (the choices of ``Literal`` fields come from the fields'
+#: types, see :func:`choices`). ``validate()``, config files and the CLI all check against it.
 #: Map cell sizes ipmap makes and reads (``CostMap.load`` checks stored maps against them):
 #: finer than 0.1 mm or coarser than 100 m is no robot's map.
 MIN_RESOLUTION_M, MAX_RESOLUTION_M = 1e-4, 100.0
@@ -602,9 +574,8 @@ MAP_RESOLUTION = (lambda v: _num(v) and MIN_RESOLUTION_M < v <= MAX_RESOLUTION_M
 
 RANGES: dict[str, dict[str, tuple]] = {
     "SourceConfig": {
-        "source_type": optional(one_of("iplanner", "tum", "7scenes", "rosbag")),
         "intrinsics": optional(numbers(4)), "sync_tolerance_s": NON_NEGATIVE,
-        "time_source": one_of("header", "log"), "stride": AT_LEAST_1,
+        "stride": AT_LEAST_1,
         "max_frames": optional(AT_LEAST_1), "min_translation_m": NON_NEGATIVE,
         "min_rotation_deg": NON_NEGATIVE,
         "extrinsic": (lambda v: v is None or isinstance(v, str | Path)
@@ -625,7 +596,7 @@ RANGES: dict[str, dict[str, tuple]] = {
                                            "an integer pixel count in [1, 16384]"))),
     },
     "TerrainConfig": {
-        "mode": one_of("relative", "absolute"), "obstacle_height_m": NON_NEGATIVE,
+        "obstacle_height_m": NON_NEGATIVE,
         "robot_height_m": POSITIVE, "ground_quantile": FRACTION,
         "max_step_m": NON_NEGATIVE, "max_slope_rad": NON_NEGATIVE,
         "footprint_radius_m": POSITIVE, "gap_bridge_m": NON_NEGATIVE,
@@ -633,7 +604,7 @@ RANGES: dict[str, dict[str, tuple]] = {
         "base_height_m": optional(FINITE),
     },
     "CostConfig": {
-        "model": one_of("esdf", "iplanner"), "resolution_m": MAP_RESOLUTION,
+        "resolution_m": MAP_RESOLUTION,
         "robot_radius_m": NON_NEGATIVE, "clear_distance_m": NON_NEGATIVE,
         "inflation_m": POSITIVE, "obstacle_cost": POSITIVE, "unknown_cost": NON_NEGATIVE,
         "unknown_blur_m": NON_NEGATIVE, "iplanner_sigma_cells": NON_NEGATIVE,
@@ -644,23 +615,84 @@ RANGES: dict[str, dict[str, tuple]] = {
         "esdf_3d_voxel_m": optional(POSITIVE), "esdf_3d_margin_m": NON_NEGATIVE,
         "frame": (lambda v: isinstance(v, str) and 0 < len(v) <= 256, "a frame name"),
     },
+    "TrainConfig": {
+        "epochs": AT_LEAST_1, "batch_size": AT_LEAST_1, "lr": POSITIVE,
+        "weight_decay": NON_NEGATIVE, "lr_min_ratio": FRACTION, "warmup_steps": COUNT,
+        "hard_weight": (lambda v: _num(v) and v >= 1, "a number >= 1"),
+        "bev_cell_m": POSITIVE, "bev_forward_m": POSITIVE, "bev_lateral_m": POSITIVE,
+        "image_size": numbers(2, (lambda v: _int(v) and v >= 32, "an integer >= 32")),
+        "workers": COUNT, "max_steps": optional(AT_LEAST_1), "max_seconds": optional(POSITIVE),
+        "seed": COUNT, "keypoints": AT_LEAST_1, "points_per_segment": AT_LEAST_1,
+        "encoder_width": (lambda v: _int(v) and v >= 4, "an integer >= 4"),
+        "alpha": NON_NEGATIVE, "delta": NON_NEGATIVE, "gamma": NON_NEGATIVE,
+        "epsilon": NON_NEGATIVE, "collision_cost": optional(POSITIVE),
+        "fear_horizon_m": POSITIVE, "max_depth_m": POSITIVE, "preview_samples": COUNT,
+    },
 }
+
+
+@functools.cache
+def _annotations(cls: type) -> dict[str, str]:
+    return {f.name: f.type if isinstance(f.type, str) else repr(f.type)
+            for f in dataclasses.fields(cls)}
+
+
+@functools.cache
+def choices(cls: type, name: str) -> tuple | None:
+    """The values a ``Literal[...]`` field of config class ``cls`` may take (None for a field
+    that is not a choice); read from the annotation text, so nothing is imported."""
+    annotation = _annotations(cls).get(name, "")
+    if "Literal[" not in annotation:
+        return None
+    tree = ast.parse(annotation, mode="eval")
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Subscript) and isinstance(node.value, ast.Name)
+                and node.value.id == "Literal"):
+            items = node.slice.elts if isinstance(node.slice, ast.Tuple) else [node.slice]
+            return tuple(ast.literal_eval(item) for item in items)
+    return None
+
+
+def rule(cls: type, name: str) -> tuple | None:
+    """(test, description) of field ``name`` of ``cls``: its range in :data:`RANGES`, or
+    its choices; None when any value of the field's type will do."""
+    found = RANGES.get(cls.__name__, {}).get(name)
+    if found is not None:
+        return found
+    values = choices(cls, name)
+    if values is None:
+        return None
+    text = f"one of {', '.join(map(str, values))}"
+    if "None" in _annotations(cls)[name]:
+        return (lambda v: v is None or v in values, f"{text} or null")
+    return (lambda v: v in values, text)
+
+
+def problem(cls: type, name: str, value: Any) -> str | None:
+    """What is wrong with ``value`` for field ``name`` of ``cls`` ("must be ..., got ..."),
+    or None when it is in range."""
+    found = rule(cls, name)
+    if found is None:
+        return None
+    ok, what = found
+    try:
+        good = ok(value)
+    except (TypeError, ValueError):  # e.g. an unhashable value tested against the choices
+        good = False
+    return None if good else f"must be {what}, got {short_repr(value)}"
 
 
 def check_ranges(cfg: Any, origin: str = "config") -> None:
     """Raise a ConfigError naming ``origin`` and the field when a setting of ``cfg`` (or of
     a config nested in it) is out of its range in :data:`RANGES`."""
-    rules = RANGES.get(type(cfg).__name__, {})
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             check_ranges(value, f"{origin}: {f.name}")
-        elif f.name in rules:
-            ok, what = rules[f.name]
-            if not ok(value):
-                raise ConfigError(f"{origin}: {f.name} must be {what}, got {short_repr(value)}")
+        elif (wrong := problem(type(cfg), f.name, value)) is not None:
+            raise ConfigError(f"{origin}: {f.name} {wrong}")
 
 
-__all__ = ["RANGES", "CostConfig", "ExportConfig", "FusionConfig", "MapConfig", "SourceConfig",
-           "TerrainConfig", "TrainConfig", "apply_overrides",
-           "check_ranges", "expanded_size", "load_config_file", "to_dict"]
+__all__ = ["RANGES", "ConfigBase", "CostConfig", "ExportConfig", "FusionConfig", "MapConfig",
+           "SourceConfig", "TerrainConfig", "TrainConfig", "apply_overrides", "check_ranges",
+           "choices", "expanded_size", "load_config_file", "problem", "rule", "to_dict"]

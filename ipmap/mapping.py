@@ -9,7 +9,7 @@ import numpy as np
 from scipy import ndimage
 
 from ipmap import __version__
-from ipmap.config import MapConfig, check_ranges, to_dict
+from ipmap.config import MapConfig, to_dict
 from ipmap.cost_models import esdf_cost, iplanner_cost, iplanner_prepare_obstacles
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
 from ipmap.errors import DataError
@@ -52,7 +52,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
                    metadata: dict | None = None) -> tuple[CostMap, dict]:
     """Build every layer from a world point cloud. Returns (map, summary with timings)."""
     cfg = cfg or MapConfig()
-    check_ranges(cfg, "map config")
+    cfg.validate()
     cc = cfg.cost
     pts = np.asarray(points, dtype=np.float64)
     finite = np.isfinite(pts[:, 0] + pts[:, 1] + pts[:, 2])  # one pass, not a row reduction

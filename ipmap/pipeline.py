@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from ipmap import __version__
-from ipmap.config import FusionConfig, SourceConfig, check_ranges, to_dict
+from ipmap.config import FusionConfig, SourceConfig, to_dict
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
 from ipmap.iplanner_io import write_text_atomic
@@ -232,8 +232,12 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     map_cfg = map_cfg or MapConfig()
-    check_ranges(map_cfg, "map config")  # before any fusion work, not after
+    # Every setting before any fusion work, not after (a bad cost model is refused here,
+    # not once terrain has run).
+    map_cfg.validate()
     src_cfg.validate()
+    if fus_cfg is not None:
+        fus_cfg.validate()
     out_dir = Path(out_dir)
     check_map_folder(out_dir)
     if iplanner_out is not None:

@@ -47,8 +47,6 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
     kind = cfg.source_type or detect(paths[0])
     if kind not in KINDS:
         raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
-    if cfg.stride < 1:
-        raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
     cfg.validate()
     if kind != rosbag.KIND:  # silently ignoring them would hide a wrong recording or option
         given = [opt for name, opt in BAG_ONLY.items() if getattr(cfg, name) is not None]

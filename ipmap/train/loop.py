@@ -286,10 +286,7 @@ def read_run_config(run_dir: Path) -> TrainConfig:
     known = {f.name for f in fields(TrainConfig)}
     cfg = apply_overrides(TrainConfig(), {k: v for k, v in raw.items() if k in known},
                           f"{path}: train_config")
-    try:
-        cfg.validate()
-    except ConfigError as exc:
-        raise ConfigError(f"{path}: train_config: {exc}") from None
+    cfg.validate(f"{path}: train_config")
     return cfg
 
 
