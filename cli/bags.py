@@ -13,8 +13,8 @@ from cli.common import echo_summary, handle_errors, progress, source_config, sou
 @click.command("inspect", short_help="A bag's topics, TF tree and depth source.")
 @click.argument("bag", nargs=-1, required=True, type=click.Path(path_type=Path))
 # Only the options that choose what is read from a bag.
-@source_options(skip=("source_type", "iplanner_compat", "no_flat_ground", "stride", "max_frames",
-                      "min_translation", "min_rotation"))
+@source_options(skip=("source_type", "iplanner_compat", "flat_ground", "stride", "max_frames",
+                      "min_translation_m", "min_rotation_deg"))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @handle_errors
 def inspect_cmd(bag, as_json, **kw):

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import click
 
+from cli.options import cli_spelling, config_options, make_config
 from ipmap.config import FusionConfig, SourceConfig
 from ipmap.errors import IpmapError, user_message
 
@@ -29,130 +30,49 @@ def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float
     return vals
 
 
-def parse_extrinsic_option(text: str | None) -> tuple[float, ...] | str | None:
+class Extrinsic(click.ParamType):
     """Seven numbers, or else the name of a file."""
-    if text is None:
-        return None
-    try:
-        vals = tuple(float(v) for v in text.replace(",", " ").split())
-    except ValueError:
-        return text
-    if len(vals) != 7:
-        raise click.BadParameter(f"expected x,y,z,qx,qy,qz,qw (7 numbers), got {len(vals)}",
-                                 param_hint="--extrinsic")
-    return vals
+
+    name = "extrinsic"
+
+    def convert(self, value, param, ctx):
+        if value is None or isinstance(value, tuple | Path):
+            return value
+        try:
+            vals = tuple(float(v) for v in str(value).replace(",", " ").split())
+        except ValueError:
+            return value
+        if len(vals) != 7:
+            self.fail(f"expected x,y,z,qx,qy,qz,qw (7 numbers), got {len(vals)}", param, ctx)
+        return vals
 
 
 def source_options(f: Callable | None = None, *, skip: tuple[str, ...] = ()) -> Callable:
-    """Options every command that reads a SOURCE takes; they fill a SourceConfig. ``skip``:
-    the parameter names of options that do not apply to a command (``source_config`` fills
-    in their defaults)."""
-    opts = [
-        click.option("--source-type", type=click.Choice(["iplanner", "tum", "7scenes", "rosbag"]),
-                     help="Force the source kind instead of auto-detecting it."),
-        click.option("--intrinsics", metavar="FX,FY,CX,CY",
-                     help="Intrinsics for sources without them (TUM); overrides a bag's "
-                          "CameraInfo."),
-        click.option("--iplanner-compat", is_flag=True,
-                     help="iPlanner's own pose approximation (unrotated extrinsic, flat ground)."),
-        click.option("--no-flat-ground", is_flag=True,
-                     help="With --iplanner-compat: keep base pitch and z."),
-        click.option("--sync-tolerance", type=float, default=0.02, show_default=True,
-                     help="Largest image-to-pose time gap, seconds."),
-        click.option("--stride", type=int, default=1, show_default=True,
-                     help="Use every N-th frame."),
-        click.option("--depth-topic", help="Bags: depth image topic (auto when unambiguous)."),
-        click.option("--camera-info-topic", help="Bags: CameraInfo topic for the intrinsics."),
-        click.option("--pose-topic",
-                     help="Bags: Odometry / PoseStamped / PoseWithCovarianceStamped topic, or "
-                          "'tf' for the TF tree."),
-        click.option("--world-frame", help="Bags: frame the poses are expressed in."),
-        click.option("--camera-frame", help="Bags: depth optical frame (default: frame_id)."),
-        click.option("--base-frame",
-                     help="Bags: robot base frame (child of a PoseStamped topic, parent of "
-                          "--extrinsic)."),
-        click.option("--extrinsic", metavar="X,Y,Z,QX,QY,QZ,QW|FILE",
-                     help="Bags: camera optical frame in the base frame (numbers, or a "
-                          "camera_extrinsic.txt / 4x4 file); replaces the recorded one."),
-        click.option("--sync-by", type=click.Choice(["header", "log"]), default="header",
-                     show_default=True,
-                     help="Bags: match images to poses by header stamps or log times."),
-        click.option("--max-frames", type=int, help="Use at most N frames."),
-        click.option("--min-translation", type=float, default=0.0, show_default=True,
-                     help="Keyframes: minimum camera motion, metres."),
-        click.option("--min-rotation", type=float, default=0.0, show_default=True,
-                     help="Keyframes: minimum camera rotation, degrees."),
-    ]
-
-    def apply(g: Callable) -> Callable:
-        for opt in reversed(opts):
-            g = opt(g)
-        if skip:
-            g.__click_params__ = [p for p in g.__click_params__ if p.name not in skip]
-        return g
-
+    """Options every command that reads a SOURCE takes, one per SourceConfig field; ``skip``:
+    the fields that do not apply to a command (``source_config`` leaves them at their
+    defaults)."""
+    apply = config_options(
+        SourceConfig, exclude=skip,
+        aliases={"time_source": ("--sync-by",)},
+        types={"extrinsic": Extrinsic()},
+        metavars={"intrinsics": "FX,FY,CX,CY", "extrinsic": "X,Y,Z,QX,QY,QZ,QW|FILE"})
     return apply if f is None else apply(f)
-
-
-def _source_option_defaults() -> dict:
-    """What a command given none of the source options receives for them."""
-    cmd = click.Command("defaults", params=source_options(lambda: None).__click_params__)
-    return dict(cmd.make_context("defaults", []).params)
 
 
 def source_config(kw: dict) -> SourceConfig:
     """Pop the source options out of a command's keyword arguments."""
-    for name, default in _source_option_defaults().items():
-        kw.setdefault(name, default)
-    return SourceConfig(
-        source_type=kw.pop("source_type"),
-        intrinsics=parse_floats(kw.pop("intrinsics"), (4,), "--intrinsics"),
-        iplanner_compat=kw.pop("iplanner_compat"),
-        flat_ground=False if kw.pop("no_flat_ground") else None,
-        sync_tolerance_s=kw.pop("sync_tolerance"),
-        stride=kw.pop("stride"),
-        depth_topic=kw.pop("depth_topic"),
-        camera_info_topic=kw.pop("camera_info_topic"),
-        pose_topic=kw.pop("pose_topic"),
-        world_frame=kw.pop("world_frame"),
-        camera_frame=kw.pop("camera_frame"),
-        base_frame=kw.pop("base_frame"),
-        extrinsic=parse_extrinsic_option(kw.pop("extrinsic")),
-        time_source=kw.pop("sync_by"),
-        max_frames=kw.pop("max_frames"),
-        min_translation_m=kw.pop("min_translation"),
-        min_rotation_deg=kw.pop("min_rotation"),
-    )
+    return make_config(SourceConfig, kw)
 
 
 def fusion_options(f: Callable) -> Callable:
-    opts = [
-        click.option("--voxel-size", type=float, default=0.05, show_default=True,
-                     help="Voxel edge, metres (one output point per voxel)."),
-        click.option("--min-depth", type=float, default=0.2, show_default=True,
-                     help="Discard depth below this, metres."),
-        click.option("--max-depth", type=float, default=10.0, show_default=True,
-                     help="Discard depth beyond this, metres."),
-        click.option("--min-points-per-voxel", type=int, default=1, show_default=True,
-                     help="Drop voxels hit by fewer raw points."),
-        click.option("--outlier-neighbors", type=int, default=0, show_default=True,
-                     help="Statistical outlier removal: neighbours (0 = off)."),
-        click.option("--outlier-std", type=float, default=2.0, show_default=True,
-                     help="Statistical outlier removal: std ratio."),
-        click.option("--tsdf", is_flag=True, help="Fuse with a TSDF (Open3D VoxelBlockGrid)."),
-    ]
-    for opt in reversed(opts):
-        f = opt(f)
-    return f
+    """One option per FusionConfig field."""
+    return config_options(FusionConfig, aliases={
+        "outlier_nb_neighbors": ("--outlier-neighbors",),
+        "outlier_std_ratio": ("--outlier-std",)})(f)
 
 
 def fusion_config(kw: dict) -> FusionConfig:
-    cfg = FusionConfig(
-        voxel_size_m=kw.pop("voxel_size"), min_depth_m=kw.pop("min_depth"),
-        max_depth_m=kw.pop("max_depth"), min_points_per_voxel=kw.pop("min_points_per_voxel"),
-        outlier_nb_neighbors=kw.pop("outlier_neighbors"), outlier_std_ratio=kw.pop("outlier_std"),
-        tsdf=kw.pop("tsdf"),
-    )
+    cfg = make_config(FusionConfig, kw)
     cfg.validate()
     return cfg
 
@@ -179,7 +99,8 @@ def handle_errors(f: Callable) -> Callable:
             click.echo(f"error: {_input_name(kwargs)}{user_message(exc)}", err=True)
             sys.exit(2)
         except IpmapError as exc:
-            click.echo(f"error: {user_message(exc)}", err=True)
+            # the settings the library names (``overwrite=True``) as this command's options
+            click.echo(f"error: {user_message(exc, cli_spelling)}", err=True)
             sys.exit(2)
         except BrokenPipeError:
             # The reader went away (`ipmap ... | head`): nothing to report. Point stdout at

@@ -3,47 +3,17 @@
 
 from __future__ import annotations
 
-import ast
 import dataclasses
-import functools
-import inspect
-import re
 import textwrap
 from pathlib import Path
 from typing import Any
 
 import click
 
+from cli.options import field_docs, plain
 from ipmap.config import ExportConfig, FusionConfig, apply_overrides, load_config_file
 
 WIDTH = 96
-
-
-@functools.cache
-def field_docs(cls: type) -> dict[str, str]:
-    """The attribute docstrings of a dataclass (the string literal after each field), read from
-    its source, so the documentation lives in one place: the config classes themselves."""
-    docs: dict[str, str] = {}
-    for klass in reversed(cls.__mro__):
-        if not dataclasses.is_dataclass(klass):
-            continue
-        try:
-            tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
-        except (OSError, TypeError):  # no source (e.g. a frozen build): values without comments
-            continue
-        body = tree.body[0].body if tree.body and isinstance(tree.body[0], ast.ClassDef) else []
-        for stmt, nxt in zip(body, body[1:] + [None], strict=True):
-            if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                    and isinstance(nxt.value.value, str)):
-                docs[stmt.target.id] = nxt.value.value
-    return docs
-
-
-def _plain(doc: str) -> str:
-    """A docstring as one line of plain text (reST markup removed)."""
-    doc = re.sub(r":[a-z]+:`~?([^`]+)`", r"\1", doc)
-    return " ".join(doc.replace("``", "").split())
 
 
 def _value_line(name: str, value: Any) -> str:
@@ -66,7 +36,7 @@ def _fields_yaml(cfg: Any, indent: str = "", skip: tuple[str, ...] = (),
     for f in dataclasses.fields(cfg):
         if f.name in skip:
             continue
-        doc = _plain(docs.get(f.name, ""))
+        doc = plain(docs.get(f.name, ""))
         if commented and f.name in commented:
             doc = f"{doc} {commented[f.name]}".strip()
         lines += textwrap.wrap(doc, WIDTH - len(indent) - 2, initial_indent=f"{indent}# ",
@@ -106,7 +76,7 @@ def export_yaml() -> str:
 
 
 def train_yaml() -> str:
-    from ipmap.train.config import TrainConfig
+    from ipmap.config import TrainConfig
 
     lines = ["# ipmap train: every training setting (the options of ipmap train, and what a run",
              "# directory's config.json records), with its default.",
@@ -138,20 +108,6 @@ def show_cmd(which: str | None) -> None:
     click.echo("---\n".join(SHOW[n]() for n in names), nl=False)
 
 
-def explicit_options(values: dict[str, Any], params: dict[str, str] | None = None
-                     ) -> dict[str, Any]:
-    """The entries of ``values`` (config field -> value) whose command-line option the user
-    actually gave; ``params`` maps a field to its option's parameter name where they differ."""
-    ctx = click.get_current_context()
-    params = params or {}
-    out = {}
-    for name, value in values.items():
-        source = ctx.get_parameter_source(params.get(name, name))
-        if source is not None and source != click.core.ParameterSource.DEFAULT:
-            out[name] = value
-    return out
-
-
 def config_from_file(cls: type, config_file: Path | None, given: dict[str, Any]) -> Any:
     """``cls()`` <- the file's fields <- ``given`` (the options given on the command line)."""
     cfg = cls()
@@ -160,5 +116,5 @@ def config_from_file(cls: type, config_file: Path | None, given: dict[str, Any])
     return dataclasses.replace(cfg, **given)
 
 
-__all__ = ["config_cmd", "config_from_file", "explicit_options", "export_yaml", "field_docs",
+__all__ = ["config_cmd", "config_from_file", "export_yaml", "field_docs",
            "map_yaml", "train_yaml"]

@@ -13,7 +13,7 @@ from cli.common import echo_summary, handle_errors, source_config, source_option
 @click.command("info", short_help="What a recording, cloud, map or dataset holds.")
 @click.argument("path", type=click.Path(path_type=Path))
 # Frame selection is left out: info describes the whole recording.
-@source_options(skip=("stride", "max_frames", "min_translation", "min_rotation"))
+@source_options(skip=("stride", "max_frames", "min_translation_m", "min_rotation_deg"))
 @click.option("--json", "as_json", is_flag=True, help="Print JSON.")
 @handle_errors
 def info_cmd(path, as_json, **kw):

@@ -59,10 +59,11 @@ class SourceConfig(ConfigBase):
     _origin = "source"
 
     source_type: Literal["iplanner", "tum", "7scenes", "rosbag"] | None = None
-    """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``rosbag``); auto-detect if
-    None."""
+    """Force a source kind (``iplanner``, ``tum``, ``7scenes``, ``rosbag``); auto-detected
+    when not given."""
     intrinsics: tuple[float, float, float, float] | None = None
-    """fx, fy, cx, cy in pixels, for sources that carry none (TUM)."""
+    """fx, fy, cx, cy in pixels, for sources that carry none (TUM); replaces a bag's
+    CameraInfo."""
     iplanner_compat: bool = False
     """Use iPlanner's own pose approximation (unrotated extrinsic translation, flat ground)."""
     flat_ground: bool | None = None
@@ -139,9 +140,10 @@ class TerrainConfig(ConfigBase):
     mode: Literal["relative", "absolute"] = "relative"
     """``relative`` (elevation map, default) or ``absolute`` (iPlanner's rule)."""
     obstacle_height_m: float = 0.2
-    """relative: points higher than this above local ground are obstacles ..."""
+    """relative: points higher than this above local ground are obstacles (up to the robot
+    height)."""
     robot_height_m: float = 0.7
-    """... up to this height; higher points (ceilings, overhangs) are not obstacles."""
+    """Points higher than this above the ground (ceilings, overhangs) are not obstacles."""
     ground_quantile: float = 0.1
     """relative: the low quantile of z in a cell taken as its support elevation."""
     max_step_m: float = 0.2

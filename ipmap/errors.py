@@ -6,9 +6,57 @@ user can fix the input without reading a traceback.
 
 from __future__ import annotations
 
+import json
+import re
+from collections.abc import Callable
+
+#: Brackets a setting named in a message (see :func:`setting`); a control character no path,
+#: topic or value in a message holds.
+_MARK = "\x1e"
+_SETTING = re.compile(f"{_MARK}([^{_MARK}]*){_MARK}")
+_NO_VALUE = object()
+
+
+def setting(name: str, value: object = _NO_VALUE) -> str:
+    """Name a setting (a config field, or an argument of an API function) in an error message,
+    optionally with the value to give it. The message reads ``name`` or ``name=value`` (what
+    the API and config files take); the CLI shows its option instead (``--name value``,
+    ``--flag`` for True), see :meth:`IpmapError.cli_message`. A value that is a list of
+    strings is a placeholder: ``intrinsics=(fx, fy, cx, cy)``, ``--intrinsics fx,fy,cx,cy``."""
+    parts = [name] if value is _NO_VALUE else [name, value]
+    return f"{_MARK}{json.dumps(parts)}{_MARK}"
+
+
+def _api_value(value: object) -> str:
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return f"({', '.join(value)})"
+    return repr(value)
+
+
+def render(text: str, option: Callable[..., str | None] | None = None) -> str:
+    """``text`` with each :func:`setting` spelt out: as ``name=value`` (the API's spelling), or
+    as ``option(name, *value)`` returns it (the CLI's), where that does not return None."""
+
+    def one(m: re.Match) -> str:
+        name, *value = json.loads(m.group(1))
+        shown = option(name, *value) if option is not None else None
+        if shown is not None:
+            return shown
+        return f"{name}={_api_value(value[0])}" if value else name
+
+    return _SETTING.sub(one, text)
+
 
 class IpmapError(Exception):
     """Base class of every error ipmap raises on purpose."""
+
+    def __str__(self) -> str:
+        return render(super().__str__())
+
+    def cli_message(self, option: Callable[..., str | None]) -> str:
+        """The message with the settings it names spelt as ``option`` spells them (the CLI
+        passes one that returns its flags)."""
+        return render(super().__str__(), option)
 
 
 class InputError(IpmapError):
@@ -36,11 +84,13 @@ def where(path: object, line: int | None = None) -> str:
     return f"{path}:{line}" if line is not None else f"{path}"
 
 
-def user_message(exc: BaseException) -> str | None:
+def user_message(exc: BaseException, option: Callable[..., str | None] | None = None
+                 ) -> str | None:
     """The one-line message for an error the user can act on (ipmap's own, the file system's,
-    memory), or None for anything else (a bug, which deserves its traceback)."""
+    memory), or None for anything else (a bug, which deserves its traceback). ``option``:
+    how the settings an IpmapError names are spelt (see :meth:`IpmapError.cli_message`)."""
     if isinstance(exc, IpmapError):
-        return str(exc)
+        return exc.cli_message(option) if option is not None else str(exc)
     if isinstance(exc, OSError):
         name = f"{exc.filename}: " if exc.filename else ""
         return f"{name}{exc.strerror or exc}"

@@ -88,12 +88,19 @@ def test_build_cost_map_help_shows_config_defaults():
 
 
 def test_skipped_source_options_get_their_defaults():
-    from cli.common import source_config
+    from cli.common import source_config, source_options
     from ipmap.config import SourceConfig
 
-    # what inspect passes: no frame-selection or folder-only options at all
-    kw = {"intrinsics": None, "sync_tolerance": 0.02, "depth_topic": None,
-          "camera_info_topic": None, "pose_topic": None, "world_frame": None,
-          "camera_frame": None, "base_frame": None, "extrinsic": None, "sync_by": "header"}
-    assert source_config(kw) == SourceConfig()
-    assert kw == {}
+    seen = []
+
+    # what inspect takes: no frame-selection or folder-only options at all
+    @click.command()
+    @source_options(skip=("source_type", "iplanner_compat", "flat_ground", "stride",
+                          "max_frames", "min_translation_m", "min_rotation_deg"))
+    def cmd(**kw):
+        seen.append(source_config(kw))
+        assert kw == {}
+
+    result = CliRunner().invoke(cmd, [], catch_exceptions=False)
+    assert result.exit_code == 0, result.output
+    assert seen == [SourceConfig()]

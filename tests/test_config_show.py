@@ -12,11 +12,7 @@ import pytest
 import yaml
 
 from ipmap.config import ExportConfig, apply_overrides
-from ipmap.pipeline import MAP_SHORTHANDS
 from tests.conftest import ROOT, assert_clean_error, run_cli
-
-# build-cost-map's options, all left unset.
-MAP_OPTIONS = {**dict.fromkeys(MAP_SHORTHANDS), "esdf_3d": False}
 
 
 def _show(which: str) -> str:
@@ -28,7 +24,7 @@ def _show(which: str) -> str:
 def _map_config(path: Path, **options):
     from cli.build_cost_map import map_config_from
 
-    return map_config_from(path, {**MAP_OPTIONS, **options})
+    return map_config_from(path, dict(options))
 
 
 def test_map_config_show_reproduces_the_defaults(tmp_path):
@@ -89,7 +85,7 @@ def test_every_documented_field_gets_its_comment():
 
 
 def test_example_map_config_is_accepted():
-    cfg, fus = _map_config(ROOT / "examples" / "map.yaml", robot_height=0.9)
+    cfg, fus = _map_config(ROOT / "examples" / "map.yaml", robot_height_m=0.9)
     assert cfg.cost.resolution_m == 0.1 and cfg.cost.robot_radius_m == 0.4
     assert cfg.terrain.obstacle_height_m == 0.15
     assert cfg.terrain.robot_height_m == 0.9  # the command line wins
