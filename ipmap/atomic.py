@@ -24,7 +24,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
-from ipmap.errors import InputError
+from ipmap.errors import InputError, setting
 
 TEMP_TAG = ".tmp"
 OLD_TAG = ".old"
@@ -199,7 +199,8 @@ def check_replaceable(path: Path | str, overwrite: bool, own: Own | None = None)
     if not holds_something(path):
         return
     if not overwrite:
-        raise InputError(f"{path}: already exists (use --overwrite to replace it)")
+        raise InputError(f"{path}: already exists (use {setting('overwrite', True)} to replace "
+                         f"it)")
     foreign = foreign_entries(path, own)
     if foreign:
         more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""

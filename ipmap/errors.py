@@ -47,6 +47,11 @@ def render(text: str, option: Callable[..., str | None] | None = None) -> str:
     return _SETTING.sub(one, text)
 
 
+#: How to give a camera's intrinsics (``intrinsics=(fx, fy, cx, cy)``; on the command line
+#: ``--intrinsics fx,fy,cx,cy``).
+PASS_INTRINSICS = setting("intrinsics", ["fx", "fy", "cx", "cy"])
+
+
 class IpmapError(Exception):
     """Base class of every error ipmap raises on purpose."""
 

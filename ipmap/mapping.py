@@ -12,7 +12,7 @@ from ipmap import __version__
 from ipmap.config import MapConfig, to_dict
 from ipmap.cost_models import esdf_cost, iplanner_cost, iplanner_prepare_obstacles
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
-from ipmap.errors import DataError
+from ipmap.errors import DataError, setting
 from ipmap.esdf import esdf_3d, signed_distance
 from ipmap.terrain import classify
 
@@ -73,7 +73,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
                else f"{cfg.terrain.obstacle_height_m} m above ground")
         raise DataError(
             f"no obstacle points ({cfg.terrain.mode} terrain: nothing between {low} and the "
-            f"robot height): check the frame's z axis and --robot-height")
+            f"robot height): check the frame's z axis and {setting('robot_height_m')}")
     if len(ground_pts) == 0:
         raise DataError(f"no ground points ({cfg.terrain.mode} terrain: is z up?)")
     t = tm.lap("terrain", t)

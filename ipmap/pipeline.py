@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ipmap import __version__
 from ipmap.config import FusionConfig, SourceConfig, to_dict
+from ipmap.errors import setting
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
 from ipmap.iplanner_io import write_text_atomic
@@ -242,8 +243,8 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     check_map_folder(out_dir)
     if iplanner_out is not None:
         if _nested(out_dir, iplanner_out):
-            raise ConfigError(f"--iplanner-out {iplanner_out}: must be a folder of its own, "
-                              f"outside the map folder {out_dir}")
+            raise ConfigError(f"{setting('iplanner_out', str(iplanner_out))}: must be a folder "
+                              f"of its own, outside the map folder {out_dir}")
         check_replaceable(iplanner_out, overwrite)
     created = not out_dir.exists()
     # One writer at a time: two runs into one folder would mix their map and cloud.
@@ -278,7 +279,8 @@ def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map
     srcs = source if isinstance(source, list | tuple) else [source]
     if len(srcs) == 1 and Path(srcs[0]).suffix.lower() == ".ply":
         if iplanner_out is not None:
-            raise ConfigError("--iplanner-out needs the frames: give a source, not a .ply")
+            raise ConfigError(f"{setting('iplanner_out')} needs the frames: give a source, not a "
+                              f".ply")
         if src_cfg is not None:
             import dataclasses
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from ipmap.atomic import temp_path
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D
-from ipmap.errors import ConfigError
+from ipmap.errors import ConfigError, setting
 
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 WHITE, BLACK = (255, 255, 255), (0, 0, 0)
@@ -696,7 +696,7 @@ def render_esdf3d_slices(cm: CostMap, heights_m: list[float] | None = None,
                          max_px: int = 600) -> np.ndarray:
     """Horizontal slices of the 3-D ESDF at given heights (default: 4 evenly spaced)."""
     if cm.esdf3d is None:
-        raise ConfigError("this map has no 3-D ESDF (build it with --esdf-3d)")
+        raise ConfigError(f"this map has no 3-D ESDF (build it with {setting('esdf_3d', True)})")
     sdf, origin, vm = cm.esdf3d, cm.esdf3d_origin, cm.esdf3d_voxel_m
     nz = sdf.shape[2]
     if heights_m is None:

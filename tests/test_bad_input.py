@@ -393,7 +393,7 @@ def test_zero_focal_length_names_the_intrinsics_file(demo_scene, tmp_path):
 
 def test_robot_radius_option_is_range_checked(demo_scene, tmp_path):
     r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "m", "--robot-radius", "-1")
-    assert_clean_error(r, "robot_radius_m")
+    assert_clean_error(r, "--robot-radius must be a number >= 0, got -1")
 
 
 #: One value that expands to 9^9 = 387 million strings ("billion laughs").
@@ -450,9 +450,12 @@ def test_duplicate_yaml_keys_are_refused_and_1e6_is_a_number(tmp_path):
 
 
 def test_bag_only_options_are_refused_for_a_folder(demo_scene):
-    for opt in (["--depth-topic", "/d"], ["--pose-topic", "tf"], ["--sync-by", "log"],
-                ["--extrinsic", "0,0,0,0,0,0,1"]):
-        assert_clean_error(run_cli("info", demo_scene, *opt), opt[0], "ROS bags")
+    for opt, named in ((["--depth-topic", "/d"], "--depth-topic"),
+                       (["--pose-topic", "tf"], "--pose-topic"),
+                       (["--time-source", "log"], "--time-source log"),
+                       (["--sync-by", "log"], "--time-source log"),  # the old spelling
+                       (["--extrinsic", "0,0,0,0,0,0,1"], "--extrinsic")):
+        assert_clean_error(run_cli("info", demo_scene, *opt), named, "ROS bags")
 
 
 def test_out_of_memory_names_the_input(demo_scene, monkeypatch):
@@ -596,7 +599,7 @@ def test_resume_keeps_the_runs_settings_and_refuses_contradictions(dataset, run_
                                                                    tmp_path):
     run = _copy(run_dir, tmp_path, "run")
     r = run_cli("train", dataset, "-o", run, "--resume", "--encoder-width", "16")
-    assert_clean_error(r, "encoder_width")
+    assert_clean_error(r, "--resume with --encoder-width 16")
     r = run_cli("train", dataset, "-o", run, "--resume", "--max-steps", "3", "--epochs", "2")
     assert r.exit_code == 0, r.output
     rec = json.loads((run / "config.json").read_text())["train_config"]

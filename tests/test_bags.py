@@ -268,7 +268,7 @@ def test_ambiguous_depth_topics_are_listed(tmp_path, rec):
         open_source(path)
     msg = str(err.value)
     assert "/camera/depth/image_raw" in msg and "/camera2/depth/image_raw" in msg
-    assert "--depth-topic" in msg and "12 msgs" in msg
+    assert "choose one with depth_topic" in msg and "12 msgs" in msg
     seq = open_source(path, SourceConfig(depth_topic="/camera2/depth/image_raw"))
     assert len(seq) == rec.n
 
@@ -309,7 +309,7 @@ def test_world_frame_through_static_chain(tmp_path, rec):
 
 def test_missing_camera_info_needs_intrinsics(tmp_path, rec):
     path = write_bag(tmp_path / "noinfo.bag", "ros1", rec, with_info=False)
-    with pytest.raises(BagError, match="--intrinsics"):
+    with pytest.raises(BagError, match=r"pass intrinsics=\(fx, fy, cx, cy\)"):
         open_source(path)
     c = rec.camera
     seq = open_source(path, SourceConfig(intrinsics=(c.fx, c.fy, c.cx, c.cy)))

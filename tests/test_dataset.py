@@ -279,7 +279,7 @@ def test_cli_export_bad_input(demo_scene, scene_map, tmp_path):
     assert_clean_error(r, "environment name")
     r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "d",
                 "--val-fraction", "1.5")
-    assert_clean_error(r, "val fraction")
+    assert_clean_error(r, "--val-fraction must be a number in [0, 1), got 1.5")
     assert not (tmp_path / "d").exists()
     with pytest.raises(ConfigError):
         DatasetReader(tmp_path, split="test")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmap.errors import ConfigError
+from ipmap.errors import ConfigError, setting
 
 
 def environment_overlay(root: Path, env_name: str | None, n_pairs: int = 40, seed: int = 0):
@@ -19,7 +19,8 @@ def environment_overlay(root: Path, env_name: str | None, n_pairs: int = 40, see
     names = [e.name for e in reader.envs]
     if env_name is None:
         if len(names) != 1:
-            raise ConfigError(f"{root}: choose an environment with --env ({', '.join(names)})")
+            raise ConfigError(f"{root}: choose an environment with {setting('env_name')} "
+                              f"({', '.join(names)})")
         env_name = names[0]
     if env_name not in names:
         raise ConfigError(f"{root}: no environment {env_name!r} (have: {', '.join(names)})")

@@ -39,7 +39,7 @@ from ipmap.dataset.goals import (
     iplanner_goals,
 )
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
-from ipmap.errors import DataError, InputError
+from ipmap.errors import DataError, InputError, setting
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import depth_as_millimetres, write_text_atomic
 from ipmap.sources import open_source
@@ -445,8 +445,9 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
     with open_dataset(out_dir):
         manifest = load_manifest(out_dir)
         if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-            raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite "
-                             f"to replace it, or --env-name for another)")
+            raise InputError(f"{out_dir}: environment {name!r} already exists (use "
+                             f"{setting('overwrite', True)} to replace it, or "
+                             f"{setting('env_name')} for another)")
         _check_env_replaceable(out_dir / schema.ENVS / name)
         staging = out_dir / STAGING
         try:

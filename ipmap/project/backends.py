@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from ipmap.errors import ConfigError
+from ipmap.errors import ConfigError, setting
 from ipmap.project.tasks import FAILED, EnvResult, EnvTask, Report, run_environment
 
 BACKENDS = ("local", "inline", "ray")
@@ -212,7 +212,7 @@ def run_tasks(tasks: list[EnvTask], backend: str, jobs: int, on_progress: Report
     if jobs < 1:
         raise ConfigError(f"jobs must be >= 1, got {jobs}")
     if address and backend != "ray":
-        raise ConfigError("--address is for the ray backend")
+        raise ConfigError(f"{setting('address')} is for the ray backend")
     if not tasks:
         return
     if backend == "inline":

@@ -7,18 +7,16 @@ import os
 from pathlib import Path
 
 from ipmap.config import SourceConfig
-from ipmap.errors import ConfigError, InputError
+from ipmap.errors import ConfigError, InputError, setting
 from ipmap.frames import Sequence
 from ipmap.sources import iplanner, rosbag, sevenscenes, tum
 from ipmap.sources.rosbag import is_bag
 
 FOLDER_KINDS = ("iplanner", "tum", "7scenes")
 KINDS = (*FOLDER_KINDS, rosbag.KIND)
-#: SourceConfig fields only a bag reader uses -> the option that sets them.
-BAG_ONLY = {"depth_topic": "--depth-topic", "camera_info_topic": "--camera-info-topic",
-            "pose_topic": "--pose-topic", "world_frame": "--world-frame",
-            "camera_frame": "--camera-frame", "base_frame": "--base-frame",
-            "extrinsic": "--extrinsic"}
+#: SourceConfig fields only a bag reader uses.
+BAG_ONLY = ("depth_topic", "camera_info_topic", "pose_topic", "world_frame", "camera_frame",
+            "base_frame", "extrinsic")
 
 
 def detect(path: Path) -> str:
@@ -49,9 +47,9 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
         raise ConfigError(f"unknown source type {kind!r} (choose from {', '.join(KINDS)})")
     cfg.validate()
     if kind != rosbag.KIND:  # silently ignoring them would hide a wrong recording or option
-        given = [opt for name, opt in BAG_ONLY.items() if getattr(cfg, name) is not None]
+        given = [setting(name) for name in BAG_ONLY if getattr(cfg, name) is not None]
         if cfg.time_source != "header":
-            given.append("--sync-by log")
+            given.append(setting("time_source", cfg.time_source))
         if given:
             raise ConfigError(f"{paths[0]}: {', '.join(given)} only apply to ROS bags, and "
                               f"this is a {kind} source")

@@ -20,7 +20,14 @@ import numpy as np
 
 from ipmap.camera import Camera
 from ipmap.config import SourceConfig
-from ipmap.errors import BagError, ConfigError, DataError, IpmapError
+from ipmap.errors import (
+    PASS_INTRINSICS,
+    BagError,
+    ConfigError,
+    DataError,
+    IpmapError,
+    setting,
+)
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import read_single_line
 from ipmap.sources.ros_depth import DepthLayout, decode_depth, depth_layout
@@ -182,9 +189,9 @@ def find_topic(topics: dict[str, TopicInfo], name: str, allowed: tuple[str, ...]
     if t is None:
         fitting = sorted(t.name for t in topics.values() if t.msgtype in allowed)
         have = ", ".join(fitting) if fitting else f"none of type {' or '.join(allowed)}"
-        raise BagError(f"{option} {name}: no such topic (candidates: {have})")
+        raise BagError(f"{setting(option, name)}: no such topic (candidates: {have})")
     if t.msgtype not in allowed:
-        raise BagError(f"{option} {t.name}: carries {t.msgtype}, not {what} "
+        raise BagError(f"{setting(option, t.name)}: carries {t.msgtype}, not {what} "
                        f"({' or '.join(allowed)})")
     return t
 
@@ -213,7 +220,7 @@ def _ambiguous(what: str, candidates: list[TopicInfo], option: str) -> BagError:
 
 def choose_depth_topic(reader, topics: dict[str, TopicInfo], name: str | None) -> TopicInfo:
     if name:
-        return find_topic(topics, name, IMAGE_TYPES, "a depth image", "--depth-topic")
+        return find_topic(topics, name, IMAGE_TYPES, "a depth image", "depth_topic")
     images = [t for t in topics.values() if t.msgtype in IMAGE_TYPES]
     cands = [t for t in images if _plausible_depth(reader, t)]
     if len(cands) == 1:
@@ -221,7 +228,7 @@ def choose_depth_topic(reader, topics: dict[str, TopicInfo], name: str | None) -
     if not cands:
         extra = f" (image topics: {'; '.join(t.describe() for t in images)})" if images else ""
         raise BagError(f"no depth image topic (16UC1/32FC1 Image or compressedDepth){extra}")
-    raise _ambiguous("depth topic", cands, "--depth-topic")
+    raise _ambiguous("depth topic", cands, setting("depth_topic"))
 
 
 def _namespace(topic: str) -> str:
@@ -231,7 +238,7 @@ def _namespace(topic: str) -> str:
 def choose_info_topic(topics: dict[str, TopicInfo], name: str | None,
                       depth: TopicInfo) -> TopicInfo | None:
     if name:
-        return find_topic(topics, name, (INFO_TYPE,), "camera info", "--camera-info-topic")
+        return find_topic(topics, name, (INFO_TYPE,), "camera info", "camera_info_topic")
     cands = [t for t in topics.values() if t.msgtype == INFO_TYPE and t.count > 0]
     if len(cands) <= 1:
         return cands[0] if cands else None
@@ -244,7 +251,7 @@ def choose_info_topic(topics: dict[str, TopicInfo], name: str | None,
         if len(top) == 1:
             return top[0]
         cands = top
-    raise _ambiguous("camera info", cands, "--camera-info-topic")
+    raise _ambiguous("camera info", cands, setting("camera_info_topic"))
 
 
 # -- gathering ------------------------------------------------------------------------------
@@ -364,7 +371,7 @@ def parse_extrinsic(value) -> np.ndarray:
     if isinstance(value, str | Path):
         path = Path(value)
         if not path.is_file():
-            raise ConfigError(f"--extrinsic {value}: no such file")
+            raise ConfigError(f"{setting('extrinsic', str(value))}: no such file")
         row = read_single_line(path, (7, 16))
         if row.size == 16:
             T = row.reshape(4, 4)
@@ -375,10 +382,10 @@ def parse_extrinsic(value) -> np.ndarray:
     else:
         vals = np.asarray(value, dtype=np.float64).reshape(-1)
         if vals.size != 7:
-            raise ConfigError("--extrinsic needs x,y,z,qx,qy,qz,qw or a file")
+            raise ConfigError(f"{setting('extrinsic')} needs x,y,z,qx,qy,qz,qw or a file")
         xyz, q = vals[:3], vals[3:]
     if not quat_is_unit(q):
-        raise ConfigError(f"--extrinsic: quaternion {list(q)} is not unit length")
+        raise ConfigError(f"{setting('extrinsic')}: quaternion {list(q)} is not unit length")
     return pose_matrix(xyz, q / np.linalg.norm(q))
 
 
@@ -401,7 +408,7 @@ def choose_pose_source(tree: TransformTree, topics: dict[str, TopicInfo], camera
     if name and name.strip("/") == "tf":
         return PoseChoice("tf", None, "camera poses from the TF tree (--pose-topic tf)")
     if name:
-        t = find_topic(topics, name, POSE_TYPES, "poses", "--pose-topic")
+        t = find_topic(topics, name, POSE_TYPES, "poses", "pose_topic")
         return PoseChoice("topic", t.name, f"camera poses from {t.name} ({t.msgtype})")
     if _dynamic_chain(tree, camera_frame):
         return PoseChoice("tf", None, f"camera poses from the TF tree ({camera_frame} is "
@@ -413,7 +420,8 @@ def choose_pose_source(tree: TransformTree, topics: dict[str, TopicInfo], camera
     if not cands:
         raise BagError(f"no pose source: the camera frame {camera_frame!r} has no moving TF "
                        f"chain and there is no Odometry / PoseStamped topic")
-    raise _ambiguous("pose topic", cands, "--pose-topic (or --pose-topic tf)")
+    raise _ambiguous("pose topic", cands,
+                     f"{setting('pose_topic')} (or {setting('pose_topic', 'tf')})")
 
 
 def _install_pose_topic(tree: TransformTree, rec: dict, topic: str, camera_frame: str,
@@ -465,7 +473,7 @@ def _camera_from(layout: DepthLayout, info, intrinsics, info_topic: str | None,
         k = _k_of(info)
         if k.size != 9 or not np.all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0:
             raise BagError(f"topic {info_topic}: camera info K {list(k)} is not a calibration "
-                           f"(pass --intrinsics fx,fy,cx,cy)")
+                           f"(pass {PASS_INTRINSICS})")
         w, h = int(info.width), int(info.height)
         if (w, h) != (0, 0) and (w, h) != (layout.width, layout.height):
             raise BagError(f"topic {info_topic}: camera info is {w}x{h} but the depth images "
@@ -473,8 +481,8 @@ def _camera_from(layout: DepthLayout, info, intrinsics, info_topic: str | None,
         fx, fy, cx, cy = (float(v) for v in (k[0], k[4], k[2], k[5]))
         notes.append(f"intrinsics: {info_topic}")
     else:
-        raise BagError("no camera info topic: pass --intrinsics fx,fy,cx,cy "
-                       "(or --camera-info-topic)")
+        raise BagError(f"no camera info topic: pass {PASS_INTRINSICS} "
+                       f"(or {setting('camera_info_topic')})")
     return Camera(layout.width, layout.height, fx, fy, cx, cy, layout.depth_scale_m)
 
 
@@ -515,7 +523,7 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
         pose_cands = [t for t in topics.values() if t.msgtype in POSE_TYPES]
         if cfg.pose_topic and cfg.pose_topic.strip("/") != "tf":
             pose_cands = [find_topic(topics, cfg.pose_topic, POSE_TYPES, "poses",
-                                     "--pose-topic")]
+                                     "pose_topic")]
         # Times are kept relative to the first depth image (bag start times can be 0 when a
         # publisher logs with zero stamps).
         ref_ns = int(next(reader.messages(connections=depth.connections))[1])
@@ -550,8 +558,8 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
             base_frame = child
     if extrinsic is not None:
         if base_frame is None:
-            raise ConfigError("--extrinsic attaches the camera to a base frame: give "
-                              "--base-frame (or a pose topic)")
+            raise ConfigError(f"{setting('extrinsic')} attaches the camera to a base frame: "
+                              f"give {setting('base_frame')} (or a pose topic)")
         tree.remove_child(camera_frame)
         edge = Edge(base_frame, camera_frame, static=True, source="--extrinsic")
         t, q = matrix_to_translation_quat(extrinsic)
@@ -561,7 +569,8 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
     if camera_frame not in tree.frames():
         raise BagError(f"{name}: camera frame {camera_frame!r} is not in the TF tree and no "
                        f"pose topic gives it (frames: {', '.join(sorted(tree.frames()))}); "
-                       f"pass --extrinsic with --base-frame, or --camera-frame")
+                       f"pass {setting('extrinsic')} with {setting('base_frame')}, or "
+                       f"{setting('camera_frame')}")
     world = clean_frame(cfg.world_frame) if cfg.world_frame else (world or tree.root(
         camera_frame))
 
@@ -588,8 +597,8 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
         raise DataError(
             f"{name}: no depth image of {depth.name} has a {world}->{camera_frame} pose "
             f"within {tol * 1e3:g} ms (seconds after the bag start: images "
-            f"{stamps.min():.3f} to {stamps.max():.3f}, poses {span}); try --sync-by log or "
-            f"a larger --sync-tolerance")
+            f"{stamps.min():.3f} to {stamps.max():.3f}, poses {span}); try "
+            f"{setting('time_source', 'log')} or a larger {setting('sync_tolerance_s')}")
     order_ok = bool(np.all(np.diff(stamps) >= 0))
     if not order_ok:
         notes.append("depth stamps are not in recording order (kept in recording order)")

@@ -9,7 +9,7 @@ import numpy as np
 
 from ipmap.camera import Camera
 from ipmap.depth_io import DepthFileReader, read_depth_image
-from ipmap.errors import ConfigError, FormatError, InputError
+from ipmap.errors import PASS_INTRINSICS, ConfigError, FormatError, InputError, setting
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_text
 from ipmap.transforms import interpolate_poses, pose_matrix, quat_is_unit
@@ -84,7 +84,7 @@ def freiburg_camera(path: Path) -> str | None:
 def resolve_intrinsics(path: Path, intrinsics: tuple[float, ...] | None) -> tuple[tuple, str]:
     if intrinsics is not None:
         if len(intrinsics) != 4:
-            raise ConfigError("--intrinsics needs fx,fy,cx,cy")
+            raise ConfigError(f"{setting('intrinsics')} needs fx,fy,cx,cy")
         return tuple(float(v) for v in intrinsics), "given"
     for name in INTRINSIC_FILES:
         f = path / name
@@ -102,7 +102,7 @@ def resolve_intrinsics(path: Path, intrinsics: tuple[float, ...] | None) -> tupl
         return k, (f"TUM's published {camera} calibration (fx {k[0]}, fy {k[1]}, cx {k[2]}, "
                    f"cy {k[3]}; the folder name says {camera}; --intrinsics overrides it)")
     raise ConfigError(
-        f"{path}: no intrinsics: pass --intrinsics fx,fy,cx,cy or add intrinsics.txt "
+        f"{path}: no intrinsics: pass {PASS_INTRINSICS} or add intrinsics.txt "
         f"(ROS default for a Kinect would be {','.join(map(str, ROS_DEFAULT_INTRINSICS))})"
     )
 

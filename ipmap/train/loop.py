@@ -18,7 +18,7 @@ from torch.utils.data import DataLoader, WeightedRandomSampler
 from ipmap import __version__
 from ipmap.atomic import temp_path
 from ipmap.dataset import validate
-from ipmap.errors import ConfigError, DataError
+from ipmap.errors import ConfigError, DataError, setting
 from ipmap.iplanner_io import write_text_atomic
 from ipmap.train.config import TrainConfig
 from ipmap.train.cost import CostField, to_world
@@ -35,7 +35,7 @@ ARCHITECTURE = ("keypoints", "encoder_width", "straight_prior", "goal_channel", 
 
 def pick_device(name: str) -> torch.device:
     if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError("--device cuda: no CUDA device is available")
+        raise ConfigError(f"{setting('device', 'cuda')}: no CUDA device is available")
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
     return torch.device(name)
@@ -264,8 +264,9 @@ def resume_config(run_dir: Path, given: dict) -> TrainConfig:
             mine = json.loads(json.dumps(value))
             theirs = json.loads(json.dumps(getattr(recorded, name)))
             if mine != theirs:
-                raise ConfigError(f"{run_dir}: --resume with {name}={mine}, but the run was "
-                                  f"trained with {theirs}; leave the option out")
+                raise ConfigError(f"{run_dir}: {setting('resume', True)} with "
+                                  f"{setting(name, mine)}, but the run was trained with "
+                                  f"{theirs}; leave the option out")
     return replace(recorded, **given, resume=True)
 
 
@@ -351,7 +352,8 @@ def _claim_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> None:
         return
     if not overwrite:
         raise ConfigError(f"{run_dir}: already holds a training run ({old[0].name}); use "
-                          f"--resume to continue it or --overwrite to replace it")
+                          f"{setting('resume', True)} to continue it or "
+                          f"{setting('overwrite', True)} to replace it")
     for p in old:
         if p.is_file() and not p.is_symlink():
             p.unlink()
@@ -370,7 +372,8 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
     if run_dir.is_symlink() or (run_dir.exists() and not run_dir.is_dir()):
         raise ConfigError(f"{run_dir}: not a folder (a run is written into a folder of its own)")
     if cfg.resume and overwrite:
-        raise ConfigError("--resume and --overwrite: choose one")
+        raise ConfigError(f"{setting('resume', True)} and {setting('overwrite', True)}: choose "
+                          f"one")
     _claim_run_dir(run_dir, cfg.resume, overwrite)
     check_dataset(dataset_dir)
     torch.manual_seed(cfg.seed)
@@ -401,7 +404,7 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
     last = run_dir / "last.pt"
     if cfg.resume:
         if not last.is_file():
-            raise ConfigError(f"{run_dir}: --resume but there is no last.pt")
+            raise ConfigError(f"{run_dir}: {setting('resume', True)} but there is no last.pt")
         state = load_checkpoint(last, device)
         try:
             saved = json.loads(state["config"])
@@ -412,8 +415,9 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
         for name in ARCHITECTURE:
             mine = json.loads(json.dumps(getattr(cfg, name)))
             if name in saved and saved[name] != mine:
-                raise ConfigError(f"{run_dir}: --resume with {name}={mine}, but the run was "
-                                  f"trained with {saved[name]}; give the same option")
+                raise ConfigError(f"{run_dir}: {setting('resume', True)} with "
+                                  f"{setting(name, mine)}, but the run was trained with "
+                                  f"{saved[name]}; give the same option")
         load_weights(planner.net, state["model"], last, "model")
         load_weights(opt, state["optimizer"], last, "optimizer")
         start_epoch, step, best = state["epoch"] + 1, state["step"], state["best_val"]
