@@ -251,4 +251,4 @@ def test_bad_voxel_size(demo_scene, tmp_path, voxel):
     from tests.conftest import assert_clean_error
 
     r = run_cli("fuse", demo_scene, "-o", tmp_path / "x.ply", "--voxel-size", voxel)
-    assert_clean_error(r, "voxel size must be positive")
+    assert_clean_error(r, f"--voxel-size must be a positive number, got {float(voxel)}")

@@ -435,6 +435,7 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
     src_cfg = src_cfg or SourceConfig()
     cfg = cfg or ExportConfig()
     cfg.validate()
+    src_cfg.validate()  # before the map is read or the dataset locked
     out_dir = Path(out_dir)
     name = schema.check_env_name(cfg.env_name or default_env_name(source))
     if cfg.format == "iplanner":
