@@ -558,6 +558,12 @@ def optional(rule: tuple) -> tuple:
     return (lambda v: v is None or rule[0](v), f"{rule[1]} or null")
 
 
+def one_of(*names: str) -> tuple:
+    """A choice among ``names``, for a field that is not typed ``Literal[...]`` (a typed one
+    needs no rule: :func:`choices` reads it from the type)."""
+    return (lambda v: v in names, f"one of {', '.join(names)}")
+
+
 def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
     """A tuple of ``n`` (None: one or more) values each following ``rule``."""
     size = f"{n}" if n else "one or more"
