@@ -1,7 +1,9 @@
 """Error classes. The CLI prints ``str(error)`` on one line and exits non-zero.
 
 Every message names the file (and line, topic or field) and what is wrong with it, so that a
-user can fix the input without reading a traceback.
+user can fix the input without reading a traceback. A message that tells the user which
+setting to change names it with :func:`setting`: the API and config files read the field
+(``overwrite=True``), the command line its option (``--overwrite``).
 """
 
 from __future__ import annotations

@@ -87,6 +87,9 @@ def test_options_follow_one_spelling_rule():
         assert _shown(p) == want, (name, p.field, p.opts)
         assert p.name == p.field  # the parameter is the field
         assert seen.setdefault(key, want) == want
+    for name, cmd in cli.commands.items():  # one parameter per field: given_values pops by name
+        params = [p.name for p in cmd.params]
+        assert len(params) == len(set(params)), name
     assert flag_name("voxel_size_m") == "--voxel-size"
     assert flag_name("goal_max_bearing_deg") == "--goal-max-bearing"
     assert flag_name("max_slope_rad") == "--max-slope" and flag_name("esdf_3d") == "--esdf-3d"
