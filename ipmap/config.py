@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from ipmap.errors import ConfigError
+from ipmap.errors import ConfigError, setting
 
 #: A config file larger than this is not a config (and could take minutes to parse).
 MAX_CONFIG_BYTES = 1024**2
@@ -48,7 +48,8 @@ class ConfigBase:
                 value._check_across(f"{origin}: {f.name}")
 
     def _cross_checks(self) -> list[str]:
-        """Problems among several fields (each field is in its range already)."""
+        """Problems among several fields (each field is in its range already), naming them
+        with :func:`~ipmap.errors.setting` (the CLI shows its options there)."""
         return []
 
 
@@ -124,8 +125,8 @@ class FusionConfig(ConfigBase):
 
     def _cross_checks(self) -> list[str]:
         if not self.min_depth_m < self.max_depth_m:
-            return [f"need min_depth_m < max_depth_m, got {self.min_depth_m}, "
-                    f"{self.max_depth_m}"]
+            return [f"need {setting('min_depth_m')} < {setting('max_depth_m')}, got "
+                    f"{self.min_depth_m}, {self.max_depth_m}"]
         return []
 
 
@@ -262,7 +263,7 @@ class ExportConfig(ConfigBase):
     def _cross_checks(self) -> list[str]:
         lo, hi = self.goal_distance_m
         if not lo <= hi:
-            return [f"goal_distance_m must be (min, max) with min <= max, got "
+            return [f"{setting('goal_distance_m')} must be (min, max) with min <= max, got "
                     f"{short_repr(self.goal_distance_m)}"]
         return []
 
@@ -363,11 +364,12 @@ class TrainConfig(ConfigBase):
     def _cross_checks(self) -> list[str]:
         problems = []
         if self.input == "bev" and self.goal_channel:
-            problems.append("the goal channel (goal_channel) is for depth input (bev input "
-                            "draws the goal line itself)")
+            problems.append(f"the goal channel ({setting('goal_channel')}) is for depth input "
+                            f"(bev input draws the goal line itself)")
         if min(self.bev_forward_m, self.bev_lateral_m) < 8 * self.bev_cell_m:
-            problems.append(f"the bev grid needs at least 8 cells each way: bev_forward_m and "
-                            f"bev_lateral_m >= 8 x bev_cell_m ({8 * self.bev_cell_m:g})")
+            problems.append(f"the bev grid needs at least 8 cells each way: "
+                            f"{setting('bev_forward_m')} and {setting('bev_lateral_m')} >= 8 x "
+                            f"{setting('bev_cell_m')} ({8 * self.bev_cell_m:g})")
         return problems
 
 

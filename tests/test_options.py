@@ -248,3 +248,9 @@ def test_cross_field_rules_are_checked_by_validate():
         TrainConfig(input="bev", bev_cell_m=2.0).validate()
     with pytest.raises(ConfigError, match="train: epochs must be an integer >= 1"):
         TrainConfig(epochs=0).validate()
+
+
+def test_cross_field_errors_name_the_options_on_the_command_line(tmp_path):
+    r = run_cli("fuse", tmp_path / "nothing", "-o", tmp_path / "c.ply", "--min-depth", "5",
+                "--max-depth", "1")
+    assert_clean_error(r, "fusion: need --min-depth < --max-depth, got 5.0, 1.0")
