@@ -108,6 +108,9 @@ class Numbers(click.ParamType):
     def text(self, value: tuple) -> str:
         return self.sep.join(str(v) for v in value)
 
+    def get_metavar(self, *args: Any, **kwargs: Any) -> str:
+        return self.sep.join(["N"] * self.count) if self.count else "N,N,..."
+
 
 _SCALAR_TYPES = {"int": click.INT, "float": click.FLOAT, "str": click.STRING}
 
