@@ -67,7 +67,8 @@ def evaluate_cmd(run, world, output, distance, dataset, device, as_json, **kw):
     require_torch()
     from ipmap.train.evaluate import EvalConfig, evaluate_run
 
-    cfg = EvalConfig(distance_m=parse_floats(distance, (2,), "--distance"), **kw)
+    lo, hi = parse_floats(distance, (2,), "--distance") or (3.0, 15.0)
+    cfg = EvalConfig(distance_m=(lo, hi), **kw)
     s = evaluate_run(run, world, output, cfg, dataset=dataset, device=device,
                      progress_factory=progress)
     summary = {"output": s["output"], "episodes": s["episodes"]}

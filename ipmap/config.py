@@ -1,17 +1,24 @@
-"""Configuration dataclasses shared by the Python API and the CLI (options map 1:1)."""
+"""Every configuration dataclass, shared by the Python API, config files and the CLI.
+
+Each setting is declared once, here: its type (``Literal`` for a choice), its default, its
+meaning (the string after the field) and its range (:data:`RANGES`). The command-line options
+are generated from these fields (``cli/options.py``), and every config's ``validate()`` checks
+the choices and ranges before any work starts."""
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import functools
 import json
 import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from ipmap.errors import ConfigError
-from ipmap.registry import COST_MODELS, EXPORT_FORMATS, SOURCE_KINDS, join_choices
+from ipmap.errors import ConfigError, setting
+from ipmap.registry import COST_MODELS, EXPORT_FORMATS, SOURCE_KINDS
 
 #: A config file larger than this is not a config (and could take minutes to parse).
 MAX_CONFIG_BYTES = 1024**2
@@ -20,15 +27,45 @@ MAX_CONFIG_BYTES = 1024**2
 MAX_CONFIG_NODES = 100_000
 
 
+class ConfigBase:
+    """What every config class shares: ``validate()`` checks the choices (``Literal`` fields)
+    and the ranges of :data:`RANGES`, then the rules that tie several fields together."""
+
+    #: The name messages start with when no ``origin`` is given.
+    _origin = "config"
+
+    def validate(self, origin: str | None = None) -> None:
+        """Raise a ConfigError naming ``origin`` and the field for the first bad setting."""
+        origin = origin or self._origin
+        check_ranges(self, origin)
+        self._check_across(origin)
+
+    def _check_across(self, origin: str) -> None:
+        for wrong in self._cross_checks():
+            raise ConfigError(f"{origin}: {wrong}")
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if isinstance(value, ConfigBase):
+                value._check_across(f"{origin}: {f.name}")
+
+    def _cross_checks(self) -> list[str]:
+        """Problems among several fields (each field is in its range already), naming them
+        with :func:`~ipmap.errors.setting` (the CLI shows its options there)."""
+        return []
+
+
 @dataclass
-class SourceConfig:
+class SourceConfig(ConfigBase):
     """How to read a recording."""
+
+    _origin = "source"
 
     source_type: str | None = None
     """Force a source kind (a registered source type: see docs/sources.md); auto-detect if
     None."""
     intrinsics: tuple[float, float, float, float] | None = None
-    """fx, fy, cx, cy in pixels, for sources that carry none (TUM)."""
+    """fx, fy, cx, cy in pixels, for sources that carry none (TUM); replaces a bag's
+    CameraInfo."""
     iplanner_compat: bool = False
     """Use iPlanner's own pose approximation (unrotated extrinsic translation, flat ground)."""
     flat_ground: bool | None = None
@@ -52,7 +89,7 @@ class SourceConfig:
     extrinsic: tuple[float, ...] | str | None = None
     """Bags: camera optical frame in the base frame, ``x,y,z,qx,qy,qz,qw`` or a file (an
     iPlanner ``camera_extrinsic.txt`` line or a 4x4 matrix); replaces the recorded one."""
-    time_source: str = "header"
+    time_source: Literal["header", "log"] = "header"
     """Bags: match images and poses by ``header`` stamps or by bag ``log`` times."""
     stride: int = 1
     """Use every N-th frame."""
@@ -63,13 +100,12 @@ class SourceConfig:
     min_rotation_deg: float = 0.0
     """Keyframes: or turned this much (0 = off)."""
 
-    def validate(self, origin: str = "source") -> None:
-        check_ranges(self, origin)
-
 
 @dataclass
-class FusionConfig:
+class FusionConfig(ConfigBase):
     """How frames become a world point cloud."""
+
+    _origin = "fusion"
 
     voxel_size_m: float = 0.05
     """Edge of the accumulation voxel; the cloud has one point (centroid) per voxel."""
@@ -88,27 +124,28 @@ class FusionConfig:
     tsdf_trunc_voxels: float = 4.0
     """TSDF truncation distance in voxels."""
 
-    def validate(self, origin: str = "fusion") -> None:
-        if not self.voxel_size_m > 0:
-            raise ConfigError(f"{origin}: voxel size must be positive, got {self.voxel_size_m}")
-        if not 0 <= self.min_depth_m < self.max_depth_m:
-            raise ConfigError(f"{origin}: need 0 <= min depth < max depth, got "
-                              f"{self.min_depth_m}, {self.max_depth_m}")
-        check_ranges(self, origin)
+    def _cross_checks(self) -> list[str]:
+        if not self.min_depth_m < self.max_depth_m:
+            return [f"need {setting('min_depth_m')} < {setting('max_depth_m')}, got "
+                    f"{self.min_depth_m}, {self.max_depth_m}"]
+        return []
 
 
 # The map configs live here, beside the others, so that the command line can show their
 # defaults without importing numpy or scipy.
 @dataclass
-class TerrainConfig:
+class TerrainConfig(ConfigBase):
     """Obstacle / ground classification."""
 
-    mode: str = "relative"
+    _origin = "terrain"
+
+    mode: Literal["relative", "absolute"] = "relative"
     """``relative`` (elevation map, default) or ``absolute`` (iPlanner's rule)."""
     obstacle_height_m: float = 0.2
-    """relative: points higher than this above local ground are obstacles ..."""
+    """relative: points higher than this above local ground are obstacles (up to the robot
+    height)."""
     robot_height_m: float = 0.7
-    """... up to this height; higher points (ceilings, overhangs) are not obstacles."""
+    """Points higher than this above the ground (ceilings, overhangs) are not obstacles."""
     ground_quantile: float = 0.1
     """relative: the low quantile of z in a cell taken as its support elevation."""
     max_step_m: float = 0.2
@@ -130,8 +167,10 @@ class TerrainConfig:
 
 
 @dataclass
-class CostConfig:
+class CostConfig(ConfigBase):
     """Cost layer parameters."""
+
+    _origin = "cost"
 
     model: str = "esdf"
     """A registered cost model: ``esdf`` (default, smooth function of the signed distance) or
@@ -165,8 +204,10 @@ class CostConfig:
 
 
 @dataclass
-class MapConfig:
+class MapConfig(ConfigBase):
     """Everything that shapes a cost map."""
+
+    _origin = "map config"
 
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     cost: CostConfig = field(default_factory=CostConfig)
@@ -181,17 +222,19 @@ class MapConfig:
 
 
 @dataclass
-class ExportConfig:
+class ExportConfig(ConfigBase):
     """How a recording and its cost map become one environment of a training set."""
+
+    _origin = "export"
 
     env_name: str | None = None
     """Environment name in the dataset (default: the source's folder or file name)."""
     shard_frames: int = 1024
     """At most this many frames per shard file."""
-    compression: str = "zstd"
+    compression: Literal["zstd", "lz4", "lzf", "gzip", "none"] = "zstd"
     """Depth chunk compression: ``zstd`` (small and fast to read), ``lz4`` (fastest),
     ``lzf``, ``gzip`` (readable by plain h5py, slower), ``none``."""
-    goals: str = "iplanner"
+    goals: Literal["iplanner", "costmap"] = "iplanner"
     """``iplanner``: future trajectory poses (look-aheads); ``costmap``: sampled on the map."""
     lookahead_frames: tuple[int, ...] = (1, 6, 11, 16, 21)
     """``iplanner`` goals: frame offsets of the goal poses (iPlanner's range(1, 26, 5))."""
@@ -204,7 +247,7 @@ class ExportConfig:
     goals inside a typical depth camera's field of view: a planner avoids what it sees)."""
     val_fraction: float = 0.1
     """Share of segments (or frames) in the validation split."""
-    split_by: str = "segment"
+    split_by: Literal["segment", "frame"] = "segment"
     """``segment``: contiguous blocks of frames; ``frame``: single frames (iPlanner; leaks)."""
     segment_frames: int = 50
     """Frames per split segment."""
@@ -215,44 +258,122 @@ class ExportConfig:
     image_size: tuple[int, int] | None = None
     """Store depth resized to (height, width) (nearest neighbour, intrinsics scaled)."""
     format: str = "hdf5"
-    """``hdf5`` shards, or ``iplanner`` TrainingData folders with a training list."""
+    """A registered export format: ``hdf5`` shards, or ``iplanner`` TrainingData folders
+    with a training list, built in."""
     overwrite: bool = False
     """Replace an environment of the same name (only that one)."""
 
-    def validate(self, origin: str = "export") -> None:
-        try:
-            checks = [
-                (self.shard_frames >= 1, f"shard frames must be >= 1, got {self.shard_frames}"),
-                (self.compression in ("zstd", "lz4", "lzf", "gzip", "none"),
-                 f"compression must be zstd, lz4, lzf, gzip or none, got {self.compression!r}"),
-                (self.goals in ("iplanner", "costmap"),
-                 f"goals must be iplanner or costmap, got {self.goals!r}"),
-                (0.0 <= self.val_fraction < 1.0,
-                 f"val fraction must be in [0, 1), got {self.val_fraction}"),
-                (self.split_by in ("segment", "frame"),
-                 f"split must be by segment or frame, got {self.split_by!r}"),
-                (self.segment_frames >= 1, "segment frames must be >= 1"),
-                (self.guard_frames >= 0, "guard frames must be >= 0"),
-                (all(a >= 1 for a in self.lookahead_frames) and len(self.lookahead_frames) > 0,
-                 "look-aheads must be positive frame counts"),
-                (0 < self.goal_distance_m[0] <= self.goal_distance_m[1],
-                 f"goal distances must be 0 < min <= max, got {self.goal_distance_m}"),
-                (self.goals_per_frame >= 1, "goals per frame must be >= 1"),
-                (0 < self.goal_max_bearing_deg <= 180,
-                 f"goal max bearing must be in (0, 180] degrees, got {self.goal_max_bearing_deg}"),
-                (self.format in EXPORT_FORMATS, f"format must be "
-                 f"{join_choices(EXPORT_FORMATS.names())}, got {self.format!r}"),
-                (self.image_size is None or (len(self.image_size) == 2
-                                             and min(self.image_size) > 0),
-                 f"image size must be HEIGHTxWIDTH, got {self.image_size}"),
-            ]
-        except (TypeError, IndexError, ValueError):  # values of the wrong kind: name them
-            check_ranges(self, origin)
-            raise
-        for ok, msg in checks:
-            if not ok:
-                raise ConfigError(f"{origin}: {msg}")
-        check_ranges(self, origin)
+    def _cross_checks(self) -> list[str]:
+        lo, hi = self.goal_distance_m
+        if not lo <= hi:
+            return [f"{setting('goal_distance_m')} must be (min, max) with min <= max, got "
+                    f"{short_repr(self.goal_distance_m)}"]
+        return []
+
+
+@dataclass
+class TrainConfig(ConfigBase):
+    """How ``ipmap train`` trains a planner (what a run directory's config.json records)."""
+
+    _origin = "train"
+
+    epochs: int = 10
+    """Passes over the training split."""
+    batch_size: int = 16
+    """Samples per optimisation step."""
+    lr: float = 1e-4
+    """AdamW learning rate."""
+    weight_decay: float = 1e-4
+    """AdamW weight decay."""
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """``constant``, or ``cosine``: decay to ``lr_min_ratio`` x lr over the run (its length
+    given by epochs, ``max_steps`` or ``max_seconds``, whichever ends it first)."""
+    lr_min_ratio: float = 0.05
+    """cosine: the final learning rate as a fraction of ``lr``."""
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up from 0 over this many steps."""
+    hard_weight: float = 1.0
+    """Draw samples whose straight line to the goal passes through cost (near or into an
+    obstacle) this many times as often as the others (1 = uniform): the rest mostly teach
+    "go straight", which the straight-line prior already knows."""
+    goal_channel: bool = False
+    """Give the network a second input channel: per pixel, the horizontal angle (radians)
+    between that pixel's ray and the goal's direction in the planning frame, so it need not
+    learn from data which image columns lie towards the goal (not in iPlanner's network)."""
+    mirror: bool = False
+    """Augment: for a random half of each batch, mirror the depth image left-right and the
+    goal's y, and mirror the predicted path back before it is scored (a planner that is
+    right on the mirrored world is right on this one)."""
+    input: Literal["depth", "bev"] = "depth"
+    """Network input: ``depth``, the depth image as in iPlanner; or ``bev``, the same depth
+    points as a bird's-eye grid in the planning frame (counts per cell and height band, plus
+    the straight line to the goal) read by a small CNN (see :mod:`ipmap.train.bev`)."""
+    bev_cell_m: float = 0.2
+    """bev: grid cell size."""
+    bev_forward_m: float = 9.6
+    """bev: the grid covers this far ahead of the start."""
+    bev_lateral_m: float = 9.6
+    """bev: the grid's width, centred on the start."""
+    image_size: tuple[int, int] = (360, 640)
+    """Network input (height, width); depth is resized with nearest neighbour."""
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    """``auto`` (CUDA when available), ``cpu`` or ``cuda``."""
+    workers: int = 2
+    """DataLoader worker processes (0 = load in the training process)."""
+    max_steps: int | None = None
+    """Stop after this many optimisation steps in total."""
+    max_seconds: float | None = None
+    """Stop after this much training time (a fixed compute budget)."""
+    seed: int = 0
+    """Seed of the weights' initialisation, the sample order and augmentation."""
+    resume: bool = False
+    """Continue from RUN_DIR/last.pt."""
+    keypoints: int = 5
+    """Key points of the predicted path (n)."""
+    points_per_segment: int = 10
+    """Spline points between neighbouring key points (m)."""
+    encoder_width: int = 64
+    """Channels of the first ResNet-18 stage (64 as in ResNet-18; smaller trains faster)."""
+    straight_prior: bool = True
+    """Predict key points as offsets from the straight line to the goal."""
+    alpha: float = 0.5
+    """Weight of the obstacle cost (paper's code: 0.5)."""
+    delta: float = 5.0
+    """Weight of the goal cost log(d + 1) (paper's code: 5)."""
+    gamma: float = 2.0
+    """Weight of the motion cost (paper's code: 2)."""
+    epsilon: float = 1.0
+    """Weight of the fear (collision probability) loss."""
+    collision_cost: float | None = None
+    """Cost above which a path point counts as a collision (default: 1.0 for esdf maps, where
+    cost 1 is the robot radius; 0.5 for iplanner maps, iPlanner's own threshold)."""
+    fear_horizon_m: float = 2.0
+    """The fear label looks at this much of the path's length."""
+    max_depth_m: float = 10.0
+    """Depth beyond this is treated as no return (0), and input depth is divided by it."""
+    sampling: Literal["bilinear", "bicubic"] = "bilinear"
+    """Cost map interpolation at path points: ``bilinear`` or ``bicubic``."""
+    preview_samples: int = 4
+    """Validation samples drawn in each epoch's preview image."""
+
+    def bev_grid(self):
+        """The :class:`~ipmap.train.bev.BevGrid` of ``input = bev`` (None otherwise)."""
+        if self.input != "bev":
+            return None
+        from ipmap.train.bev import BevGrid
+
+        return BevGrid(self.bev_cell_m, self.bev_forward_m, self.bev_lateral_m)
+
+    def _cross_checks(self) -> list[str]:
+        problems = []
+        if self.input == "bev" and self.goal_channel:
+            problems.append(f"the goal channel ({setting('goal_channel')}) is for depth input "
+                            f"(bev input draws the goal line itself)")
+        if min(self.bev_forward_m, self.bev_lateral_m) < 8 * self.bev_cell_m:
+            problems.append(f"the bev grid needs at least 8 cells each way: "
+                            f"{setting('bev_forward_m')} and {setting('bev_lateral_m')} >= 8 x "
+                            f"{setting('bev_cell_m')} ({8 * self.bev_cell_m:g})")
+        return problems
 
 
 def to_dict(cfg: Any) -> dict:
@@ -406,7 +527,8 @@ def apply_overrides(cfg: Any, values: dict, origin: str) -> Any:
         if name not in names:
             raise ConfigError(f"{origin}: unknown option {key!r} (known: "
                               f"{', '.join(sorted(names))})")
-        annotation = names[name].type if isinstance(names[name].type, str) else ""
+        declared = names[name].type
+        annotation = declared if isinstance(declared, str) else ""
         if annotation and not _accepts(annotation, value):
             raise ConfigError(f"{origin}: option {short_repr(key)} must be {annotation}, got "
                               f"{short_repr(value)}")
@@ -443,6 +565,8 @@ def optional(rule: tuple) -> tuple:
 
 
 def one_of(*names: str) -> tuple:
+    """A choice among ``names``, for a field that is not typed ``Literal[...]`` (a typed one
+    needs no rule: :func:`choices` reads it from the type)."""
     return (lambda v: v in names, f"one of {', '.join(names)}")
 
 
@@ -471,8 +595,9 @@ def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
             and all(rule[0](x) for x in v), f"{size} values, each {rule[1]}")
 
 
-#: Range of every numeric setting, by config class name (the classes live in several
-#: modules; one table keeps the rules, and their messages, in one place).
+#: Range of every numeric setting, by config class name: one table keeps the rules, and
+#: their messages, in one place (the choices of ``Literal`` fields come from the fields'
+#: types, see :func:`choices`). ``validate()``, config files and the CLI all check against it.
 #: Map cell sizes ipmap makes and reads (``CostMap.load`` checks stored maps against them):
 #: finer than 0.1 mm or coarser than 100 m is no robot's map.
 MIN_RESOLUTION_M, MAX_RESOLUTION_M = 1e-4, 100.0
@@ -483,7 +608,7 @@ RANGES: dict[str, dict[str, tuple]] = {
     "SourceConfig": {
         "source_type": registered(SOURCE_KINDS, nullable=True),
         "intrinsics": optional(numbers(4)), "sync_tolerance_s": NON_NEGATIVE,
-        "time_source": one_of("header", "log"), "stride": AT_LEAST_1,
+        "stride": AT_LEAST_1,
         "max_frames": optional(AT_LEAST_1), "min_translation_m": NON_NEGATIVE,
         "min_rotation_deg": NON_NEGATIVE,
         "extrinsic": (lambda v: v is None or isinstance(v, str | Path)
@@ -502,9 +627,10 @@ RANGES: dict[str, dict[str, tuple]] = {
         "segment_frames": AT_LEAST_1, "guard_frames": COUNT, "seed": COUNT,
         "image_size": optional(numbers(2, (lambda v: _int(v) and 1 <= v <= 16384,
                                            "an integer pixel count in [1, 16384]"))),
+        "format": registered(EXPORT_FORMATS),
     },
     "TerrainConfig": {
-        "mode": one_of("relative", "absolute"), "obstacle_height_m": NON_NEGATIVE,
+        "obstacle_height_m": NON_NEGATIVE,
         "robot_height_m": POSITIVE, "ground_quantile": FRACTION,
         "max_step_m": NON_NEGATIVE, "max_slope_rad": NON_NEGATIVE,
         "footprint_radius_m": POSITIVE, "gap_bridge_m": NON_NEGATIVE,
@@ -523,23 +649,84 @@ RANGES: dict[str, dict[str, tuple]] = {
         "esdf_3d_voxel_m": optional(POSITIVE), "esdf_3d_margin_m": NON_NEGATIVE,
         "frame": (lambda v: isinstance(v, str) and 0 < len(v) <= 256, "a frame name"),
     },
+    "TrainConfig": {
+        "epochs": AT_LEAST_1, "batch_size": AT_LEAST_1, "lr": POSITIVE,
+        "weight_decay": NON_NEGATIVE, "lr_min_ratio": FRACTION, "warmup_steps": COUNT,
+        "hard_weight": (lambda v: _num(v) and v >= 1, "a number >= 1"),
+        "bev_cell_m": POSITIVE, "bev_forward_m": POSITIVE, "bev_lateral_m": POSITIVE,
+        "image_size": numbers(2, (lambda v: _int(v) and v >= 32, "an integer >= 32")),
+        "workers": COUNT, "max_steps": optional(AT_LEAST_1), "max_seconds": optional(POSITIVE),
+        "seed": COUNT, "keypoints": AT_LEAST_1, "points_per_segment": AT_LEAST_1,
+        "encoder_width": (lambda v: _int(v) and v >= 4, "an integer >= 4"),
+        "alpha": NON_NEGATIVE, "delta": NON_NEGATIVE, "gamma": NON_NEGATIVE,
+        "epsilon": NON_NEGATIVE, "collision_cost": optional(POSITIVE),
+        "fear_horizon_m": POSITIVE, "max_depth_m": POSITIVE, "preview_samples": COUNT,
+    },
 }
+
+
+@functools.cache
+def _annotations(cls: type) -> dict[str, str]:
+    return {f.name: f.type if isinstance(f.type, str) else repr(f.type)
+            for f in dataclasses.fields(cls)}
+
+
+@functools.cache
+def choices(cls: type, name: str) -> tuple | None:
+    """The values a ``Literal[...]`` field of config class ``cls`` may take (None for a field
+    that is not a choice); read from the annotation text, so nothing is imported."""
+    annotation = _annotations(cls).get(name, "")
+    if "Literal[" not in annotation:
+        return None
+    tree = ast.parse(annotation, mode="eval")
+    for node in ast.walk(tree):
+        if (isinstance(node, ast.Subscript) and isinstance(node.value, ast.Name)
+                and node.value.id == "Literal"):
+            items = node.slice.elts if isinstance(node.slice, ast.Tuple) else [node.slice]
+            return tuple(ast.literal_eval(item) for item in items)
+    return None
+
+
+def rule(cls: type, name: str) -> tuple | None:
+    """(test, description) of field ``name`` of ``cls``: its range in :data:`RANGES`, or
+    its choices; None when any value of the field's type will do."""
+    found = RANGES.get(cls.__name__, {}).get(name)
+    if found is not None:
+        return found
+    values = choices(cls, name)
+    if values is None:
+        return None
+    text = f"one of {', '.join(map(str, values))}"
+    if "None" in _annotations(cls)[name]:
+        return (lambda v: v is None or v in values, f"{text} or null")
+    return (lambda v: v in values, text)
+
+
+def problem(cls: type, name: str, value: Any) -> str | None:
+    """What is wrong with ``value`` for field ``name`` of ``cls`` ("must be ..., got ..."),
+    or None when it is in range."""
+    found = rule(cls, name)
+    if found is None:
+        return None
+    ok, what = found
+    try:
+        good = ok(value)
+    except (TypeError, ValueError):  # e.g. an unhashable value tested against the choices
+        good = False
+    return None if good else f"must be {what}, got {short_repr(value)}"
 
 
 def check_ranges(cfg: Any, origin: str = "config") -> None:
     """Raise a ConfigError naming ``origin`` and the field when a setting of ``cfg`` (or of
     a config nested in it) is out of its range in :data:`RANGES`."""
-    rules = RANGES.get(type(cfg).__name__, {})
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if dataclasses.is_dataclass(value) and not isinstance(value, type):
             check_ranges(value, f"{origin}: {f.name}")
-        elif f.name in rules:
-            ok, what = rules[f.name]
-            if not ok(value):
-                raise ConfigError(f"{origin}: {f.name} must be {what}, got {short_repr(value)}")
+        elif (wrong := problem(type(cfg), f.name, value)) is not None:
+            raise ConfigError(f"{origin}: {f.name} {wrong}")
 
 
-__all__ = ["RANGES", "CostConfig", "ExportConfig", "FusionConfig", "MapConfig", "SourceConfig",
-           "TerrainConfig", "apply_overrides",
-           "check_ranges", "expanded_size", "load_config_file", "to_dict"]
+__all__ = ["RANGES", "ConfigBase", "CostConfig", "ExportConfig", "FusionConfig", "MapConfig",
+           "SourceConfig", "TerrainConfig", "TrainConfig", "apply_overrides", "check_ranges",
+           "choices", "expanded_size", "load_config_file", "problem", "rule", "to_dict"]

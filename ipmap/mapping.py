@@ -9,10 +9,10 @@ import numpy as np
 from scipy import ndimage
 
 from ipmap import __version__
-from ipmap.config import MapConfig, check_ranges, to_dict
+from ipmap.config import MapConfig, to_dict
 from ipmap.cost_models import CostInputs, CostLayers
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D, column_bounds, grid_around
-from ipmap.errors import DataError
+from ipmap.errors import DataError, setting
 from ipmap.esdf import esdf_3d, signed_distance
 from ipmap.registry import COST_MODELS
 from ipmap.terrain import classify
@@ -53,7 +53,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
                    metadata: dict | None = None) -> tuple[CostMap, dict]:
     """Build every layer from a world point cloud. Returns (map, summary with timings)."""
     cfg = cfg or MapConfig()
-    check_ranges(cfg, "map config")
+    cfg.validate()
     cc = cfg.cost
     model = COST_MODELS.get(cc.model)  # before the work: a bad name fails at once
     pts = np.asarray(points, dtype=np.float64)
@@ -75,7 +75,7 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
                else f"{cfg.terrain.obstacle_height_m} m above ground")
         raise DataError(
             f"no obstacle points ({cfg.terrain.mode} terrain: nothing between {low} and the "
-            f"robot height): check the frame's z axis and --robot-height")
+            f"robot height): check the frame's z axis and {setting('robot_height_m')}")
     if len(ground_pts) == 0:
         raise DataError(f"no ground points ({cfg.terrain.mode} terrain: is z up?)")
     t = tm.lap("terrain", t)

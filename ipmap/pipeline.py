@@ -6,7 +6,8 @@ import json
 from pathlib import Path
 
 from ipmap import __version__
-from ipmap.config import FusionConfig, SourceConfig, check_ranges, to_dict
+from ipmap.config import FusionConfig, SourceConfig, to_dict
+from ipmap.errors import setting
 from ipmap.frames import Sequence
 from ipmap.fusion import FusionResult, fuse, write_ply
 from ipmap.iplanner_io import write_text_atomic
@@ -234,14 +235,18 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
     map_cfg = map_cfg or MapConfig()
-    check_ranges(map_cfg, "map config")  # before any fusion work, not after
+    # Every setting before any fusion work, not after (a bad cost model is refused here,
+    # not once terrain has run).
+    map_cfg.validate()
     src_cfg.validate()
+    if fus_cfg is not None:
+        fus_cfg.validate()
     out_dir = Path(out_dir)
     check_map_folder(out_dir)
     if iplanner_out is not None:
         if _nested(out_dir, iplanner_out):
-            raise ConfigError(f"--iplanner-out {iplanner_out}: must be a folder of its own, "
-                              f"outside the map folder {out_dir}")
+            raise ConfigError(f"{setting('iplanner_out', str(iplanner_out))}: must be a folder "
+                              f"of its own, outside the map folder {out_dir}")
         check_replaceable(iplanner_out, overwrite)
     created = not out_dir.exists()
     # One writer at a time: two runs into one folder would mix their map and cloud.
@@ -276,7 +281,8 @@ def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map
     srcs = source if isinstance(source, list | tuple) else [source]
     if len(srcs) == 1 and Path(srcs[0]).suffix.lower() == ".ply":
         if iplanner_out is not None:
-            raise ConfigError("--iplanner-out needs the frames: give a source, not a .ply")
+            raise ConfigError(f"{setting('iplanner_out')} needs the frames: give a source, not a "
+                              f".ply")
         if src_cfg is not None:
             import dataclasses
 

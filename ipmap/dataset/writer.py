@@ -40,7 +40,7 @@ from ipmap.dataset.goals import (
     lookahead_goals,
 )
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
-from ipmap.errors import DataError, InputError
+from ipmap.errors import DataError, InputError, setting
 from ipmap.frames import Sequence
 from ipmap.iplanner_io import depth_as_millimetres, write_text_atomic
 from ipmap.registry import EXPORT_FORMATS
@@ -438,6 +438,7 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
     src_cfg = src_cfg or SourceConfig()
     cfg = cfg or ExportConfig()
     cfg.validate()
+    src_cfg.validate()  # before the map is read or the dataset locked
     out_dir = Path(out_dir)
     name = schema.check_env_name(cfg.env_name or default_env_name(source))
     return EXPORT_FORMATS.get(cfg.format).write(source, map_dir, out_dir, name, src_cfg, cfg,
@@ -451,8 +452,9 @@ def export_hdf5(source, map_dir: Path, out_dir: Path, name: str, src_cfg: Source
     with open_dataset(out_dir):
         manifest = load_manifest(out_dir)
         if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-            raise InputError(f"{out_dir}: environment {name!r} already exists (use --overwrite "
-                             f"to replace it, or --env-name for another)")
+            raise InputError(f"{out_dir}: environment {name!r} already exists (use "
+                             f"{setting('overwrite', True)} to replace it, or "
+                             f"{setting('env_name')} for another)")
         _check_env_replaceable(out_dir / schema.ENVS / name)
         staging = out_dir / STAGING
         try:

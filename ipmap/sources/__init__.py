@@ -8,14 +8,11 @@ import os
 from pathlib import Path
 
 from ipmap.config import SourceConfig
-from ipmap.errors import ConfigError, InputError
+from ipmap.errors import ConfigError, InputError, setting
 from ipmap.frames import Sequence
 from ipmap.registry import SOURCE_KINDS, SourceKind, join_choices
 from ipmap.sources import sevenscenes
 from ipmap.sources.rosbag import is_bag
-
-#: The option of a SourceConfig field where it is not the field's name with dashes.
-_OPTION_NAMES = {"time_source": "sync-by"}
 
 
 def __getattr__(name: str) -> tuple[str, ...]:
@@ -42,15 +39,15 @@ def detect(path: Path) -> str:
 
 def refused_options(kind: SourceKind, cfg: SourceConfig) -> dict[str, str]:
     """The fields set in ``cfg`` that other kinds own (:attr:`SourceKind.own_fields`) and
-    ``kind`` does not -> their option (``--option value`` for a choice)."""
+    ``kind`` does not -> the setting as messages show it (:func:`~ipmap.errors.setting`: the
+    field for the API, the option for the CLI; with the value for a choice)."""
     others = set().union(*(k.own_fields for k in SOURCE_KINDS.entries() if k is not kind))
     defaults = SourceConfig()
     given = {}
     for f in dataclasses.fields(SourceConfig):
         value, default = getattr(cfg, f.name), getattr(defaults, f.name)
         if f.name in others - kind.own_fields and value != default:
-            option = "--" + _OPTION_NAMES.get(f.name, f.name.replace("_", "-"))
-            given[f.name] = option if default is None else f"{option} {value}"
+            given[f.name] = setting(f.name) if default is None else setting(f.name, value)
     return given
 
 
@@ -59,8 +56,6 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
     cfg = cfg or SourceConfig()
     paths = [Path(p) for p in path] if isinstance(path, list | tuple) else [Path(path)]
     kind = SOURCE_KINDS.get(cfg.source_type or detect(paths[0]))
-    if cfg.stride < 1:
-        raise ConfigError(f"stride must be >= 1, got {cfg.stride}")
     cfg.validate()
     given = refused_options(kind, cfg)  # silently ignoring them would hide a wrong recording
     if given:
