@@ -111,7 +111,7 @@ def test_extra_source_through_the_cli(npy_source, npy_folder):
     info = json.loads(r.output)
     assert info["kind"] == "npy-folder" and info["frames"] == 10
     assert "npy-folder" in run_cli("fuse", "--help").output
-    assert_clean_error(run_cli("info", npy_folder, "--sync-by", "log"), "--sync-by log",
+    assert_clean_error(run_cli("info", npy_folder, "--time-source", "log"), "--time-source log",
                        "only apply to ROS bags")
 
 
