@@ -245,7 +245,7 @@ def test_extra_export_format_through_the_cli(npz_export, demo_scene, scene_map, 
 def test_extra_export_format_unregistered_is_refused(demo_scene, scene_map, tmp_path):
     from ipmap.dataset import export_dataset
 
-    with pytest.raises(ConfigError, match="format must be hdf5 or iplanner, got 'npz'"):
+    with pytest.raises(ConfigError, match="format must be one of hdf5, iplanner, got 'npz'"):
         export_dataset(demo_scene, scene_map, tmp_path / "out", None, ExportConfig(format="npz"))
     r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "out",
                 "--format", "npz")

@@ -125,8 +125,8 @@ def test_cli_choices_are_the_registries_names():
         return tuple(next(p for p in cmd.params if p.name == name).type.choices)
 
     assert choices(fuse_cmd, "source_type") == SOURCE_KINDS.names()
-    assert choices(build_cost_map_cmd, "cost_model") == COST_MODELS.names()
-    assert choices(export_dataset_cmd, "fmt") == EXPORT_FORMATS.names()
+    assert choices(build_cost_map_cmd, "model") == COST_MODELS.names()
+    assert choices(export_dataset_cmd, "format") == EXPORT_FORMATS.names()
 
 
 def test_cli_takes_an_alias_as_its_entry_name():
@@ -159,7 +159,7 @@ def test_config_checks_follow_the_registries():
         SourceConfig(source_type="x").validate()
     with pytest.raises(ConfigError, match="model must be one of esdf, iplanner, got 'x'"):
         check_ranges(CostConfig(model="x"))
-    with pytest.raises(ConfigError, match="format must be hdf5 or iplanner, got 'x'"):
+    with pytest.raises(ConfigError, match="format must be one of hdf5, iplanner, got 'x'"):
         ExportConfig(format="x").validate()
     COST_MODELS.register(Thing("extra"))  # type: ignore[arg-type]
     try:
