@@ -12,7 +12,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from cli.common import handle_errors
+from cli.common import RegistryChoice, handle_errors
 from cli.main import cli
 from cli.options import ConfigOption, config_options, field_docs, flag_name, plain
 from ipmap.config import (
@@ -116,7 +116,9 @@ def test_defaults_help_and_choices_come_from_the_config_classes():
             assert value == getattr(cls(), field), (name, field)
         else:
             assert getattr(cls(), field) is None or "[default:" in p.help, (name, field)
-        if isinstance(p.type, click.Choice):
+        if isinstance(p.type, RegistryChoice):  # a plug-in point: the registry's names
+            assert choices(cls, field) is None, (name, field)
+        elif isinstance(p.type, click.Choice):
             assert tuple(p.type.choices) == choices(cls, field), (name, field)
         elif choices(cls, field) is not None:
             pytest.fail(f"{name} {_shown(p)}: a choice field without click.Choice")
