@@ -93,7 +93,8 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
           "traversable": terr.traversable, "support": terr.support, "edge": terr.edge,
           "edge_offset": terr.edge_offset}
     if not same:
-        tl = {k: _resample_ground(v, data_grid, grid) for k, v in tl.items()}
+        near = _nearest_cells(data_grid, grid)  # once for all the layers
+        tl = {k: _resample_ground(v, data_grid, grid, near) for k, v in tl.items()}
     occ, counts = occupancy_grid(
         grid, obstacle_pts, ground_pts, cc.min_obstacle_points,
         terr.cells[terr.obstacle] if same else None, terr.cells[terr.ground] if same else None)
@@ -357,12 +358,21 @@ def _solid_columns(grid: Grid2D, ground: np.ndarray, inside2d: np.ndarray,
     return inside_fn
 
 
-def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D) -> np.ndarray:
-    """Nearest-cell transfer of a layer between two grids of the same resolution."""
+def _nearest_cells(src: Grid2D, dst: Grid2D) -> np.ndarray:
+    """Flat index into ``src`` of the cell nearest each cell centre of ``dst`` (clipped)."""
     xs, ys = dst.cell_centres()
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     ij = src.cell_of(np.stack([X, Y], -1))
     ij[..., 0] = np.clip(ij[..., 0], 0, src.shape[0] - 1)
     ij[..., 1] = np.clip(ij[..., 1], 0, src.shape[1] - 1)
-    out = height[ij[..., 0], ij[..., 1]]
+    return ij[..., 0] * src.shape[1] + ij[..., 1]
+
+
+def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D,
+                     near: np.ndarray | None = None) -> np.ndarray:
+    """Nearest-cell transfer of a layer between two grids of the same resolution
+    (``near``: :func:`_nearest_cells`, when already known)."""
+    near = _nearest_cells(src, dst) if near is None else near
+    height = np.asarray(height)
+    out = height.reshape(-1, *height.shape[2:])[near]
     return out.astype(np.float32) if out.dtype.kind == "f" else out
