@@ -155,10 +155,8 @@ def write_pose_files(folder: Path, T_world_base: np.ndarray, T_base_cam: np.ndar
     from ipmap.transforms import matrix_to_translation_quat
 
     folder = Path(folder)
-    odom = []
-    for T in T_world_base:
-        t, q = matrix_to_translation_quat(T)
-        odom.append(format_list_line([*t, *q]))
+    t_all, q_all = matrix_to_translation_quat(T_world_base)  # one call for every pose
+    odom = [format_list_line([*t, *q]) for t, q in zip(t_all, q_all, strict=True)]
     write_text_atomic(folder / "odom_ground_truth.txt", "".join(odom))
     t, q = matrix_to_translation_quat(T_base_cam)
     write_text_atomic(folder / "camera_extrinsic.txt", format_list_line([*q, *t]))
@@ -267,34 +265,88 @@ def write_training_folder(out: Path, seq, cost_map, cloud_points: np.ndarray,
     cost and ground layers. ``cloud_file``: a PLY already holding ``cloud_points`` (the
     map's ``cloud.ply``), hard-linked or copied instead of written again when it is in
     ipmap's own layout with as many points. The folder is assembled under a temporary name
-    and renamed.
+    and renamed (see :class:`TrainingFolderWriter`, which lets the frames be written while
+    the map is still being built).
     """
-    from concurrent.futures import ThreadPoolExecutor
+    with TrainingFolderWriter(out, seq, name, progress) as writer:
+        writer.write_maps(cost_map, cloud_points, map_points, clear_distance_m, cloud_file)
+    return Path(out)
 
-    from ipmap.fusion import own_ply_layout, write_ply
 
-    with AtomicFolder(out) as tmp, ThreadPoolExecutor(2) as pool:
-        for sub in ("data", "cloud", "params"):
-            (tmp / "maps" / sub).mkdir(parents=True)
-        # The text maps are formatted by a compiled pass that releases the GIL: written in
-        # two threads while this one links the frames and the cloud.
-        maps = [pool.submit(write_text_map, tmp / "maps" / sub / f"{name}_{kind}.txt", values)
-                for sub, kind, values in (("cloud", "cloud", map_points),
-                                          ("data", "map", cost_map.layer("cost")),
-                                          ("data", "ground", cost_map.layer("ground_height")))]
-        write_frames(tmp, seq, progress)
+class TrainingFolderWriter:
+    """An iPlanner TrainingData environment folder, written in two steps under a temporary
+    name: entering starts writing the frame part (:func:`write_frames`: depth images and
+    poses, which do not depend on the map) in a background thread; :meth:`write_maps` adds
+    the map files; leaving renames the folder into place, or removes it on an error."""
+
+    def __init__(self, out: Path, seq, name: str = "tsdf1", progress=None) -> None:
+        self.out, self.seq, self.name, self.progress = Path(out), seq, name, progress
+        self._atomic = AtomicFolder(self.out)
+        self._complete = False
+
+    def __enter__(self) -> TrainingFolderWriter:
+        from concurrent.futures import ThreadPoolExecutor
+
+        self.tmp = self._atomic.__enter__()
+        try:
+            for sub in ("data", "cloud", "params"):
+                (self.tmp / "maps" / sub).mkdir(parents=True)
+            # The frames (hard links, pose text) and the text maps (a compiled pass that
+            # releases the GIL) are written by two threads while the caller works on.
+            self._pool = ThreadPoolExecutor(2)
+            self._frames = self._pool.submit(write_frames, self.tmp, self.seq, self.progress)
+        except BaseException as exc:
+            self._atomic.__exit__(type(exc), exc, exc.__traceback__)
+            raise
+        return self
+
+    def write_maps(self, cost_map, cloud_points: np.ndarray, map_points: np.ndarray,
+                   clear_distance_m: float = 1.0, cloud_file: Path | None = None) -> None:
+        """The map part: text maps (cloud, cost, ground), ``cloud.ply``, the parameters;
+        returns once the frames are written too."""
+        self.start_maps(cost_map, map_points)
+        self.finish(cloud_points, clear_distance_m, cloud_file)
+
+    def start_maps(self, cost_map, map_points: np.ndarray) -> None:
+        """Start writing the text maps (cloud, cost, ground) in the background."""
+        tmp, name = self.tmp, self.name
+        self._grid = cost_map.grid
+        self._maps = [
+            self._pool.submit(write_text_map, tmp / "maps" / sub / f"{name}_{kind}.txt", values)
+            for sub, kind, values in (("cloud", "cloud", map_points),
+                                      ("data", "map", cost_map.layer("cost")),
+                                      ("data", "ground", cost_map.layer("ground_height")))]
+
+    def finish(self, cloud_points: np.ndarray, clear_distance_m: float = 1.0,
+               cloud_file: Path | None = None) -> None:
+        """``cloud.ply`` and the parameters, after :meth:`start_maps`; returns once every
+        file is written."""
+        from ipmap.fusion import own_ply_layout, write_ply
+
+        tmp, name = self.tmp, self.name
         layout = own_ply_layout(cloud_file) if cloud_file is not None else None
         if layout is not None and layout[0] == len(cloud_points):
             _link_or_copy(cloud_file, tmp / "cloud.ply")
         else:
             write_ply(tmp / "cloud.ply", cloud_points)
-        for job in maps:
-            job.result()
-        g = cost_map.grid
+        g = self._grid
         (tmp / "maps" / "params" / f"{name}_param.txt").write_text(
             "".join(f"{v!r}\n" for v in (float(g.resolution_m), float(g.origin_xy[0]),
                                          float(g.origin_xy[1]), float(clear_distance_m))))
-    return Path(out)
+        self._frames.result()
+        for job in self._maps:
+            job.result()
+        self._complete = True
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        # every thread is done (or its queued work dropped) before the folder is renamed
+        # or removed
+        self._pool.shutdown(wait=True, cancel_futures=True)
+        if exc_type is None and not self._complete:  # a caller's mistake: never rename it
+            exc = RuntimeError(f"{self.out}: left before its map files were written")
+            self._atomic.__exit__(RuntimeError, exc, None)
+            raise exc
+        self._atomic.__exit__(exc_type, exc, tb)
 
 
 def read_training_maps(folder: Path, name: str = "tsdf1") -> dict:

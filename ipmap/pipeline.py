@@ -33,16 +33,33 @@ def fuse_source(source, output: Path | None, src_cfg: SourceConfig | None = None
         output = Path(output)
         output.parent.mkdir(parents=True, exist_ok=True)
         write_ply(output, result.points)
-        meta = {
-            "ipmap_version": __version__,
-            "source": seq.describe(),
-            "source_config": to_dict(src_cfg),
-            "fusion_config": to_dict(fus_cfg),
-            "summary": result.summary(),
-        }
         side = output.with_suffix(output.suffix + ".json")
-        write_text_atomic(side, json.dumps(meta, indent=1))
+        write_text_atomic(side, json.dumps(cloud_record(result, seq, src_cfg, fus_cfg),
+                                           indent=1))
     return result, seq
+
+
+def cloud_record(result: FusionResult, seq: Sequence, src_cfg: SourceConfig,
+                 fus_cfg: FusionConfig) -> dict:
+    """What a fused cloud's ``.json`` sidecar records: config, source, ipmap version."""
+    return {
+        "ipmap_version": __version__,
+        "source": seq.describe(),
+        "source_config": to_dict(src_cfg),
+        "fusion_config": to_dict(fus_cfg),
+        "summary": result.summary(),
+    }
+
+
+def _write_cloud(cloud_path: Path, result: FusionResult, seq: Sequence,
+                 src_cfg: SourceConfig, fus_cfg: FusionConfig, fingerprint: str) -> None:
+    """A map folder's ``cloud.ply`` and its sidecar, which ties it to its source and config
+    (the fingerprint) and to its own bytes (size, checksum)."""
+    write_ply(cloud_path, result.points)
+    meta = cloud_record(result, seq, src_cfg, fus_cfg)
+    meta["fingerprint"] = fingerprint
+    meta.update(_cloud_stamp(cloud_path))
+    write_text_atomic(cloud_path.with_suffix(".ply.json"), json.dumps(meta, indent=1))
 
 
 def _fingerprint(seq_desc: dict, src_cfg: SourceConfig, fus_cfg: FusionConfig) -> str:
@@ -256,6 +273,20 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
 
 def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map_cfg,
                       iplanner_out, name: str, progress_factory, t0: float) -> dict:
+    from concurrent.futures import ThreadPoolExecutor
+    from contextlib import ExitStack
+
+    # Leaving the stack (also on an error) waits for the background writes, then completes
+    # (or removes) the TrainingData folder.
+    with ExitStack() as stack:
+        background = stack.enter_context(ThreadPoolExecutor(1))
+        return _build_map_steps(stack, background, source, out_dir, src_cfg, fus_cfg,
+                                map_cfg, iplanner_out, name, progress_factory, t0)
+
+
+def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceConfig,
+                     fus_cfg, map_cfg, iplanner_out, name: str, progress_factory,
+                     t0: float) -> dict:
     import time
 
     import numpy as np
@@ -268,7 +299,7 @@ def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map
 
     cloud_path = out_dir / "cloud.ply"
     side = cloud_path.with_suffix(".ply.json")
-    seq = None
+    seq = cloud_job = None
     base_heights = traj = None
     fusion_summary: dict = {"reused": False}
     srcs = source if isinstance(source, list | tuple) else [source]
@@ -309,34 +340,41 @@ def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map
             points = read_ply(cloud_path)
             fusion_summary = {"reused": True, "points": int(len(points))}
         else:
-            result, _ = fuse_source(source, cloud_path, src_cfg, fus_cfg, progress_factory,
-                                    seq=seq)
-            meta = json.loads(side.read_text())
-            meta["fingerprint"] = fp
-            meta.update(_cloud_stamp(cloud_path))
-            write_text_atomic(side, json.dumps(meta, indent=1))
+            result, _ = fuse_source(source, None, src_cfg, fus_cfg, progress_factory, seq=seq)
+            if len(result.points) == 0:
+                write_ply(cloud_path, result.points)  # its error: nothing to write
+            # written (and checksummed) by a second thread while the map is built
+            cloud_job = background.submit(_write_cloud, cloud_path, result, seq, src_cfg,
+                                          fus_cfg, fp)
             points = result.points
             fusion_summary = {"reused": False, **result.summary()}
         traj = seq.T_world_cam[:, :3, 3]
         if seq.T_world_base is not None:
             base_heights = seq.T_world_base[:, 2, 3]
+    writer = None
+    if iplanner_out is not None:
+        from ipmap.iplanner_io import TrainingFolderWriter
+
+        # its frames (depth files, poses) are written while the map is built
+        bar = progress_factory(len(seq), "iplanner folder") if progress_factory else None
+        if bar is not None:
+            stack.callback(bar.close)
+        writer = stack.enter_context(TrainingFolderWriter(Path(iplanner_out), seq, name, bar))
     cm, summary = build_cost_map(
         points, map_cfg, base_heights=base_heights, trajectory_xyz=traj,
         metadata={"source": source_desc, "source_config": to_dict(src_cfg),
                   "fusion_config": to_dict(fus_cfg) if fus_cfg else None},
     )
+    if writer is not None:  # the text maps, while this thread writes map.h5 and the preview
+        writer.start_maps(cm, points[np.isin(cm.lookup("occupancy", points[:, :2],
+                                                       outside=-1), (0, 1))])
     cm.save(out_dir / "map.h5")
     write_png(out_dir / "preview.png", render_panel(cm, trajectory=traj))
+    if cloud_job is not None:
+        cloud_job.result()
     add_owned(out_dir, "map", list(MAP_FILES))
-    if iplanner_out is not None:
-        from ipmap.iplanner_io import write_training_folder
-
-        occ_pts = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))]
-        bar = progress_factory(len(seq), "iplanner folder") if progress_factory else None
-        write_training_folder(Path(iplanner_out), seq, cm, points, occ_pts, name,
-                              map_cfg.cost.clear_distance_m, bar, cloud_file=cloud_path)
-        if bar is not None:
-            bar.close()
+    if writer is not None:
+        writer.finish(points, map_cfg.cost.clear_distance_m, cloud_file=cloud_path)
     notes = {"source_notes": seq.notes} if seq is not None else {}
     return {"map": str(out_dir / "map.h5"), "fusion": fusion_summary, **summary, **notes,
             "seconds": round(time.perf_counter() - t0, 3)}
