@@ -172,9 +172,10 @@ class CostMap:
         arr = self.layer(name)
         ij = self.grid.cell_of(xy)
         ok = self.grid.inside(ij)
-        out = np.full(ij.shape[:-1], outside, dtype=np.float64)
-        out[ok] = arr[ij[ok][:, 0], ij[ok][:, 1]]
-        return out
+        # one flat gather (cells outside read cell 0, then are replaced): no copies of ij
+        flat = np.where(ok, ij[..., 0] * self.grid.shape[1] + ij[..., 1], 0)
+        return np.where(ok, arr.reshape(-1).take(flat), np.float64(outside)).astype(
+            np.float64, copy=False)
 
     # -- HDF5 ----------------------------------------------------------------------------
     def save(self, path: Path | str) -> None:

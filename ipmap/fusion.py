@@ -241,12 +241,12 @@ class Progress:
 
 
 #: Decoded frames fusion queues ahead of the integration pass at most (bytes, raw 16-bit).
-PREFETCH_BYTES = 40 << 20
+PREFETCH_BYTES = 64 << 20
 
 
 def prefetch_frames(camera: Camera, workers: int) -> int:
     """How many frames to decode ahead: enough to keep the decoders busy while the kernels
-    load (about 64 VGA frames), never more than :data:`PREFETCH_BYTES` of 16-bit images."""
+    load (up to 128), never more than :data:`PREFETCH_BYTES` of 16-bit images."""
     per_frame = max(1, 2 * camera.width * camera.height)
     return max(2 * workers + 2, min(128, PREFETCH_BYTES // per_frame))
 

@@ -95,16 +95,17 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
     if not same:
         near = _nearest_cells(data_grid, grid)  # once for all the layers
         tl = {k: _resample_ground(v, data_grid, grid, near) for k, v in tl.items()}
+    # the obstacle points' cells, shared by the occupancy and the surface offsets
+    obstacle_cells = terr.cells[terr.obstacle] if same else grid.cell_of(obstacle_pts[:, :2])
     occ, counts = occupancy_grid(
         grid, obstacle_pts, ground_pts, cc.min_obstacle_points,
-        terr.cells[terr.obstacle] if same else None, terr.cells[terr.ground] if same else None)
+        obstacle_cells, terr.cells[terr.ground] if same else None)
     sensed = occ == OBSTACLE
     # obstacle points up to 0.15 m above the obstacle threshold: the foot of each face
     band_lo = (cfg.terrain.ground_band_m if cfg.terrain.mode == "absolute"
                else cfg.terrain.obstacle_height_m)
     foot = terr.height_above_ground[terr.obstacle] < band_lo + 0.15
-    surface = surface_offsets(grid, obstacle_pts, counts, sensed,
-                              terr.cells[terr.obstacle] if same else None, foot)
+    surface = surface_offsets(grid, obstacle_pts, counts, sensed, obstacle_cells, foot)
     edge_only = tl["edge"] & ~sensed
     surface[edge_only] = tl["edge_offset"][edge_only]
     occ[tl["edge"]] = OBSTACLE
