@@ -150,3 +150,33 @@ def compact(table, n):
                 out_vals[j, k] = table[i, 1 + k]
             j += 1
     return out_keys, out_vals
+
+
+@njit(cache=True, nogil=True)
+def gather_centroids(keys, vals, order, min_points):
+    """The voxels ``order`` lists (indices into ``compact``'s output) that hold at least
+    ``min_points`` points, in that order: (centroids (M, 3), counts (M,), voxel coordinates
+    (M, 3)), in one pass instead of numpy's several gathers of the (n, 4) rows."""
+    m = 0
+    for i in range(order.size):
+        if vals[order[i], 3] >= min_points:
+            m += 1
+    pts = np.empty((m, 3), np.float64)
+    counts = np.empty(m, np.int64)
+    vox = np.empty((m, 3), np.int64)
+    mask = (1 << _BITS) - 1
+    off = 1 << (_BITS - 1)
+    j = 0
+    for i in range(order.size):
+        o = order[i]
+        c = vals[o, 3]
+        if c >= min_points:
+            for k in range(3):
+                pts[j, k] = vals[o, k] / c
+            counts[j] = np.int64(c)
+            key = keys[o]
+            vox[j, 0] = ((key >> (2 * _BITS)) & mask) - off
+            vox[j, 1] = ((key >> _BITS) & mask) - off
+            vox[j, 2] = (key & mask) - off
+            j += 1
+    return pts, counts, vox

@@ -123,11 +123,7 @@ class VoxelTable:
         if release:
             self._alloc(4096)
             self.state[:] = (0, 64 - 12)
-        order = np.argsort(keys)
-        sel = order[vals[:, 3].take(order) >= min_points]
-        counts = vals[sel, 3]
-        pts = vals[sel, :3] / counts[:, None]
-        return pts, counts.astype(np.int64), unpack_keys(keys.take(sel))
+        return self._k.gather_centroids(keys, vals, np.argsort(keys), float(min_points))
 
 
 class FrameIntegrator:
