@@ -237,7 +237,7 @@ class Progress:
 
 
 #: Decoded frames fusion queues ahead of the integration pass at most (bytes, raw 16-bit).
-PREFETCH_BYTES = 64 << 20
+PREFETCH_BYTES = 16 << 20
 
 
 def prefetch_frames(camera: Camera, workers: int) -> int:

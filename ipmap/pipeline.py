@@ -341,6 +341,8 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
             fusion_summary = {"reused": True, "points": int(len(points))}
         else:
             result, _ = fuse_source(source, None, src_cfg, fus_cfg, progress_factory, seq=seq)
+            # the map needs only the points: 20 MB less for the map stage's arrays
+            result.counts = result.voxel_coords = None
             if len(result.points) == 0:
                 write_ply(cloud_path, result.points)  # its error: nothing to write
             # written (and checksummed) by a second thread while the map is built
