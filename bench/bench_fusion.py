@@ -12,6 +12,9 @@ shared machine single timings drift by 10 % or more. CPU seconds (user + system)
 next to the wall times: they are less disturbed by other processes.
 
     python bench/bench_fusion.py [--frames 1000] [--repeats 1] [--workdir /tmp/ipmap-bench]
+                                 [--baseline DIR]
+
+``--baseline DIR`` (another ipmap checkout) times its ``ipmap fuse`` too, alternately.
 """
 
 from __future__ import annotations
@@ -91,12 +94,13 @@ def run_child(folder: Path, n: int, laps: int = 1, workers: int = 2,
     return json.loads(out.strip().splitlines()[-1])
 
 
-def cli_fuse(folder: Path, n: int, out: Path) -> float:
-    """Wall seconds of ``ipmap fuse`` from the command line (start-up included)."""
+def cli_fuse(folder: Path, n: int, out: Path, tree: Path = ROOT) -> float:
+    """Wall seconds of ``ipmap fuse`` from the command line (start-up included), with ipmap
+    imported from ``tree``."""
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "cli.main", "fuse", str(folder), "-o", str(out),
                     "--max-frames", str(n), "--overwrite"], check=True, capture_output=True,
-                   cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+                   cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)})
     return time.perf_counter() - t0
 
 
@@ -105,6 +109,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
+    ap.add_argument("--baseline", type=Path,
+                    help="another ipmap checkout: its `ipmap fuse` runs alternately with this "
+                         "one's, for a comparison within one run on a busy machine")
     ap.add_argument("--child", nargs=4)
     args = ap.parse_args()
     if args.child:
@@ -123,10 +130,16 @@ def main() -> None:
         t_decode, c_decode = decode_only(folder, n)
         full = run_child(folder, n)
         one = run_child(folder, n, workers=1)
-        t_cli = cli_fuse(folder, n, args.workdir / "bench_fusion_cli.ply")
+        cli_out = args.workdir / "bench_fusion_cli.ply"
+        t_base = None
+        if args.baseline and rep % 2:  # the two take turns going first
+            t_base = cli_fuse(folder, n, cli_out, args.baseline.resolve())
+        t_cli = cli_fuse(folder, n, cli_out)
+        if args.baseline and t_base is None:
+            t_base = cli_fuse(folder, n, cli_out, args.baseline.resolve())
         rows.append({"decode": t_decode, "decode_cpu": c_decode, "fuse": full["seconds"],
                      "fuse_cpu": full["cpu_seconds"], "one": one["seconds"],
-                     "one_cpu": one["cpu_seconds"], "cli": t_cli})
+                     "one_cpu": one["cpu_seconds"], "cli": t_cli, "cli_base": t_base})
         r = rows[-1]
         print(f"run {rep + 1}: decode {t_decode:.2f} s, fuse {r['fuse']:.2f} s "
               f"(ratio {r['fuse'] / t_decode:.2f}), 1 thread {r['one']:.2f} s "
@@ -153,6 +166,9 @@ def main() -> None:
     print(f"fuse (2 decode threads + the integration pass) / decode: {med('fuse')}")
     print(f"fuse in 1 thread (decode, integrate in turn) / decode: {med('one')}")
     print(f"ipmap fuse from the command line (start-up, imports, PLY) / decode: {med('cli')}")
+    if args.baseline:
+        print(f"  baseline {args.baseline}: / decode {med('cli_base')}; this / baseline "
+              f"{med('cli', 'cli_base')}")
     print(f"CPU time: fuse / decode {med('fuse_cpu', 'decode_cpu')}, 1 thread / decode "
           f"{med('one_cpu', 'decode_cpu')}")
     print(f"  stricter: decoding into one reused image takes {t_reuse:.2f} s; fuse / that: "

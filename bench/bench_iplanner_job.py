@@ -12,15 +12,19 @@ alternates, ``--repeats`` times:
 
 Prints seconds and ratios to the decode time of the same repeat, medians over repeats, and
 peak memory. iPlanner's own ``data_generation.py`` took about 22-26x the decode time on the
-machine of issue 15; 10x faster than iPlanner means <= 2.5x decode.
+machine of issue 15; 10x faster than iPlanner means <= 2.5x decode. ``--baseline DIR`` (another
+ipmap checkout) runs its job too, the two taking turns, and prints their ratio: on a busy
+machine the only comparison that means much.
 
     python bench/bench_iplanner_job.py [--frames 300] [--repeats 3] [--workdir /tmp/ipmap-bench]
+                                       [--baseline DIR]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import statistics
 import subprocess
@@ -131,9 +135,11 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
                       "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 
 
-def run_child(*args: str) -> dict:
+def run_child(*args: str, tree: Path = ROOT) -> dict:
+    """Run this script's child mode in a fresh process, importing ipmap from ``tree``."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     out = subprocess.run([sys.executable, __file__, *args], check=True, capture_output=True,
-                         text=True, cwd=ROOT).stdout
+                         text=True, cwd=tree, env=env).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -142,6 +148,9 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
+    ap.add_argument("--baseline", type=Path,
+                    help="another ipmap checkout: its job runs alternately with this one's, "
+                         "for a comparison within one run on a busy machine")
     ap.add_argument("--cli-child", nargs=argparse.REMAINDER)
     ap.add_argument("--stages-child", nargs=3)
     args = ap.parse_args()
@@ -165,11 +174,23 @@ def main() -> None:
         shutil.rmtree(scratch, ignore_errors=True)
         scratch.mkdir(parents=True)
         t_decode, c_decode = decode_only(folder, n)
-        job = run_child("--cli-child", "build-cost-map", str(folder), "-o", str(scratch / "map"),
-                        *JOB_ARGS, "--iplanner-out", str(scratch / "TrainingData" / "env"),
-                        "--json")
-        if job["exit"]:
-            sys.exit(f"build-cost-map failed with exit status {job['exit']}")
+
+        def cli_job(tree: Path, out: Path) -> dict:
+            res = run_child("--cli-child", "build-cost-map", str(folder), "-o", str(out / "map"),
+                            *JOB_ARGS, "--iplanner-out", str(out / "TrainingData" / "env"),
+                            "--json", tree=tree)
+            if res["exit"]:
+                sys.exit(f"build-cost-map ({tree}) failed with exit status {res['exit']}")
+            return res
+
+        # with a baseline, the two jobs take turns going first
+        base = None
+        if args.baseline and rep % 2:
+            base = cli_job(args.baseline.resolve(), scratch / "base")
+        job = cli_job(ROOT, scratch)
+        if args.baseline and base is None:
+            base = cli_job(args.baseline.resolve(), scratch / "base")
+        job["baseline"] = base
         stages = run_child("--stages-child", str(folder), str(scratch / "map2"),
                            str(scratch / "TrainingData2" / "env"))
         job["decode_cpu"] = c_decode
@@ -191,6 +212,13 @@ def main() -> None:
     job_ratios = [r[1]["seconds"] / r[0] for r in rows]
     print(f"whole job (CLI, start-up included) / decode: {med(job_ratios)}; "
           f"{med([r[1]['seconds'] for r in rows])} s")
+    if args.baseline:
+        pairs = [(r[1], r[1]["baseline"], r[0]) for r in rows]
+        print(f"baseline {args.baseline}, the same job / decode: "
+              f"{med([b['seconds'] / d for _, b, d in pairs])}; this / baseline: wall "
+              f"{med([j['seconds'] / b['seconds'] for j, b, _ in pairs])}, CPU "
+              f"{med([j['cpu_seconds'] / b['cpu_seconds'] for j, b, _ in pairs])}; "
+              f"baseline peak RSS {max(b['peak_rss_mb'] for _, b, _ in pairs):.0f} MB")
     print("whole job, CPU time (all threads, start-up included) / decode CPU time: "
           f"{med([r[1]['cpu_seconds'] / r[1]['decode_cpu'] for r in rows])}")
     for k in ("imports", "fuse", "map", "writes"):
