@@ -84,6 +84,11 @@ def format_text_rows(values: np.ndarray) -> bytes:
     would write, but with the shortest of 15-17 significant digits that reads back exactly
     (``np.loadtxt`` returns the same doubles), about 5x faster (compiled, see
     ``ipmap._text_kernels``)."""
+    return bytes(_format_text_rows(values))
+
+
+def _format_text_rows(values: np.ndarray) -> memoryview | bytes:
+    """:func:`format_text_rows` as a view of the compiled pass's buffer (no copy)."""
     from ipmap import _text_kernels as K
 
     a = np.asarray(values, dtype=np.float64)
@@ -91,24 +96,25 @@ def format_text_rows(values: np.ndarray) -> bytes:
     buf = np.empty(a.size * K.MAX_VALUE_BYTES + len(a), np.uint8)
     n = K.format_rows(a, buf)
     if n >= 0:
-        return buf[:n].tobytes()
+        return memoryview(buf)[:n]
     # Values beyond 1e+-270 or subnormal: Python's repr (shortest exact) for every row.
     return "".join(" ".join(map(repr, row)) + "\n" for row in a.tolist()).encode("ascii")
 
 
 def write_text_map(path: Path, values: np.ndarray, chunk_rows: int | None = None) -> None:
     """Write a map for iPlanner's ``np.loadtxt`` (see :func:`format_text_rows`) through a
-    temporary file and a rename, a block of rows at a time (by default about 64 k values,
-    a 1.6 MB buffer: bounded memory)."""
+    temporary file and a rename, a block of rows at a time (by default about 256 k values,
+    a 6.4 MB buffer: bounded memory, and few returns to the GIL when other threads want
+    it)."""
     path = Path(path)
     a = np.asarray(values, dtype=np.float64)
     if chunk_rows is None:
-        chunk_rows = max(1, 65_536 // max(1, a[0].size if a.ndim > 1 and len(a) else 1))
+        chunk_rows = max(1, 262_144 // max(1, a[0].size if a.ndim > 1 and len(a) else 1))
     tmp = temp_path(path)
     try:
         with open(tmp, "wb") as fh:
             for start in range(0, max(len(a), 1), chunk_rows):
-                fh.write(format_text_rows(a[start:start + chunk_rows]) if len(a) else b"")
+                fh.write(_format_text_rows(a[start:start + chunk_rows]) if len(a) else b"")
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
@@ -291,9 +297,10 @@ class TrainingFolderWriter:
         try:
             for sub in ("data", "cloud", "params"):
                 (self.tmp / "maps" / sub).mkdir(parents=True)
-            # The frames (hard links, pose text) and the text maps (a compiled pass that
-            # releases the GIL) are written by two threads while the caller works on.
-            self._pool = ThreadPoolExecutor(2)
+            # The frames (hard links, pose text), then the text maps (a compiled pass that
+            # releases the GIL), are written by one thread while the caller works on: more
+            # threads only queue for the GIL and slow the caller down.
+            self._pool = ThreadPoolExecutor(1)
             self._frames = self._pool.submit(write_frames, self.tmp, self.seq, self.progress)
         except BaseException as exc:
             self._atomic.__exit__(type(exc), exc, exc.__traceback__)

@@ -370,13 +370,10 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
     if writer is not None:  # the text maps, while this thread writes map.h5 and the preview
         writer.start_maps(cm, points[np.isin(cm.lookup("occupancy", points[:, :2],
                                                        outside=-1), (0, 1))])
-    save_job = background.submit(cm.save, out_dir / "map.h5")  # HDF5 releases the GIL
-    preview = render_panel(cm, trajectory=traj)
-    # the files are checked (and a full disk reported) in the order they always were
-    if cloud_job is not None:
+    if cloud_job is not None:  # done by now; its errors come first, as they always did
         cloud_job.result()
-    save_job.result()
-    write_png(out_dir / "preview.png", preview)
+    cm.save(out_dir / "map.h5")
+    write_png(out_dir / "preview.png", render_panel(cm, trajectory=traj))
     add_owned(out_dir, "map", list(MAP_FILES))
     if writer is not None:
         writer.finish(points, map_cfg.cost.clear_distance_m, cloud_file=cloud_path)
