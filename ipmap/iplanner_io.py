@@ -87,13 +87,17 @@ def format_text_rows(values: np.ndarray) -> bytes:
     return bytes(_format_text_rows(values))
 
 
-def _format_text_rows(values: np.ndarray) -> memoryview | bytes:
-    """:func:`format_text_rows` as a view of the compiled pass's buffer (no copy)."""
+def _format_text_rows(values: np.ndarray, buf: np.ndarray | None = None
+                      ) -> memoryview | bytes:
+    """:func:`format_text_rows` as a view of the compiled pass's buffer (no copy); ``buf``:
+    a uint8 buffer to reuse, when large enough."""
     from ipmap import _text_kernels as K
 
     a = np.asarray(values, dtype=np.float64)
     a = np.ascontiguousarray(a.reshape(-1, 1) if a.ndim <= 1 else a.reshape(len(a), -1))
-    buf = np.empty(a.size * K.MAX_VALUE_BYTES + len(a), np.uint8)
+    need = a.size * K.MAX_VALUE_BYTES + len(a)
+    if buf is None or len(buf) < need:
+        buf = np.empty(need, np.uint8)
     n = K.format_rows(a, buf)
     if n >= 0:
         return memoryview(buf)[:n]
@@ -111,10 +115,16 @@ def write_text_map(path: Path, values: np.ndarray, chunk_rows: int | None = None
     if chunk_rows is None:
         chunk_rows = max(1, 262_144 // max(1, a[0].size if a.ndim > 1 and len(a) else 1))
     tmp = temp_path(path)
+    buf = None
     try:
         with open(tmp, "wb") as fh:
             for start in range(0, max(len(a), 1), chunk_rows):
-                fh.write(_format_text_rows(a[start:start + chunk_rows]) if len(a) else b"")
+                block = a[start:start + chunk_rows]
+                if buf is None and len(a):  # one buffer for every block: no fresh pages
+                    from ipmap._text_kernels import MAX_VALUE_BYTES
+
+                    buf = np.empty(block.size * MAX_VALUE_BYTES + len(block), np.uint8)
+                fh.write(_format_text_rows(block, buf) if len(a) else b"")
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
