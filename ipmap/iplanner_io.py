@@ -107,13 +107,12 @@ def _format_text_rows(values: np.ndarray, buf: np.ndarray | None = None
 
 def write_text_map(path: Path, values: np.ndarray, chunk_rows: int | None = None) -> None:
     """Write a map for iPlanner's ``np.loadtxt`` (see :func:`format_text_rows`) through a
-    temporary file and a rename, a block of rows at a time (by default about 256 k values,
-    a 6.4 MB buffer: bounded memory, and few returns to the GIL when other threads want
-    it)."""
+    temporary file and a rename, a block of rows at a time (by default about 64 k values,
+    one 1.6 MB buffer: bounded memory, and cache-resident)."""
     path = Path(path)
     a = np.asarray(values, dtype=np.float64)
     if chunk_rows is None:
-        chunk_rows = max(1, 262_144 // max(1, a[0].size if a.ndim > 1 and len(a) else 1))
+        chunk_rows = max(1, 65_536 // max(1, a[0].size if a.ndim > 1 and len(a) else 1))
     tmp = temp_path(path)
     buf = None
     try:
