@@ -4,9 +4,11 @@ Renders (or reuses) a synthetic 300-frame 640x360 CollectedData folder (``ipmap.
 alternates, ``--repeats`` times:
 
 - decoding its depth PNGs with OpenCV in this process (one thread): the yardstick;
-- the whole job from the command line, start-up included, in a fresh process:
+- the whole job from the command line in a fresh process, timed from its start to its end
+  (interpreter start-up and exit included):
   ``ipmap build-cost-map SRC -o MAP --cost-model iplanner --terrain absolute --iplanner-out OUT``
-  (fresh output folders each time, so nothing is reused), with that process's peak RSS;
+  (fresh output folders each time, so nothing is reused), with that process's CPU time and
+  peak RSS;
 - the same job stage by stage through the Python API in another fresh process: imports,
   fuse (with the PLY), map (cost map, map.h5, preview), writes (the TrainingData folder).
 
@@ -53,22 +55,22 @@ def decode_only(folder: Path, n: int) -> tuple[float, float]:
     return time.perf_counter() - t0, cpu_seconds() - c0
 
 
-def cli_child(args: list[str]) -> None:
-    """Run the ipmap command line in this process; print seconds and peak RSS (MB)."""
-    import resource
-
+def run_cli(tree: Path, args: list[str]) -> dict:
+    """``ipmap ARGS`` in a fresh process importing ipmap from ``tree``: wall seconds as the
+    user sees them (interpreter start-up and exit included), the process's CPU seconds and
+    peak RSS (MB), exit status."""
+    env = {**os.environ, "PYTHONPATH": str(tree)}
     t0 = time.perf_counter()
-    sys.argv = ["ipmap", *args]
-    code = 0
-    try:
-        from cli.main import main
-
-        main()
-    except SystemExit as exc:
-        code = exc.code or 0
-    print(json.dumps({"seconds": time.perf_counter() - t0, "exit": code,
-                      "cpu_seconds": cpu_seconds(),
-                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    proc = subprocess.Popen([sys.executable, "-m", "cli.main", *args], cwd=tree, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    seconds = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        sys.exit(f"ipmap {args[0]} ({tree}) failed ({proc.returncode}): {err.decode()[-400:]}")
+    return {"seconds": seconds, "cpu_seconds": usage.ru_utime + usage.ru_stime,
+            "peak_rss_mb": usage.ru_maxrss / 1024}
 
 
 def stages_child(src: str, map_dir: str, out: str) -> None:
@@ -151,12 +153,8 @@ def main() -> None:
     ap.add_argument("--baseline", type=Path,
                     help="another ipmap checkout: its job runs alternately with this one's, "
                          "for a comparison within one run on a busy machine")
-    ap.add_argument("--cli-child", nargs=argparse.REMAINDER)
     ap.add_argument("--stages-child", nargs=3)
     args = ap.parse_args()
-    if args.cli_child is not None:
-        cli_child(args.cli_child)
-        return
     if args.stages_child:
         stages_child(*args.stages_child)
         return
@@ -176,12 +174,9 @@ def main() -> None:
         t_decode, c_decode = decode_only(folder, n)
 
         def cli_job(tree: Path, out: Path) -> dict:
-            res = run_child("--cli-child", "build-cost-map", str(folder), "-o", str(out / "map"),
-                            *JOB_ARGS, "--iplanner-out", str(out / "TrainingData" / "env"),
-                            "--json", tree=tree)
-            if res["exit"]:
-                sys.exit(f"build-cost-map ({tree}) failed with exit status {res['exit']}")
-            return res
+            return run_cli(tree, ["build-cost-map", str(folder), "-o", str(out / "map"),
+                                  *JOB_ARGS, "--iplanner-out", str(out / "TrainingData" / "env"),
+                                  "--json"])
 
         # with a baseline, the two jobs take turns going first
         base = None

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING
 
 import click
 
+from cli import fast_exit
 from cli.common import echo_summary, handle_errors, progress, source_config, source_options
 from ipmap.config import CostConfig, FusionConfig, TerrainConfig
 
@@ -99,3 +100,4 @@ def build_cost_map_cmd(source, output, config_file, iplanner_out, name, overwrit
         click.echo(json.dumps(summary, indent=1, default=str))
     else:
         echo_summary(f"cost map written to {output}", summary)
+    fast_exit.allow()  # everything is written and closed

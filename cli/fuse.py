@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from cli import fast_exit
 from cli.common import (
     echo_summary,
     fusion_config,
@@ -47,3 +48,4 @@ def fuse_cmd(source, output, overwrite, as_json, **kw):
         click.echo(json.dumps(summary, indent=1))
     else:
         echo_summary(f"fused {seq.kind} source {seq.path}", summary)
+    fast_exit.allow()  # everything is written and closed

@@ -36,7 +36,9 @@ _register()
 
 
 def main() -> None:
-    cli(prog_name="ipmap")
+    from cli.fast_exit import run
+
+    run(lambda: cli(prog_name="ipmap"))
 
 
 if __name__ == "__main__":

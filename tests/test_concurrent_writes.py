@@ -182,3 +182,68 @@ def test_centroids_match_numpy(min_points):
         assert a.dtype == b.dtype
         np.testing.assert_array_equal(a, b)
     assert len(got[0]) > 0
+
+
+def test_commands_that_skip_the_teardown_still_write_and_report_everything(demo_scene,
+                                                                         tmp_path):
+    """``ipmap fuse`` and ``build-cost-map`` end without the interpreter's teardown: their
+    output is still complete (flushed), their files whole, and errors still exit 2."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from ipmap.fusion import read_ply
+    from tests.conftest import ROOT
+
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+
+    def ipmap(*args):
+        return subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=ROOT,
+                              capture_output=True, text=True, env=env, timeout=300)
+
+    r = ipmap("fuse", demo_scene, "-o", tmp_path / "c.ply", "--max-frames", "5", "--json")
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout)
+    assert len(read_ply(tmp_path / "c.ply")) == summary["voxels"]
+    r = ipmap("build-cost-map", demo_scene, "-o", tmp_path / "m", "--max-frames", "5",
+              "--json")
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["map"].endswith("map.h5")
+    r = ipmap("fuse", demo_scene, "-o", tmp_path / "c.ply", "--max-frames", "5")
+    assert r.returncode == 2 and r.stderr.startswith("error:") and "already exists" in r.stderr
+
+
+def test_fast_exit_only_when_allowed_and_nothing_else_runs(monkeypatch):
+    import threading
+
+    from cli import fast_exit
+
+    exits = []
+    monkeypatch.setattr(fast_exit.os, "_exit", exits.append)
+    monkeypatch.setattr(fast_exit, "_allowed", False)
+
+    def done(code):
+        def entry():
+            raise SystemExit(code)
+        return entry
+
+    with pytest.raises(SystemExit):
+        fast_exit.run(done(0))  # not allowed: the usual exit
+    assert exits == []
+    monkeypatch.setattr(fast_exit, "_allowed", True)
+    with pytest.raises(SystemExit):  # (os._exit returns here: it is the test's stand-in)
+        fast_exit.run(done(3))
+    assert exits == [3]
+    with pytest.raises(SystemExit):
+        fast_exit.run(done("a message"))  # printed by the interpreter
+    stop = threading.Event()
+    worker = threading.Thread(target=stop.wait)
+    worker.start()
+    try:
+        with pytest.raises(SystemExit):
+            fast_exit.run(done(0))  # a thread still running would be cut off
+    finally:
+        stop.set()
+        worker.join()
+    assert exits == [3]
