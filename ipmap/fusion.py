@@ -236,17 +236,6 @@ class Progress:
     def close(self) -> None: ...
 
 
-#: Decoded frames fusion queues ahead of the integration pass at most (bytes, raw 16-bit).
-PREFETCH_BYTES = 16 << 20
-
-
-def prefetch_frames(camera: Camera, workers: int) -> int:
-    """How many frames to decode ahead: enough to keep the decoders busy while the kernels
-    load (up to 128), never more than :data:`PREFETCH_BYTES` of 16-bit images."""
-    per_frame = max(1, 2 * camera.width * camera.height)
-    return max(2 * workers + 2, min(128, PREFETCH_BYTES // per_frame))
-
-
 def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | None = None,
          workers: int = 2) -> FusionResult:
     """Fuse every valid pixel of every frame into a voxel-centroid cloud (streaming).
@@ -261,9 +250,10 @@ def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | No
         return fuse_tsdf(seq, cfg, progress)
     t0 = time.perf_counter()
     # Decoding starts before the compiled kernels load (importing numba and loading its
-    # cached machine code take 0.3-0.5 s of one core, holding the GIL; OpenCV's decoding does
-    # not need it), so the other core decodes a bounded queue of frames meanwhile.
-    depths = seq.iter_depth(prefetch=prefetch_frames(seq.camera, workers), workers=workers)
+    # cached machine code take 0.3-0.5 s of one core, holding the GIL; OpenCV's decoding
+    # does not need it), so the other core fills the queue meanwhile. (A longer queue gains
+    # nothing measurable: the decoders wait for the GIL while numba loads.)
+    depths = seq.iter_depth(prefetch=2 * workers + 2, workers=workers)
     first = next(depths, None)
     integ = FrameIntegrator(seq.camera, cfg)
     table = integ.new_table()

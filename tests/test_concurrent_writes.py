@@ -138,26 +138,15 @@ def test_lookup_matches_the_per_point_reference():
             assert cm.lookup(name, xy[7], outside).shape == ()
 
 
-def test_decode_ahead_is_bounded_by_bytes():
-    from ipmap.camera import Camera
-    from ipmap.fusion import PREFETCH_BYTES, prefetch_frames
-
-    for w, h in ((640, 360), (1280, 720), (4096, 3072), (64, 48)):
-        cam = Camera(fx=500.0, fy=500.0, cx=w / 2, cy=h / 2, width=w, height=h)
-        n = prefetch_frames(cam, 2)
-        assert n >= 6 and n <= 128
-        assert n == 6 or n * 2 * w * h <= PREFETCH_BYTES
-
-
-def test_fusion_does_not_depend_on_how_far_it_decodes_ahead(demo_scene, monkeypatch):
+def test_fusion_does_not_depend_on_the_decode_threads(demo_scene):
+    """Frames decoded ahead while the kernels load are added in frame order all the same."""
     import ipmap.fusion as F
     from ipmap.config import FusionConfig, SourceConfig
     from ipmap.sources import open_source
 
     seq = open_source(demo_scene, SourceConfig(max_frames=20))
     ref = F.fuse(seq, FusionConfig(), workers=1)
-    monkeypatch.setattr(F, "PREFETCH_BYTES", 1)
-    for workers in (1, 2, 3):
+    for workers in (2, 3):
         res = F.fuse(seq, FusionConfig(), workers=workers)
         np.testing.assert_array_equal(res.points, ref.points)
         np.testing.assert_array_equal(res.counts, ref.counts)
