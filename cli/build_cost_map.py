@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from cli import fast_exit
 from cli.common import (
     RegistryChoice,
     echo_summary,
@@ -80,3 +81,4 @@ def build_cost_map_cmd(source, output, config_file, iplanner_out, name, overwrit
         click.echo(json.dumps(summary, indent=1, default=str))
     else:
         echo_summary(f"cost map written to {output}", summary)
+    fast_exit.allow()  # everything is written and closed

@@ -112,7 +112,8 @@ class Numbers(click.ParamType):
         return self.sep.join(["N"] * self.count) if self.count else "N,N,..."
 
 
-_SCALAR_TYPES: dict[str, click.ParamType] = {"int": click.INT, "float": click.FLOAT, "str": click.STRING}
+_SCALAR_TYPES: dict[str, click.ParamType] = {"int": click.INT, "float": click.FLOAT,
+                                             "str": click.STRING}
 
 
 def _param_type(cls: type, field: dataclasses.Field, sep: str) -> click.ParamType | None:

@@ -10,6 +10,7 @@ number of frames or raw points.
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -122,11 +123,7 @@ class VoxelTable:
         if release:
             self._alloc(4096)
             self.state[:] = (0, 64 - 12)
-        order = np.argsort(keys)
-        sel = order[vals[:, 3].take(order) >= min_points]
-        counts = vals[sel, 3]
-        pts = vals[sel, :3] / counts[:, None]
-        return pts, counts.astype(np.int64), unpack_keys(keys.take(sel))
+        return self._k.gather_centroids(keys, vals, np.argsort(keys), float(min_points))
 
 
 class FrameIntegrator:
@@ -187,7 +184,7 @@ class FusionResult:
 
     points: np.ndarray
     """(M, 3) float64 voxel centroids, world frame, metres."""
-    counts: np.ndarray
+    counts: np.ndarray | None
     """(M,) number of raw points that fell in each voxel."""
     voxel_size_m: float
     voxel_coords: np.ndarray | None = None
@@ -252,13 +249,20 @@ def fuse(seq: Sequence, cfg: FusionConfig | None = None, progress: Progress | No
     if cfg.tsdf:
         return fuse_tsdf(seq, cfg, progress)
     t0 = time.perf_counter()
+    # Decoding starts before the compiled kernels load (importing numba and loading its
+    # cached machine code take 0.3-0.5 s of one core, holding the GIL; OpenCV's decoding
+    # does not need it), so the other core fills the queue meanwhile. (A longer queue gains
+    # nothing measurable: the decoders wait for the GIL while numba loads.)
+    depths = seq.iter_depth(prefetch=2 * workers + 2, workers=workers)
+    first = next(depths, None)
     integ = FrameIntegrator(seq.camera, cfg)
     table = integ.new_table()
     dropped = dict(seq.dropped)
     used = 0
     peak = 0
     n_frames = 0
-    for i, depth in enumerate(seq.iter_depth(prefetch=2 * workers + 2, workers=workers)):
+    frames = depths if first is None else itertools.chain((first,), depths)
+    for i, depth in enumerate(frames):
         n_frames += 1
         if integ.integrate(table, depth, seq.T_world_cam[i]):
             used += 1

@@ -91,17 +91,19 @@ def build_cost_map(points: np.ndarray, cfg: MapConfig | None = None,
           "traversable": terr.traversable, "support": terr.support, "edge": terr.edge,
           "edge_offset": terr.edge_offset}
     if not same:
-        tl = {k: _resample_ground(v, data_grid, grid) for k, v in tl.items()}
+        near = _nearest_cells(data_grid, grid)  # once for all the layers
+        tl = {k: _resample_ground(v, data_grid, grid, near) for k, v in tl.items()}
+    # the obstacle points' cells, shared by the occupancy and the surface offsets
+    obstacle_cells = terr.cells[terr.obstacle] if same else grid.cell_of(obstacle_pts[:, :2])
     occ, counts = occupancy_grid(
         grid, obstacle_pts, ground_pts, cc.min_obstacle_points,
-        terr.cells[terr.obstacle] if same else None, terr.cells[terr.ground] if same else None)
+        obstacle_cells, terr.cells[terr.ground] if same else None)
     sensed = occ == OBSTACLE
     # obstacle points up to 0.15 m above the obstacle threshold: the foot of each face
     band_lo = (cfg.terrain.ground_band_m if cfg.terrain.mode == "absolute"
                else cfg.terrain.obstacle_height_m)
     foot = terr.height_above_ground[terr.obstacle] < band_lo + 0.15
-    surface = surface_offsets(grid, obstacle_pts, counts, sensed,
-                              terr.cells[terr.obstacle] if same else None, foot)
+    surface = surface_offsets(grid, obstacle_pts, counts, sensed, obstacle_cells, foot)
     edge_only = tl["edge"] & ~sensed
     surface[edge_only] = tl["edge_offset"][edge_only]
     occ[tl["edge"]] = OBSTACLE
@@ -350,12 +352,21 @@ def _solid_columns(grid: Grid2D, ground: np.ndarray, inside2d: np.ndarray,
     return inside_fn
 
 
-def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D) -> np.ndarray:
-    """Nearest-cell transfer of a layer between two grids of the same resolution."""
+def _nearest_cells(src: Grid2D, dst: Grid2D) -> np.ndarray:
+    """Flat index into ``src`` of the cell nearest each cell centre of ``dst`` (clipped)."""
     xs, ys = dst.cell_centres()
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     ij = src.cell_of(np.stack([X, Y], -1))
     ij[..., 0] = np.clip(ij[..., 0], 0, src.shape[0] - 1)
     ij[..., 1] = np.clip(ij[..., 1], 0, src.shape[1] - 1)
-    out = height[ij[..., 0], ij[..., 1]]
+    return ij[..., 0] * src.shape[1] + ij[..., 1]
+
+
+def _resample_ground(height: np.ndarray, src: Grid2D, dst: Grid2D,
+                     near: np.ndarray | None = None) -> np.ndarray:
+    """Nearest-cell transfer of a layer between two grids of the same resolution
+    (``near``: :func:`_nearest_cells`, when already known)."""
+    near = _nearest_cells(src, dst) if near is None else near
+    height = np.asarray(height)
+    out = height.reshape(-1, *height.shape[2:])[near]
     return out.astype(np.float32) if out.dtype.kind == "f" else out
