@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 CORE := $(VENV)/.ipmap-core
 FULL := $(VENV)/.ipmap-full
 
-.PHONY: setup setup-full demo test lint typecheck docs bench clean
+.PHONY: setup setup-full demo test test-quick lint typecheck docs bench clean
 
 $(CORE): pyproject.toml scripts/setup.sh
 	@VENV=$(VENV) bash scripts/setup.sh core
@@ -24,13 +24,20 @@ demo: $(CORE)
 	@echo "    source $(VENV)/bin/activate"
 	@echo "(or call $(VENV)/bin/ipmap directly). Then, for example: ipmap --help"
 
+# What reviewers check, in order of speed: lint and format, types, the tests (both cores),
+# the documentation site.
 test: $(FULL)
-	$(VENV)/bin/mypy ipmap cli
+	$(MAKE) --no-print-directory lint typecheck
 	$(PY) -m pytest tests -p no:cacheprovider -n 2 --durations=5
 	$(MAKE) --no-print-directory docs
 
+# The tests without those marked slow (training, Ray, the 3-D ESDF fidelity test).
+test-quick: $(FULL)
+	$(PY) -m pytest tests -p no:cacheprovider -n 2 -m "not slow"
+
 lint: $(FULL)
-	$(VENV)/bin/ruff check ipmap cli tests bench examples
+	$(VENV)/bin/ruff check ipmap cli tests bench examples docs
+	$(VENV)/bin/ruff format --check ipmap cli tests bench examples docs
 
 # Settings in pyproject.toml ([tool.mypy]).
 typecheck: $(FULL)
