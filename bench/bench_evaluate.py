@@ -21,6 +21,7 @@ import json
 import resource
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +40,8 @@ class _ProcessClock:
     perf_counter = staticmethod(time.process_time)
 
 
-def train_cpu_budget(ds: Path, run: Path, budget_s: float, width: int, threads: int) -> dict:
+def train_cpu_budget(ds: Path, run: Path, budget_s: float, width: int, threads: int,
+                     **overrides) -> dict:
     import torch
 
     import ipmap.train.loop as loop
@@ -52,6 +54,7 @@ def train_cpu_budget(ds: Path, run: Path, budget_s: float, width: int, threads: 
                       encoder_width=width, preview_samples=2, lr_schedule="cosine",
                       warmup_steps=100, input="bev", hard_weight=3.0, mirror=True,
                       max_seconds=budget_s)
+    cfg = replace(cfg, **overrides)
     real_time = loop.time
     loop.time = _ProcessClock
     try:
@@ -126,11 +129,17 @@ def evaluate_worlds(run: Path, worlds: list[Path], work: Path, episodes: int,
         return out
 
     every = table(lambda r: True, f"all {len(worlds)} unseen worlds")
-    table(lambda r: r["straight_line_blocked"], "episodes whose straight line is blocked")
+    blocked = table(lambda r: r["straight_line_blocked"],
+                    "obstacle between start and goal (the straight line, robot radius "
+                    "included, hits it)")
     table(lambda r: not r["straight_line_blocked"], "episodes whose straight line is free")
     a, b = every["planner"]["success_rate"], every["straight"]["success_rate"]
-    print(f"planner / straight-line success: {a / b if b else float('inf'):.2f}x "
+    print(f"planner / straight-line success, all episodes: {a / b if b else float('inf'):.2f}x "
           "(target >= 1.5x)")
+    if blocked["planner"]["episodes"]:
+        print(f"obstacle between start and goal: planner {blocked['planner']['success_rate']:.1%}"
+              f", straight line 0 % (it collides there by definition), oracle "
+              f"{blocked['oracle']['success_rate']:.1%}")
     print(f"planning steps (render, bev, network): {steps / wall:.1f} per wall second, "
           f"{steps / cpu:.1f} per CPU second ({threads} torch thread(s), shared machine)")
 
@@ -139,12 +148,18 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--budget-cpu-s", type=float, default=600.0,
                     help="Training budget in process CPU seconds.")
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--envs", type=int, default=4, help="Training garages (seeds 0..N-1).")
+    ap.add_argument("--frames", type=int, default=400, help="Frames per training garage.")
+    ap.add_argument("--envs", type=int, default=6, help="Training garages (seeds 0..N-1).")
     ap.add_argument("--width", type=int, default=32, help="Encoder width.")
     ap.add_argument("--train-clearance", type=float, default=1.3,
                     help="Training garages keep their obstacles this far off the driven "
                          "loop (1.3 m: bench_train.py's garages).")
+    ap.add_argument("--train-paths", choices=["loop", "tour"], default="tour",
+                    help="Training garages' robot path: the elliptic loop clear of obstacles, "
+                         "or a tour of shortest paths weaving among them.")
+    ap.add_argument("--descent-slope", type=float, default=20.0,
+                    help="TrainConfig.descent_slope: the training cost rises this much per "
+                         "metre into obstacles and unobserved space (0: the map's cost).")
     ap.add_argument("--episodes", type=int, default=25, help="Episodes per evaluation world.")
     ap.add_argument("--threads", type=int, default=1, help="torch threads.")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench-eval"))
@@ -159,9 +174,11 @@ def main() -> None:
         ds = args.workdir / "ds"
         if not (ds / "manifest.json").exists():
             t0 = time.perf_counter()
-            ds = make_dataset(args.workdir, args.frames, args.envs, args.train_clearance)
+            ds = make_dataset(args.workdir, args.frames, args.envs, args.train_clearance,
+                              args.train_paths)
             print(f"dataset: {time.perf_counter() - t0:.0f} s wall")
-        train_cpu_budget(ds, run, args.budget_cpu_s, args.width, args.threads)
+        train_cpu_budget(ds, run, args.budget_cpu_s, args.width, args.threads,
+                         descent_slope=args.descent_slope)
     if args.stage in ("all", "eval"):
         evaluate_worlds(run, write_eval_worlds(args.workdir), args.workdir, args.episodes,
                         args.threads)

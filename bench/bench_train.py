@@ -25,8 +25,25 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def make_dataset(work: Path, frames: int, envs: int, clearance_m: float = 1.3) -> Path:
-    """Garages of seeds 0..envs-1, their obstacles ``clearance_m`` off the driven loop."""
+def tour_scene(spec, length_m: float, seed: int, robot_radius_m: float = 0.3,
+               margin_m: float = 0.25):
+    """``spec`` with its robot path replaced by a tour of the free space (shortest paths
+    between random waypoints, :func:`ipmap.world.tour`) at least ``length_m`` long."""
+    from dataclasses import replace
+
+    from ipmap.world import FreeSpace, WorldConfig, load_scene, tour
+
+    world = load_scene(Path(f"<scene {spec.seed}>"), WorldConfig(resolution_m=0.1),
+                       {"spec": spec.to_json()})
+    poly = tour(FreeSpace(world, robot_radius_m, margin_m), length_m, seed)
+    return replace(spec, path_xy=tuple((float(x), float(y)) for x, y in poly))
+
+
+def make_dataset(work: Path, frames: int, envs: int, clearance_m: float = 1.3,
+                 paths: str = "loop", frame_spacing_m: float = 0.4) -> Path:
+    """Garages of seeds 0..envs-1, their obstacles ``clearance_m`` off the elliptic loop; the
+    robot drives the loop (``paths = "loop"``) or a tour weaving among the obstacles
+    (``"tour"``, one frame every ``frame_spacing_m``)."""
     from ipmap.config import ExportConfig
     from ipmap.cost_models import CostConfig
     from ipmap.dataset import export_dataset
@@ -36,8 +53,10 @@ def make_dataset(work: Path, frames: int, envs: int, clearance_m: float = 1.3) -
 
     ds = work / "ds"
     for seed in range(envs):
-        scene = write_demo_scene(work / f"scene{seed}", seed=seed, n_frames=frames,
-                                 spec=make_scene(seed, clearance_m=clearance_m))
+        spec = make_scene(seed, clearance_m=clearance_m)
+        if paths == "tour":
+            spec = tour_scene(spec, frames * frame_spacing_m, seed)
+        scene = write_demo_scene(work / f"scene{seed}", seed=seed, n_frames=frames, spec=spec)
         build_map(scene, work / f"map{seed}", map_cfg=MapConfig(cost=CostConfig(
             resolution_m=0.1)))
         export_dataset(scene, work / f"map{seed}", ds, cfg=ExportConfig(

@@ -63,6 +63,10 @@ from cli.dataset import parse_size
 @click.option("--epsilon", type=float, default=1.0, show_default=True, help="Fear weight.")
 @click.option("--collision-cost", type=float,
               help="Collision threshold on the cost (default: 1 for esdf maps, 0.5 iplanner).")
+@click.option("--descent-slope", type=float, default=0.0, show_default=True,
+              help="Per metre: train on collision cost + this x the depth into the collision "
+                   "region (unobserved space included) instead of the map's flat cost there, "
+                   "so that paths through obstacles are pushed out (0: the map's cost).")
 @handle_errors
 def train_cmd(dataset, output, image_size, overwrite, **kw):
     """Train an iPlanner-style planner on DATASET by imperative learning (no labels)."""

@@ -664,6 +664,45 @@ def sample_episodes(space: FreeSpace, n: int, seed: int, distance_m: tuple[float
                     f"{', straight line blocked' if require_obstacle else ''})")
 
 
+def tour(space: FreeSpace, length_m: float, seed: int, leg_m: tuple[float, float] = (3.0, 12.0),
+         max_tries: int = 10_000) -> np.ndarray:
+    """A polyline (N, 2) of at least ``length_m`` through the free space: shortest paths
+    (shortened by line of sight) between random waypoints ``leg_m`` apart, one after the
+    other. It passes around obstacles as close as the free space lets it, with goals ahead
+    behind them, which a loop kept clear of obstacles never shows: training data driven
+    along it looks like the closed-loop episodes of :func:`sample_episodes`. Deterministic
+    for a seed."""
+    rng = np.random.default_rng(seed)
+    cells = space.cells
+    if len(cells) < 2:
+        raise DataError(f"{space.world.source}: no free floor for a robot of radius "
+                        f"{space.radius_m} m")
+    grid = space.world.grid
+    # Start in the largest free component, so that the tour can go anywhere from there.
+    sizes = np.bincount(space.labels[cells[:, 0], cells[:, 1]])
+    sizes[0] = 0
+    mine = cells[space.labels[cells[:, 0], cells[:, 1]] == int(np.argmax(sizes))]
+    here = mine[rng.integers(len(mine))]
+    pts, total = [grid.cell_to_world(here)[None]], 0.0
+    for _ in range(max_tries):
+        if total >= length_m:
+            break
+        there = mine[rng.integers(len(mine))]
+        d = float(np.linalg.norm(there - here)) * grid.resolution_m
+        if not leg_m[0] <= d <= leg_m[1]:
+            continue
+        leg = space.tree(there).path(grid.cell_to_world(here), grid.cell_to_world(there))
+        if leg is None:
+            continue
+        pts.append(leg[1:])
+        total += path_length(leg)
+        here = there
+    if total < length_m:
+        raise DataError(f"{space.world.source}: the free space holds no {length_m:g} m tour "
+                        f"(legs {leg_m[0]:g}-{leg_m[1]:g} m)")
+    return np.vstack(pts)
+
+
 __all__ = ["Episode", "FreeSpace", "ShortestPaths", "World", "WorldConfig", "box_footprint",
            "estimate_floor", "line_blocked", "load_boxes", "load_mesh", "load_scene",
-           "load_world", "path_length", "sample_episodes", "signed_distance"]
+           "load_world", "path_length", "sample_episodes", "signed_distance", "tour"]

@@ -207,6 +207,24 @@ def test_episode_sampling_is_deterministic_and_respects_the_rules(tmp_path):
         sample_episodes(space, 2, 0, (30.0, 40.0))
 
 
+def test_tour_weaves_through_the_free_space_deterministically(tmp_path):
+    from ipmap.world import tour
+
+    w = load_world(write_json(tmp_path / "room.json", ROOM), WorldConfig(resolution_m=0.1))
+    space = FreeSpace(w, 0.3, margin_m=0.1)
+    a, b, c = tour(space, 40.0, 1), tour(space, 40.0, 1), tour(space, 40.0, 2)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert path_length(a) >= 40.0
+    t = np.linspace(0, 1, 50)[None, :, None]
+    pts = (a[:-1, None] + t * (a[1:] - a[:-1])[:, None]).reshape(-1, 2)
+    assert (w.obstacle_distance(pts) >= 0.3).all() and w.on_ground(pts).all()
+    # Only the gap at y < -2.5 joins the room's halves: a tour crossing the wall uses it.
+    crossing = np.flatnonzero(np.sign(pts[1:, 0]) != np.sign(pts[:-1, 0]))
+    assert len(crossing) and (pts[crossing, 1] < -2.5).all()
+    with pytest.raises(IpmapError, match="no 1000 m tour"):
+        tour(space, 1000.0, 0, leg_m=(50.0, 60.0), max_tries=50)
+
+
 # closed loop without a network ---------------------------------------------------------
 def test_straight_line_collides_and_the_oracle_succeeds(tmp_path):
     from ipmap.train.evaluate import EvalConfig, Oracle, StraightLine, run_episode, spl

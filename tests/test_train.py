@@ -79,6 +79,49 @@ def test_cost_sampling_matches_the_map_and_gradients_point_downhill(train_datase
     assert (cm.sample("cost", step) < cm.sample("cost", pts)).mean() > 0.9
 
 
+def test_descent_cost_rises_with_the_depth_into_a_solid_block():
+    """A 2 m block whose inside is unobserved (flat cost 5, peaks at its walls): the map's
+    cost gives a point in the middle no gradient; the descent cost rises linearly with the
+    depth into the collision region, and its gradient points out the shortest way."""
+    from ipmap.costmap import CostMap, Grid2D
+    from ipmap.train.cost import CostField, descent_cost
+
+    res = 0.1
+    grid = Grid2D(np.array([0.05, 0.05]), res, (60, 60))  # cell centres 0.05 ... 5.95
+    cost = np.zeros((60, 60), np.float32)
+    cost[20:40, 20:40] = 5.0  # unobserved inside
+    cost[20:40, [20, 39]] = 12.0  # observed walls
+    cost[[20, 39], 20:40] = 12.0
+    out = descent_cost(cost, res, slope=20.0, collision_cost=1.0)
+    assert np.array_equal(out[cost < 1], cost[cost < 1])  # free space untouched
+    # Cell (20 + k, 30): k + 1 cells from the free cell (19, 30), minus half a cell.
+    k = np.arange(10)
+    assert np.allclose(out[20 + k, 30], 1.0 + 20.0 * (k + 0.5) * res, atol=1e-5)
+    cm = CostMap(grid, {"cost": cost})
+    # (2.55, 3.05): 0.55 m into the block from its side at x = 2.0, deeper from the others.
+    pt = torch.tensor([[2.55, 3.05]], requires_grad=True)
+    CostField(cm, "cpu").sample(pt).sum().backward()
+    assert torch.allclose(pt.grad, torch.zeros(1, 2))  # flat: no way out
+    pt.grad = None
+    CostField(cm, "cpu", descent_slope=20.0).sample(pt).sum().backward()
+    g = pt.grad[0].numpy()
+    assert g[0] > 15 and abs(g[1]) < 1e-3  # downhill is -x, towards the nearest side
+
+
+def test_descent_slope_option_is_checked_and_recorded(train_dataset, tmp_path):
+    with pytest.raises(ConfigError, match="descent_slope"):
+        replace(TINY, descent_slope=-1.0).validate()
+    r = run_cli("train", train_dataset, "-o", tmp_path / "bad", "--descent-slope", "nan",
+                "--max-steps", "1")
+    assert_clean_error(r, "descent_slope")
+    run = tmp_path / "run"
+    r = run_cli("train", train_dataset, "-o", run, "--image-size", "32x48", "--encoder-width",
+                "8", "--batch-size", "8", "--workers", "0", "--max-steps", "2", "--epochs", "1",
+                "--descent-slope", "20")
+    assert r.exit_code == 0, r.output
+    assert json.loads((run / "config.json").read_text())["train_config"]["descent_slope"] == 20
+
+
 def test_loss_decreases_when_fitting_a_batch(train_dataset):
     from torch.utils.data import DataLoader
 

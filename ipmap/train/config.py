@@ -79,6 +79,11 @@ class TrainConfig:
     collision_cost: float | None = None
     """Cost above which a path point counts as a collision (default: 1.0 for esdf maps, where
     cost 1 is the robot radius; 0.5 for iplanner maps, iPlanner's own threshold)."""
+    descent_slope: float = 0.0
+    """Per metre: inside the collision region (cost at or above ``collision_cost``,
+    unobserved space included) train on ``collision_cost + descent_slope x`` the depth into
+    it instead of the map's cost, which is flat on unobserved cells such as the inside of a
+    box and so gives a path through it no gradient out (0 = the map's cost as it is)."""
     fear_horizon_m: float = 2.0
     """The fear label looks at this much of the path's length."""
     max_depth_m: float = 10.0
@@ -112,7 +117,8 @@ class TrainConfig:
 
         checks = [
             *finite("lr", "max_depth_m", "fear_horizon_m", strict=True),
-            *finite("weight_decay", "alpha", "delta", "gamma", "epsilon", "lr_min_ratio"),
+            *finite("weight_decay", "descent_slope", "alpha", "delta", "gamma", "epsilon",
+                    "lr_min_ratio"),
             (self.collision_cost is None or finite("collision_cost", strict=True)[0][0],
              f"collision_cost must be a positive number, got {self.collision_cost!r}"),
             (self.seed >= 0, f"seed must be >= 0, got {self.seed}"),

@@ -10,10 +10,20 @@ from ipmap.costmap import CostMap
 
 
 class CostField:
-    """The cost layer of one map as a tensor, sampled like ``CostMap.sample``."""
+    """The cost layer of one map as a tensor, sampled like ``CostMap.sample``.
 
-    def __init__(self, cm: CostMap, device, mode: str = "bilinear"):
+    With ``descent_slope`` > 0 the cells costing ``collision_cost`` or more (inside the
+    inflated obstacles, and unobserved space, e.g. the inside of a solid box) cost instead
+    ``collision_cost + descent_slope * depth``, their depth (metres) into that region: a
+    map's cost is flat on unobserved cells and peaks at the observed surfaces, so a path
+    through the middle of a box gets no gradient at all and one near its wall is pulled
+    inwards; rising with the depth, the cost pushes every point out the shortest way."""
+
+    def __init__(self, cm: CostMap, device, mode: str = "bilinear", descent_slope: float = 0.0,
+                 collision_cost: float = 1.0):
         cost = np.asarray(cm.layer("cost"), dtype=np.float32)
+        if descent_slope > 0:
+            cost = descent_cost(cost, cm.grid.resolution_m, descent_slope, collision_cost)
         self.nx, self.ny = cost.shape
         self.tensor = torch.as_tensor(cost, device=device)[None, None]  # (1, 1, nx, ny)
         self.origin = torch.as_tensor(cm.grid.origin_xy, dtype=torch.float32, device=device)
@@ -34,6 +44,20 @@ class CostField:
         return v.view(shape)
 
 
+def descent_cost(cost: np.ndarray, res_m: float, slope: float, collision_cost: float
+                 ) -> np.ndarray:
+    """``cost`` with the cells at or above ``collision_cost`` replaced by ``collision_cost``
+    plus ``slope`` times their distance to the nearest cell below it (half a cell counts for
+    the boundary cells, so that the cost rises on entering the region)."""
+    from scipy import ndimage
+
+    bad = cost >= collision_cost
+    if not bad.any() or bad.all():
+        return cost
+    depth = ndimage.distance_transform_edt(bad) * res_m - 0.5 * res_m
+    return np.where(bad, collision_cost + slope * depth, cost).astype(np.float32)
+
+
 def to_world(T_world_base: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     """Points (B, T, 3) in each sample's planning frame -> world (B, T, 3)."""
     R = T_world_base[:, :3, :3]
@@ -41,4 +65,4 @@ def to_world(T_world_base: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
     return torch.einsum("bij,btj->bti", R, points) + t[:, None, :]
 
 
-__all__ = ["CostField", "to_world"]
+__all__ = ["CostField", "descent_cost", "to_world"]

@@ -387,8 +387,8 @@ def train(dataset_dir: Path, run_dir: Path, cfg: TrainConfig | None = None,
         raise DataError(f"{dataset_dir}: the training split is empty")
     if cfg.collision_cost is None:
         cfg = replace(cfg, collision_cost=default_collision_cost(train_ds))
-    fields = [CostField(train_ds.reader.cost_map(k), device, cfg.sampling)
-              for k in range(len(train_ds.reader.envs))]
+    fields = [CostField(train_ds.reader.cost_map(k), device, cfg.sampling, cfg.descent_slope,
+                        cfg.collision_cost) for k in range(len(train_ds.reader.envs))]
     planner = Planner(cfg, device, fields)
     opt = torch.optim.AdamW(planner.net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights = None
