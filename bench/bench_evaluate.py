@@ -1,16 +1,22 @@
 """Closed-loop evaluation of a planner trained for a fixed CPU budget, in unseen worlds.
 
-1. Build the synthetic training dataset of ``bench_train.py`` (garages with seeds 0..envs-1).
+1. Build a synthetic training dataset: garages with seeds 0..envs-1 (``bench_train.py``'s
+   generator), the robot driving a tour of shortest paths between random waypoints that
+   weaves among the obstacles (``--train-paths tour``; ``loop``: the elliptic loop they are
+   kept 1.3 m clear of), goals sampled on the map 2-8 m ahead.
 2. Train a planner for ``--budget-cpu-s`` seconds of *process CPU time* (not wall time: the
    machine may be shared). The trainer's clock is switched to ``time.process_time`` and the
    data is loaded in the training process (``workers=0``), so the budget counts all the work
-   of training, loading and validation, and nothing of other processes.
+   of training, loading and validation, and nothing of other processes. The loss samples
+   the descent cost inside obstacles (``--descent-slope``, :func:`ipmap.train.cost.descent_cost`).
 3. Evaluate closed-loop (``ipmap.train.evaluate``) in unseen garages: other seeds, and a
    denser layout with more boxes and pillars, the planner against the straight line to the
    goal and the oracle that follows the shortest path on the true map, on episodes sampled
-   3-15 m apart; the totals are also split by whether the straight line is blocked.
+   3-15 m apart; the totals are also split by whether an obstacle lies between start and
+   goal (the straight line, robot radius included, hits it: there it fails by definition).
 
-    python bench/bench_evaluate.py [--budget-cpu-s 600] [--envs 4] [--episodes 25]
+    python bench/bench_evaluate.py [--budget-cpu-s 600] [--envs 6] [--frames 400]
+        [--train-paths tour|loop] [--descent-slope 20] [--width 16] [--episodes 25]
         [--workdir /tmp/ipmap-bench-eval] [--stage all|train|eval] [--threads 1]
 """
 
@@ -59,7 +65,7 @@ def train_cpu_budget(ds: Path, run: Path, budget_s: float, width: int, threads: 
     loop.time = _ProcessClock
     try:
         cpu0, wall0 = time.process_time(), time.perf_counter()
-        summary = loop.train(ds, run, cfg, log=print)
+        summary = loop.train(ds, run, cfg, log=print, overwrite=True)  # the bench's own run
         cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     finally:
         loop.time = real_time
@@ -150,7 +156,7 @@ def main() -> None:
                     help="Training budget in process CPU seconds.")
     ap.add_argument("--frames", type=int, default=400, help="Frames per training garage.")
     ap.add_argument("--envs", type=int, default=6, help="Training garages (seeds 0..N-1).")
-    ap.add_argument("--width", type=int, default=32, help="Encoder width.")
+    ap.add_argument("--width", type=int, default=16, help="Encoder width.")
     ap.add_argument("--train-clearance", type=float, default=1.3,
                     help="Training garages keep their obstacles this far off the driven "
                          "loop (1.3 m: bench_train.py's garages).")
@@ -171,10 +177,13 @@ def main() -> None:
     if args.stage in ("all", "train"):
         from bench_train import make_dataset
 
-        ds = args.workdir / "ds"
+        # One folder per dataset setting: a rerun reuses only a dataset made the same way.
+        data = args.workdir / (f"data-{args.train_paths}-{args.envs}x{args.frames}"
+                               f"-c{args.train_clearance:g}")
+        ds = data / "ds"
         if not (ds / "manifest.json").exists():
             t0 = time.perf_counter()
-            ds = make_dataset(args.workdir, args.frames, args.envs, args.train_clearance,
+            ds = make_dataset(data, args.frames, args.envs, args.train_clearance,
                               args.train_paths)
             print(f"dataset: {time.perf_counter() - t0:.0f} s wall")
         train_cpu_budget(ds, run, args.budget_cpu_s, args.width, args.threads,
