@@ -347,6 +347,11 @@ class TrainConfig(ConfigBase):
     collision_cost: float | None = None
     """Cost above which a path point counts as a collision (default: 1.0 for esdf maps, where
     cost 1 is the robot radius; 0.5 for iplanner maps, iPlanner's own threshold)."""
+    descent_slope: float = 0.0
+    """Per metre: inside the collision region (cost at or above ``collision_cost``,
+    unobserved space included) train on ``collision_cost + descent_slope x`` the depth into
+    it instead of the map's cost, which is flat on unobserved cells such as the inside of a
+    box and so gives a path through it no gradient out (0 = the map's cost as it is)."""
     fear_horizon_m: float = 2.0
     """The fear label looks at this much of the path's length."""
     max_depth_m: float = 10.0
@@ -660,6 +665,7 @@ RANGES: dict[str, dict[str, tuple]] = {
         "encoder_width": (lambda v: _int(v) and v >= 4, "an integer >= 4"),
         "alpha": NON_NEGATIVE, "delta": NON_NEGATIVE, "gamma": NON_NEGATIVE,
         "epsilon": NON_NEGATIVE, "collision_cost": optional(POSITIVE),
+        "descent_slope": NON_NEGATIVE,
         "fear_horizon_m": POSITIVE, "max_depth_m": POSITIVE, "preview_samples": COUNT,
     },
 }
