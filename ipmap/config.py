@@ -381,6 +381,84 @@ class TrainConfig(ConfigBase):
         return problems
 
 
+@dataclass
+class WorldConfig(ConfigBase):
+    """How a world for closed-loop evaluation is read: its free-space grid and obstacles."""
+
+    _origin = "world"
+
+    resolution_m: float = 0.05
+    """Cell size of the free-space grid."""
+    obstacle_height_m: float = 0.2
+    """Geometry higher than this above the floor is an obstacle ..."""
+    robot_height_m: float = 0.7
+    """... up to this height (overhangs above it are driven under)."""
+    floor_z_m: float | None = None
+    """Floor height (meshes and box lists; estimated when None)."""
+    margin_m: float = 0.5
+    """The grid extends this far beyond the floor (to see a robot leave it)."""
+
+    def _cross_checks(self) -> list[str]:
+        if not self.obstacle_height_m < self.robot_height_m:
+            return [f"{setting('obstacle_height_m')} must be below {setting('robot_height_m')}, "
+                    f"got {self.obstacle_height_m} and {self.robot_height_m}"]
+        return []
+
+
+@dataclass
+class EvalConfig(ConfigBase):
+    """How ``ipmap evaluate`` runs its closed-loop episodes."""
+
+    _origin = "evaluate"
+
+    episodes: int = 20
+    """Episodes (start and goal pairs) per planner."""
+    seed: int = 0
+    """Seed of the episodes' starts and goals, and of the depth noise."""
+    replan_distance_m: float = 0.5
+    """The base moves this far along each predicted path before planning again."""
+    goal_tolerance_m: float = 0.5
+    """Success within this distance of the goal."""
+    max_steps: int = 100
+    """Planning steps before an episode times out."""
+    distance_m: tuple[float, float] = (3.0, 15.0)
+    """Straight-line distance between start and goal."""
+    require_obstacle: bool = False
+    """Only episodes whose straight line to the goal hits an obstacle."""
+    robot_radius_m: float | None = None
+    """Collision radius (default: the run's training maps', else 0.3)."""
+    obstacle_height_m: float | None = None
+    """Obstacles start this high above the floor (default: the training maps', else 0.2)."""
+    robot_height_m: float | None = None
+    """Obstacles end this high above the floor (default: the training maps', else 0.7)."""
+    resolution_m: float = 0.05
+    """Cell size of the world's free-space grid."""
+    floor_z_m: float | None = None
+    """Floor height of a mesh or box world (default: estimated from the geometry)."""
+    plan_margin_m: float = 0.05
+    """The oracle's shortest paths keep this much clearance beyond the robot radius."""
+    goal_horizon_m: float = 8.0
+    """The goal is given to the network at most this far away, along its direction (the
+    benchmark trains on goals up to 8 m); 0 = the true goal."""
+    depth_noise: float = 0.0
+    """Gaussian depth noise, standard deviation as a fraction of the depth."""
+    dropout: float = 0.0
+    """Fraction of depth pixels dropped (no return)."""
+    base_height_m: float | None = None
+    """Base frame height above the floor (default: from the run's dataset)."""
+    checkpoint: Literal["best", "last"] = "best"
+    """The run's checkpoint to evaluate."""
+    figures: int = 3
+    """Episodes drawn in detail (depth, predicted path, map)."""
+
+    def _cross_checks(self) -> list[str]:
+        lo, hi = self.distance_m
+        if not lo <= hi:
+            return [f"{setting('distance_m')} must be (min, max) with min <= max, got "
+                    f"{short_repr(self.distance_m)}"]
+        return []
+
+
 def to_dict(cfg: Any) -> dict:
     """A dataclass config as a JSON-friendly dict (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
@@ -668,6 +746,21 @@ RANGES: dict[str, dict[str, tuple]] = {
         "descent_slope": NON_NEGATIVE,
         "fear_horizon_m": POSITIVE, "max_depth_m": POSITIVE, "preview_samples": COUNT,
     },
+    "WorldConfig": {
+        "resolution_m": MAP_RESOLUTION, "obstacle_height_m": NON_NEGATIVE,
+        "robot_height_m": POSITIVE, "floor_z_m": optional(FINITE), "margin_m": NON_NEGATIVE,
+    },
+    "EvalConfig": {
+        "episodes": AT_LEAST_1, "seed": COUNT, "replan_distance_m": POSITIVE,
+        "goal_tolerance_m": POSITIVE, "max_steps": AT_LEAST_1,
+        "distance_m": numbers(2, POSITIVE), "robot_radius_m": optional(POSITIVE),
+        "obstacle_height_m": optional(NON_NEGATIVE), "robot_height_m": optional(POSITIVE),
+        "resolution_m": MAP_RESOLUTION, "floor_z_m": optional(FINITE),
+        "plan_margin_m": NON_NEGATIVE, "goal_horizon_m": NON_NEGATIVE,
+        "depth_noise": NON_NEGATIVE,
+        "dropout": (lambda v: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
+        "base_height_m": optional(FINITE), "figures": COUNT,
+    },
 }
 
 
@@ -733,6 +826,6 @@ def check_ranges(cfg: Any, origin: str = "config") -> None:
             raise ConfigError(f"{origin}: {f.name} {wrong}")
 
 
-__all__ = ["RANGES", "ConfigBase", "CostConfig", "ExportConfig", "FusionConfig", "MapConfig",
-           "SourceConfig", "TerrainConfig", "TrainConfig", "apply_overrides", "check_ranges",
-           "choices", "expanded_size", "load_config_file", "problem", "rule", "to_dict"]
+__all__ = ["RANGES", "ConfigBase", "CostConfig", "EvalConfig", "ExportConfig", "FusionConfig",
+           "MapConfig", "SourceConfig", "TerrainConfig", "TrainConfig", "WorldConfig",
+           "apply_overrides", "check_ranges", "choices", "expanded_size", "load_config_file", "problem", "rule", "to_dict"]

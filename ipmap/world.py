@@ -27,31 +27,11 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
+from ipmap.config import WorldConfig
 from ipmap.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D
 from ipmap.errors import ConfigError, DataError, FormatError, InputError
 
 MESH_SUFFIXES = (".ply", ".obj")
-
-
-@dataclass
-class WorldConfig:
-    resolution_m: float = 0.05
-    """Cell size of the free-space grid."""
-    obstacle_height_m: float = 0.2
-    """Geometry higher than this above the floor is an obstacle ..."""
-    robot_height_m: float = 0.7
-    """... up to this height (overhangs above it are driven under)."""
-    floor_z_m: float | None = None
-    """Floor height (meshes and box lists; estimated when None)."""
-    margin_m: float = 0.5
-    """The grid extends this far beyond the floor (to see a robot leave it)."""
-
-    def validate(self) -> None:
-        if not self.resolution_m > 0:
-            raise ConfigError(f"world resolution must be > 0, got {self.resolution_m}")
-        if not 0 <= self.obstacle_height_m < self.robot_height_m:
-            raise ConfigError("need 0 <= obstacle height < robot height, got "
-                              f"{self.obstacle_height_m} and {self.robot_height_m}")
 
 
 @dataclass

@@ -26,6 +26,7 @@ from numpy.typing import ArrayLike
 
 from ipmap import __version__
 from ipmap.camera import Camera
+from ipmap.config import EvalConfig
 from ipmap.errors import ConfigError, InputError
 from ipmap.iplanner_io import AtomicFolder, write_text_atomic
 from ipmap.world import (
@@ -45,66 +46,6 @@ KIND = "ipmap-evaluate"
 COLOURS = {"planner": (230, 100, 0), "straight": (0, 140, 255), "oracle": (0, 170, 0)}
 SHORTEST_COLOUR = (150, 150, 150)
 DRAW_ORDER = ("oracle", "straight", "planner")
-
-
-@dataclass
-class EvalConfig:
-    episodes: int = 20
-    seed: int = 0
-    replan_distance_m: float = 0.5
-    """The base moves this far along each predicted path before planning again."""
-    goal_tolerance_m: float = 0.5
-    max_steps: int = 100
-    """Planning steps before an episode times out."""
-    distance_m: tuple[float, float] = (3.0, 15.0)
-    """Straight-line distance between start and goal."""
-    require_obstacle: bool = False
-    """Only episodes whose straight line to the goal hits an obstacle."""
-    robot_radius_m: float | None = None
-    """Collision radius (default: the run's training maps', else 0.3)."""
-    obstacle_height_m: float | None = None
-    """Geometry above the floor higher than this ... (default: the training maps', else 0.2)"""
-    robot_height_m: float | None = None
-    """... and lower than this is an obstacle (default: the training maps', else 0.7)."""
-    resolution_m: float = 0.05
-    """Cell size of the world's free-space grid."""
-    floor_z_m: float | None = None
-    """Floor height of a mesh or box world (estimated when None)."""
-    plan_margin_m: float = 0.05
-    """The oracle's shortest paths keep this much clearance beyond the robot radius."""
-    goal_horizon_m: float = 8.0
-    """The goal is given to the network at most this far away, along its direction (the
-    benchmark trains on goals up to 8 m); 0 = the true goal."""
-    depth_noise: float = 0.0
-    """Gaussian depth noise, standard deviation as a fraction of the depth."""
-    dropout: float = 0.0
-    """Fraction of depth pixels dropped (no return)."""
-    base_height_m: float | None = None
-    """Base frame height above the floor (default: from the run's dataset)."""
-    checkpoint: str = "best"
-    figures: int = 3
-    """Episodes drawn in detail (depth, predicted path, map)."""
-
-    def validate(self) -> None:
-        checks = [
-            (self.episodes >= 1, "episodes must be >= 1"),
-            (self.replan_distance_m > 0, "replan distance must be > 0"),
-            (self.goal_tolerance_m > 0, "goal tolerance must be > 0"),
-            (self.max_steps >= 1, "max steps must be >= 1"),
-            (0 < self.distance_m[0] <= self.distance_m[1],
-             f"goal distances must be 0 < min <= max, got {self.distance_m}"),
-            (self.robot_radius_m is None or self.robot_radius_m > 0,
-             "robot radius must be > 0"),
-            (self.plan_margin_m >= 0, "plan margin must be >= 0"),
-            (self.goal_horizon_m >= 0, "goal horizon must be >= 0"),
-            (self.depth_noise >= 0, "depth noise must be >= 0"),
-            (0 <= self.dropout < 1, "dropout must be in [0, 1)"),
-            (self.checkpoint in ("best", "last"), "checkpoint: best or last"),
-            (self.figures >= 0, "figures must be >= 0"),
-        ]
-        for ok, msg in checks:
-            if not ok:
-                raise ConfigError(msg)
 
 
 # the run ---------------------------------------------------------------------------------
