@@ -49,7 +49,7 @@ def bag_fps(path: Path, repeat: int = 1) -> tuple[float, float, int]:
 
 
 def write_large(work: Path, frames: int) -> dict[str, Path]:
-    from tests.bagtools import BagWriter
+    from tests.support.bags import BagWriter
 
     truth = json.loads((DATA / "bags_3dmatch" / "truth.json").read_text())
     src = DATA / "bags_3dmatch" / truth["source_dir"]
@@ -70,8 +70,9 @@ def write_large(work: Path, frames: int) -> dict[str, Path]:
                     T2 = T.copy()
                     T2[0, 3] += 0.025 * k
                     w.tf(s + k * 50_000_000, [("odom", "base_link", T2)])
-                w.camera_info("/camera_info", s, 640, 480, K[0, 0], K[1, 1], K[0, 2], K[1, 2],
-                              "cam")
+                w.camera_info(
+                    "/camera_info", s, 640, 480, K[0, 0], K[1, 1], K[0, 2], K[1, 2], "cam"
+                )
                 d = pngs[i % len(pngs)].copy()
                 d[d == 65535] = 0
                 if depth == "16UC1":
@@ -117,8 +118,10 @@ def main() -> None:
 
     paths = write_large(args.workdir, args.frames)
     ref = png_fps(sorted(paths["pngs"].glob("*.png")))
-    print(f"written recordings ({args.frames} frames 640x480, TF 20 Hz); "
-          f"PNG decode {ref:.0f} frames/s")
+    print(
+        f"written recordings ({args.frames} frames 640x480, TF 20 Hz); "
+        f"PNG decode {ref:.0f} frames/s"
+    )
     print(f"  {'recording':<22} {'frames/s':>9} {'open s':>8} {'vs PNG':>7}")
     for kind in ("ros1", "mcap", "sqlite3"):
         fps, t_open, n = bag_fps(paths[kind])

@@ -27,8 +27,14 @@ def naive_pipeline(pts: np.ndarray, res: float) -> float:
     t0 = time.perf_counter()
     lo, hi = pts[:, :2].min(0) - 1, pts[:, :2].max(0) + 1
     nx, ny = np.ceil((hi - lo) / res).astype(int)
-    low, _, _, _ = stats.binned_statistic_2d(pts[:, 0], pts[:, 1], pts[:, 2], "min",
-                                             bins=[nx, ny], range=[[lo[0], hi[0]], [lo[1], hi[1]]])
+    low, _, _, _ = stats.binned_statistic_2d(
+        pts[:, 0],
+        pts[:, 1],
+        pts[:, 2],
+        "min",
+        bins=[nx, ny],
+        range=[[lo[0], hi[0]], [lo[1], hi[1]]],
+    )
     filled = np.where(np.isfinite(low), low, np.inf)
     local_min = ndimage.generic_filter(filled, np.min, size=9, mode="nearest")
     ground = np.where(np.isfinite(low) & (low - local_min < 0.4), low, np.nan)
@@ -46,7 +52,7 @@ def naive_pipeline(pts: np.ndarray, res: float) -> float:
 
 _TIME_BUILD = """
 import sys, time, numpy as np
-from ipmap.mapping import MapConfig, build_cost_map
+from ipmap.maps.build import MapConfig, build_cost_map
 pts = np.load(sys.argv[1])
 cfg = MapConfig()
 cfg.cost.model = sys.argv[2]
@@ -69,8 +75,13 @@ def time_build(pythonpath: Path, cloud: Path, model: str) -> tuple[float, float]
     import sys
 
     env = {**os.environ, "PYTHONPATH": str(pythonpath)}
-    out = subprocess.run([sys.executable, "-c", _TIME_BUILD, str(cloud), model], env=env,
-                         check=True, capture_output=True, text=True).stdout
+    out = subprocess.run(
+        [sys.executable, "-c", _TIME_BUILD, str(cloud), model],
+        env=env,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
     first, second = out.strip().splitlines()[-1].split()
     return float(first), float(second)
 
@@ -93,11 +104,11 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
     from ipmap.config import FusionConfig
-    from ipmap.esdf import esdf_3d
-    from ipmap.fusion import fuse
-    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.fusion.voxels import fuse
+    from ipmap.maps.build import MapConfig, build_cost_map
+    from ipmap.maps.esdf import esdf_3d
+    from ipmap.sim.synth import write_demo_scene
     from ipmap.sources import open_source
-    from ipmap.synth import write_demo_scene
 
     folder = args.workdir / f"garage_{args.frames}"
     if not (folder / "depth" / f"{args.frames - 1}.png").is_file():
@@ -118,15 +129,19 @@ def main() -> None:
         _, summary = build_cost_map(big, cfg)
         total = time.perf_counter() - t
         st = summary["stage_seconds"]
-        print(f"  {model:8s} map {summary['grid_cells']} cells: total {total:.3f} s "
-              f"({', '.join(f'{k} {v:.3f}' for k, v in st.items())})")
+        print(
+            f"  {model:8s} map {summary['grid_cells']} cells: total {total:.3f} s "
+            f"({', '.join(f'{k} {v:.3f}' for k, v in st.items())})"
+        )
     t_naive = naive_pipeline(big, 0.05)
     cfg = MapConfig()
     t = time.perf_counter()
     build_cost_map(big, cfg)
     t_ours = time.perf_counter() - t
-    print(f"  naive scipy-only terrain + ESDF: {t_naive:.3f} s; ipmap esdf pipeline "
-          f"{t_ours:.3f} s; ratio naive / ipmap = {t_naive / t_ours:.1f}")
+    print(
+        f"  naive scipy-only terrain + ESDF: {t_naive:.3f} s; ipmap esdf pipeline "
+        f"{t_ours:.3f} s; ratio naive / ipmap = {t_naive / t_ours:.1f}"
+    )
     if args.baseline is not None:
         root = Path(__file__).resolve().parents[1]
         cloud = args.workdir / f"tiled_{args.frames}.npy"
@@ -138,10 +153,12 @@ def main() -> None:
                 ours.append(time_build(root, cloud, model))
             for k, what in ((0, "first map in a fresh process"), (1, "second map")):
                 o, b = min(v[k] for v in ours), min(v[k] for v in base)
-                print(f"  {model} map build, {what}, best of {args.repeats}: this checkout "
-                      f"{o:.3f} s, baseline {b:.3f} s, ratio {o / b:.2f} (all: "
-                      f"{', '.join(f'{v[k]:.2f}' for v in ours)} / "
-                      f"{', '.join(f'{v[k]:.2f}' for v in base)})")
+                print(
+                    f"  {model} map build, {what}, best of {args.repeats}: this checkout "
+                    f"{o:.3f} s, baseline {b:.3f} s, ratio {o / b:.2f} (all: "
+                    f"{', '.join(f'{v[k]:.2f}' for v in ours)} / "
+                    f"{', '.join(f'{v[k]:.2f}' for v in base)})"
+                )
     # 3-D ESDF of a 20 x 20 x 4 m volume at 0.05 m, to the fused points' surface
     lo = np.array([-10.0, -10.0, -0.5])
     hi = lo + [20.0, 20.0, 4.0]
@@ -156,9 +173,11 @@ def main() -> None:
     t = time.perf_counter()
     scipy_esdf_3d(occ, 0.05)
     t_scipy = time.perf_counter() - t
-    print(f"3-D ESDF {sdf.shape[0]}x{sdf.shape[1]}x{sdf.shape[2]} "
-          f"({sdf.size / 1e6:.1f} M voxels): {t_ours:.2f} s "
-          f"(previous: two scipy EDTs {t_scipy:.2f} s)")
+    print(
+        f"3-D ESDF {sdf.shape[0]}x{sdf.shape[1]}x{sdf.shape[2]} "
+        f"({sdf.size / 1e6:.1f} M voxels): {t_ours:.2f} s "
+        f"(previous: two scipy EDTs {t_scipy:.2f} s)"
+    )
 
 
 if __name__ == "__main__":

@@ -54,11 +54,11 @@ def parallel(fn, arg: str, items: list[int], workers: int) -> float:
 
 def main() -> None:
     from ipmap.config import ExportConfig
-    from ipmap.cost_models import CostConfig
     from ipmap.dataset import DatasetReader, export_dataset
-    from ipmap.mapping import MapConfig
+    from ipmap.maps.build import MapConfig
+    from ipmap.maps.cost_models import CostConfig
     from ipmap.pipeline import build_map
-    from ipmap.synth import write_demo_scene
+    from ipmap.sim.synth import write_demo_scene
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=300)
@@ -71,13 +71,16 @@ def main() -> None:
     rng = np.random.default_rng(0)
 
     print(f"synthetic scene, {args.frames} frames 640x360, {args.reads} random reads")
-    print(f"  {'store':<12} {'export f/s':>10} {'MB':>7} {'read 1p /s':>11} {'read 2p /s':>11}"
-          f" {'vs PNG 1p':>9} {'vs PNG 2p':>9}")
+    print(
+        f"  {'store':<12} {'export f/s':>10} {'MB':>7} {'read 1p /s':>11} {'read 2p /s':>11}"
+        f" {'vs PNG 1p':>9} {'vs PNG 2p':>9}"
+    )
     for comp in ("zstd", "lz4", "lzf", "gzip", "none"):
         ds = args.workdir / f"ds_{comp}"
         t0 = time.perf_counter()
-        s = export_dataset(scene, args.workdir / "map", ds,
-                           cfg=ExportConfig(compression=comp, val_fraction=0.0))
+        s = export_dataset(
+            scene, args.workdir / "map", ds, cfg=ExportConfig(compression=comp, val_fraction=0.0)
+        )
         export_fps = args.frames / (time.perf_counter() - t0)
         n = len(DatasetReader(ds, split=None))
         idx = rng.integers(0, n, args.reads).tolist()
@@ -87,10 +90,13 @@ def main() -> None:
         png2 = parallel(read_pngs, str(scene), frames, 2)
         ds1 = read_samples(str(ds), idx)
         ds2 = parallel(read_samples, str(ds), idx, 2)
-        print(f"  {comp:<12} {export_fps:10.0f} {s['megabytes']:7.1f} {args.reads / ds1:11.0f}"
-              f" {args.reads / ds2:11.0f} {png1 / ds1:9.2f} {png2 / ds2:9.2f}")
-    print(f"  {'PNG folder':<12} {'':>10} {'':>7} {args.reads / png1:11.0f} "
-          f"{args.reads / png2:11.0f}")
+        print(
+            f"  {comp:<12} {export_fps:10.0f} {s['megabytes']:7.1f} {args.reads / ds1:11.0f}"
+            f" {args.reads / ds2:11.0f} {png1 / ds1:9.2f} {png2 / ds2:9.2f}"
+        )
+    print(
+        f"  {'PNG folder':<12} {'':>10} {'':>7} {args.reads / png1:11.0f} {args.reads / png2:11.0f}"
+    )
 
 
 if __name__ == "__main__":

@@ -44,8 +44,9 @@ def decode_only(folder: Path, n: int, reuse_buffer: bool = False) -> tuple[float
     """(wall, CPU) seconds to decode the first n PNGs with OpenCV. ``reuse_buffer``: into
     one preallocated image (OpenCV >= 4.10), the fastest plain decode; a fresh image per call
     costs page faults that the allocator only sometimes avoids."""
-    dst = cv2.imread(str(folder / "depth" / "0.png"), cv2.IMREAD_UNCHANGED) \
-        if reuse_buffer else None
+    dst = (
+        cv2.imread(str(folder / "depth" / "0.png"), cv2.IMREAD_UNCHANGED) if reuse_buffer else None
+    )
     c0, t0 = cpu_seconds(), time.perf_counter()
     for i in range(n):
         path = str(folder / "depth" / f"{i}.png")
@@ -63,7 +64,7 @@ def fuse_child(folder: str, n: int, laps: int = 1, workers: int = 2) -> None:
     import numpy as np
 
     from ipmap.config import FusionConfig, SourceConfig
-    from ipmap.fusion import fuse
+    from ipmap.fusion.voxels import fuse
     from ipmap.sources import open_source
 
     seq = open_source(folder, SourceConfig(max_frames=n))
@@ -72,25 +73,43 @@ def fuse_child(folder: str, n: int, laps: int = 1, workers: int = 2) -> None:
     t_first = time.perf_counter() - t_first
     if laps > 1:
         seq = dataclasses.replace(
-            seq, timestamps_s=np.tile(seq.timestamps_s, laps),
+            seq,
+            timestamps_s=np.tile(seq.timestamps_s, laps),
             T_world_cam=np.tile(seq.T_world_cam, (laps, 1, 1)),
-            source_indices=np.tile(seq.source_indices, laps), T_world_base=None)
+            source_indices=np.tile(seq.source_indices, laps),
+            T_world_base=None,
+        )
     n *= laps
     c0, t0 = cpu_seconds(), time.perf_counter()
     res = fuse(seq, FusionConfig(), workers=workers)
     dt, dc = time.perf_counter() - t0, cpu_seconds() - c0
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps({"frames": n, "seconds": dt, "cpu_seconds": dc, "peak_rss_mb": peak_mb,
-                      "first_call_s": t_first,
-                      "voxels": len(res.points), "points": res.points_integrated,
-                      "table_mb": res.peak_table_bytes / 1e6}))
+    print(
+        json.dumps(
+            {
+                "frames": n,
+                "seconds": dt,
+                "cpu_seconds": dc,
+                "peak_rss_mb": peak_mb,
+                "first_call_s": t_first,
+                "voxels": len(res.points),
+                "points": res.points_integrated,
+                "table_mb": res.peak_table_bytes / 1e6,
+            }
+        )
+    )
 
 
-def run_child(folder: Path, n: int, laps: int = 1, workers: int = 2,
-              env: dict | None = None) -> dict:
-    out = subprocess.run([sys.executable, __file__, "--child", str(folder), str(n), str(laps),
-                          str(workers)], check=True, capture_output=True, text=True,
-                         env=env).stdout
+def run_child(
+    folder: Path, n: int, laps: int = 1, workers: int = 2, env: dict | None = None
+) -> dict:
+    out = subprocess.run(
+        [sys.executable, __file__, "--child", str(folder), str(n), str(laps), str(workers)],
+        check=True,
+        capture_output=True,
+        text=True,
+        env=env,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -98,9 +117,24 @@ def cli_fuse(folder: Path, n: int, out: Path, tree: Path = ROOT) -> float:
     """Wall seconds of ``ipmap fuse`` from the command line (start-up included), with ipmap
     imported from ``tree``."""
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "cli.main", "fuse", str(folder), "-o", str(out),
-                    "--max-frames", str(n), "--overwrite"], check=True, capture_output=True,
-                   cwd=tree, env={**os.environ, "PYTHONPATH": str(tree)})
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cli.main",
+            "fuse",
+            str(folder),
+            "-o",
+            str(out),
+            "--max-frames",
+            str(n),
+            "--overwrite",
+        ],
+        check=True,
+        capture_output=True,
+        cwd=tree,
+        env={**os.environ, "PYTHONPATH": str(tree)},
+    )
     return time.perf_counter() - t0
 
 
@@ -109,15 +143,18 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1000)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
-    ap.add_argument("--baseline", type=Path,
-                    help="another ipmap checkout: its `ipmap fuse` runs alternately with this "
-                         "one's, for a comparison within one run on a busy machine")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        help="another ipmap checkout: its `ipmap fuse` runs alternately with this "
+        "one's, for a comparison within one run on a busy machine",
+    )
     ap.add_argument("--child", nargs=4)
     args = ap.parse_args()
     if args.child:
         fuse_child(args.child[0], int(args.child[1]), int(args.child[2]), int(args.child[3]))
         return
-    from ipmap.synth import write_demo_scene
+    from ipmap.sim.synth import write_demo_scene
 
     folder = args.workdir / f"garage_{args.frames}"
     if not (folder / "depth" / f"{args.frames - 1}.png").is_file():
@@ -137,15 +174,27 @@ def main() -> None:
         t_cli = cli_fuse(folder, n, cli_out)
         if args.baseline and t_base is None:
             t_base = cli_fuse(folder, n, cli_out, args.baseline.resolve())
-        rows.append({"decode": t_decode, "decode_cpu": c_decode, "fuse": full["seconds"],
-                     "fuse_cpu": full["cpu_seconds"], "one": one["seconds"],
-                     "one_cpu": one["cpu_seconds"], "cli": t_cli, "cli_base": t_base})
+        rows.append(
+            {
+                "decode": t_decode,
+                "decode_cpu": c_decode,
+                "fuse": full["seconds"],
+                "fuse_cpu": full["cpu_seconds"],
+                "one": one["seconds"],
+                "one_cpu": one["cpu_seconds"],
+                "cli": t_cli,
+                "cli_base": t_base,
+            }
+        )
         r = rows[-1]
-        print(f"run {rep + 1}: decode {t_decode:.2f} s, fuse {r['fuse']:.2f} s "
-              f"(ratio {r['fuse'] / t_decode:.2f}), 1 thread {r['one']:.2f} s "
-              f"({r['one'] / t_decode:.2f}), ipmap fuse CLI {t_cli:.2f} s "
-              f"({t_cli / t_decode:.2f}); CPU s: decode {c_decode:.2f}, fuse "
-              f"{r['fuse_cpu']:.2f}, 1 thread {r['one_cpu']:.2f}", flush=True)
+        print(
+            f"run {rep + 1}: decode {t_decode:.2f} s, fuse {r['fuse']:.2f} s "
+            f"(ratio {r['fuse'] / t_decode:.2f}), 1 thread {r['one']:.2f} s "
+            f"({r['one'] / t_decode:.2f}), ipmap fuse CLI {t_cli:.2f} s "
+            f"({t_cli / t_decode:.2f}); CPU s: decode {c_decode:.2f}, fuse "
+            f"{r['fuse_cpu']:.2f}, 1 thread {r['one_cpu']:.2f}",
+            flush=True,
+        )
     (args.workdir / "bench_fusion_cli.ply").unlink(missing_ok=True)
     quarter = run_child(folder, n // 4)
     laps = run_child(folder, n // 4, laps=4)
@@ -160,26 +209,38 @@ def main() -> None:
         text = f"{statistics.median(vals):.2f}"
         return text + (f" (range {min(vals):.2f}-{max(vals):.2f})" if len(vals) > 1 else "")
 
-    print(f"\n{n} frames, {full['points'] / 1e6:.0f} M points -> {full['voxels'] / 1e6:.2f} M "
-          f"voxels; medians over {len(rows)} run(s)")
+    print(
+        f"\n{n} frames, {full['points'] / 1e6:.0f} M points -> {full['voxels'] / 1e6:.2f} M "
+        f"voxels; medians over {len(rows)} run(s)"
+    )
     print(f"decode PNGs only (OpenCV, 1 thread): {med('decode', None)} s")
     print(f"fuse (2 decode threads + the integration pass) / decode: {med('fuse')}")
     print(f"fuse in 1 thread (decode, integrate in turn) / decode: {med('one')}")
     print(f"ipmap fuse from the command line (start-up, imports, PLY) / decode: {med('cli')}")
     if args.baseline:
-        print(f"  baseline {args.baseline}: / decode {med('cli_base')}; this / baseline "
-              f"{med('cli', 'cli_base')}")
-    print(f"CPU time: fuse / decode {med('fuse_cpu', 'decode_cpu')}, 1 thread / decode "
-          f"{med('one_cpu', 'decode_cpu')}")
-    print(f"  stricter: decoding into one reused image takes {t_reuse:.2f} s; fuse / that: "
-          f"{rows[-1]['fuse'] / t_reuse:.2f}")
-    print(f"numba first call (load or compile the kernels): cold cache {cold:.2f} s, "
-          f"warm cache {warm:.2f} s")
-    print(f"peak RSS: {quarter['frames']} frames {quarter['peak_rss_mb']:.0f} MB, "
-          f"{full['frames']} frames {full['peak_rss_mb']:.0f} MB "
-          f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB); "
-          f"the first {quarter['frames']} frames 4 times over: {laps['peak_rss_mb']:.0f} MB "
-          f"(table {laps['table_mb']:.0f} MB)")
+        print(
+            f"  baseline {args.baseline}: / decode {med('cli_base')}; this / baseline "
+            f"{med('cli', 'cli_base')}"
+        )
+    print(
+        f"CPU time: fuse / decode {med('fuse_cpu', 'decode_cpu')}, 1 thread / decode "
+        f"{med('one_cpu', 'decode_cpu')}"
+    )
+    print(
+        f"  stricter: decoding into one reused image takes {t_reuse:.2f} s; fuse / that: "
+        f"{rows[-1]['fuse'] / t_reuse:.2f}"
+    )
+    print(
+        f"numba first call (load or compile the kernels): cold cache {cold:.2f} s, "
+        f"warm cache {warm:.2f} s"
+    )
+    print(
+        f"peak RSS: {quarter['frames']} frames {quarter['peak_rss_mb']:.0f} MB, "
+        f"{full['frames']} frames {full['peak_rss_mb']:.0f} MB "
+        f"(voxel table {quarter['table_mb']:.0f} / {full['table_mb']:.0f} MB); "
+        f"the first {quarter['frames']} frames 4 times over: {laps['peak_rss_mb']:.0f} MB "
+        f"(table {laps['table_mb']:.0f} MB)"
+    )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The user's iPlanner job, timed against decoding its own PNGs in the same run.
 
-Renders (or reuses) a synthetic 300-frame 640x360 CollectedData folder (``ipmap.synth``), then
+Renders (or reuses) a synthetic 300-frame 640x360 CollectedData folder (``ipmap.sim.synth``), then
 alternates, ``--repeats`` times:
 
 - decoding its depth PNGs with OpenCV in this process (one thread): the yardstick;
@@ -61,16 +61,24 @@ def run_cli(tree: Path, args: list[str]) -> dict:
     peak RSS (MB), exit status."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "cli.main", *args], cwd=tree, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "cli.main", *args],
+        cwd=tree,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     err = proc.stderr.read()
     _, status, usage = os.wait4(proc.pid, 0)
     seconds = time.perf_counter() - t0
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         sys.exit(f"ipmap {args[0]} ({tree}) failed ({proc.returncode}): {err.decode()[-400:]}")
-    return {"seconds": seconds, "cpu_seconds": usage.ru_utime + usage.ru_stime,
-            "peak_rss_mb": usage.ru_maxrss / 1024}
+    return {
+        "seconds": seconds,
+        "cpu_seconds": usage.ru_utime + usage.ru_stime,
+        "peak_rss_mb": usage.ru_maxrss / 1024,
+    }
 
 
 def stages_child(src: str, map_dir: str, out: str) -> None:
@@ -81,13 +89,13 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     import numpy as np
 
     from ipmap.config import SourceConfig, to_dict
-    from ipmap.cost_models import CostConfig
-    from ipmap.iplanner_io import write_training_folder
-    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.formats.iplanner_text import write_training_folder
+    from ipmap.inspect.render import render_panel, write_png
+    from ipmap.maps.build import MapConfig, build_cost_map
+    from ipmap.maps.cost_models import CostConfig
+    from ipmap.maps.terrain import TerrainConfig
     from ipmap.pipeline import default_fusion_config, fuse_source
-    from ipmap.render import render_panel, write_png
     from ipmap.sources import open_source
-    from ipmap.terrain import TerrainConfig
 
     times = {"imports": time.perf_counter() - t0, "imports_cpu": cpu_seconds()}
     rss_imports = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -102,9 +110,13 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     rss = {"after_fuse": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
     t, c = time.perf_counter(), cpu_seconds()
     traj = seq.T_world_cam[:, :3, 3]
-    cm, _ = build_cost_map(result.points, map_cfg, base_heights=seq.T_world_base[:, 2, 3],
-                           trajectory_xyz=traj,
-                           metadata={"source": seq.describe(), "fusion_config": to_dict(fus_cfg)})
+    cm, _ = build_cost_map(
+        result.points,
+        map_cfg,
+        base_heights=seq.T_world_base[:, 2, 3],
+        trajectory_xyz=traj,
+        metadata={"source": seq.describe(), "fusion_config": to_dict(fus_cfg)},
+    )
     cm.save(Path(map_dir) / "map.h5")
     write_png(Path(map_dir) / "preview.png", render_panel(cm, trajectory=traj))
     times["map"], times["map_cpu"] = time.perf_counter() - t, cpu_seconds() - c
@@ -112,13 +124,14 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     t, c = time.perf_counter(), cpu_seconds()
     pts = result.points
     occ = pts[np.isin(cm.lookup("occupancy", pts[:, :2], outside=-1), (0, 1))]
-    write_training_folder(Path(out), seq, cm, pts, occ, "tsdf1",
-                          map_cfg.cost.clear_distance_m, cloud_file=cloud)
+    write_training_folder(
+        Path(out), seq, cm, pts, occ, "tsdf1", map_cfg.cost.clear_distance_m, cloud_file=cloud
+    )
     times["writes"], times["writes_cpu"] = time.perf_counter() - t, cpu_seconds() - c
     rss["after_writes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     times["total"] = time.perf_counter() - t0
     # The three text maps once more, by ipmap and by np.savetxt (one thread, CPU time).
-    from ipmap.iplanner_io import write_text_map
+    from ipmap.formats.iplanner_text import write_text_map
 
     maps = (cm.layer("cost"), cm.layer("ground_height"), occ)
     scratch = Path(out).parent / "text_maps.txt"
@@ -131,17 +144,30 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
         np.savetxt(scratch, a)
     times["savetxt_cpu"] = time.thread_time() - c
     scratch.unlink()
-    print(json.dumps({**times, "peak_rss_mb_by_stage": {"imports": rss_imports, **rss},
-                      "voxels": len(pts), "map_cells": int(cm.grid.shape[0]
-                                                                     * cm.grid.shape[1]),
-                      "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+    print(
+        json.dumps(
+            {
+                **times,
+                "peak_rss_mb_by_stage": {"imports": rss_imports, **rss},
+                "voxels": len(pts),
+                "map_cells": int(cm.grid.shape[0] * cm.grid.shape[1]),
+                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+            }
+        )
+    )
 
 
 def run_child(*args: str, tree: Path = ROOT) -> dict:
     """Run this script's child mode in a fresh process, importing ipmap from ``tree``."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    out = subprocess.run([sys.executable, __file__, *args], check=True, capture_output=True,
-                         text=True, cwd=tree, env=env).stdout
+    out = subprocess.run(
+        [sys.executable, __file__, *args],
+        check=True,
+        capture_output=True,
+        text=True,
+        cwd=tree,
+        env=env,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -150,15 +176,18 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/ipmap-bench"))
-    ap.add_argument("--baseline", type=Path,
-                    help="another ipmap checkout: its job runs alternately with this one's, "
-                         "for a comparison within one run on a busy machine")
+    ap.add_argument(
+        "--baseline",
+        type=Path,
+        help="another ipmap checkout: its job runs alternately with this one's, "
+        "for a comparison within one run on a busy machine",
+    )
     ap.add_argument("--stages-child", nargs=3)
     args = ap.parse_args()
     if args.stages_child:
         stages_child(*args.stages_child)
         return
-    from ipmap.synth import write_demo_scene
+    from ipmap.sim.synth import write_demo_scene
 
     folder = args.workdir / f"garage_{args.frames}"
     if not (folder / "depth" / f"{args.frames - 1}.png").is_file():
@@ -174,9 +203,19 @@ def main() -> None:
         t_decode, c_decode = decode_only(folder, n)
 
         def cli_job(tree: Path, out: Path) -> dict:
-            return run_cli(tree, ["build-cost-map", str(folder), "-o", str(out / "map"),
-                                  *JOB_ARGS, "--iplanner-out", str(out / "TrainingData" / "env"),
-                                  "--json"])
+            return run_cli(
+                tree,
+                [
+                    "build-cost-map",
+                    str(folder),
+                    "-o",
+                    str(out / "map"),
+                    *JOB_ARGS,
+                    "--iplanner-out",
+                    str(out / "TrainingData" / "env"),
+                    "--json",
+                ],
+            )
 
         # with a baseline, the two jobs take turns going first
         base = None
@@ -186,46 +225,75 @@ def main() -> None:
         if args.baseline and base is None:
             base = cli_job(args.baseline.resolve(), scratch / "base")
         job["baseline"] = base
-        stages = run_child("--stages-child", str(folder), str(scratch / "map2"),
-                           str(scratch / "TrainingData2" / "env"))
+        stages = run_child(
+            "--stages-child",
+            str(folder),
+            str(scratch / "map2"),
+            str(scratch / "TrainingData2" / "env"),
+        )
         job["decode_cpu"] = c_decode
         rows.append((t_decode, job, stages))
-        print(f"run {rep + 1}: decode {t_decode:.2f} s; job {job['seconds']:.2f} s "
-              f"({job['seconds'] / t_decode:.2f}x), peak {job['peak_rss_mb']:.0f} MB; stages "
-              + ", ".join(f"{k} {stages[k]:.2f} s ({stages[k] / t_decode:.2f}x)"
-                          for k in ("imports", "fuse", "map", "writes")), flush=True)
+        print(
+            f"run {rep + 1}: decode {t_decode:.2f} s; job {job['seconds']:.2f} s "
+            f"({job['seconds'] / t_decode:.2f}x), peak {job['peak_rss_mb']:.0f} MB; stages "
+            + ", ".join(
+                f"{k} {stages[k]:.2f} s ({stages[k] / t_decode:.2f}x)"
+                for k in ("imports", "fuse", "map", "writes")
+            ),
+            flush=True,
+        )
     shutil.rmtree(scratch, ignore_errors=True)
 
     def med(values: list[float]) -> str:
-        return (f"{statistics.median(values):.2f} (range {min(values):.2f}-{max(values):.2f})"
-                if len(values) > 1 else f"{values[0]:.2f}")
+        return (
+            f"{statistics.median(values):.2f} (range {min(values):.2f}-{max(values):.2f})"
+            if len(values) > 1
+            else f"{values[0]:.2f}"
+        )
 
     t_dec = [r[0] for r in rows]
-    print(f"\n{n} frames 640x360, {rows[-1][2]['voxels'] / 1e6:.2f} M voxels, "
-          f"{rows[-1][2]['map_cells'] / 1e6:.2f} M map cells")
+    print(
+        f"\n{n} frames 640x360, {rows[-1][2]['voxels'] / 1e6:.2f} M voxels, "
+        f"{rows[-1][2]['map_cells'] / 1e6:.2f} M map cells"
+    )
     print(f"decode PNGs only (OpenCV, 1 thread): {med(t_dec)} s")
     job_ratios = [r[1]["seconds"] / r[0] for r in rows]
-    print(f"whole job (CLI, start-up included) / decode: {med(job_ratios)}; "
-          f"{med([r[1]['seconds'] for r in rows])} s")
+    print(
+        f"whole job (CLI, start-up included) / decode: {med(job_ratios)}; "
+        f"{med([r[1]['seconds'] for r in rows])} s"
+    )
     if args.baseline:
         pairs = [(r[1], r[1]["baseline"], r[0]) for r in rows]
-        print(f"baseline {args.baseline}, the same job / decode: "
-              f"{med([b['seconds'] / d for _, b, d in pairs])}; this / baseline: wall "
-              f"{med([j['seconds'] / b['seconds'] for j, b, _ in pairs])}, CPU "
-              f"{med([j['cpu_seconds'] / b['cpu_seconds'] for j, b, _ in pairs])}; "
-              f"baseline peak RSS {max(b['peak_rss_mb'] for _, b, _ in pairs):.0f} MB")
-    print("whole job, CPU time (all threads, start-up included) / decode CPU time: "
-          f"{med([r[1]['cpu_seconds'] / r[1]['decode_cpu'] for r in rows])}")
+        print(
+            f"baseline {args.baseline}, the same job / decode: "
+            f"{med([b['seconds'] / d for _, b, d in pairs])}; this / baseline: wall "
+            f"{med([j['seconds'] / b['seconds'] for j, b, _ in pairs])}, CPU "
+            f"{med([j['cpu_seconds'] / b['cpu_seconds'] for j, b, _ in pairs])}; "
+            f"baseline peak RSS {max(b['peak_rss_mb'] for _, b, _ in pairs):.0f} MB"
+        )
+    print(
+        "whole job, CPU time (all threads, start-up included) / decode CPU time: "
+        f"{med([r[1]['cpu_seconds'] / r[1]['decode_cpu'] for r in rows])}"
+    )
     for k in ("imports", "fuse", "map", "writes"):
-        print(f"  {k:<8} / decode: {med([r[2][k] / r[0] for r in rows])}; "
-              f"{med([r[2][k] for r in rows])} s; CPU / decode CPU "
-              f"{med([r[2][k + '_cpu'] / r[1]['decode_cpu'] for r in rows])}")
-    print("text maps (cost, ground, map cloud), CPU time np.savetxt / ipmap: "
-          f"{med([r[2]['savetxt_cpu'] / r[2]['text_maps_cpu'] for r in rows])}")
-    print(f"peak RSS: job {max(r[1]['peak_rss_mb'] for r in rows):.0f} MB, "
-          f"stages {max(r[2]['peak_rss_mb'] for r in rows):.0f} MB (after "
-          + ", ".join(f"{k.replace('after_', '')} {v:.0f}"
-                      for k, v in rows[-1][2]["peak_rss_mb_by_stage"].items()) + ")")
+        print(
+            f"  {k:<8} / decode: {med([r[2][k] / r[0] for r in rows])}; "
+            f"{med([r[2][k] for r in rows])} s; CPU / decode CPU "
+            f"{med([r[2][k + '_cpu'] / r[1]['decode_cpu'] for r in rows])}"
+        )
+    print(
+        "text maps (cost, ground, map cloud), CPU time np.savetxt / ipmap: "
+        f"{med([r[2]['savetxt_cpu'] / r[2]['text_maps_cpu'] for r in rows])}"
+    )
+    print(
+        f"peak RSS: job {max(r[1]['peak_rss_mb'] for r in rows):.0f} MB, "
+        f"stages {max(r[2]['peak_rss_mb'] for r in rows):.0f} MB (after "
+        + ", ".join(
+            f"{k.replace('after_', '')} {v:.0f}"
+            for k, v in rows[-1][2]["peak_rss_mb_by_stage"].items()
+        )
+        + ")"
+    )
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ def timed_build(project, **kw) -> tuple[float, object]:
 
 def main() -> None:
     from ipmap.project import load_project
-    from ipmap.synth import write_demo_scene
+    from ipmap.sim.synth import write_demo_scene
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", type=int, default=4)
@@ -59,21 +59,29 @@ def main() -> None:
     for i in range(args.envs):
         write_demo_scene(work / "scenes" / f"g{i}", seed=10 + i, n_frames=args.frames)
     path = work / "project.yaml"
-    path.write_text(yaml.safe_dump({
-        "defaults": {"resolution": 0.05, "export": {"goals": "costmap",
-                                                     "image_size": [180, 320]}},
-        "environments": [{"name": f"garage{i}", "input": f"scenes/g{i}"}
-                         for i in range(args.envs)],
-    }))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "defaults": {
+                    "resolution": 0.05,
+                    "export": {"goals": "costmap", "image_size": [180, 320]},
+                },
+                "environments": [
+                    {"name": f"garage{i}", "input": f"scenes/g{i}"} for i in range(args.envs)
+                ],
+            }
+        )
+    )
     project = load_project(path)
-    print(f"{args.envs} environments x {args.frames} frames (640x360), map 0.05 m, "
-          f"dataset 180x320")
+    print(f"{args.envs} environments x {args.frames} frames (640x360), map 0.05 m, dataset 180x320")
 
     t1, r1 = timed_build(project, jobs=1, force=True)
     t2, r2 = timed_build(project, jobs=2, force=True)
     print(f"local --jobs 1: {t1:6.1f} s   {r1.cores_busy:.2f} cores busy (decoding threads)")
-    print(f"local --jobs 2: {t2:6.1f} s   {r2.cores_busy:.2f} cores busy; speed-up "
-          f"{t1 / t2:.2f}x (at most {2 / r1.cores_busy:.2f}x on 2 cores)")
+    print(
+        f"local --jobs 2: {t2:6.1f} s   {r2.cores_busy:.2f} cores busy; speed-up "
+        f"{t1 / t2:.2f}x (at most {2 / r1.cores_busy:.2f}x on 2 cores)"
+    )
     tn, report = timed_build(project, jobs=2)
     assert all(r.status == "unchanged" for r in report.results)
     print(f"nothing changed: {tn:6.2f} s ({tn / t1:.1%} of a full build)")
@@ -89,8 +97,10 @@ def main() -> None:
         t_init = time.perf_counter() - t0
         tr, _ = timed_build(project, jobs=2, backend="ray", force=True)
         ray.shutdown()
-        print(f"ray (2 CPUs):   {tr:6.1f} s   {tr / t2:.2f}x the local pool's time "
-              f"(+{t_init:.1f} s to start a local Ray instance, not included)")
+        print(
+            f"ray (2 CPUs):   {tr:6.1f} s   {tr / t2:.2f}x the local pool's time "
+            f"(+{t_init:.1f} s to start a local Ray instance, not included)"
+        )
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from cli.common import handle_errors
+from .common import handle_errors
 
 if TYPE_CHECKING:
     from ipmap.project import EnvResult
@@ -47,9 +47,16 @@ class ProjectProgress:
             if current is not None:
                 current[1].close()
             unit = "file" if stage.startswith("hash") else "frame"
-            bar = self._tqdm(total=total, desc=f"{env}: {stage}", unit=unit, file=sys.stderr,
-                             position=self.slots[env], leave=False, disable=None,
-                             dynamic_ncols=True)
+            bar = self._tqdm(
+                total=total,
+                desc=f"{env}: {stage}",
+                unit=unit,
+                file=sys.stderr,
+                position=self.slots[env],
+                leave=False,
+                disable=None,
+                dynamic_ncols=True,
+            )
             self.bars[env] = (stage, bar)
             current = self.bars[env]
         bar = current[1]
@@ -79,18 +86,35 @@ def _line(r: EnvResult) -> str:
 
 @click.command("build", short_help="Every environment of a project file, in parallel.")
 @click.argument("project_file", type=click.Path(path_type=Path, dir_okay=False))
-@click.option("-j", "--jobs", type=int, default=None,
-              help="Environments built at once (default: the number of cores).")
-@click.option("--only", multiple=True, metavar="NAME",
-              help="Build only these environments (repeat, or separate with commas); the "
-                   "others keep their place in the dataset.")
-@click.option("--backend", type=click.Choice(BACKENDS), default="local", show_default=True,
-              help="local: worker processes; inline: this process, one at a time; ray: Ray "
-                   "tasks (pip install 'ipmap[ray]').")
+@click.option(
+    "-j",
+    "--jobs",
+    type=int,
+    default=None,
+    help="Environments built at once (default: the number of cores).",
+)
+@click.option(
+    "--only",
+    multiple=True,
+    metavar="NAME",
+    help="Build only these environments (repeat, or separate with commas); the "
+    "others keep their place in the dataset.",
+)
+@click.option(
+    "--backend",
+    type=click.Choice(BACKENDS),
+    default="local",
+    show_default=True,
+    help="local: worker processes; inline: this process, one at a time; ray: Ray "
+    "tasks (pip install 'ipmap[ray]').",
+)
 @click.option("--address", help="Ray cluster address (default: start a local Ray instance).")
 @click.option("--force", is_flag=True, help="Rebuild even what is up to date.")
-@click.option("--dry-run", is_flag=True,
-              help="Only say which environments are out of date and why (exit 1 if any).")
+@click.option(
+    "--dry-run",
+    is_flag=True,
+    help="Only say which environments are out of date and why (exit 1 if any).",
+)
 @click.option("--json", "as_json", is_flag=True, help="Print the build report as JSON.")
 @handle_errors
 def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_json):
@@ -124,12 +148,19 @@ def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_jso
     def on_start() -> None:  # once the folders are locked: a refusal stays one line
         if not as_json:
             n = len(names) or len(project.environments)
-            click.echo(f"{project.path.name}: {n} environment(s), backend {backend}, "
-                       f"jobs {jobs}")
+            click.echo(f"{project.path.name}: {n} environment(s), backend {backend}, jobs {jobs}")
 
-    report = build_project(project, jobs=jobs, only=names or None, backend=backend,
-                           address=address, force=force, on_progress=bars, on_result=on_result,
-                           on_start=on_start)
+    report = build_project(
+        project,
+        jobs=jobs,
+        only=names or None,
+        backend=backend,
+        address=address,
+        force=force,
+        on_progress=bars,
+        on_result=on_result,
+        on_start=on_start,
+    )
     if as_json:
         click.echo(json.dumps(report.as_dict(), indent=1, default=str))
     else:
@@ -139,8 +170,10 @@ def build_cmd(project_file, jobs, only, backend, address, force, dry_run, as_jso
             if not r.ok:
                 click.echo(f"failed: {r.name}: {r.error}")
         if report.dataset:
-            click.echo(f"dataset: {report.dataset} ({len(report.dataset_environments)} "
-                       f"environment(s): {', '.join(report.dataset_environments)})")
+            click.echo(
+                f"dataset: {report.dataset} ({len(report.dataset_environments)} "
+                f"environment(s): {', '.join(report.dataset_environments)})"
+            )
         elif project.dataset_dir is not None:
             click.echo("dataset: not written (no environment succeeded)")
         click.echo(f"maps: {project.maps_dir}; report: {project.report_path}")

@@ -7,8 +7,11 @@ from pathlib import Path
 
 import click
 
-from cli import fast_exit
-from cli.common import (
+from ipmap.config import CostConfig, FusionConfig, MapConfig, TerrainConfig
+from ipmap.registry import COST_MODELS
+
+from . import fast_exit
+from .common import (
     RegistryChoice,
     echo_summary,
     handle_errors,
@@ -16,9 +19,7 @@ from cli.common import (
     source_config,
     source_options,
 )
-from cli.options import config_options, given_values
-from ipmap.config import CostConfig, FusionConfig, MapConfig, TerrainConfig
-from ipmap.registry import COST_MODELS
+from .options import config_options, given_values
 
 
 def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, FusionConfig | None]:
@@ -32,8 +33,12 @@ def map_config_from(config_file: Path | None, kw: dict) -> tuple[MapConfig, Fusi
     sections, rest = map_sections(data, origin)
     if rest:
         raise ConfigError(f"{origin}: unknown option {next(iter(rest))!r}")
-    for section, cls in (("terrain", TerrainConfig), ("cost", CostConfig),
-                         ("fusion", FusionConfig), ("map", MapConfig)):
+    for section, cls in (
+        ("terrain", TerrainConfig),
+        ("cost", CostConfig),
+        ("fusion", FusionConfig),
+        ("map", MapConfig),
+    ):
         sections[section].update(given_values(cls, kw))
     return map_configs(sections, origin)
 
@@ -48,35 +53,64 @@ MAP_OPTIONS = ("esdf_3d",)
 
 @click.command("build-cost-map", short_help="A recording or cloud to a cost map directory.")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
-              help="Map directory (map.h5, cloud.ply, preview.png).")
-@click.option("--config", "config_file", type=click.Path(path_type=Path),
-              help="YAML/JSON config (sections terrain, cost, fusion; `ipmap config show map` "
-                   "prints them all); options override it.")
-@config_options(CostConfig, COST_OPTIONS, flags={"model": "--cost-model"},
-                types={"model": RegistryChoice(COST_MODELS)})
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Map directory (map.h5, cloud.ply, preview.png).",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path),
+    help="YAML/JSON config (sections terrain, cost, fusion; `ipmap config show map` "
+    "prints them all); options override it.",
+)
+@config_options(
+    CostConfig,
+    COST_OPTIONS,
+    flags={"model": "--cost-model"},
+    types={"model": RegistryChoice(COST_MODELS)},
+)
 @config_options(TerrainConfig, TERRAIN_OPTIONS, flags={"mode": "--terrain"})
 @config_options(MapConfig, MAP_OPTIONS)
-@click.option("--iplanner-out", type=click.Path(path_type=Path),
-              help="Also write an iPlanner TrainingData environment folder here.")
+@click.option(
+    "--iplanner-out",
+    type=click.Path(path_type=Path),
+    help="Also write an iPlanner TrainingData environment folder here.",
+)
 @click.option("--name", default="tsdf1", show_default=True, help="iPlanner map name.")
-@click.option("--overwrite", is_flag=True,
-              help="Replace an existing --iplanner-out folder (only one ipmap wrote).")
-@config_options(FusionConfig, FUSION_OPTIONS,
-                shown_defaults={"voxel_size_m": "the resolution; 0.9 x it for iplanner"})
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace an existing --iplanner-out folder (only one ipmap wrote).",
+)
+@config_options(
+    FusionConfig,
+    FUSION_OPTIONS,
+    shown_defaults={"voxel_size_m": "the resolution; 0.9 x it for iplanner"},
+)
 @source_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors
-def build_cost_map_cmd(source, output, config_file, iplanner_out, name, overwrite, as_json,
-                       **kw):
+def build_cost_map_cmd(source, output, config_file, iplanner_out, name, overwrite, as_json, **kw):
     """Build the cost map of SOURCE (a recording or a fused .ply) into the folder given by -o."""
     from ipmap.pipeline import build_map
 
     map_cfg, fus_cfg = map_config_from(config_file, kw)
     src_cfg = source_config(kw)
-    summary = build_map(list(source) if len(source) > 1 else source[0], output, src_cfg, fus_cfg,
-                        map_cfg, iplanner_out=iplanner_out, name=name, progress_factory=progress,
-                        overwrite=overwrite)
+    summary = build_map(
+        list(source) if len(source) > 1 else source[0],
+        output,
+        src_cfg,
+        fus_cfg,
+        map_cfg,
+        iplanner_out=iplanner_out,
+        name=name,
+        progress_factory=progress,
+        overwrite=overwrite,
+    )
     if as_json:
         click.echo(json.dumps(summary, indent=1, default=str))
     else:

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import click
 
-from cli.options import cli_spelling, config_options, make_config
 from ipmap.config import FusionConfig, SourceConfig
 from ipmap.errors import IpmapError, user_message
 from ipmap.registry import SOURCE_KINDS, Registry
+
+from .options import cli_spelling, config_options, make_config
 
 
 def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float, ...] | None:
@@ -23,11 +24,13 @@ def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float
     try:
         vals = tuple(float(v) for v in text.replace(",", " ").split())
     except ValueError:
-        raise click.BadParameter(f"{text!r}: expected numbers separated by commas",
-                                 param_hint=name) from None
+        raise click.BadParameter(
+            f"{text!r}: expected numbers separated by commas", param_hint=name
+        ) from None
     if len(vals) not in n:
-        raise click.BadParameter(f"expected {' or '.join(map(str, n))} numbers, got {len(vals)}",
-                                 param_hint=name)
+        raise click.BadParameter(
+            f"expected {' or '.join(map(str, n))} numbers, got {len(vals)}", param_hint=name
+        )
     return vals
 
 
@@ -76,10 +79,12 @@ def source_options(f: Callable | None = None, *, skip: tuple[str, ...] = ()) -> 
     the fields that do not apply to a command (``source_config`` leaves them at their
     defaults)."""
     apply = config_options(
-        SourceConfig, exclude=skip,
+        SourceConfig,
+        exclude=skip,
         aliases={"time_source": ("--sync-by",)},
         types={"extrinsic": Extrinsic(), "source_type": RegistryChoice(SOURCE_KINDS)},
-        metavars={"intrinsics": "FX,FY,CX,CY", "extrinsic": "X,Y,Z,QX,QY,QZ,QW|FILE"})
+        metavars={"intrinsics": "FX,FY,CX,CY", "extrinsic": "X,Y,Z,QX,QY,QZ,QW|FILE"},
+    )
     return apply if f is None else apply(f)
 
 
@@ -90,9 +95,13 @@ def source_config(kw: dict) -> SourceConfig:
 
 def fusion_options(f: Callable) -> Callable:
     """One option per FusionConfig field."""
-    return config_options(FusionConfig, aliases={
-        "outlier_nb_neighbors": ("--outlier-neighbors",),
-        "outlier_std_ratio": ("--outlier-std",)})(f)
+    return config_options(
+        FusionConfig,
+        aliases={
+            "outlier_nb_neighbors": ("--outlier-neighbors",),
+            "outlier_std_ratio": ("--outlier-std",),
+        },
+    )(f)
 
 
 def fusion_config(kw: dict) -> FusionConfig:
@@ -156,8 +165,7 @@ def _os_message(exc: OSError, kwargs: dict) -> str:
     if exc.errno == errno.ENOSPC or "errno = 28" in text:
         out = kwargs.get("output")
         where = f"{out}: " if out else ""
-        return (f"{where}no space left on device"
-                + (f" (while writing {name})" if name else ""))
+        return f"{where}no space left on device" + (f" (while writing {name})" if name else "")
     reason = exc.strerror or text
     if exc.errno:
         reason = os.strerror(exc.errno) if not exc.strerror else reason
@@ -191,8 +199,15 @@ def progress(total: int, desc: str, unit: str = "frame"):
     """A tqdm progress bar on stderr (quiet when stderr is not a terminal)."""
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, dynamic_ncols=True,
-                disable=None, leave=False)
+    return tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        file=sys.stderr,
+        dynamic_ncols=True,
+        disable=None,
+        leave=False,
+    )
 
 
 def echo_summary(title: str, summary: dict, as_json: bool = False) -> None:

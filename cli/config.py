@@ -10,8 +10,9 @@ from typing import Any
 
 import click
 
-from cli.options import field_docs, plain
 from ipmap.config import ExportConfig, FusionConfig, apply_overrides, load_config_file
+
+from .options import field_docs, plain
 
 WIDTH = 96
 
@@ -27,8 +28,9 @@ def _value_line(name: str, value: Any) -> str:
     return f"{name}: {text}"
 
 
-def _fields_yaml(cfg: Any, indent: str = "", skip: tuple[str, ...] = (),
-                 commented: dict[str, str] | None = None) -> list[str]:
+def _fields_yaml(
+    cfg: Any, indent: str = "", skip: tuple[str, ...] = (), commented: dict[str, str] | None = None
+) -> list[str]:
     """One ``name: value`` line per field of ``cfg``, each after its docstring as comments.
     ``commented``: fields written as a comment (left to the program), with the reason."""
     docs = field_docs(type(cfg))
@@ -39,48 +41,64 @@ def _fields_yaml(cfg: Any, indent: str = "", skip: tuple[str, ...] = (),
         doc = plain(docs.get(f.name, ""))
         if commented and f.name in commented:
             doc = f"{doc} {commented[f.name]}".strip()
-        lines += textwrap.wrap(doc, WIDTH - len(indent) - 2, initial_indent=f"{indent}# ",
-                               subsequent_indent=f"{indent}# ")
+        lines += textwrap.wrap(
+            doc,
+            WIDTH - len(indent) - 2,
+            initial_indent=f"{indent}# ",
+            subsequent_indent=f"{indent}# ",
+        )
         line = _value_line(f.name, getattr(cfg, f.name))
-        lines.append(f"{indent}# {line}" if commented and f.name in commented
-                     else f"{indent}{line}")
+        lines.append(
+            f"{indent}# {line}" if commented and f.name in commented else f"{indent}{line}"
+        )
     return lines
 
 
 def map_yaml() -> str:
-    from ipmap.mapping import MapConfig
+    from ipmap.maps.build import MapConfig
 
     cfg = MapConfig()
-    lines = ["# ipmap build-cost-map SOURCE -o MAP --config FILE: every map setting, with its",
-             "# default. Options given on the command line override the file; keep only what",
-             "# you change. The same sections go in a project file's defaults or environments.",
-             ""]
+    lines = [
+        "# ipmap build-cost-map SOURCE -o MAP --config FILE: every map setting, with its",
+        "# default. Options given on the command line override the file; keep only what",
+        "# you change. The same sections go in a project file's defaults or environments.",
+        "",
+    ]
     for name in ("terrain", "cost"):
         sub = getattr(cfg, name)
         lines += [f"{name}:", *_fields_yaml(sub, "  "), ""]
     lines.append("fusion:")
-    lines += _fields_yaml(FusionConfig(), "  ", commented={
-        "voxel_size_m": "Left out, it follows the map: the cost resolution (0.9 x the "
-                        "resolution for the iplanner cost model)."})
+    lines += _fields_yaml(
+        FusionConfig(),
+        "  ",
+        commented={
+            "voxel_size_m": "Left out, it follows the map: the cost resolution (0.9 x the "
+            "resolution for the iplanner cost model)."
+        },
+    )
     lines += ["", "# The map itself:"]
     lines += _fields_yaml(cfg, "", skip=("terrain", "cost"))
     return "\n".join(lines) + "\n"
 
 
 def export_yaml() -> str:
-    lines = ["# ipmap export-dataset SOURCE --map MAP -o DATASET --config FILE: every export",
-             "# setting, with its default. Options given on the command line override the file;",
-             "# keep only what you change. A project file takes the same fields under export:.",
-             ""]
+    lines = [
+        "# ipmap export-dataset SOURCE --map MAP -o DATASET --config FILE: every export",
+        "# setting, with its default. Options given on the command line override the file;",
+        "# keep only what you change. A project file takes the same fields under export:.",
+        "",
+    ]
     return "\n".join(lines + _fields_yaml(ExportConfig())) + "\n"
 
 
 def train_yaml() -> str:
     from ipmap.config import TrainConfig
 
-    lines = ["# ipmap train: every training setting (the options of ipmap train, and what a run",
-             "# directory's config.json records), with its default.",
-             ""]
+    lines = [
+        "# ipmap train: every training setting (the options of ipmap train, and what a run",
+        "# directory's config.json records), with its default.",
+        "",
+    ]
     return "\n".join(lines + _fields_yaml(TrainConfig())) + "\n"
 
 
@@ -116,5 +134,4 @@ def config_from_file(cls: type, config_file: Path | None, given: dict[str, Any])
     return dataclasses.replace(cfg, **given)
 
 
-__all__ = ["config_cmd", "config_from_file", "export_yaml", "field_docs",
-           "map_yaml", "train_yaml"]
+__all__ = ["config_cmd", "config_from_file", "export_yaml", "field_docs", "map_yaml", "train_yaml"]

@@ -8,7 +8,10 @@ from pathlib import Path
 
 import click
 
-from cli.common import (
+from ipmap.config import ExportConfig
+from ipmap.registry import EXPORT_FORMATS
+
+from .common import (
     RegistryChoice,
     echo_summary,
     handle_errors,
@@ -16,23 +19,38 @@ from cli.common import (
     source_config,
     source_options,
 )
-from cli.config import config_from_file
-from cli.options import config_options, given_values
-from ipmap.config import ExportConfig
-from ipmap.registry import EXPORT_FORMATS
+from .config import config_from_file
+from .options import config_options, given_values
 
 
 @click.command("export-dataset", short_help="Add a recording and its map to a training set.")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("--map", "map_dir", required=True, type=click.Path(path_type=Path),
-              help="The map directory build-cost-map made from SOURCE.")
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
-              help="Dataset directory (created, or extended by a new environment).")
-@click.option("--config", "config_file", type=click.Path(path_type=Path),
-              help="YAML/JSON file of export settings (ExportConfig fields; see `ipmap config "
-                   "show export`); options given here override it.")
-@config_options(ExportConfig, metavars={"goal_distance_m": "MIN,MAX", "image_size": "HxW"},
-                types={"format": RegistryChoice(EXPORT_FORMATS)})
+@click.option(
+    "--map",
+    "map_dir",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="The map directory build-cost-map made from SOURCE.",
+)
+@click.option(
+    "-o",
+    "--output",
+    required=True,
+    type=click.Path(path_type=Path),
+    help="Dataset directory (created, or extended by a new environment).",
+)
+@click.option(
+    "--config",
+    "config_file",
+    type=click.Path(path_type=Path),
+    help="YAML/JSON file of export settings (ExportConfig fields; see `ipmap config "
+    "show export`); options given here override it.",
+)
+@config_options(
+    ExportConfig,
+    metavars={"goal_distance_m": "MIN,MAX", "image_size": "HxW"},
+    types={"format": RegistryChoice(EXPORT_FORMATS)},
+)
 @source_options
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @handle_errors
@@ -43,10 +61,15 @@ def export_dataset_cmd(source, map_dir, output, config_file, as_json, **kw):
 
     given = given_values(ExportConfig, kw)
     cfg = config_from_file(ExportConfig, config_file, given)
-    summary = export_dataset(list(source) if len(source) > 1 else source[0], map_dir, output,
-                             source_config(kw), cfg, progress_factory=progress)
-    echo_summary(f"environment {summary['environment']} exported to {output}", summary,
-                 as_json)
+    summary = export_dataset(
+        list(source) if len(source) > 1 else source[0],
+        map_dir,
+        output,
+        source_config(kw),
+        cfg,
+        progress_factory=progress,
+    )
+    echo_summary(f"environment {summary['environment']} exported to {output}", summary, as_json)
 
 
 @click.command("validate", short_help="Check a dataset, a map or an iPlanner folder.")

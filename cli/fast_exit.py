@@ -31,8 +31,9 @@ def run(entry: Callable[[], None]) -> None:
         entry()
     except SystemExit as exc:
         code = exc.code
-        others = [t for t in threading.enumerate()
-                  if t is not threading.main_thread() and not t.daemon]
+        others = [
+            t for t in threading.enumerate() if t is not threading.main_thread() and not t.daemon
+        ]
         if _allowed and not others and (code is None or isinstance(code, int)):
             try:
                 sys.stdout.flush()

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import click
 
-from cli import fast_exit
-from cli.common import (
+from . import fast_exit
+from .common import (
     echo_summary,
     fusion_config,
     fusion_options,
@@ -21,8 +21,9 @@ from cli.common import (
 
 @click.command("fuse", short_help="Depth frames to a fused world point cloud.")
 @click.argument("source", nargs=-1, required=True, type=click.Path(path_type=Path))
-@click.option("-o", "--output", required=True, type=click.Path(path_type=Path),
-              help="Output PLY file.")
+@click.option(
+    "-o", "--output", required=True, type=click.Path(path_type=Path), help="Output PLY file."
+)
 @click.option("--overwrite", is_flag=True, help="Replace an existing output file.")
 @source_options
 @fusion_options
@@ -41,8 +42,13 @@ def fuse_cmd(source, output, overwrite, as_json, **kw):
 
     src_cfg = source_config(kw)
     fus_cfg = fusion_config(kw)
-    result, seq = fuse_source(list(source) if len(source) > 1 else source[0], output,
-                              src_cfg, fus_cfg, progress_factory=progress)
+    result, seq = fuse_source(
+        list(source) if len(source) > 1 else source[0],
+        output,
+        src_cfg,
+        fus_cfg,
+        progress_factory=progress,
+    )
     summary = {"output": str(output), **result.summary(), "source_notes": seq.notes}
     if as_json:
         click.echo(json.dumps(summary, indent=1))

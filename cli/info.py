@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from cli.common import echo_summary, handle_errors, source_config, source_options
+from .common import echo_summary, handle_errors, source_config, source_options
 
 
 @click.command("info", short_help="What a recording, cloud, map or dataset holds.")
@@ -21,12 +21,14 @@ def info_cmd(path, as_json, **kw):
     a dataset (environments, frames, samples per split, image sizes, shards).
 
     The source options apply when PATH is a recording."""
-    from ipmap.info import describe
+    from ipmap.inspect.info import describe
 
     cfg = source_config(kw)
     out = describe(path, cfg)
     if as_json:
         click.echo(json.dumps(out, indent=1))
     else:
-        echo_summary(f"{out.get('kind', 'path')}: {path}", {k: v for k, v in out.items()
-                                                             if k not in ("kind",)})
+        echo_summary(
+            f"{out.get('kind', 'path')}: {path}",
+            {k: v for k, v in out.items() if k not in ("kind",)},
+        )

@@ -14,21 +14,34 @@ def cli() -> None:
 
 
 def _register() -> None:
-    from cli.bags import extract_cmd, inspect_cmd
-    from cli.build import build_cmd
-    from cli.build_cost_map import build_cost_map_cmd
-    from cli.config import config_cmd
-    from cli.dataset import export_dataset_cmd, validate_cmd
-    from cli.demo import demo_cmd
-    from cli.evaluate import evaluate_cmd
-    from cli.fuse import fuse_cmd
-    from cli.info import info_cmd
-    from cli.render import render_cmd
-    from cli.train import predict_cmd, train_cmd
+    from .bags import extract_cmd, inspect_cmd
+    from .build import build_cmd
+    from .build_cost_map import build_cost_map_cmd
+    from .config import config_cmd
+    from .dataset import export_dataset_cmd, validate_cmd
+    from .demo import demo_cmd
+    from .evaluate import evaluate_cmd
+    from .fuse import fuse_cmd
+    from .info import info_cmd
+    from .render import render_cmd
+    from .train import predict_cmd, train_cmd
 
-    for cmd in (build_cmd, build_cost_map_cmd, config_cmd, demo_cmd, evaluate_cmd,
-                export_dataset_cmd, extract_cmd, fuse_cmd, info_cmd, inspect_cmd, predict_cmd,
-                render_cmd, train_cmd, validate_cmd):
+    for cmd in (
+        build_cmd,
+        build_cost_map_cmd,
+        config_cmd,
+        demo_cmd,
+        evaluate_cmd,
+        export_dataset_cmd,
+        extract_cmd,
+        fuse_cmd,
+        info_cmd,
+        inspect_cmd,
+        predict_cmd,
+        render_cmd,
+        train_cmd,
+        validate_cmd,
+    ):
         cli.add_command(cmd)
 
 
@@ -36,7 +49,7 @@ _register()
 
 
 def main() -> None:
-    from cli.fast_exit import run
+    from .fast_exit import run
 
     run(lambda: cli(prog_name="ipmap"))
 

@@ -54,9 +54,13 @@ def _module_docs(path: str) -> dict[str, dict[str, str]]:
         docs = out.setdefault(node.name, {})
         body = node.body
         for stmt, nxt in zip(body, [*body[1:], None], strict=True):
-            if (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)
-                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                    and isinstance(nxt.value.value, str)):
+            if (
+                isinstance(stmt, ast.AnnAssign)
+                and isinstance(stmt.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            ):
                 docs[stmt.target.id] = nxt.value.value
     return out
 
@@ -97,8 +101,12 @@ class Numbers(click.ParamType):
             out = tuple(self.kind(p) for p in parts if p)
         except ValueError:
             example = "360x640" if self.sep == "x" else "1,2"
-            self.fail(f"{text!r}: expected {self.kind.__name__}s separated by "
-                      f"{self.sep!r}, e.g. {example}", param, ctx)
+            self.fail(
+                f"{text!r}: expected {self.kind.__name__}s separated by "
+                f"{self.sep!r}, e.g. {example}",
+                param,
+                ctx,
+            )
         if self.count is not None and len(out) != self.count:
             self.fail(f"expected {self.count} numbers, got {len(out)}", param, ctx)
         if not out:
@@ -112,8 +120,11 @@ class Numbers(click.ParamType):
         return self.sep.join(["N"] * self.count) if self.count else "N,N,..."
 
 
-_SCALAR_TYPES: dict[str, click.ParamType] = {"int": click.INT, "float": click.FLOAT,
-                                             "str": click.STRING}
+_SCALAR_TYPES: dict[str, click.ParamType] = {
+    "int": click.INT,
+    "float": click.FLOAT,
+    "str": click.STRING,
+}
 
 
 def _param_type(cls: type, field: dataclasses.Field, sep: str) -> click.ParamType | None:
@@ -132,8 +143,9 @@ def _param_type(cls: type, field: dataclasses.Field, sep: str) -> click.ParamTyp
         kind = int if m.group(1) == "int" else float
         count = None if m.group(3) else 1 + m.group(2).count(",")
         return Numbers(kind, count, sep)
-    raise TypeError(f"{cls.__name__}.{field.name}: no command-line type for {annotation!r}; "
-                    f"pass one in types=")
+    raise TypeError(
+        f"{cls.__name__}.{field.name}: no command-line type for {annotation!r}; pass one in types="
+    )
 
 
 # -- the options --------------------------------------------------------------------------
@@ -141,8 +153,16 @@ class ConfigOption(click.Option):
     """An option made from a config field: its help is read from the field docstring only when
     shown (``ipmap --help`` stays fast), and hidden aliases stay out of the help."""
 
-    def __init__(self, decls: list[str], *, config_cls: type, field: str,
-                 aliases: tuple[str, ...] = (), extra_help: str = "", **kwargs: Any):
+    def __init__(
+        self,
+        decls: list[str],
+        *,
+        config_cls: type,
+        field: str,
+        aliases: tuple[str, ...] = (),
+        extra_help: str = "",
+        **kwargs: Any,
+    ):
         self._lazy_help: str | None = kwargs.pop("help", None)
         super().__init__(decls, **kwargs)
         self.config_cls, self.field, self.aliases = config_cls, field, aliases
@@ -170,12 +190,17 @@ class ConfigOption(click.Option):
             self.opts = opts
 
 
-def config_options(cls: type, fields: Iterable[str] | None = None, *,
-                   exclude: Iterable[str] = (), flags: dict[str, str] | None = None,
-                   aliases: dict[str, tuple[str, ...]] | None = None,
-                   types: dict[str, click.ParamType] | None = None,
-                   metavars: dict[str, str] | None = None,
-                   shown_defaults: dict[str, str] | None = None) -> Callable:
+def config_options(
+    cls: type,
+    fields: Iterable[str] | None = None,
+    *,
+    exclude: Iterable[str] = (),
+    flags: dict[str, str] | None = None,
+    aliases: dict[str, tuple[str, ...]] | None = None,
+    types: dict[str, click.ParamType] | None = None,
+    metavars: dict[str, str] | None = None,
+    shown_defaults: dict[str, str] | None = None,
+) -> Callable:
     """A decorator adding one option per field of config class ``cls`` (``fields``: these,
     in this order; default all, less ``exclude``). The parameter is named after the field.
     ``flags``: an option name that does not follow :func:`flag_name` (a field whose name says
@@ -201,20 +226,35 @@ def config_options(cls: type, fields: Iterable[str] | None = None, *,
         extra = ""
         if name in shown_defaults:
             default, extra = None, f"  [default: {shown_defaults[name]}]"
-        kw: dict[str, Any] = {"config_cls": cls, "field": name,
-                              "aliases": aliases.get(name, ()), "extra_help": extra}
+        kw: dict[str, Any] = {
+            "config_cls": cls,
+            "field": name,
+            "aliases": aliases.get(name, ()),
+            "extra_help": extra,
+        }
         if ptype is None:  # a bool: --name / --no-name
-            decls = [f"{flag}/--no-{flag[2:]}", *(a if "/" in a else f"{a}/--no-{a[2:]}"
-                                                  for a in aliases.get(name, ()))]
+            decls = [
+                f"{flag}/--no-{flag[2:]}",
+                *(a if "/" in a else f"{a}/--no-{a[2:]}" for a in aliases.get(name, ())),
+            ]
             kw["aliases"] = tuple(a.split("/")[0] for a in decls[1:])
-            opt = click.option(*decls, name, default=default, show_default=default is True,
-                               cls=ConfigOption, **kw)
+            opt = click.option(
+                *decls, name, default=default, show_default=default is True, cls=ConfigOption, **kw
+            )
         else:
             if isinstance(ptype, Numbers) and isinstance(default, tuple):
                 default = ptype.text(default)
-            opt = click.option(flag, *aliases.get(name, ()), name, type=ptype, default=default,
-                               show_default=default is not None, metavar=metavar,
-                               cls=ConfigOption, **kw)
+            opt = click.option(
+                flag,
+                *aliases.get(name, ()),
+                name,
+                type=ptype,
+                default=default,
+                show_default=default is not None,
+                metavar=metavar,
+                cls=ConfigOption,
+                **kw,
+            )
         opts.append(opt)
 
     def apply(g: Callable) -> Callable:
@@ -294,5 +334,17 @@ def option_fields(command: click.Command) -> dict[type, set[str]]:
     return out
 
 
-__all__ = ["UNITS", "ConfigOption", "Numbers", "cli_spelling", "config_options", "field_docs",
-           "flag_name", "given_values", "make_config", "option_fields", "option_flag", "plain"]
+__all__ = [
+    "UNITS",
+    "ConfigOption",
+    "Numbers",
+    "cli_spelling",
+    "config_options",
+    "field_docs",
+    "flag_name",
+    "given_values",
+    "make_config",
+    "option_fields",
+    "option_flag",
+    "plain",
+]

@@ -6,33 +6,59 @@ from pathlib import Path
 
 import click
 
-from cli.common import handle_errors, png_output
+from .common import handle_errors, png_output
 
-# The layer names of ipmap.render.LAYERS, written out so that `ipmap --help` need not import
-# OpenCV; tests/test_render.py checks that the two agree.
+# The layer names of ipmap.inspect.render.LAYERS, written out so that `ipmap --help` need not import
+# OpenCV; tests/inspect/test_render.py checks that the two agree.
 LAYER_CHOICES = ("cost", "esdf", "occupancy", "height", "slope", "step", "traversable")
 
 
 @click.command("render", short_help="A map or dataset environment as a PNG.")
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("-o", "--output", required=True, type=click.Path(path_type=Path), help="PNG file.")
-@click.option("--layer", type=click.Choice([*LAYER_CHOICES, "all", "esdf3d"]),
-              default="cost", show_default=True, help="Layer to draw (all = labelled panel).")
+@click.option(
+    "--layer",
+    type=click.Choice([*LAYER_CHOICES, "all", "esdf3d"]),
+    default="cost",
+    show_default=True,
+    help="Layer to draw (all = labelled panel).",
+)
 @click.option("--trajectory", is_flag=True, help="Draw the camera trajectory.")
-@click.option("--max-px", type=click.IntRange(64, 20000), default=1400, show_default=True,
-              help="Largest side of the map area, pixels (single layers; the title, ticks and "
-                   "colour bar are added around it; small maps are enlarged to 500 px).")
-@click.option("--env", "env_name", help="Dataset: the environment to draw (with its trajectory "
-                                        "and a sample of start/goal pairs).")
-@click.option("--pairs", "n_pairs", type=click.IntRange(min=0), default=40, show_default=True,
-              help="Dataset: how many start/goal pairs to draw.")
+@click.option(
+    "--max-px",
+    type=click.IntRange(64, 20000),
+    default=1400,
+    show_default=True,
+    help="Largest side of the map area, pixels (single layers; the title, ticks and "
+    "colour bar are added around it; small maps are enlarged to 500 px).",
+)
+@click.option(
+    "--env",
+    "env_name",
+    help="Dataset: the environment to draw (with its trajectory and a sample of start/goal pairs).",
+)
+@click.option(
+    "--pairs",
+    "n_pairs",
+    type=click.IntRange(min=0),
+    default=40,
+    show_default=True,
+    help="Dataset: how many start/goal pairs to draw.",
+)
 @handle_errors
-def render_cmd(path: Path, output: Path, layer: str, trajectory: bool, max_px: int,
-               env_name: str | None, n_pairs: int):
+def render_cmd(
+    path: Path,
+    output: Path,
+    layer: str,
+    trajectory: bool,
+    max_px: int,
+    env_name: str | None,
+    n_pairs: int,
+):
     """Render the map in PATH (a map directory, map.h5, or a dataset with --env) top-down,
     north up."""
-    from ipmap.costmap import CostMap
-    from ipmap.render import render_esdf3d_slices, render_layer, render_panel, write_png
+    from ipmap.inspect.render import render_esdf3d_slices, render_layer, render_panel, write_png
+    from ipmap.maps.costmap import CostMap
 
     png_output(output)
     pairs = None

@@ -1,6 +1,6 @@
 """The Python API on the built-in synthetic scene: source -> cloud -> cost map -> image.
 
-    python examples/api_demo.py [OUT_DIR]      (default: out/api_demo)
+python examples/api_demo.py [OUT_DIR]      (default: out/api_demo)
 """
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.config import FusionConfig, SourceConfig
-from ipmap.fusion import fuse
-from ipmap.mapping import MapConfig, build_cost_map
-from ipmap.render import render_panel, write_png
+from ipmap.fusion.voxels import fuse
+from ipmap.inspect.render import render_panel, write_png
+from ipmap.maps.build import MapConfig, build_cost_map
+from ipmap.sim.synth import load_scene_spec, write_demo_scene
 from ipmap.sources import open_source
-from ipmap.synth import load_scene_spec, write_demo_scene
 
 
 def main(out: Path) -> None:
@@ -26,13 +26,14 @@ def main(out: Path) -> None:
 
     spec = load_scene_spec(scene)
     err = spec.surface_distance(result.points)
-    print(f"fused points vs analytic surfaces: median {np.median(err) * 1e3:.1f} mm, "
-          f"max {err.max() * 1e3:.1f} mm")
+    print(
+        f"fused points vs analytic surfaces: median {np.median(err) * 1e3:.1f} mm, "
+        f"max {err.max() * 1e3:.1f} mm"
+    )
 
     cfg = MapConfig()
     cfg.cost.robot_radius_m = 0.35
-    cost_map, summary = build_cost_map(result.points, cfg,
-                                       trajectory_xyz=seq.T_world_cam[:, :3, 3])
+    cost_map, summary = build_cost_map(result.points, cfg, trajectory_xyz=seq.T_world_cam[:, :3, 3])
     cost_map.save(out / "map.h5")
     write_png(out / "map.png", render_panel(cost_map, trajectory=seq.T_world_cam[:, :3, 3]))
     xy = seq.T_world_cam[::20, :2, 3]

@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import json
 import os
 import re
@@ -24,6 +25,7 @@ import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+from ipmap import __version__
 from ipmap.errors import InputError, setting
 
 TEMP_TAG = ".tmp"
@@ -83,6 +85,7 @@ def pid_alive(pid: int) -> bool:
 
 # -- deleting -------------------------------------------------------------------------------
 
+
 def remove_tree(path: Path | str) -> None:
     """Delete a file or folder ipmap wrote. A symbolic link is left alone (neither followed
     nor removed), and links inside a folder are removed as links, never followed."""
@@ -100,11 +103,14 @@ def refuse_link(path: Path | str) -> None:
     (``envs``, ``.staging``, a map folder) is refused, so nothing outside is ever touched."""
     path = Path(path)
     if path.is_symlink():
-        raise InputError(f"{path}: is a symbolic link; ipmap writes and deletes only inside "
-                         f"its own folders, never through a link")
+        raise InputError(
+            f"{path}: is a symbolic link; ipmap writes and deletes only inside "
+            f"its own folders, never through a link"
+        )
 
 
 # -- ownership ------------------------------------------------------------------------------
+
 
 def _walk(folder: Path) -> list[tuple[str, bool]]:
     """(relative path, is a symbolic link) of every entry under ``folder``, links not
@@ -138,13 +144,16 @@ def read_owner(folder: Path | str) -> dict | None:
 def write_owner(folder: Path | str, kind: str, names: list[str] | None = None) -> None:
     """Record that ipmap wrote ``folder``: ``names`` (default: every entry now in it), the
     kind of folder and the ipmap version."""
-    from ipmap import __version__
 
     folder = Path(folder)
     if names is None:
         names = [rel for rel, _ in _walk(folder) if rel != OWNER_FILE]
-    record = {"format": OWNER_FORMAT, "kind": kind, "ipmap_version": __version__,
-              "files": sorted(set(names) - {OWNER_FILE})}
+    record = {
+        "format": OWNER_FORMAT,
+        "kind": kind,
+        "ipmap_version": __version__,
+        "files": sorted(set(names) - {OWNER_FILE}),
+    }
     tmp = temp_path(folder / OWNER_FILE)
     tmp.write_text(json.dumps(record, indent=0))
     os.replace(tmp, folder / OWNER_FILE)
@@ -174,8 +183,11 @@ def foreign_entries(folder: Path | str, own: Own | None = None) -> list[str]:
             out.append(rel)
     # Report the top of each foreign part, not every file inside a foreign folder.
     bad = set(out)
-    return [r for r in out
-            if not any("/".join(r.split("/")[:k]) in bad for k in range(1, r.count("/") + 1))]
+    return [
+        r
+        for r in out
+        if not any("/".join(r.split("/")[:k]) in bad for k in range(1, r.count("/") + 1))
+    ]
 
 
 def is_empty(folder: Path) -> bool:
@@ -201,16 +213,18 @@ def check_replaceable(path: Path | str, overwrite: bool, own: Own | None = None)
     if not holds_something(path):
         return
     if not overwrite:
-        raise InputError(f"{path}: already exists (use {setting('overwrite', True)} to replace "
-                         f"it)")
+        raise InputError(f"{path}: already exists (use {setting('overwrite', True)} to replace it)")
     foreign = foreign_entries(path, own)
     if foreign:
         more = f" and {len(foreign) - 1} more" if len(foreign) > 1 else ""
-        raise InputError(f"{path}: holds {foreign[0]!r}{more}, which ipmap did not write; "
-                         f"refusing to replace it (move that away, or choose another folder)")
+        raise InputError(
+            f"{path}: holds {foreign[0]!r}{more}, which ipmap did not write; "
+            f"refusing to replace it (move that away, or choose another folder)"
+        )
 
 
 # -- replacing ------------------------------------------------------------------------------
+
 
 def swap_in(new: Path | str, final: Path | str) -> Path | None:
     """Rename the complete folder ``new`` to ``final``. An old ``final`` is renamed aside
@@ -258,8 +272,14 @@ class AtomicFolder:
     :func:`check_replaceable`; ``own`` accepts the names of folders written before owner
     records existed). ``marker`` records what was written in :data:`OWNER_FILE`."""
 
-    def __init__(self, out: Path | str, overwrite: bool = True, own: Own | None = None,
-                 marker: bool = True, kind: str = "folder"):
+    def __init__(
+        self,
+        out: Path | str,
+        overwrite: bool = True,
+        own: Own | None = None,
+        marker: bool = True,
+        kind: str = "folder",
+    ):
         self.out = Path(out)
         self.overwrite, self.own, self.marker, self.kind = overwrite, own, marker, kind
         self.tmp = temp_path(self.out)
@@ -301,6 +321,7 @@ class AtomicFolder:
 
 # -- locking --------------------------------------------------------------------------------
 
+
 class DirLock:
     """An exclusive lock on a folder (``flock`` on :data:`LOCK_FILE` in it, which records the
     holder's pid). A second run is refused at once with that pid; the lock of a process that
@@ -313,7 +334,6 @@ class DirLock:
         self.created = False
 
     def __enter__(self) -> DirLock:
-        import fcntl
 
         root = self.root
         if root.exists() and not root.is_dir():
@@ -326,16 +346,17 @@ class DirLock:
                 fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
             except OSError as exc:  # ELOOP: a link planted where the lock file goes
                 self._undo()
-                raise InputError(f"{path}: cannot open the lock file ({exc.strerror})") \
-                    from None
+                raise InputError(f"{path}: cannot open the lock file ({exc.strerror})") from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 holder = os.read(fd, 32).decode(errors="replace").strip() or "?"
                 os.close(fd)
                 self._undo()
-                raise InputError(f"{root}: {self.what} is in use by pid {holder} (another "
-                                 f"ipmap run); try again when it has finished") from None
+                raise InputError(
+                    f"{root}: {self.what} is in use by pid {holder} (another "
+                    f"ipmap run); try again when it has finished"
+                ) from None
             try:
                 same = os.path.samestat(os.fstat(fd), os.stat(path, follow_symlinks=False))
             except FileNotFoundError:
@@ -364,7 +385,24 @@ class DirLock:
             self._undo()
 
 
-__all__ = ["LOCK_FILE", "OWNER_FILE", "AtomicFolder", "DirLock", "add_owned", "aside_path",
-           "check_replaceable", "foreign_entries", "holds_something", "is_temp_name",
-           "leftover_of", "pid_alive", "read_owner", "recover_siblings", "refuse_link",
-           "remove_tree", "swap_in", "temp_path", "write_owner"]
+__all__ = [
+    "LOCK_FILE",
+    "OWNER_FILE",
+    "AtomicFolder",
+    "DirLock",
+    "add_owned",
+    "aside_path",
+    "check_replaceable",
+    "foreign_entries",
+    "holds_something",
+    "is_temp_name",
+    "leftover_of",
+    "pid_alive",
+    "read_owner",
+    "recover_siblings",
+    "refuse_link",
+    "remove_tree",
+    "swap_in",
+    "temp_path",
+    "write_owner",
+]

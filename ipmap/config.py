@@ -126,8 +126,10 @@ class FusionConfig(ConfigBase):
 
     def _cross_checks(self) -> list[str]:
         if not self.min_depth_m < self.max_depth_m:
-            return [f"need {setting('min_depth_m')} < {setting('max_depth_m')}, got "
-                    f"{self.min_depth_m}, {self.max_depth_m}"]
+            return [
+                f"need {setting('min_depth_m')} < {setting('max_depth_m')}, got "
+                f"{self.min_depth_m}, {self.max_depth_m}"
+            ]
         return []
 
 
@@ -266,8 +268,10 @@ class ExportConfig(ConfigBase):
     def _cross_checks(self) -> list[str]:
         lo, hi = self.goal_distance_m
         if not lo <= hi:
-            return [f"{setting('goal_distance_m')} must be (min, max) with min <= max, got "
-                    f"{short_repr(self.goal_distance_m)}"]
+            return [
+                f"{setting('goal_distance_m')} must be (min, max) with min <= max, got "
+                f"{short_repr(self.goal_distance_m)}"
+            ]
         return []
 
 
@@ -372,12 +376,16 @@ class TrainConfig(ConfigBase):
     def _cross_checks(self) -> list[str]:
         problems = []
         if self.input == "bev" and self.goal_channel:
-            problems.append(f"the goal channel ({setting('goal_channel')}) is for depth input "
-                            f"(bev input draws the goal line itself)")
+            problems.append(
+                f"the goal channel ({setting('goal_channel')}) is for depth input "
+                f"(bev input draws the goal line itself)"
+            )
         if min(self.bev_forward_m, self.bev_lateral_m) < 8 * self.bev_cell_m:
-            problems.append(f"the bev grid needs at least 8 cells each way: "
-                            f"{setting('bev_forward_m')} and {setting('bev_lateral_m')} >= 8 x "
-                            f"{setting('bev_cell_m')} ({8 * self.bev_cell_m:g})")
+            problems.append(
+                f"the bev grid needs at least 8 cells each way: "
+                f"{setting('bev_forward_m')} and {setting('bev_lateral_m')} >= 8 x "
+                f"{setting('bev_cell_m')} ({8 * self.bev_cell_m:g})"
+            )
         return problems
 
 
@@ -400,8 +408,10 @@ class WorldConfig(ConfigBase):
 
     def _cross_checks(self) -> list[str]:
         if not self.obstacle_height_m < self.robot_height_m:
-            return [f"{setting('obstacle_height_m')} must be below {setting('robot_height_m')}, "
-                    f"got {self.obstacle_height_m} and {self.robot_height_m}"]
+            return [
+                f"{setting('obstacle_height_m')} must be below {setting('robot_height_m')}, "
+                f"got {self.obstacle_height_m} and {self.robot_height_m}"
+            ]
         return []
 
 
@@ -454,8 +464,10 @@ class EvalConfig(ConfigBase):
     def _cross_checks(self) -> list[str]:
         lo, hi = self.distance_m
         if not lo <= hi:
-            return [f"{setting('distance_m')} must be (min, max) with min <= max, got "
-                    f"{short_repr(self.distance_m)}"]
+            return [
+                f"{setting('distance_m')} must be (min, max) with min <= max, got "
+                f"{short_repr(self.distance_m)}"
+            ]
         return []
 
 
@@ -483,13 +495,15 @@ def _yaml_loader():
                     continue
                 if dup:
                     raise yaml.constructor.ConstructorError(
-                        None, None, f"duplicate key {short_repr(key)}", key_node.start_mark)
+                        None, None, f"duplicate key {short_repr(key)}", key_node.start_mark
+                    )
             return super().construct_mapping(node, deep)
 
     Loader.add_implicit_resolver(
         "tag:yaml.org,2002:float",
         re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
-        list("-+0123456789"))
+        list("-+0123456789"),
+    )
     return Loader
 
 
@@ -547,8 +561,10 @@ def load_config_file(path: Path) -> dict:
         msg = " ".join(ln.strip() for ln in lines[:4])[:200] if lines else type(exc).__name__
         raise ConfigError(f"{path}: config does not parse: {msg}") from None
     if too_big:
-        raise ConfigError(f"{path}: config holds over {MAX_CONFIG_NODES} values once its YAML "
-                          f"aliases are expanded; refusing it")
+        raise ConfigError(
+            f"{path}: config holds over {MAX_CONFIG_NODES} values once its YAML "
+            f"aliases are expanded; refusing it"
+        )
     if data is None:
         return {}
     if not isinstance(data, dict):
@@ -562,8 +578,15 @@ def short_repr(value: Any, limit: int = 80) -> str:
     return bounded(value, limit)
 
 
-_SCALARS = {"float": (int, float), "int": (int,), "bool": (bool,), "str": (str,),
-            "None": (type(None),), "tuple": (tuple, list), "dict": (dict,)}
+_SCALARS = {
+    "float": (int, float),
+    "int": (int,),
+    "bool": (bool,),
+    "str": (str,),
+    "None": (type(None),),
+    "tuple": (tuple, list),
+    "dict": (dict,),
+}
 
 
 def _accepts_one(head: str, value: Any) -> bool:
@@ -586,12 +609,13 @@ def _accepts(annotation: str, value: Any) -> bool:
         if not _accepts_one(head, value):
             continue
         if head == "tuple" and "[" in part:
-            inner = [t.strip() for t in part[part.index("[") + 1:part.rindex("]")].split(",")]
+            inner = [t.strip() for t in part[part.index("[") + 1 : part.rindex("]")].split(",")]
             if inner[-1] == "...":
                 if not all(_accepts_one(inner[0], v) for v in value):
                     continue
             elif len(value) != len(inner) or not all(
-                    _accepts_one(t, v) for t, v in zip(inner, value, strict=True)):
+                _accepts_one(t, v) for t, v in zip(inner, value, strict=True)
+            ):
                 continue
         return True
     return False
@@ -601,23 +625,28 @@ def apply_overrides(cfg: Any, values: dict, origin: str) -> Any:
     """Return a copy of dataclass ``cfg`` with ``values`` set; unknown keys and values of the
     wrong type are an error naming ``origin``."""
     if not isinstance(values, dict):
-        raise ConfigError(f"{origin}: expected a mapping of option names to values, got "
-                          f"{type(values).__name__}")
+        raise ConfigError(
+            f"{origin}: expected a mapping of option names to values, got {type(values).__name__}"
+        )
     names = {f.name: f for f in dataclasses.fields(cfg)}
     changes = {}
     for key, value in values.items():
         name = str(key).replace("-", "_")
         if name not in names:
-            raise ConfigError(f"{origin}: unknown option {key!r} (known: "
-                              f"{', '.join(sorted(names))})")
+            raise ConfigError(
+                f"{origin}: unknown option {key!r} (known: {', '.join(sorted(names))})"
+            )
         declared = names[name].type
         annotation = declared if isinstance(declared, str) else ""
         if annotation and not _accepts(annotation, value):
-            raise ConfigError(f"{origin}: option {short_repr(key)} must be {annotation}, got "
-                              f"{short_repr(value)}")
+            raise ConfigError(
+                f"{origin}: option {short_repr(key)} must be {annotation}, got {short_repr(value)}"
+            )
         if isinstance(value, list | tuple):
-            value = tuple(float(v) if annotation.startswith("tuple[float")
-                          and isinstance(v, int) else v for v in value)
+            value = tuple(
+                float(v) if annotation.startswith("tuple[float") and isinstance(v, int) else v
+                for v in value
+            )
         elif annotation.startswith("float") and isinstance(value, int):
             value = float(value)
         changes[name] = value
@@ -661,8 +690,7 @@ class _Registered:
         self.registry, self.nullable = registry, nullable
 
     def __str__(self) -> str:
-        return f"one of {', '.join(self.registry.names())}" + (" or null" if self.nullable
-                                                               else "")
+        return f"one of {', '.join(self.registry.names())}" + (" or null" if self.nullable else "")
 
 
 def registered(registry: Any, nullable: bool = False) -> tuple:
@@ -674,8 +702,14 @@ def registered(registry: Any, nullable: bool = False) -> tuple:
 def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
     """A tuple of ``n`` (None: one or more) values each following ``rule``."""
     size = f"{n}" if n else "one or more"
-    return (lambda v: isinstance(v, tuple | list) and (len(v) == n if n else len(v) > 0)
-            and all(rule[0](x) for x in v), f"{size} values, each {rule[1]}")
+    return (
+        lambda v: (
+            isinstance(v, tuple | list)
+            and (len(v) == n if n else len(v) > 0)
+            and all(rule[0](x) for x in v)
+        ),
+        f"{size} values, each {rule[1]}",
+    )
 
 
 #: Range of every numeric setting, by config class name: one table keeps the rules, and
@@ -684,90 +718,146 @@ def numbers(n: int | None, rule: tuple = FINITE) -> tuple:
 #: Map cell sizes ipmap makes and reads (``CostMap.load`` checks stored maps against them):
 #: finer than 0.1 mm or coarser than 100 m is no robot's map.
 MIN_RESOLUTION_M, MAX_RESOLUTION_M = 1e-4, 100.0
-MAP_RESOLUTION = (lambda v: _num(v) and MIN_RESOLUTION_M < v <= MAX_RESOLUTION_M,
-                  f"a cell size in ({MIN_RESOLUTION_M:g}, {MAX_RESOLUTION_M:g}] m")
+MAP_RESOLUTION = (
+    lambda v: _num(v) and MIN_RESOLUTION_M < v <= MAX_RESOLUTION_M,
+    f"a cell size in ({MIN_RESOLUTION_M:g}, {MAX_RESOLUTION_M:g}] m",
+)
 
 RANGES: dict[str, dict[str, tuple]] = {
     "SourceConfig": {
         "source_type": registered(SOURCE_KINDS, nullable=True),
-        "intrinsics": optional(numbers(4)), "sync_tolerance_s": NON_NEGATIVE,
+        "intrinsics": optional(numbers(4)),
+        "sync_tolerance_s": NON_NEGATIVE,
         "stride": AT_LEAST_1,
-        "max_frames": optional(AT_LEAST_1), "min_translation_m": NON_NEGATIVE,
+        "max_frames": optional(AT_LEAST_1),
+        "min_translation_m": NON_NEGATIVE,
         "min_rotation_deg": NON_NEGATIVE,
-        "extrinsic": (lambda v: v is None or isinstance(v, str | Path)
-                      or numbers(7)[0](v), "7 numbers x,y,z,qx,qy,qz,qw or a file"),
+        "extrinsic": (
+            lambda v: v is None or isinstance(v, str | Path) or numbers(7)[0](v),
+            "7 numbers x,y,z,qx,qy,qz,qw or a file",
+        ),
     },
     "FusionConfig": {
-        "voxel_size_m": POSITIVE, "min_depth_m": NON_NEGATIVE, "max_depth_m": POSITIVE,
-        "min_points_per_voxel": AT_LEAST_1, "outlier_nb_neighbors": COUNT,
-        "outlier_std_ratio": POSITIVE, "tsdf_trunc_voxels": POSITIVE,
+        "voxel_size_m": POSITIVE,
+        "min_depth_m": NON_NEGATIVE,
+        "max_depth_m": POSITIVE,
+        "min_points_per_voxel": AT_LEAST_1,
+        "outlier_nb_neighbors": COUNT,
+        "outlier_std_ratio": POSITIVE,
+        "tsdf_trunc_voxels": POSITIVE,
     },
     "ExportConfig": {
-        "shard_frames": AT_LEAST_1, "lookahead_frames": numbers(None, AT_LEAST_1),
-        "goal_distance_m": numbers(2, POSITIVE), "goals_per_frame": AT_LEAST_1,
+        "shard_frames": AT_LEAST_1,
+        "lookahead_frames": numbers(None, AT_LEAST_1),
+        "goal_distance_m": numbers(2, POSITIVE),
+        "goals_per_frame": AT_LEAST_1,
         "goal_max_bearing_deg": (lambda v: _num(v) and 0 < v <= 180, "a number in (0, 180]"),
         "val_fraction": (lambda v: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
-        "segment_frames": AT_LEAST_1, "guard_frames": COUNT, "seed": COUNT,
-        "image_size": optional(numbers(2, (lambda v: _int(v) and 1 <= v <= 16384,
-                                           "an integer pixel count in [1, 16384]"))),
+        "segment_frames": AT_LEAST_1,
+        "guard_frames": COUNT,
+        "seed": COUNT,
+        "image_size": optional(
+            numbers(
+                2, (lambda v: _int(v) and 1 <= v <= 16384, "an integer pixel count in [1, 16384]")
+            )
+        ),
         "format": registered(EXPORT_FORMATS),
     },
     "TerrainConfig": {
         "obstacle_height_m": NON_NEGATIVE,
-        "robot_height_m": POSITIVE, "ground_quantile": FRACTION,
-        "max_step_m": NON_NEGATIVE, "max_slope_rad": NON_NEGATIVE,
-        "footprint_radius_m": POSITIVE, "gap_bridge_m": NON_NEGATIVE,
-        "dropoff_search_m": NON_NEGATIVE, "ground_band_m": POSITIVE,
+        "robot_height_m": POSITIVE,
+        "ground_quantile": FRACTION,
+        "max_step_m": NON_NEGATIVE,
+        "max_slope_rad": NON_NEGATIVE,
+        "footprint_radius_m": POSITIVE,
+        "gap_bridge_m": NON_NEGATIVE,
+        "dropoff_search_m": NON_NEGATIVE,
+        "ground_band_m": POSITIVE,
         "base_height_m": optional(FINITE),
     },
     "CostConfig": {
-        "model": registered(COST_MODELS), "resolution_m": MAP_RESOLUTION,
-        "robot_radius_m": NON_NEGATIVE, "clear_distance_m": NON_NEGATIVE,
-        "inflation_m": POSITIVE, "obstacle_cost": POSITIVE, "unknown_cost": NON_NEGATIVE,
-        "unknown_blur_m": NON_NEGATIVE, "iplanner_sigma_cells": NON_NEGATIVE,
-        "iplanner_outlier_neighbors": COUNT, "iplanner_outlier_std": POSITIVE,
-        "min_obstacle_points": AT_LEAST_1, "untraversable_cost": NON_NEGATIVE,
+        "model": registered(COST_MODELS),
+        "resolution_m": MAP_RESOLUTION,
+        "robot_radius_m": NON_NEGATIVE,
+        "clear_distance_m": NON_NEGATIVE,
+        "inflation_m": POSITIVE,
+        "obstacle_cost": POSITIVE,
+        "unknown_cost": NON_NEGATIVE,
+        "unknown_blur_m": NON_NEGATIVE,
+        "iplanner_sigma_cells": NON_NEGATIVE,
+        "iplanner_outlier_neighbors": COUNT,
+        "iplanner_outlier_std": POSITIVE,
+        "min_obstacle_points": AT_LEAST_1,
+        "untraversable_cost": NON_NEGATIVE,
     },
     "MapConfig": {
-        "esdf_3d_voxel_m": optional(POSITIVE), "esdf_3d_margin_m": NON_NEGATIVE,
+        "esdf_3d_voxel_m": optional(POSITIVE),
+        "esdf_3d_margin_m": NON_NEGATIVE,
         "frame": (lambda v: isinstance(v, str) and 0 < len(v) <= 256, "a frame name"),
     },
     "TrainConfig": {
-        "epochs": AT_LEAST_1, "batch_size": AT_LEAST_1, "lr": POSITIVE,
-        "weight_decay": NON_NEGATIVE, "lr_min_ratio": FRACTION, "warmup_steps": COUNT,
+        "epochs": AT_LEAST_1,
+        "batch_size": AT_LEAST_1,
+        "lr": POSITIVE,
+        "weight_decay": NON_NEGATIVE,
+        "lr_min_ratio": FRACTION,
+        "warmup_steps": COUNT,
         "hard_weight": (lambda v: _num(v) and v >= 1, "a number >= 1"),
-        "bev_cell_m": POSITIVE, "bev_forward_m": POSITIVE, "bev_lateral_m": POSITIVE,
+        "bev_cell_m": POSITIVE,
+        "bev_forward_m": POSITIVE,
+        "bev_lateral_m": POSITIVE,
         "image_size": numbers(2, (lambda v: _int(v) and v >= 32, "an integer >= 32")),
-        "workers": COUNT, "max_steps": optional(AT_LEAST_1), "max_seconds": optional(POSITIVE),
-        "seed": COUNT, "keypoints": AT_LEAST_1, "points_per_segment": AT_LEAST_1,
+        "workers": COUNT,
+        "max_steps": optional(AT_LEAST_1),
+        "max_seconds": optional(POSITIVE),
+        "seed": COUNT,
+        "keypoints": AT_LEAST_1,
+        "points_per_segment": AT_LEAST_1,
         "encoder_width": (lambda v: _int(v) and v >= 4, "an integer >= 4"),
-        "alpha": NON_NEGATIVE, "delta": NON_NEGATIVE, "gamma": NON_NEGATIVE,
-        "epsilon": NON_NEGATIVE, "collision_cost": optional(POSITIVE),
+        "alpha": NON_NEGATIVE,
+        "delta": NON_NEGATIVE,
+        "gamma": NON_NEGATIVE,
+        "epsilon": NON_NEGATIVE,
+        "collision_cost": optional(POSITIVE),
         "descent_slope": NON_NEGATIVE,
-        "fear_horizon_m": POSITIVE, "max_depth_m": POSITIVE, "preview_samples": COUNT,
+        "fear_horizon_m": POSITIVE,
+        "max_depth_m": POSITIVE,
+        "preview_samples": COUNT,
     },
     "WorldConfig": {
-        "resolution_m": MAP_RESOLUTION, "obstacle_height_m": NON_NEGATIVE,
-        "robot_height_m": POSITIVE, "floor_z_m": optional(FINITE), "margin_m": NON_NEGATIVE,
+        "resolution_m": MAP_RESOLUTION,
+        "obstacle_height_m": NON_NEGATIVE,
+        "robot_height_m": POSITIVE,
+        "floor_z_m": optional(FINITE),
+        "margin_m": NON_NEGATIVE,
     },
     "EvalConfig": {
-        "episodes": AT_LEAST_1, "seed": COUNT, "replan_distance_m": POSITIVE,
-        "goal_tolerance_m": POSITIVE, "max_steps": AT_LEAST_1,
-        "distance_m": numbers(2, POSITIVE), "robot_radius_m": optional(POSITIVE),
-        "obstacle_height_m": optional(NON_NEGATIVE), "robot_height_m": optional(POSITIVE),
-        "resolution_m": MAP_RESOLUTION, "floor_z_m": optional(FINITE),
-        "plan_margin_m": NON_NEGATIVE, "goal_horizon_m": NON_NEGATIVE,
+        "episodes": AT_LEAST_1,
+        "seed": COUNT,
+        "replan_distance_m": POSITIVE,
+        "goal_tolerance_m": POSITIVE,
+        "max_steps": AT_LEAST_1,
+        "distance_m": numbers(2, POSITIVE),
+        "robot_radius_m": optional(POSITIVE),
+        "obstacle_height_m": optional(NON_NEGATIVE),
+        "robot_height_m": optional(POSITIVE),
+        "resolution_m": MAP_RESOLUTION,
+        "floor_z_m": optional(FINITE),
+        "plan_margin_m": NON_NEGATIVE,
+        "goal_horizon_m": NON_NEGATIVE,
         "depth_noise": NON_NEGATIVE,
         "dropout": (lambda v: _num(v) and 0 <= v < 1, "a number in [0, 1)"),
-        "base_height_m": optional(FINITE), "figures": COUNT,
+        "base_height_m": optional(FINITE),
+        "figures": COUNT,
     },
 }
 
 
 @functools.cache
 def _annotations(cls: type) -> dict[str, str]:
-    return {f.name: f.type if isinstance(f.type, str) else repr(f.type)
-            for f in dataclasses.fields(cls)}
+    return {
+        f.name: f.type if isinstance(f.type, str) else repr(f.type) for f in dataclasses.fields(cls)
+    }
 
 
 @functools.cache
@@ -779,8 +869,11 @@ def choices(cls: type, name: str) -> tuple | None:
         return None
     tree = ast.parse(annotation, mode="eval")
     for node in ast.walk(tree):
-        if (isinstance(node, ast.Subscript) and isinstance(node.value, ast.Name)
-                and node.value.id == "Literal"):
+        if (
+            isinstance(node, ast.Subscript)
+            and isinstance(node.value, ast.Name)
+            and node.value.id == "Literal"
+        ):
             items = node.slice.elts if isinstance(node.slice, ast.Tuple) else [node.slice]
             return tuple(ast.literal_eval(item) for item in items)
     return None
@@ -826,6 +919,24 @@ def check_ranges(cfg: Any, origin: str = "config") -> None:
             raise ConfigError(f"{origin}: {f.name} {wrong}")
 
 
-__all__ = ["RANGES", "ConfigBase", "CostConfig", "EvalConfig", "ExportConfig", "FusionConfig",
-           "MapConfig", "SourceConfig", "TerrainConfig", "TrainConfig", "WorldConfig",
-           "apply_overrides", "check_ranges", "choices", "expanded_size", "load_config_file", "problem", "rule", "to_dict"]
+__all__ = [
+    "RANGES",
+    "ConfigBase",
+    "CostConfig",
+    "EvalConfig",
+    "ExportConfig",
+    "FusionConfig",
+    "MapConfig",
+    "SourceConfig",
+    "TerrainConfig",
+    "TrainConfig",
+    "WorldConfig",
+    "apply_overrides",
+    "check_ranges",
+    "choices",
+    "expanded_size",
+    "load_config_file",
+    "problem",
+    "rule",
+    "to_dict",
+]

@@ -91,8 +91,7 @@ def where(path: object, line: int | None = None) -> str:
     return f"{path}:{line}" if line is not None else f"{path}"
 
 
-def user_message(exc: BaseException, option: Callable[..., str | None] | None = None
-                 ) -> str | None:
+def user_message(exc: BaseException, option: Callable[..., str | None] | None = None) -> str | None:
     """The one-line message for an error the user can act on (ipmap's own, the file system's,
     memory), or None for anything else (a bug, which deserves its traceback). ``option``:
     how the settings an IpmapError names are spelt (see :meth:`IpmapError.cli_message`)."""

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ipmap.camera import Camera
-from ipmap.transforms import rotation_angle
+from ipmap.geometry.camera import Camera
+from ipmap.geometry.transforms import rotation_angle
 
 
 @dataclass
@@ -85,9 +85,12 @@ class Sequence:
             "path": self.path,
             "frames": len(self),
             "camera": {
-                "width": self.camera.width, "height": self.camera.height,
-                "fx": self.camera.fx, "fy": self.camera.fy,
-                "cx": self.camera.cx, "cy": self.camera.cy,
+                "width": self.camera.width,
+                "height": self.camera.height,
+                "fx": self.camera.fx,
+                "fy": self.camera.fy,
+                "cx": self.camera.cx,
+                "cy": self.camera.cy,
                 "depth_scale_m": self.camera.depth_scale_m,
             },
             "dropped": dict(self.dropped),
@@ -102,17 +105,26 @@ class Sequence:
         if reason is not None and len(self) - len(keep) > 0:
             dropped[reason] = dropped.get(reason, 0) + len(self) - len(keep)
         return Sequence(
-            kind=self.kind, path=self.path, camera=self.camera,
-            timestamps_s=self.timestamps_s[keep], T_world_cam=self.T_world_cam[keep],
-            read_depth=self.read_depth, source_indices=self.source_indices[keep],
+            kind=self.kind,
+            path=self.path,
+            camera=self.camera,
+            timestamps_s=self.timestamps_s[keep],
+            T_world_cam=self.T_world_cam[keep],
+            read_depth=self.read_depth,
+            source_indices=self.source_indices[keep],
             T_world_base=None if self.T_world_base is None else self.T_world_base[keep],
-            T_base_cam=self.T_base_cam, dropped=dropped, notes=list(self.notes),
+            T_base_cam=self.T_base_cam,
+            dropped=dropped,
+            notes=list(self.notes),
             stream_depth=self.stream_depth,
         )
 
     def thin(
-        self, stride: int = 1, max_frames: int | None = None,
-        min_translation_m: float = 0.0, min_rotation_rad: float = 0.0,
+        self,
+        stride: int = 1,
+        max_frames: int | None = None,
+        min_translation_m: float = 0.0,
+        min_rotation_rad: float = 0.0,
     ) -> Sequence:
         """Keyframe selection: keep a frame once the camera moved ``min_translation_m`` or
         turned ``min_rotation_rad`` since the last kept one, then every ``stride``-th, then
@@ -124,9 +136,11 @@ class Sequence:
             for i in range(1, len(seq)):  # sequential by nature: depends on the last kept
                 last = keep[-1]
                 moved = np.linalg.norm(t[i] - t[last]) >= min_translation_m > 0
-                turned = rotation_angle(seq.T_world_cam[last], seq.T_world_cam[i]) >= (
-                    min_rotation_rad
-                ) > 0
+                turned = (
+                    rotation_angle(seq.T_world_cam[last], seq.T_world_cam[i])
+                    >= (min_rotation_rad)
+                    > 0
+                )
                 if moved or turned:
                     keep.append(i)
             seq = seq.subset(np.array(keep), "keyframe thinning (moved too little)")
@@ -146,9 +160,12 @@ class Sequence:
 
     def _make_frame(self, i: int, depth: np.ndarray) -> Frame:
         return Frame(
-            index=i, source_index=int(self.source_indices[i]),
-            timestamp_s=float(self.timestamps_s[i]), depth=depth,
-            T_world_cam=self.T_world_cam[i], camera=self.camera,
+            index=i,
+            source_index=int(self.source_indices[i]),
+            timestamp_s=float(self.timestamps_s[i]),
+            depth=depth,
+            T_world_cam=self.T_world_cam[i],
+            camera=self.camera,
             T_world_base=None if self.T_world_base is None else self.T_world_base[i],
         )
 
@@ -158,8 +175,9 @@ class Sequence:
         if self.stream_depth is not None:
             yield from self.stream_depth(self.source_indices, prefetch=prefetch, workers=workers)
             return
-        yield from ordered_map(self.read_depth, (int(i) for i in self.source_indices),
-                               workers, prefetch)
+        yield from ordered_map(
+            self.read_depth, (int(i) for i in self.source_indices), workers, prefetch
+        )
 
     def frames(self, prefetch: int = 4, workers: int = 2) -> Iterator[Frame]:
         """Yield frames in order; decoding overlaps with the consumer's work."""

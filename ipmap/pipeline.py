@@ -2,23 +2,50 @@
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
+import os
+import time
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack
 from pathlib import Path
 
 from ipmap import __version__
-from ipmap.config import FusionConfig, SourceConfig, to_dict
-from ipmap.errors import setting
+from ipmap.atomic import (
+    OWNER_FILE,
+    DirLock,
+    add_owned,
+    check_replaceable,
+    holds_something,
+    leftover_of,
+    read_owner,
+    remove_tree,
+    temp_path,
+)
+from ipmap.cache import content_key, file_sha256
+from ipmap.config import FusionConfig, SourceConfig, apply_overrides, to_dict
+from ipmap.errors import ConfigError, InputError, setting
+from ipmap.formats.iplanner_text import write_text_atomic
+from ipmap.formats.ply import read_ply, write_ply
 from ipmap.frames import Sequence
-from ipmap.fusion import FusionResult, fuse, write_ply
-from ipmap.iplanner_io import write_text_atomic
+from ipmap.fusion.voxels import FusionResult, fuse
+from ipmap.inspect.render import render_panel, write_png
+from ipmap.maps.build import MapConfig, build_cost_map
+from ipmap.maps.cost_models import CostConfig
+from ipmap.maps.terrain import TerrainConfig
 from ipmap.registry import COST_MODELS
 from ipmap.sources import open_source
 
 
-def fuse_source(source, output: Path | None, src_cfg: SourceConfig | None = None,
-                fus_cfg: FusionConfig | None = None,
-                progress_factory=None, seq: Sequence | None = None
-                ) -> tuple[FusionResult, Sequence]:
+def fuse_source(
+    source,
+    output: Path | None,
+    src_cfg: SourceConfig | None = None,
+    fus_cfg: FusionConfig | None = None,
+    progress_factory=None,
+    seq: Sequence | None = None,
+) -> tuple[FusionResult, Sequence]:
     """Open ``source`` (unless already opened as ``seq``), fuse it and (if ``output``) write
     the PLY plus a ``.json`` sidecar recording the config and ipmap version."""
     src_cfg = src_cfg or SourceConfig()
@@ -36,13 +63,13 @@ def fuse_source(source, output: Path | None, src_cfg: SourceConfig | None = None
         output.parent.mkdir(parents=True, exist_ok=True)
         write_ply(output, result.points)
         side = output.with_suffix(output.suffix + ".json")
-        write_text_atomic(side, json.dumps(cloud_record(result, seq, src_cfg, fus_cfg),
-                                           indent=1))
+        write_text_atomic(side, json.dumps(cloud_record(result, seq, src_cfg, fus_cfg), indent=1))
     return result, seq
 
 
-def cloud_record(result: FusionResult, seq: Sequence, src_cfg: SourceConfig,
-                 fus_cfg: FusionConfig) -> dict:
+def cloud_record(
+    result: FusionResult, seq: Sequence, src_cfg: SourceConfig, fus_cfg: FusionConfig
+) -> dict:
     """What a fused cloud's ``.json`` sidecar records: config, source, ipmap version."""
     return {
         "ipmap_version": __version__,
@@ -53,8 +80,14 @@ def cloud_record(result: FusionResult, seq: Sequence, src_cfg: SourceConfig,
     }
 
 
-def _write_cloud(cloud_path: Path, result: FusionResult, seq: Sequence,
-                 src_cfg: SourceConfig, fus_cfg: FusionConfig, fingerprint: str) -> None:
+def _write_cloud(
+    cloud_path: Path,
+    result: FusionResult,
+    seq: Sequence,
+    src_cfg: SourceConfig,
+    fus_cfg: FusionConfig,
+    fingerprint: str,
+) -> None:
     """A map folder's ``cloud.ply`` and its sidecar, which ties it to its source and config
     (the fingerprint) and to its own bytes (size, checksum)."""
     write_ply(cloud_path, result.points)
@@ -65,24 +98,27 @@ def _write_cloud(cloud_path: Path, result: FusionResult, seq: Sequence,
 
 
 def _fingerprint(seq_desc: dict, src_cfg: SourceConfig, fus_cfg: FusionConfig) -> str:
-    import hashlib
 
-    blob = json.dumps({"source": seq_desc, "source_config": to_dict(src_cfg),
-                       "fusion_config": to_dict(fus_cfg)}, sort_keys=True, default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()
+    return content_key(
+        {"source": seq_desc, "source_config": to_dict(src_cfg), "fusion_config": to_dict(fus_cfg)}
+    )
 
 
 def source_fingerprint_desc(seq: Sequence) -> dict:
     """What identifies a source's content cheaply: path, frame list, poses, file stamps."""
-    import hashlib
 
     h = hashlib.sha256()
     h.update(seq.T_world_cam.tobytes())
     h.update(seq.source_indices.tobytes())
     p = Path(seq.path)
     stamp = p.stat().st_mtime_ns if p.exists() else 0
-    return {"path": str(p.resolve()), "frames": len(seq), "poses_sha256": h.hexdigest(),
-            "mtime_ns": stamp, "camera": seq.describe()["camera"]}
+    return {
+        "path": str(p.resolve()),
+        "frames": len(seq),
+        "poses_sha256": h.hexdigest(),
+        "mtime_ns": stamp,
+        "camera": seq.describe()["camera"],
+    }
 
 
 def default_fusion_config(map_cfg) -> FusionConfig:
@@ -115,10 +151,6 @@ def map_sections(data: dict, origin: str) -> tuple[dict[str, dict], dict]:
     """Sort map settings into sections: ``terrain:``, ``cost:``, ``fusion:`` mappings,
     MapConfig's own fields (``esdf_3d``, ...) and the short names of :data:`MAP_SHORTHANDS`
     (``resolution: 0.1``, ``terrain: absolute``). Returns (sections, keys left over)."""
-    import dataclasses
-
-    from ipmap.errors import ConfigError
-    from ipmap.mapping import MapConfig
 
     own = {f.name for f in dataclasses.fields(MapConfig)} - {"terrain", "cost"}
     sections: dict[str, dict] = {name: {} for name in MAP_SECTIONS}
@@ -143,20 +175,13 @@ def map_sections(data: dict, origin: str) -> tuple[dict[str, dict], dict]:
 def map_configs(sections: dict[str, dict], origin: str):
     """(MapConfig, FusionConfig or None) from :func:`map_sections`' sections. Fusion stays
     None (build_map's default, which follows the resolution) unless a setting is given."""
-    from ipmap.config import apply_overrides
-    from ipmap.cost_models import CostConfig
-    from ipmap.mapping import MapConfig
-    from ipmap.terrain import TerrainConfig
 
-    terrain = apply_overrides(TerrainConfig(), sections.get("terrain") or {},
-                              f"{origin}: terrain")
+    terrain = apply_overrides(TerrainConfig(), sections.get("terrain") or {}, f"{origin}: terrain")
     cost = apply_overrides(CostConfig(), sections.get("cost") or {}, f"{origin}: cost")
-    cfg = apply_overrides(MapConfig(terrain=terrain, cost=cost), sections.get("map") or {},
-                          origin)
+    cfg = apply_overrides(MapConfig(terrain=terrain, cost=cost), sections.get("map") or {}, origin)
     fus = None
     if sections.get("fusion"):
-        fus = apply_overrides(default_fusion_config(cfg), sections["fusion"],
-                              f"{origin}: fusion")
+        fus = apply_overrides(default_fusion_config(cfg), sections["fusion"], f"{origin}: fusion")
         fus.validate(f"{origin}: fusion")
     return cfg, fus
 
@@ -166,7 +191,6 @@ MAP_FILES = ("map.h5", "cloud.ply", "cloud.ply.json", "preview.png")
 
 def _cloud_stamp(path: Path) -> dict:
     """What ties a sidecar to its cloud: the cloud file's size and SHA-256."""
-    from ipmap.dataset.writer import file_sha256
 
     return {"cloud_bytes": path.stat().st_size, "cloud_sha256": file_sha256(path)}
 
@@ -193,37 +217,37 @@ def check_map_folder(out_dir: Path) -> None:
     owner record is a map's and lists every map file now in it. Never into another folder,
     where ``map.h5`` or ``cloud.ply`` could be the user's, nor into a dataset or another
     ipmap tool's folder."""
-    from ipmap.atomic import holds_something, read_owner
-    from ipmap.errors import InputError
 
     out_dir = Path(out_dir)
     if not holds_something(out_dir):
         return
     record = read_owner(out_dir)
     if record is not None and record.get("kind") != "map":
-        raise InputError(f"{out_dir}: exists and is not an ipmap map folder (it is an ipmap "
-                         f"{record.get('kind')} folder); choose a new or empty folder")
+        raise InputError(
+            f"{out_dir}: exists and is not an ipmap map folder (it is an ipmap "
+            f"{record.get('kind')} folder); choose a new or empty folder"
+        )
     listed = record.get("files") if record is not None else None
     listed = set(listed) if isinstance(listed, list) else set()
-    mine = [n for n in MAP_FILES
-            if ((out_dir / n).exists() or (out_dir / n).is_symlink()) and n not in listed]
+    mine = [
+        n
+        for n in MAP_FILES
+        if ((out_dir / n).exists() or (out_dir / n).is_symlink()) and n not in listed
+    ]
     if record is None or mine:
         what = f" ({mine[0]!r} is not ipmap's)" if record is not None else ""
-        raise InputError(f"{out_dir}: exists and is not an ipmap map folder{what}; choose a "
-                         f"new or empty folder")
+        raise InputError(
+            f"{out_dir}: exists and is not an ipmap map folder{what}; choose a new or empty folder"
+        )
 
 
 def _remove_own_files(out_dir: Path) -> None:
     """Undo a failed build in a folder it created: its map files, owner record and
     temporary files (this process's), nothing else."""
-    import os
-
-    from ipmap.atomic import OWNER_FILE, leftover_of, remove_tree
 
     for p in out_dir.iterdir():
         info = leftover_of(p.name)
-        if p.name in (*MAP_FILES, OWNER_FILE) or (info is not None
-                                                  and info[2] == os.getpid()):
+        if p.name in (*MAP_FILES, OWNER_FILE) or (info is not None and info[2] == os.getpid()):
             remove_tree(p)
 
 
@@ -232,10 +256,17 @@ def _nested(a: Path, b: Path) -> bool:
     return a == b or a in b.parents or b in a.parents
 
 
-def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
-              fus_cfg: FusionConfig | None = None, map_cfg=None,
-              iplanner_out: Path | None = None, name: str = "tsdf1",
-              progress_factory=None, overwrite: bool = False) -> dict:
+def build_map(
+    source,
+    out_dir: Path,
+    src_cfg: SourceConfig | None = None,
+    fus_cfg: FusionConfig | None = None,
+    map_cfg=None,
+    iplanner_out: Path | None = None,
+    name: str = "tsdf1",
+    progress_factory=None,
+    overwrite: bool = False,
+) -> dict:
     """SOURCE (anything ``fuse`` reads, or a .ply) -> MAP_DIR with map.h5, cloud.ply,
     preview.png (and optionally an iPlanner TrainingData folder, replaced only with
     ``overwrite`` and only when ipmap wrote all of it). Returns a summary.
@@ -243,11 +274,6 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     An existing ``cloud.ply`` fused from the same source with the same source and fusion
     config is reused, so changing only cost parameters does not re-fuse.
     """
-    import time
-
-    from ipmap.atomic import DirLock, check_replaceable
-    from ipmap.errors import ConfigError
-    from ipmap.mapping import MapConfig
 
     t0 = time.perf_counter()
     src_cfg = src_cfg or SourceConfig()
@@ -262,47 +288,71 @@ def build_map(source, out_dir: Path, src_cfg: SourceConfig | None = None,
     check_map_folder(out_dir)
     if iplanner_out is not None:
         if _nested(out_dir, iplanner_out):
-            raise ConfigError(f"{setting('iplanner_out', str(iplanner_out))}: must be a folder "
-                              f"of its own, outside the map folder {out_dir}")
+            raise ConfigError(
+                f"{setting('iplanner_out', str(iplanner_out))}: must be a folder "
+                f"of its own, outside the map folder {out_dir}"
+            )
         check_replaceable(iplanner_out, overwrite)
     created = not out_dir.exists()
     # One writer at a time: two runs into one folder would mix their map and cloud.
     with DirLock(out_dir, "map folder"):
         check_map_folder(out_dir)  # again, now that no other run can change it
         try:
-            return _build_map_locked(source, out_dir, src_cfg, fus_cfg, map_cfg,
-                                     iplanner_out, name, progress_factory, t0)
+            return _build_map_locked(
+                source, out_dir, src_cfg, fus_cfg, map_cfg, iplanner_out, name, progress_factory, t0
+            )
         except BaseException:
             if created:  # leave no half-built map (and no unowned files) behind
                 _remove_own_files(out_dir)
             raise
 
 
-def _build_map_locked(source, out_dir: Path, src_cfg: SourceConfig, fus_cfg, map_cfg,
-                      iplanner_out, name: str, progress_factory, t0: float) -> dict:
-    from concurrent.futures import ThreadPoolExecutor
-    from contextlib import ExitStack
+def _build_map_locked(
+    source,
+    out_dir: Path,
+    src_cfg: SourceConfig,
+    fus_cfg,
+    map_cfg,
+    iplanner_out,
+    name: str,
+    progress_factory,
+    t0: float,
+) -> dict:
 
     # Leaving the stack (also on an error) waits for the background writes, then completes
     # (or removes) the TrainingData folder.
     with ExitStack() as stack:
         background = stack.enter_context(ThreadPoolExecutor(1))
-        return _build_map_steps(stack, background, source, out_dir, src_cfg, fus_cfg,
-                                map_cfg, iplanner_out, name, progress_factory, t0)
+        return _build_map_steps(
+            stack,
+            background,
+            source,
+            out_dir,
+            src_cfg,
+            fus_cfg,
+            map_cfg,
+            iplanner_out,
+            name,
+            progress_factory,
+            t0,
+        )
 
 
-def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceConfig,
-                     fus_cfg, map_cfg, iplanner_out, name: str, progress_factory,
-                     t0: float) -> dict:
-    import time
+def _build_map_steps(
+    stack,
+    background,
+    source,
+    out_dir: Path,
+    src_cfg: SourceConfig,
+    fus_cfg,
+    map_cfg,
+    iplanner_out,
+    name: str,
+    progress_factory,
+    t0: float,
+) -> dict:
 
     import numpy as np
-
-    from ipmap.atomic import add_owned, temp_path
-    from ipmap.errors import ConfigError
-    from ipmap.fusion import read_ply
-    from ipmap.mapping import build_cost_map
-    from ipmap.render import render_panel, write_png
 
     cloud_path = out_dir / "cloud.ply"
     side = cloud_path.with_suffix(".ply.json")
@@ -312,16 +362,22 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
     srcs = source if isinstance(source, list | tuple) else [source]
     if len(srcs) == 1 and Path(srcs[0]).suffix.lower() == ".ply":
         if iplanner_out is not None:
-            raise ConfigError(f"{setting('iplanner_out')} needs the frames: give a source, not a "
-                              f".ply")
+            raise ConfigError(
+                f"{setting('iplanner_out')} needs the frames: give a source, not a .ply"
+            )
         if src_cfg is not None:
             import dataclasses
 
-            set_fields = [f.name for f in dataclasses.fields(src_cfg)
-                          if getattr(src_cfg, f.name) != getattr(SourceConfig(), f.name)]
+            set_fields = [
+                f.name
+                for f in dataclasses.fields(src_cfg)
+                if getattr(src_cfg, f.name) != getattr(SourceConfig(), f.name)
+            ]
             if set_fields:
-                raise ConfigError(f"{srcs[0]}: source settings ({', '.join(set_fields)}) do "
-                                  f"not apply to an already fused .ply")
+                raise ConfigError(
+                    f"{srcs[0]}: source settings ({', '.join(set_fields)}) do "
+                    f"not apply to an already fused .ply"
+                )
         points = read_ply(srcs[0])
         fusion_summary = {"input_cloud": str(srcs[0]), "points": int(len(points))}
         source_desc = {"kind": "ply", "path": str(srcs[0])}
@@ -334,9 +390,13 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
             shutil.copyfile(srcs[0], tmp)
             os.replace(tmp, cloud_path)
         # No fingerprint: this cloud is never reused for a recording.
-        write_text_atomic(side, json.dumps({"ipmap_version": __version__,
-                                            "source": source_desc,
-                                            **_cloud_stamp(cloud_path)}, indent=1))
+        write_text_atomic(
+            side,
+            json.dumps(
+                {"ipmap_version": __version__, "source": source_desc, **_cloud_stamp(cloud_path)},
+                indent=1,
+            ),
+        )
     else:
         if fus_cfg is None:
             fus_cfg = default_fusion_config(map_cfg)
@@ -354,8 +414,9 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
             if len(result.points) == 0:
                 write_ply(cloud_path, result.points)  # its error: nothing to write
             # written (and checksummed) by a second thread while the map is built
-            cloud_job = background.submit(_write_cloud, cloud_path, result, seq, src_cfg,
-                                          fus_cfg, fp)
+            cloud_job = background.submit(
+                _write_cloud, cloud_path, result, seq, src_cfg, fus_cfg, fp
+            )
             points = result.points
             fusion_summary = {"reused": False, **result.summary()}
         traj = seq.T_world_cam[:, :3, 3]
@@ -363,7 +424,7 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
             base_heights = seq.T_world_base[:, 2, 3]
     writer = None
     if iplanner_out is not None:
-        from ipmap.iplanner_io import TrainingFolderWriter
+        from ipmap.formats.iplanner_text import TrainingFolderWriter
 
         assert seq is not None  # a .ply source was refused above
         # its frames (depth files, poses) are written while the map is built
@@ -372,13 +433,20 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
             stack.callback(bar.close)
         writer = stack.enter_context(TrainingFolderWriter(Path(iplanner_out), seq, name, bar))
     cm, summary = build_cost_map(
-        points, map_cfg, base_heights=base_heights, trajectory_xyz=traj,
-        metadata={"source": source_desc, "source_config": to_dict(src_cfg),
-                  "fusion_config": to_dict(fus_cfg) if fus_cfg else None},
+        points,
+        map_cfg,
+        base_heights=base_heights,
+        trajectory_xyz=traj,
+        metadata={
+            "source": source_desc,
+            "source_config": to_dict(src_cfg),
+            "fusion_config": to_dict(fus_cfg) if fus_cfg else None,
+        },
     )
     if writer is not None:  # the text maps, while this thread writes map.h5 and the preview
-        writer.start_maps(cm, points[np.isin(cm.lookup("occupancy", points[:, :2],
-                                                       outside=-1), (0, 1))])
+        writer.start_maps(
+            cm, points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))]
+        )
     if cloud_job is not None:  # done by now; its errors come first, as they always did
         cloud_job.result()
     cm.save(out_dir / "map.h5")
@@ -387,5 +455,10 @@ def _build_map_steps(stack, background, source, out_dir: Path, src_cfg: SourceCo
     if writer is not None:
         writer.finish(points, map_cfg.cost.clear_distance_m, cloud_file=cloud_path)
     notes = {"source_notes": seq.notes} if seq is not None else {}
-    return {"map": str(out_dir / "map.h5"), "fusion": fusion_summary, **summary, **notes,
-            "seconds": round(time.perf_counter() - t0, 3)}
+    return {
+        "map": str(out_dir / "map.h5"),
+        "fusion": fusion_summary,
+        **summary,
+        **notes,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }

@@ -23,8 +23,8 @@ from ipmap.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
     from ipmap.config import ExportConfig, SourceConfig
-    from ipmap.cost_models import CostInputs, CostPlan
     from ipmap.frames import Sequence
+    from ipmap.maps.cost_models import CostInputs, CostPlan
 
 
 class Named(Protocol):
@@ -50,8 +50,12 @@ class Registry(Generic[T]):
     other accepted spellings -> name (what an output records is always the entry's name).
     """
 
-    def __init__(self, what: str, builtins: Mapping[str, str] | None = None,
-                 aliases: Mapping[str, str] | None = None) -> None:
+    def __init__(
+        self,
+        what: str,
+        builtins: Mapping[str, str] | None = None,
+        aliases: Mapping[str, str] | None = None,
+    ) -> None:
         self.what = what
         self._modules: dict[str, str] = dict(builtins or {})
         self._entries: dict[str, T] = {}
@@ -63,8 +67,9 @@ class Registry(Generic[T]):
         return (*self._modules, *(n for n in self._entries if n not in self._modules))
 
     def __contains__(self, name: object) -> bool:
-        return isinstance(name, str) and (name in self._aliases or name in self._modules
-                                          or name in self._entries)
+        return isinstance(name, str) and (
+            name in self._aliases or name in self._modules or name in self._entries
+        )
 
     def canonical(self, name: str) -> str:
         """The entry name ``name`` stands for (itself, or what it is an alias of)."""
@@ -74,8 +79,7 @@ class Registry(Generic[T]):
 
     def unknown(self, name: object) -> ConfigError:
         """The one-line error for a name that is not registered."""
-        return ConfigError(f"unknown {self.what} {name!r} (choose from "
-                           f"{', '.join(self.names())})")
+        return ConfigError(f"unknown {self.what} {name!r} (choose from {', '.join(self.names())})")
 
     # -- entries ------------------------------------------------------------------------------
     def register(self, entry: T, *, aliases: Iterable[str] = (), replace: bool = False) -> T:
@@ -163,12 +167,15 @@ def one_folder(paths: list[Path], kind: str) -> Path:
 
 
 #: Detection tries the kinds in this order.
-SOURCE_KINDS: Registry[SourceKind] = Registry("source type", {
-    "iplanner": "ipmap.sources.iplanner",
-    "tum": "ipmap.sources.tum",
-    "7scenes": "ipmap.sources.sevenscenes",
-    "rosbag": "ipmap.sources.rosbag",
-})
+SOURCE_KINDS: Registry[SourceKind] = Registry(
+    "source type",
+    {
+        "iplanner": "ipmap.sources.iplanner",
+        "tum": "ipmap.sources.tum",
+        "7scenes": "ipmap.sources.sevenscenes",
+        "rosbag": "ipmap.sources.rosbag",
+    },
+)
 
 
 # -- cost models ----------------------------------------------------------------------------
@@ -194,10 +201,13 @@ class CostModel(Protocol):
         ...
 
 
-COST_MODELS: Registry[CostModel] = Registry("cost model", {
-    "esdf": "ipmap.cost_models",
-    "iplanner": "ipmap.cost_models",
-})
+COST_MODELS: Registry[CostModel] = Registry(
+    "cost model",
+    {
+        "esdf": "ipmap.maps.cost_models",
+        "iplanner": "ipmap.maps.cost_models",
+    },
+)
 
 
 # -- export formats -------------------------------------------------------------------------
@@ -212,20 +222,39 @@ class ExportFormat(Protocol):
     description: str
     """One line: what it writes."""
 
-    def write(self, source: Path | str | list, map_dir: Path, out_dir: Path, name: str,
-              src_cfg: SourceConfig, cfg: ExportConfig,
-              progress_factory: ProgressFactory | None = None,
-              frame_hook: Callable | None = None) -> dict:
+    def write(
+        self,
+        source: Path | str | list,
+        map_dir: Path,
+        out_dir: Path,
+        name: str,
+        src_cfg: SourceConfig,
+        cfg: ExportConfig,
+        progress_factory: ProgressFactory | None = None,
+        frame_hook: Callable | None = None,
+    ) -> dict:
         """Add environment ``name`` (or replace it, with ``cfg.overwrite``) under
         ``out_dir``; returns a JSON-friendly summary (``export_dataset``'s result)."""
         ...
 
 
-EXPORT_FORMATS: Registry[ExportFormat] = Registry("export format", {
-    "hdf5": "ipmap.dataset.writer",
-    "iplanner": "ipmap.dataset.iplanner_export",
-})
+EXPORT_FORMATS: Registry[ExportFormat] = Registry(
+    "export format",
+    {
+        "hdf5": "ipmap.dataset.writer",
+        "iplanner": "ipmap.dataset.iplanner_export",
+    },
+)
 
 
-__all__ = ["COST_MODELS", "EXPORT_FORMATS", "SOURCE_KINDS", "CostModel", "ExportFormat",
-           "Registry", "SourceKind", "join_choices", "one_folder"]
+__all__ = [
+    "COST_MODELS",
+    "EXPORT_FORMATS",
+    "SOURCE_KINDS",
+    "CostModel",
+    "ExportFormat",
+    "Registry",
+    "SourceKind",
+    "join_choices",
+    "one_folder",
+]

@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import yaml
 
+from ipmap.cache import file_sha256
 from ipmap.dataset import DatasetReader, validate
-from ipmap.dataset.writer import file_sha256
 from ipmap.errors import InputError
-from tests.conftest import ROOT, assert_clean_error, run_cli
+from tests.support import ROOT, assert_clean_error, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -28,8 +28,12 @@ def dataset(demo_scene, scene_map, tmp_path_factory) -> Path:
     from ipmap.dataset import export_dataset
 
     out = tmp_path_factory.mktemp("badds") / "ds"
-    export_dataset(demo_scene, scene_map, out,
-                   cfg=ExportConfig(segment_frames=5, shard_frames=16, env_name="garage"))
+    export_dataset(
+        demo_scene,
+        scene_map,
+        out,
+        cfg=ExportConfig(segment_frames=5, shard_frames=16, env_name="garage"),
+    )
     return out
 
 
@@ -60,8 +64,10 @@ def _refuses_everywhere(ds: Path, tmp_path: Path, *fragments: str) -> None:
 
 
 # -- L / M: manifest paths stay inside the dataset ----------------------------------------
-@pytest.mark.parametrize("case", ["dotdot_env", "absolute_shard", "symlinked_shard",
-                                  "symlinked_envs", "symlinked_manifest"])
+@pytest.mark.parametrize(
+    "case",
+    ["dotdot_env", "absolute_shard", "symlinked_shard", "symlinked_envs", "symlinked_manifest"],
+)
 def test_manifest_paths_never_lead_outside(dataset, tmp_path, case):
     ds = _copy(dataset, tmp_path)
     secret = tmp_path / "secret"
@@ -94,8 +100,17 @@ def test_export_never_replaces_a_symlinked_manifest(demo_scene, scene_map, datas
     shutil.move(ds / "manifest.json", secret)
     (ds / "manifest.json").symlink_to(secret)
     before = secret.read_bytes()
-    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds,
-                "--env-name", "garage", "--overwrite")
+    r = run_cli(
+        "export-dataset",
+        demo_scene,
+        "--map",
+        scene_map,
+        "-o",
+        ds,
+        "--env-name",
+        "garage",
+        "--overwrite",
+    )
     assert_clean_error(r, "manifest.json", "link")
     assert (ds / "manifest.json").is_symlink() and secret.read_bytes() == before
 
@@ -109,11 +124,20 @@ def test_environment_names_follow_one_grammar(demo_scene, scene_map, dataset, tm
     with pytest.raises(ConfigError, match="environment name"):
         check_env_name(name)
     if name:  # the CLI ...
-        r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "o",
-                    "--env-name", name)
+        r = run_cli(
+            "export-dataset",
+            demo_scene,
+            "--map",
+            scene_map,
+            "-o",
+            tmp_path / "o",
+            "--env-name",
+            name,
+        )
         assert_clean_error(r, "environment name")
         assert not (tmp_path / "o" / "envs").exists() or not any(
-            (tmp_path / "o" / "envs").iterdir())
+            (tmp_path / "o" / "envs").iterdir()
+        )
     # ... a project file ...
     p = tmp_path / "p.yaml"
     p.write_text(yaml.safe_dump({"environments": [{"name": name, "input": str(demo_scene)}]}))
@@ -162,10 +186,14 @@ def _edit_map(f: h5py.File, case: str) -> None:
     elif case == "shape_wrong":
         f.attrs["shape"] = np.array([shape[0] + 1, shape[1]])
     elif case.startswith("resolution_"):
-        f.attrs["resolution_m"] = {"resolution_abc": "abc", "resolution_0": 0.0,
-                                   "resolution_neg": -0.1,
-                                   "resolution_nan": float("nan"),
-                                   "resolution_huge": 1e300, "resolution_tiny": 1e-9}[case]
+        f.attrs["resolution_m"] = {
+            "resolution_abc": "abc",
+            "resolution_0": 0.0,
+            "resolution_neg": -0.1,
+            "resolution_nan": float("nan"),
+            "resolution_huge": 1e300,
+            "resolution_tiny": 1e-9,
+        }[case]
     elif case == "origin_nan":
         f.attrs["origin_xy"] = np.array([np.nan, 0.0])
     elif case == "origin_short":
@@ -203,16 +231,30 @@ def _edit_map(f: h5py.File, case: str) -> None:
 
 
 MAP_CASES = {  # case -> the field the message must name
-    "metadata_not_json": "metadata", "metadata_list": "metadata", "shape_scalar": "shape",
-    "shape_wrong": "shape", "resolution_abc": "resolution_m", "resolution_0": "resolution_m",
-    "resolution_neg": "resolution_m", "resolution_nan": "resolution_m",
-    "origin_nan": "origin_xy", "origin_short": "origin_xy", "layers_dataset": "layers",
-    "cost_text": "layers/cost", "cost_nan": "layers/cost", "cost_missing": "layers/cost",
-    "trajectory_1d": "trajectory_xyz", "resolution_huge": "resolution_m",
-    "resolution_tiny": "resolution_m", "origin_huge": "origin_xy",
-    "schema_99": "schema_version", "cost_external_link": "layers/cost",
-    "cost_soft_link": "layers/cost", "cost_negative": "layers/cost",
-    "occupancy_float": "layers/occupancy", "occupancy_code_7": "layers/occupancy",
+    "metadata_not_json": "metadata",
+    "metadata_list": "metadata",
+    "shape_scalar": "shape",
+    "shape_wrong": "shape",
+    "resolution_abc": "resolution_m",
+    "resolution_0": "resolution_m",
+    "resolution_neg": "resolution_m",
+    "resolution_nan": "resolution_m",
+    "origin_nan": "origin_xy",
+    "origin_short": "origin_xy",
+    "layers_dataset": "layers",
+    "cost_text": "layers/cost",
+    "cost_nan": "layers/cost",
+    "cost_missing": "layers/cost",
+    "trajectory_1d": "trajectory_xyz",
+    "resolution_huge": "resolution_m",
+    "resolution_tiny": "resolution_m",
+    "origin_huge": "origin_xy",
+    "schema_99": "schema_version",
+    "cost_external_link": "layers/cost",
+    "cost_soft_link": "layers/cost",
+    "cost_negative": "layers/cost",
+    "occupancy_float": "layers/occupancy",
+    "occupancy_code_7": "layers/occupancy",
 }
 
 
@@ -229,8 +271,9 @@ def test_hand_edited_map_is_one_line_error_everywhere(demo_scene, scene_map, tmp
     assert r.exit_code == 1 and "Traceback" not in r.output, r.output
     assert "map.h5" in r.output and field in r.output, r.output
     assert_clean_error(run_cli("info", m), "map.h5", field)
-    assert_clean_error(run_cli("render", m, "-o", tmp_path / "r.png", "--trajectory"),
-                       "map.h5", field)
+    assert_clean_error(
+        run_cli("render", m, "-o", tmp_path / "r.png", "--trajectory"), "map.h5", field
+    )
     r = run_cli("export-dataset", demo_scene, "--map", m, "-o", tmp_path / "ds")
     assert_clean_error(r, "map.h5", field)
     assert not (tmp_path / "ds" / "manifest.json").exists()
@@ -276,11 +319,25 @@ def _break_manifest(ds: Path, case: str) -> None:
     _write_manifest(ds, m)
 
 
-@pytest.mark.parametrize("case", ["deep", "nan", "frames_text", "env_file_null",
-                                  "env_file_int", "shard_file_null", "shards_text",
-                                  "entries_junk", "name_null", "shard_frames_huge",
-                                  "samples_text", "image_size_junk", "goals_bogus",
-                                  "goals_huge"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "deep",
+        "nan",
+        "frames_text",
+        "env_file_null",
+        "env_file_int",
+        "shard_file_null",
+        "shards_text",
+        "entries_junk",
+        "name_null",
+        "shard_frames_huge",
+        "samples_text",
+        "image_size_junk",
+        "goals_bogus",
+        "goals_huge",
+    ],
+)
 def test_malformed_manifest_is_one_line_error_everywhere(dataset, tmp_path, case):
     ds = _copy(dataset, tmp_path)
     _break_manifest(ds, case)
@@ -291,13 +348,19 @@ def test_malformed_manifest_is_one_line_error_everywhere(dataset, tmp_path, case
 
 
 # -- E: damaged env.h5 with a fresh checksum ------------------------------------------------
-@pytest.mark.parametrize("case,field", [("fx0", "fx"), ("no_base_kind", "base_kind"),
-                                        ("goal_nan", "goal_world"),
-                                        ("goals_other", "goals"),
-                                        ("environment_other", "environment"),
-                                        ("K_wrong", "camera/K"),
-                                        ("map_external_link", "map/layers/cost"),
-                                        ("samples_soft_link", "samples/goal_world")])
+@pytest.mark.parametrize(
+    "case,field",
+    [
+        ("fx0", "fx"),
+        ("no_base_kind", "base_kind"),
+        ("goal_nan", "goal_world"),
+        ("goals_other", "goals"),
+        ("environment_other", "environment"),
+        ("K_wrong", "camera/K"),
+        ("map_external_link", "map/layers/cost"),
+        ("samples_soft_link", "samples/goal_world"),
+    ],
+)
 def test_damaged_environment_file_fails_validation(dataset, tmp_path, case, field):
     ds = _copy(dataset, tmp_path)
     env = ds / "envs" / "garage" / "env.h5"
@@ -363,16 +426,21 @@ def test_leftover_manifest_temp_is_flagged(dataset, tmp_path):
 
 
 # -- F / G / H and the minor YAML items: configs and project files --------------------------
-@pytest.mark.parametrize("config,field", [
-    ({"terrain": {"ground_quantile": 5}}, "ground_quantile"),
-    ({"cost": {"inflation_m": 0}}, "inflation_m"),
-    ({"cost": {"iplanner_outlier_neighbors": -5}, "cost_model": "iplanner"},
-     "iplanner_outlier_neighbors"),
-    ({"robot_radius": -1}, "robot_radius_m"),
-    ({"resolution": float("inf")}, "resolution_m"),
-    ({"cost": {"resolution_m": 1e-9}}, "cost: resolution_m"),
-    ({"fusion": {"min_points_per_voxel": 0}}, "min_points_per_voxel"),
-])
+@pytest.mark.parametrize(
+    "config,field",
+    [
+        ({"terrain": {"ground_quantile": 5}}, "ground_quantile"),
+        ({"cost": {"inflation_m": 0}}, "inflation_m"),
+        (
+            {"cost": {"iplanner_outlier_neighbors": -5}, "cost_model": "iplanner"},
+            "iplanner_outlier_neighbors",
+        ),
+        ({"robot_radius": -1}, "robot_radius_m"),
+        ({"resolution": float("inf")}, "resolution_m"),
+        ({"cost": {"resolution_m": 1e-9}}, "cost: resolution_m"),
+        ({"fusion": {"min_points_per_voxel": 0}}, "min_points_per_voxel"),
+    ],
+)
 def test_config_ranges_are_checked_up_front(demo_scene, tmp_path, config, field):
     cfg = tmp_path / "c.yaml"
     cfg.write_text(yaml.safe_dump(config))
@@ -397,9 +465,15 @@ def test_robot_radius_option_is_range_checked(demo_scene, tmp_path):
 
 
 #: One value that expands to 9^9 = 387 million strings ("billion laughs").
-BOMB = "[&a [" + ", ".join(["x"] * 9) + "], " + ", ".join(
-    f"&{c} [{', '.join(['*' + p] * 9)}]" for p, c in zip("abcdefgh", "bcdefghi", strict=True)
-) + "]"
+BOMB = (
+    "[&a ["
+    + ", ".join(["x"] * 9)
+    + "], "
+    + ", ".join(
+        f"&{c} [{', '.join(['*' + p] * 9)}]" for p, c in zip("abcdefgh", "bcdefghi", strict=True)
+    )
+    + "]"
+)
 
 
 @pytest.mark.parametrize("where", ["config", "depth_topic", "extrinsic"])
@@ -417,17 +491,23 @@ def test_yaml_alias_bomb_is_refused_quickly(demo_scene, tmp_path, where):
     assert len(line) < 300
 
 
-@pytest.mark.parametrize("export,field", [
-    ({"image_size": ["a", "b"]}, "image_size"),
-    ({"image_size": [90.5, 160.2]}, "image_size"),
-    ({"lookahead_frames": ["x"]}, "lookahead_frames"),
-    ({"goal_distance_m": [1]}, "goal_distance_m"),
-    ({"seed": -1}, "seed"),
-])
+@pytest.mark.parametrize(
+    "export,field",
+    [
+        ({"image_size": ["a", "b"]}, "image_size"),
+        ({"image_size": [90.5, 160.2]}, "image_size"),
+        ({"lookahead_frames": ["x"]}, "lookahead_frames"),
+        ({"goal_distance_m": [1]}, "goal_distance_m"),
+        ({"seed": -1}, "seed"),
+    ],
+)
 def test_project_export_settings_are_checked_at_load(demo_scene, tmp_path, export, field):
     p = tmp_path / "p.yaml"
-    p.write_text(yaml.safe_dump({"environments": [
-        {"name": "g", "input": str(demo_scene), "export": export}]}))
+    p.write_text(
+        yaml.safe_dump(
+            {"environments": [{"name": "g", "input": str(demo_scene), "export": export}]}
+        )
+    )
     assert_clean_error(run_cli("build", p, "--dry-run"), "p.yaml", field)
 
 
@@ -450,21 +530,23 @@ def test_duplicate_yaml_keys_are_refused_and_1e6_is_a_number(tmp_path):
 
 
 def test_bag_only_options_are_refused_for_a_folder(demo_scene):
-    for opt, named in ((["--depth-topic", "/d"], "--depth-topic"),
-                       (["--pose-topic", "tf"], "--pose-topic"),
-                       (["--time-source", "log"], "--time-source log"),
-                       (["--sync-by", "log"], "--time-source log"),  # the old spelling
-                       (["--extrinsic", "0,0,0,0,0,0,1"], "--extrinsic")):
+    for opt, named in (
+        (["--depth-topic", "/d"], "--depth-topic"),
+        (["--pose-topic", "tf"], "--pose-topic"),
+        (["--time-source", "log"], "--time-source log"),
+        (["--sync-by", "log"], "--time-source log"),  # the old spelling
+        (["--extrinsic", "0,0,0,0,0,0,1"], "--extrinsic"),
+    ):
         assert_clean_error(run_cli("info", demo_scene, *opt), named, "ROS bags")
 
 
 def test_out_of_memory_names_the_input(demo_scene, monkeypatch):
-    import ipmap.info
+    import ipmap.inspect.info
 
     def boom(*_a, **_k):
         raise MemoryError
 
-    monkeypatch.setattr(ipmap.info, "describe", boom)
+    monkeypatch.setattr(ipmap.inspect.info, "describe", boom)
     assert_clean_error(run_cli("info", demo_scene), str(demo_scene), "out of memory")
 
 
@@ -479,14 +561,27 @@ def test_render_output_must_be_a_png_file(scene_map, tmp_path):
 
 
 def test_export_seed_must_not_be_negative(demo_scene, scene_map, tmp_path):
-    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "d",
-                "--seed", "-1")
+    r = run_cli(
+        "export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "d", "--seed", "-1"
+    )
     assert_clean_error(r, "seed")
 
 
 # -- I / J: checkpoints and --resume --------------------------------------------------------
-TRAIN_ARGS = ("--image-size", "32x48", "--encoder-width", "8", "--batch-size", "8",
-              "--workers", "0", "--max-steps", "2", "--epochs", "1")
+TRAIN_ARGS = (
+    "--image-size",
+    "32x48",
+    "--encoder-width",
+    "8",
+    "--batch-size",
+    "8",
+    "--workers",
+    "0",
+    "--max-steps",
+    "2",
+    "--epochs",
+    "1",
+)
 
 
 @pytest.fixture(scope="module")
@@ -510,7 +605,7 @@ def _damage_checkpoint(path: Path, case: str) -> None:
         # Tensor records are stored in the order the pickle meets them: the model's first,
         # then the optimizer's moments, which fill the last two thirds of the file.
         at = int(len(data) * 0.8)
-        data[at:at + 4096] = bytes(b ^ 0x5A for b in data[at:at + 4096])
+        data[at : at + 4096] = bytes(b ^ 0x5A for b in data[at : at + 4096])
         path.write_bytes(bytes(data))
         return
     kind, _, signed = case.partition("+")
@@ -534,9 +629,18 @@ def _damage_checkpoint(path: Path, case: str) -> None:
     torch.save(state, path)
 
 
-CKPT_CASES = ["empty", "flipped_optimizer", "a_list", "no_model", "no_optimizer",
-              "wrong_shapes", "no_model+signed", "no_optimizer+signed", "wrong_shapes+signed",
-              "optimizer_junk+signed"]
+CKPT_CASES = [
+    "empty",
+    "flipped_optimizer",
+    "a_list",
+    "no_model",
+    "no_optimizer",
+    "wrong_shapes",
+    "no_model+signed",
+    "no_optimizer+signed",
+    "wrong_shapes+signed",
+    "optimizer_junk+signed",
+]
 
 
 @pytest.mark.parametrize("case", CKPT_CASES)
@@ -553,8 +657,7 @@ def test_damaged_checkpoint_is_refused_by_predict_and_resume(dataset, run_dir, t
 
 
 @pytest.mark.parametrize("case", ["random_bytes", "random_zip", "pickled_object"])
-def test_foreign_checkpoint_is_named_not_a_pytorch_checkpoint(dataset, run_dir, tmp_path,
-                                                               case):
+def test_foreign_checkpoint_is_named_not_a_pytorch_checkpoint(dataset, run_dir, tmp_path, case):
     import torch
 
     run = _copy(run_dir, tmp_path, "run")
@@ -595,8 +698,7 @@ def test_run_config_with_wrong_types_is_refused(dataset, run_dir, tmp_path, edit
     assert_clean_error(r, "config.json", next(iter(edit)))
 
 
-def test_resume_keeps_the_runs_settings_and_refuses_contradictions(dataset, run_dir,
-                                                                   tmp_path):
+def test_resume_keeps_the_runs_settings_and_refuses_contradictions(dataset, run_dir, tmp_path):
     run = _copy(run_dir, tmp_path, "run")
     r = run_cli("train", dataset, "-o", run, "--resume", "--encoder-width", "16")
     assert_clean_error(r, "--resume with --encoder-width 16")
@@ -619,7 +721,7 @@ def test_full_disk_while_saving_a_map_keeps_the_old_one(scene_map, tmp_path, mon
     """Simulated ENOSPC (monkeypatched ``open`` of the map writer)."""
     import builtins
 
-    import ipmap.costmap
+    import ipmap.maps.costmap
 
     out = tmp_path / "m"
     shutil.copytree(scene_map, out)
@@ -639,7 +741,7 @@ def test_full_disk_while_saving_a_map_keeps_the_old_one(scene_map, tmp_path, mon
             self._f.write(bytes(data)[:1000])
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(ipmap.costmap, "open", Full, raising=False)
+    monkeypatch.setattr(ipmap.maps.costmap, "open", Full, raising=False)
     r = run_cli("build-cost-map", out / "cloud.ply", "-o", out, "--resolution", "0.1")
     assert_clean_error(r, "no space left on device", "map.h5")
     assert (out / "map.h5").read_bytes() == before
@@ -654,13 +756,16 @@ def _tmpfs(path: Path, size: str) -> bool:
     path.mkdir()
     if os.geteuid() != 0:
         return False
-    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
-                          capture_output=True).returncode == 0
+    return (
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)], capture_output=True
+        ).returncode
+        == 0
+    )
 
 
 @pytest.mark.parametrize("command", ["export-dataset", "build-cost-map"])
-def test_full_disk_on_a_real_small_filesystem(demo_scene, scene_map, dataset, tmp_path,
-                                              command):
+def test_full_disk_on_a_real_small_filesystem(demo_scene, scene_map, dataset, tmp_path, command):
     """A tmpfs with room for the dataset and half a megabyte (needs root): one line with the
     path, exit 2 (no segfault), no temporary files left, and the dataset there still
     validates."""
@@ -671,15 +776,30 @@ def test_full_disk_on_a_real_small_filesystem(demo_scene, scene_map, dataset, tm
     try:
         if command == "export-dataset":
             shutil.copytree(dataset, disk / "ds")
-            args = [command, demo_scene, "--map", scene_map, "-o", disk / "ds",
-                    "--env-name", "second"]
+            args = [
+                command,
+                demo_scene,
+                "--map",
+                scene_map,
+                "-o",
+                disk / "ds",
+                "--env-name",
+                "second",
+            ]
         else:
             args = [command, demo_scene, "-o", disk / "m"]
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
-        r = subprocess.run([sys.executable, "-m", "cli.main", *map(str, args)], cwd=ROOT,
-                           capture_output=True, text=True, env=env, timeout=300)
-        lines = [ln for ln in r.stderr.splitlines()
-                 if ln.strip() and not ln.startswith("RPly")]  # Open3D's own complaints
+        r = subprocess.run(
+            [sys.executable, "-m", "cli.main", *map(str, args)],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            env=env,
+            timeout=300,
+        )
+        lines = [
+            ln for ln in r.stderr.splitlines() if ln.strip() and not ln.startswith("RPly")
+        ]  # Open3D's own complaints
         assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
         assert len(lines) == 1 and lines[0].startswith("error:"), lines
         assert "no space left on device" in lines[0].lower() or "disk full" in lines[0], lines
@@ -710,8 +830,15 @@ def test_dry_run_agrees_with_the_build_after_a_touch(demo_scene, tmp_path):
     scene = tmp_path / "scene"
     shutil.copytree(demo_scene, scene)
     p = tmp_path / "p.yaml"
-    p.write_text(yaml.safe_dump({"dataset": False, "defaults": {"resolution": 0.1},
-                                 "environments": [{"name": "g", "input": str(scene)}]}))
+    p.write_text(
+        yaml.safe_dump(
+            {
+                "dataset": False,
+                "defaults": {"resolution": 0.1},
+                "environments": [{"name": "g", "input": str(scene)}],
+            }
+        )
+    )
     assert run_cli("build", p).exit_code == 0
     os.utime(scene / "odom_ground_truth.txt", ns=(10**18, 10**18))
     r = run_cli("build", p, "--dry-run")
@@ -719,14 +846,17 @@ def test_dry_run_agrees_with_the_build_after_a_touch(demo_scene, tmp_path):
     r = run_cli("build", p, "--json")
     assert json.loads(r.output)["environments"][0]["status"] == "unchanged"
     (scene / "odom_ground_truth.txt").write_text(
-        (scene / "odom_ground_truth.txt").read_text().replace("0", "1", 1))
+        (scene / "odom_ground_truth.txt").read_text().replace("0", "1", 1)
+    )
     assert run_cli("build", p, "--dry-run").exit_code == 1
 
 
 # -- truncated and damaged PLY clouds -------------------------------------------------------
 def _ply(path: Path, fmt: str, n_declared: int, n_written: int, extra: str = "") -> None:
-    head = (f"ply\nformat {fmt} 1.0\ncomment hostile\nelement vertex {n_declared}\n"
-            f"property float x\nproperty float y\nproperty float z\n{extra}end_header\n")
+    head = (
+        f"ply\nformat {fmt} 1.0\ncomment hostile\nelement vertex {n_declared}\n"
+        f"property float x\nproperty float y\nproperty float z\n{extra}end_header\n"
+    )
     pts = np.random.default_rng(0).uniform(-1, 1, (n_written, 3)).astype(np.float32)
     if fmt == "ascii":
         body = "".join(f"{x} {y} {z}\n" for x, y, z in pts).encode()
@@ -737,21 +867,24 @@ def _ply(path: Path, fmt: str, n_declared: int, n_written: int, extra: str = "")
 
 @pytest.mark.parametrize("fmt", ["binary_little_endian", "binary_big_endian", "ascii"])
 def test_truncated_ply_is_refused_before_open3d(tmp_path, fmt):
-    from ipmap.fusion import read_ply
+    from ipmap.formats.ply import read_ply
 
     p = tmp_path / "c.ply"
     _ply(p, fmt, 1000, 300)
     with pytest.raises(InputError, match=r"c\.ply: truncated \(300 of 1000 vertices\)"):
         read_ply(p)
-    assert_clean_error(run_cli("build-cost-map", p, "-o", tmp_path / "m"),
-                       "c.ply", "truncated (300 of 1000 vertices)")
+    assert_clean_error(
+        run_cli("build-cost-map", p, "-o", tmp_path / "m"),
+        "c.ply",
+        "truncated (300 of 1000 vertices)",
+    )
     assert not (tmp_path / "m" / "map.h5").exists()
     _ply(p, fmt, 1000, 1000)  # the complete file reads
     assert read_ply(p).shape == (1000, 3)
 
 
 def test_ply_with_some_non_finite_points_is_refused(tmp_path):
-    from ipmap.fusion import read_ply, write_ply
+    from ipmap.formats.ply import read_ply, write_ply
 
     pts = np.random.default_rng(1).uniform(-1, 1, (50, 3))
     pts[[3, 7], 1] = [np.nan, np.inf]
@@ -765,8 +898,9 @@ def test_source_options_for_a_fused_cloud_are_refused(scene_map, tmp_path):
     r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m", "--stride", "3")
     assert_clean_error(r, "cloud.ply", "stride", "already fused")
     assert not (tmp_path / "m").exists()
-    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m",
-                "--resolution", "0.2")
+    r = run_cli(
+        "build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m", "--resolution", "0.2"
+    )
     assert r.exit_code == 0, r.output
 
 
@@ -781,6 +915,7 @@ def test_range_table_names_real_fields_and_covers_the_numbers():
         cls = getattr(config, cls_name)
         fields = {f.name: f for f in dataclasses.fields(cls)}
         assert set(rules) <= set(fields), (cls_name, set(rules) - set(fields))
-        numeric = {n for n, f in fields.items() if f.type in ("float", "int", "float | None",
-                                                               "int | None")}
+        numeric = {
+            n for n, f in fields.items() if f.type in ("float", "int", "float | None", "int | None")
+        }
         assert numeric <= set(rules), (cls_name, numeric - set(rules))

@@ -26,9 +26,14 @@ _CLICK = re.compile(r"^::: mkdocs-click\s*\n((?:[ \t]+:\w+:.*\n?)+)", re.M)
 
 #: Names of places outside the repository that pages once pointed to: a note kept beside the
 #: checkout, the shared test data folder, machine paths.
-OUTSIDE = (re.compile(r"FORMATS\.md"), re.compile(r"DESIGN\.md"),
-           re.compile(r"\.\./shared\b"), re.compile(r"(?<![\w.])shared/data\b"),
-           re.compile(r"/work/"), re.compile(r"file://"))
+OUTSIDE = (
+    re.compile(r"FORMATS\.md"),
+    re.compile(r"DESIGN\.md"),
+    re.compile(r"\.\./shared\b"),
+    re.compile(r"(?<![\w.])shared/data\b"),
+    re.compile(r"/work/"),
+    re.compile(r"file://"),
+)
 
 
 def _prose(text: str) -> str:
@@ -111,8 +116,10 @@ def test_every_page_is_checked():
     names = {p.relative_to(ROOT).as_posix() for p in PAGES}
     assert {"README.md", "CHANGELOG.md", "docs/index.md", "docs/cli.md"} <= names
     # links of every kind are found (so that a page full of links is not silently passed)
-    sample = ("[a](x.md) ![b](img/y.png) [c](z.md#h) <a href=\"w.md\">w</a>\n"
-              "[ref]: v.md\n`[no](code.md)`\n```\n[no](fence.md)\n```\n")
+    sample = (
+        '[a](x.md) ![b](img/y.png) [c](z.md#h) <a href="w.md">w</a>\n'
+        "[ref]: v.md\n`[no](code.md)`\n```\n[no](fence.md)\n```\n"
+    )
     assert links(sample) == ["x.md", "img/y.png", "z.md#h", "v.md", "w.md"]
 
 
@@ -122,8 +129,10 @@ def test_relative_links_lead_to_files_and_headings():
 
 
 def test_a_broken_link_is_reported():
-    text = ("[gone](no-such-page.md) [out](../../etc/passwd) [anchor](cli.md#no-such-heading) "
-            "[fine](cli.md#ipmap-fuse) ![fine](img/garage-esdf.png)\n")
+    text = (
+        "[gone](no-such-page.md) [out](../../etc/passwd) [anchor](cli.md#no-such-heading) "
+        "[fine](cli.md#ipmap-fuse) ![fine](img/garage-esdf.png)\n"
+    )
     problems = check_links(DOCS / "new-page.md", text)
     assert len(problems) == 3, problems
     assert "no-such-page.md does not exist" in problems[0]
@@ -146,9 +155,12 @@ def test_no_page_names_a_path_outside_the_repository():
 
 
 def test_figures_are_small_and_used():
-    used = {(page.parent / t.partition("#")[0]).resolve()
-            for page in PAGES for t in links(page.read_text(encoding="utf-8"))
-            if is_relative(t)}
+    used = {
+        (page.parent / t.partition("#")[0]).resolve()
+        for page in PAGES
+        for t in links(page.read_text(encoding="utf-8"))
+        if is_relative(t)
+    }
     pictures = sorted((DOCS / "img").glob("*.png"))
     assert pictures
     for png in pictures:

@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 
 from ipmap import __version__
-from ipmap.camera import Camera
 from ipmap.config import CostConfig, ExportConfig, SourceConfig, to_dict
-from ipmap.cost_models import CostLayers, GridCostModel
-from ipmap.costmap import CostMap
 from ipmap.errors import ConfigError, InputError
 from ipmap.frames import Sequence
+from ipmap.geometry.camera import Camera
+from ipmap.maps.cost_models import CostLayers, GridCostModel
+from ipmap.maps.costmap import CostMap
 from ipmap.registry import COST_MODELS, EXPORT_FORMATS, SOURCE_KINDS, one_folder
 from ipmap.sources import open_source
-from tests.conftest import assert_clean_error, run_cli
+from tests.support import assert_clean_error, run_cli
 
 
 # -- a source kind: a folder of .npy depth frames ---------------------------------------------
@@ -53,9 +53,15 @@ class NpyFolderSource:
         fx, fy, cx, cy = np.loadtxt(folder / "intrinsics.txt")
         h, w = np.load(folder / "depth" / "0.npy").shape
         n = len(poses)
-        return Sequence(kind=self.name, path=str(folder), camera=Camera(w, h, fx, fy, cx, cy, 1.0),
-                        timestamps_s=np.arange(n) / 10.0, T_world_cam=poses,
-                        read_depth=NpyDepthReader(folder), source_indices=np.arange(n))
+        return Sequence(
+            kind=self.name,
+            path=str(folder),
+            camera=Camera(w, h, fx, fy, cx, cy, 1.0),
+            timestamps_s=np.arange(n) / 10.0,
+            T_world_cam=poses,
+            read_depth=NpyDepthReader(folder),
+            source_indices=np.arange(n),
+        )
 
 
 @pytest.fixture
@@ -98,8 +104,9 @@ def test_extra_source_through_the_api(npy_source, npy_folder, demo_scene):
 def test_extra_source_unregistered_is_refused(npy_folder):
     with pytest.raises(InputError, match="not a known source"):
         open_source(npy_folder)
-    with pytest.raises(ConfigError, match="source_type must be one of iplanner, tum, 7scenes, "
-                                          "rosbag or null"):
+    with pytest.raises(
+        ConfigError, match="source_type must be one of iplanner, tum, 7scenes, rosbag or null"
+    ):
         SourceConfig(source_type="npy-folder").validate()
     r = run_cli("info", npy_folder, "--source-type", "npy-folder")
     assert r.exit_code == 2 and "'npy-folder' is not one of" in r.output
@@ -111,8 +118,11 @@ def test_extra_source_through_the_cli(npy_source, npy_folder):
     info = json.loads(r.output)
     assert info["kind"] == "npy-folder" and info["frames"] == 10
     assert "npy-folder" in run_cli("fuse", "--help").output
-    assert_clean_error(run_cli("info", npy_folder, "--time-source", "log"), "--time-source log",
-                       "only apply to ROS bags")
+    assert_clean_error(
+        run_cli("info", npy_folder, "--time-source", "log"),
+        "--time-source log",
+        "only apply to ROS bags",
+    )
 
 
 # -- a cost model: 1 within the robot radius of an obstacle, else 0 ---------------------------
@@ -148,7 +158,7 @@ def floor_and_box() -> np.ndarray:
 
 def test_extra_cost_model_through_the_api(inside_radius, tmp_path):
     from ipmap.dataset.goals import collision_cost
-    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.maps.build import MapConfig, build_cost_map
     from ipmap.pipeline import default_fusion_config
 
     cfg = MapConfig(cost=CostConfig(model="inside-radius", resolution_m=0.1))
@@ -165,11 +175,20 @@ def test_extra_cost_model_through_the_api(inside_radius, tmp_path):
 
 
 def test_extra_cost_model_through_the_cli(inside_radius, tmp_path):
-    from ipmap.fusion import write_ply
+    from ipmap.formats.ply import write_ply
 
     write_ply(tmp_path / "cloud.ply", floor_and_box())
-    r = run_cli("build-cost-map", tmp_path / "cloud.ply", "-o", tmp_path / "map",
-                "--cost-model", "inside-radius", "--resolution", "0.1", "--json")
+    r = run_cli(
+        "build-cost-map",
+        tmp_path / "cloud.ply",
+        "-o",
+        tmp_path / "map",
+        "--cost-model",
+        "inside-radius",
+        "--resolution",
+        "0.1",
+        "--json",
+    )
     assert r.exit_code == 0, r.output
     cm = CostMap.load(tmp_path / "map")
     assert cm.setting("cost", "model") == "inside-radius"
@@ -177,12 +196,18 @@ def test_extra_cost_model_through_the_cli(inside_radius, tmp_path):
 
 
 def test_extra_cost_model_unregistered_is_refused(tmp_path):
-    from ipmap.mapping import MapConfig, build_cost_map
+    from ipmap.maps.build import MapConfig, build_cost_map
 
     with pytest.raises(ConfigError, match="model must be one of esdf, iplanner, got"):
         build_cost_map(floor_and_box(), MapConfig(cost=CostConfig(model="inside-radius")))
-    r = run_cli("build-cost-map", tmp_path / "cloud.ply", "-o", tmp_path / "map",
-                "--cost-model", "inside-radius")
+    r = run_cli(
+        "build-cost-map",
+        tmp_path / "cloud.ply",
+        "-o",
+        tmp_path / "map",
+        "--cost-model",
+        "inside-radius",
+    )
     assert r.exit_code == 2 and "'inside-radius' is not one of 'esdf', 'iplanner'" in r.output
 
 
@@ -191,8 +216,17 @@ class NpzExport:
     name = "npz"
     description = "one <env>.npz of poses, depth and the cost map per environment"
 
-    def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
-              cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+    def write(
+        self,
+        source,
+        map_dir: Path,
+        out_dir: Path,
+        name: str,
+        src_cfg: SourceConfig,
+        cfg: ExportConfig,
+        progress_factory=None,
+        frame_hook=None,
+    ) -> dict:
         seq = open_source(source, src_cfg)
         cm = CostMap.load(map_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -201,14 +235,26 @@ class NpzExport:
             raise InputError(f"{target}: exists (set overwrite to replace it)")
         tmp = out_dir / f".{name}.npz.tmp"
         with open(tmp, "wb") as f:  # written whole under a temporary name, then renamed
-            np.savez(f, T_world_cam=seq.T_world_cam, cost=cm.layers["cost"],
-                     depth_m=np.stack([fr.depth_m() for fr in seq.frames()]),
-                     made_by=json.dumps({"ipmap_version": __version__,
-                                         "export_config": to_dict(cfg),
-                                         "source_config": to_dict(src_cfg)}))
+            np.savez(
+                f,
+                T_world_cam=seq.T_world_cam,
+                cost=cm.layers["cost"],
+                depth_m=np.stack([fr.depth_m() for fr in seq.frames()]),
+                made_by=json.dumps(
+                    {
+                        "ipmap_version": __version__,
+                        "export_config": to_dict(cfg),
+                        "source_config": to_dict(src_cfg),
+                    }
+                ),
+            )
         os.replace(tmp, target)
-        return {"dataset": str(out_dir), "environment": name, "format": self.name,
-                "frames": len(seq)}
+        return {
+            "dataset": str(out_dir),
+            "environment": name,
+            "format": self.name,
+            "frames": len(seq),
+        }
 
 
 @pytest.fixture
@@ -223,8 +269,12 @@ def test_extra_export_format_through_the_api(npz_export, demo_scene, scene_map, 
 
     cfg = ExportConfig(format="npz", env_name="garage")
     summary = export_dataset(demo_scene, scene_map, tmp_path / "out", None, cfg)
-    assert summary == {"dataset": str(tmp_path / "out"), "environment": "garage",
-                       "format": "npz", "frames": 40}
+    assert summary == {
+        "dataset": str(tmp_path / "out"),
+        "environment": "garage",
+        "format": "npz",
+        "frames": 40,
+    }
     data = np.load(tmp_path / "out" / "garage.npz")
     seq = open_source(demo_scene)
     np.testing.assert_array_equal(data["T_world_cam"], seq.T_world_cam)
@@ -235,8 +285,19 @@ def test_extra_export_format_through_the_api(npz_export, demo_scene, scene_map, 
 
 
 def test_extra_export_format_through_the_cli(npz_export, demo_scene, scene_map, tmp_path):
-    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "out",
-                "--format", "npz", "--max-frames", "5", "--json")
+    r = run_cli(
+        "export-dataset",
+        demo_scene,
+        "--map",
+        scene_map,
+        "-o",
+        tmp_path / "out",
+        "--format",
+        "npz",
+        "--max-frames",
+        "5",
+        "--json",
+    )
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["frames"] == 5
     assert len(np.load(tmp_path / "out" / "garage.npz")["T_world_cam"]) == 5
@@ -247,8 +308,9 @@ def test_extra_export_format_unregistered_is_refused(demo_scene, scene_map, tmp_
 
     with pytest.raises(ConfigError, match="format must be one of hdf5, iplanner, got 'npz'"):
         export_dataset(demo_scene, scene_map, tmp_path / "out", None, ExportConfig(format="npz"))
-    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "out",
-                "--format", "npz")
+    r = run_cli(
+        "export-dataset", demo_scene, "--map", scene_map, "-o", tmp_path / "out", "--format", "npz"
+    )
     assert r.exit_code == 2 and "'npz' is not one of 'hdf5', 'iplanner'" in r.output
     assert not (tmp_path / "out").exists()
 
@@ -257,7 +319,7 @@ def test_the_guide_examples_run(npy_folder, scene_map, demo_scene, tmp_path):
     """docs/extending.md's code blocks, run as they are: they register what they define."""
     import re
 
-    from tests.conftest import ROOT
+    from tests.support import ROOT
 
     text = (ROOT / "docs" / "extending.md").read_text()
     blocks = [b for b in re.findall(r"```python\n(.*?)```", text, re.S) if ".register(" in b]
@@ -269,8 +331,9 @@ def test_the_guide_examples_run(npy_folder, scene_map, demo_scene, tmp_path):
         assert COST_MODELS.get("inside-radius").collision_cost == 0.5
         from ipmap.dataset import export_dataset
 
-        out = export_dataset(demo_scene, scene_map, tmp_path / "out", None,
-                             ExportConfig(format="npz", env_name="g"))
+        out = export_dataset(
+            demo_scene, scene_map, tmp_path / "out", None, ExportConfig(format="npz", env_name="g")
+        )
         assert out["frames"] == 40 and (tmp_path / "out" / "g.npz").is_file()
     finally:
         SOURCE_KINDS.unregister("npy-folder")

@@ -12,7 +12,7 @@ import pytest
 
 from ipmap.errors import ConfigError
 from ipmap.registry import COST_MODELS, EXPORT_FORMATS, SOURCE_KINDS, Registry, join_choices
-from tests.conftest import ROOT
+from tests.support import ROOT
 
 
 @dataclass
@@ -57,52 +57,63 @@ def test_taken_names_are_refused_unless_replaced():
 def test_builtins_are_named_without_importing_their_modules():
     """The CLI lists the choices and config files are checked without numpy: the names come
     from the plug-in mapping, and a module is imported when its entry is asked for."""
-    code = ("import sys, json; from ipmap.registry import SOURCE_KINDS, COST_MODELS, "
-            "EXPORT_FORMATS as E; import ipmap.config as c; "
-            "c.SourceConfig(source_type='tum').validate(); "
-            "names = [SOURCE_KINDS.names(), COST_MODELS.names(), E.names()]; "
-            "before = 'numpy' in sys.modules; E.get('iplanner'); "
-            "print(json.dumps([names, before, 'ipmap.dataset.iplanner_export' in sys.modules]))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, text=True,
-                         capture_output=True, env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
+    code = (
+        "import sys, json; from ipmap.registry import SOURCE_KINDS, COST_MODELS, "
+        "EXPORT_FORMATS as E; import ipmap.config as c; "
+        "c.SourceConfig(source_type='tum').validate(); "
+        "names = [SOURCE_KINDS.names(), COST_MODELS.names(), E.names()]; "
+        "before = 'numpy' in sys.modules; E.get('iplanner'); "
+        "print(json.dumps([names, before, 'ipmap.dataset.iplanner_export' in sys.modules]))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        check=True,
+        text=True,
+        capture_output=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    ).stdout
     names, numpy_before, loaded = json.loads(out)
-    assert names == [["iplanner", "tum", "7scenes", "rosbag"], ["esdf", "iplanner"],
-                     ["hdf5", "iplanner"]]
+    assert names == [
+        ["iplanner", "tum", "7scenes", "rosbag"],
+        ["esdf", "iplanner"],
+        ["hdf5", "iplanner"],
+    ]
     assert numpy_before is False and loaded is True
 
 
 def test_builtin_entries_follow_their_protocols():
-    import ipmap.cost_models
     import ipmap.dataset.iplanner_export
     import ipmap.dataset.writer
+    import ipmap.maps.cost_models
     import ipmap.sources.iplanner
     import ipmap.sources.rosbag
 
     kinds = {k.name: k for k in SOURCE_KINDS.entries()}
     assert list(kinds) == ["iplanner", "tum", "7scenes", "rosbag"]
     assert kinds["iplanner"] is ipmap.sources.iplanner.SOURCE
-    assert all(k.description and callable(k.looks_like) and callable(k.open)
-               for k in kinds.values())
+    assert all(
+        k.description and callable(k.looks_like) and callable(k.open) for k in kinds.values()
+    )
     assert kinds["rosbag"] is ipmap.sources.rosbag.SOURCE
     assert {"depth_topic", "time_source"} <= kinds["rosbag"].own_fields
     models = {m.name: m for m in COST_MODELS.entries()}
-    assert isinstance(models["esdf"], ipmap.cost_models.ESDFCostModel)
-    assert isinstance(models["iplanner"], ipmap.cost_models.IPlannerRecipeModel)
+    assert isinstance(models["esdf"], ipmap.maps.cost_models.ESDFCostModel)
+    assert isinstance(models["iplanner"], ipmap.maps.cost_models.IPlannerRecipeModel)
     # the numbers the if/elif chains held before
     assert (models["esdf"].collision_cost, models["iplanner"].collision_cost) == (1.0, 0.5)
     assert models["esdf"].fusion_voxel_m(0.05) == 0.05
     assert models["iplanner"].fusion_voxel_m(0.1) == pytest.approx(0.09)
     formats = {f.name: f for f in EXPORT_FORMATS.entries()}
     assert isinstance(formats["hdf5"], ipmap.dataset.writer.HDF5Shards)
-    assert isinstance(formats["iplanner"],
-                      ipmap.dataset.iplanner_export.IPlannerTrainingFolders)
+    assert isinstance(formats["iplanner"], ipmap.dataset.iplanner_export.IPlannerTrainingFolders)
 
 
 def test_default_fusion_voxel_and_collision_threshold_come_from_the_model(scene_map):
     from ipmap.config import CostConfig
-    from ipmap.costmap import CostMap
     from ipmap.dataset.goals import collision_cost
-    from ipmap.mapping import MapConfig
+    from ipmap.maps.build import MapConfig
+    from ipmap.maps.costmap import CostMap
     from ipmap.pipeline import default_fusion_config
 
     for model, voxel in (("esdf", 0.1), ("iplanner", 0.09)):
@@ -154,8 +165,10 @@ def test_cli_takes_an_alias_as_its_entry_name():
 def test_config_checks_follow_the_registries():
     from ipmap.config import CostConfig, ExportConfig, SourceConfig, check_ranges
 
-    with pytest.raises(ConfigError, match="source_type must be one of iplanner, tum, 7scenes, "
-                                          "rosbag or null, got 'x'"):
+    with pytest.raises(
+        ConfigError,
+        match="source_type must be one of iplanner, tum, 7scenes, rosbag or null, got 'x'",
+    ):
         SourceConfig(source_type="x").validate()
     with pytest.raises(ConfigError, match="model must be one of esdf, iplanner, got 'x'"):
         check_ranges(CostConfig(model="x"))

@@ -19,10 +19,10 @@ import numpy as np
 import pytest
 import yaml
 
+from ipmap.cache import file_sha256
 from ipmap.config import ExportConfig
 from ipmap.dataset import export_dataset, validate
-from ipmap.dataset.writer import file_sha256
-from tests.conftest import ROOT, assert_clean_error, run_cli
+from tests.support import ROOT, assert_clean_error, run_cli
 
 CFG = ExportConfig(segment_frames=5, shard_frames=16)
 EXPORT = {"segment_frames": 5, "shard_frames": 16, "image_size": [36, 64]}
@@ -43,9 +43,15 @@ def _copy(folder: Path, tmp_path: Path, name: str = "ds") -> Path:
 def write_project(folder: Path, scene: Path, seed: int = 0, **keys) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "project.yaml"
-    path.write_text(yaml.safe_dump({
-        **keys, "defaults": {"resolution": 0.1, "export": {**EXPORT, "seed": seed}},
-        "environments": [{"name": "g", "input": str(scene)}]}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                **keys,
+                "defaults": {"resolution": 0.1, "export": {**EXPORT, "seed": seed}},
+                "environments": [{"name": "g", "input": str(scene)}],
+            }
+        )
+    )
     return path
 
 
@@ -63,10 +69,11 @@ def project_build(demo_scene, tmp_path_factory) -> Path:
 
 def _summary(result) -> dict:
     assert result.exit_code == 0, result.output
-    return json.loads(result.output[result.output.index("{"):])
+    return json.loads(result.output[result.output.index("{") :])
 
 
 # -- R: a folder ipmap did not write is never replaced --------------------------------------
+
 
 def test_iplanner_out_never_replaces_a_folder_ipmap_did_not_write(demo_scene, tmp_path):
     v2 = tmp_path / "v2"
@@ -74,8 +81,9 @@ def test_iplanner_out_never_replaces_a_folder_ipmap_did_not_write(demo_scene, tm
     (v2 / "thesis.tex").write_text("x")
     args = ("build-cost-map", demo_scene, "-o", tmp_path / "m", "--resolution", "0.1")
     assert_clean_error(run_cli(*args, "--iplanner-out", v2), str(v2), "--overwrite")
-    assert_clean_error(run_cli(*args, "--iplanner-out", v2, "--overwrite"), str(v2),
-                       "did not write")
+    assert_clean_error(
+        run_cli(*args, "--iplanner-out", v2, "--overwrite"), str(v2), "did not write"
+    )
     assert (v2 / "thesis.tex").read_text() == "x" and (v2 / "sub").is_dir()
     assert not (tmp_path / "m").exists()  # refused before anything was written
 
@@ -86,8 +94,9 @@ def test_iplanner_out_never_replaces_a_folder_ipmap_did_not_write(demo_scene, tm
     assert r.exit_code == 0, r.output
     assert len(list((ip / "depth").iterdir())) == 40
     (ip / "notes.txt").write_text("mine")
-    assert_clean_error(run_cli(*args, "--iplanner-out", ip, "--overwrite"), "notes.txt",
-                       "did not write")
+    assert_clean_error(
+        run_cli(*args, "--iplanner-out", ip, "--overwrite"), "notes.txt", "did not write"
+    )
     assert (ip / "notes.txt").read_text() == "mine" and (ip / "depth").is_dir()
     assert_clean_error(run_cli(*args, "--iplanner-out", tmp_path / "m" / "ip"), "map folder")
 
@@ -114,30 +123,40 @@ def test_an_unreadable_source_leaves_no_output_folder(scene_map, tmp_path):
 
 # -- O, S: a project writes only into its own, separate folders ------------------------------
 
-def test_a_project_dataset_that_is_not_an_ipmap_dataset_is_refused(demo_scene, scene_map,
-                                                                   tmp_path):
+
+def test_a_project_dataset_that_is_not_an_ipmap_dataset_is_refused(demo_scene, scene_map, tmp_path):
     ds = tmp_path / "photos"
     (ds / "envs" / "photos").mkdir(parents=True)
     (ds / "envs" / "photos" / "1.jpg").write_bytes(b"jpg")
     path = write_project(tmp_path, demo_scene, dataset=str(ds))
-    assert_clean_error(run_cli("build", path, "--backend", "inline"), str(ds),
-                       "not an ipmap dataset")
+    assert_clean_error(
+        run_cli("build", path, "--backend", "inline"), str(ds), "not an ipmap dataset"
+    )
     r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds)
     assert_clean_error(r, str(ds), "not an ipmap dataset")
     assert (ds / "envs" / "photos" / "1.jpg").read_bytes() == b"jpg"
     assert sorted(p.name for p in ds.rglob("*")) == ["1.jpg", "envs", "photos"]
 
 
-@pytest.mark.parametrize("keys", [{"maps": "build/dataset/envs"}, {"maps": "build/dataset"},
-                                  {"dataset": "build/maps/all"}, {"dataset": "build/maps"}])
+@pytest.mark.parametrize(
+    "keys",
+    [
+        {"maps": "build/dataset/envs"},
+        {"maps": "build/dataset"},
+        {"dataset": "build/maps/all"},
+        {"dataset": "build/maps"},
+    ],
+)
 def test_overlapping_maps_and_dataset_folders_are_refused(demo_scene, tmp_path, keys):
     path = write_project(tmp_path, demo_scene, **keys)
-    assert_clean_error(run_cli("build", path, "--backend", "inline"), "overlap", "maps:",
-                       "dataset:")
+    assert_clean_error(
+        run_cli("build", path, "--backend", "inline"), "overlap", "maps:", "dataset:"
+    )
     assert not (tmp_path / "build").exists()
 
 
 # -- P, Q: never through a link ---------------------------------------------------------------
+
 
 def test_build_force_never_deletes_through_a_linked_envs(project_build, tmp_path):
     proj = _copy(project_build, tmp_path, "p")
@@ -165,11 +184,13 @@ def test_a_build_deletes_only_environments_its_manifest_listed(project_build, tm
 
 
 def test_export_overwrite_refuses_an_environment_folder_holding_other_files(
-        demo_scene, scene_map, dataset, tmp_path):
+    demo_scene, scene_map, dataset, tmp_path
+):
     ds = _copy(dataset, tmp_path)
     (ds / "envs" / "a" / "notes.txt").write_text("mine")
-    r = run_cli("export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "a",
-                "--overwrite")
+    r = run_cli(
+        "export-dataset", demo_scene, "--map", scene_map, "-o", ds, "--env-name", "a", "--overwrite"
+    )
     assert_clean_error(r, "notes.txt", "did not write")
     assert (ds / "envs" / "a" / "notes.txt").read_text() == "mine"
     assert _leftovers(ds) == []
@@ -188,8 +209,9 @@ def test_export_never_deletes_through_a_linked_envs(demo_scene, scene_map, datas
     assert sorted(os.listdir(outside)) == [".photos.tmp1", "a"]
 
 
-def test_a_lock_file_planted_as_a_link_writes_nothing_outside(demo_scene, scene_map, dataset,
-                                                              tmp_path):
+def test_a_lock_file_planted_as_a_link_writes_nothing_outside(
+    demo_scene, scene_map, dataset, tmp_path
+):
     ds = _copy(dataset, tmp_path)
     victim = tmp_path / "victim.txt"
     victim.write_text("keep")
@@ -229,6 +251,7 @@ def test_a_folder_swap_killed_between_its_renames_is_put_back(tmp_path):
 
 # -- T, U: a kill at any point loses no environment -------------------------------------------
 
+
 def _killed_at(k: int, target, *args) -> int:
     """Run ``target(*args)`` in a forked child that dies like kill -9 (``os._exit``, no
     clean-up) just before its ``k``-th change of the file system once it touches the
@@ -247,14 +270,14 @@ def _child(k: int, target, args) -> None:
     def wrap(fn):
         def inner(*a, **kw):
             paths = [str(x) for x in a if isinstance(x, str | os.PathLike)]
-            if any("/envs/" in p or p.endswith("/envs") or "manifest.json" in p
-                   for p in paths):
+            if any("/envs/" in p or p.endswith("/envs") or "manifest.json" in p for p in paths):
                 armed[0] = True
             if armed[0]:
                 if count[0] == k:
                     os._exit(137)
                 count[0] += 1
             return fn(*a, **kw)
+
         return inner
 
     for name in ("rename", "replace", "unlink", "rmdir"):
@@ -271,28 +294,40 @@ def _child(k: int, target, args) -> None:
 def _complete_copies(ds: Path, name: str) -> list[str]:
     """Folders (the environment's own or a copy renamed aside) that hold the environment the
     manifest lists, every file with its recorded checksum."""
-    entry = next(e for e in json.loads((ds / "manifest.json").read_text())["environments"]
-                 if e["name"] == name)
+    entry = next(
+        e
+        for e in json.loads((ds / "manifest.json").read_text())["environments"]
+        if e["name"] == name
+    )
     out = []
     for folder in sorted((ds / "envs").iterdir()):
         if folder.name != name and not folder.name.startswith(f".{name}."):
             continue
         env, shards = folder / "env.h5", [folder / Path(s["file"]).name for s in entry["shards"]]
-        if (env.is_file() and file_sha256(env) == entry["env_sha256"]
-                and all(p.is_file() and file_sha256(p) == s["sha256"]
-                        for p, s in zip(shards, entry["shards"], strict=True))):
+        if (
+            env.is_file()
+            and file_sha256(env) == entry["env_sha256"]
+            and all(
+                p.is_file() and file_sha256(p) == s["sha256"]
+                for p, s in zip(shards, entry["shards"], strict=True)
+            )
+        ):
             out.append(folder.name)
     return out
 
 
 def _leftovers(ds: Path) -> list[str]:
-    return sorted(str(p.relative_to(ds)) for p in ds.rglob("*")
-                  if p.name.startswith(".") and p.name != ".ipmap-owned.json")
+    return sorted(
+        str(p.relative_to(ds))
+        for p in ds.rglob("*")
+        if p.name.startswith(".") and p.name != ".ipmap-owned.json"
+    )
 
 
 def _every_kill_point(template: Path, tmp_path: Path, ds_of, name: str, target) -> None:
-    old_sha = json.loads((ds_of(template) / "manifest.json").read_text()
-                         )["environments"][0]["env_sha256"]
+    old_sha = json.loads((ds_of(template) / "manifest.json").read_text())["environments"][0][
+        "env_sha256"
+    ]
     runs = []
     for k in range(100):  # first: at no kill point is the environment lost
         work = tmp_path / f"k{k}"
@@ -317,11 +352,16 @@ def _every_kill_point(template: Path, tmp_path: Path, ds_of, name: str, target) 
     assert len(runs) > 5 and old_sha in shas and len(shas) >= 2, (len(runs), shas)
 
 
-def test_kill_during_export_overwrite_keeps_one_complete_environment(demo_scene, scene_map,
-                                                                     dataset, tmp_path):
+def test_kill_during_export_overwrite_keeps_one_complete_environment(
+    demo_scene, scene_map, dataset, tmp_path
+):
     def overwrite(work: Path) -> None:
-        export_dataset(demo_scene, scene_map, work / "ds",
-                       cfg=replace(CFG, env_name="a", overwrite=True, seed=1, shard_frames=12))
+        export_dataset(
+            demo_scene,
+            scene_map,
+            work / "ds",
+            cfg=replace(CFG, env_name="a", overwrite=True, seed=1, shard_frames=12),
+        )
 
     template = _copy(dataset, tmp_path / "template")
     _every_kill_point(template.parent, tmp_path, lambda w: w / "ds", "a", overwrite)
@@ -335,12 +375,10 @@ def _build(work: Path) -> None:
 
 
 def test_kill_during_build_commit_keeps_one_complete_environment(project_build, tmp_path):
-    _every_kill_point(project_build, tmp_path, lambda w: w / "build" / "dataset", "g",
-                      _build)
+    _every_kill_point(project_build, tmp_path, lambda w: w / "build" / "dataset", "g", _build)
 
 
-def test_a_rerun_clears_temporary_manifests_and_staging(demo_scene, scene_map, dataset,
-                                                        tmp_path):
+def test_a_rerun_clears_temporary_manifests_and_staging(demo_scene, scene_map, dataset, tmp_path):
     ds = _copy(dataset, tmp_path)
     (ds / ".manifest.json.tmp99999999").write_text("{")
     (ds / ".staging" / ".b.tmp99999999").mkdir(parents=True)
@@ -350,6 +388,7 @@ def test_a_rerun_clears_temporary_manifests_and_staging(demo_scene, scene_map, d
 
 
 # -- W: one writer at a time -------------------------------------------------------------------
+
 
 def _hold_lock(root: Path, conn) -> None:
     from ipmap.atomic import DirLock
@@ -375,8 +414,9 @@ def _lock_held_elsewhere(folder: Path):
         holder.join()
 
 
-def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(demo_scene, scene_map,
-                                                                       dataset, tmp_path):
+def test_a_second_writer_is_refused_and_a_dead_holders_lock_taken_over(
+    demo_scene, scene_map, dataset, tmp_path
+):
     ds = _copy(dataset, tmp_path)
     with _lock_held_elsewhere(ds) as pid:
         before = (ds / "manifest.json").read_bytes()
@@ -401,8 +441,9 @@ def test_a_second_build_of_a_project_is_refused(project_build, tmp_path):
 
 # -- Y, Z: a cached cloud is reused only when it is this source's ------------------------------
 
+
 def test_a_cloud_from_another_source_is_never_reused(demo_scene, tmp_path):
-    from ipmap.fusion import write_ply
+    from ipmap.formats.ply import write_ply
 
     m = tmp_path / "m"
     args = ("build-cost-map", demo_scene, "-o", m, "--resolution", "0.1", "--json")
@@ -429,6 +470,7 @@ def test_a_cloud_from_another_source_is_never_reused(demo_scene, tmp_path):
 
 # -- train -o RUN ------------------------------------------------------------------------------
 
+
 def test_train_refuses_an_existing_run_without_resume_or_overwrite(dataset, tmp_path):
     pytest.importorskip("torch")
     run = tmp_path / "run"
@@ -436,8 +478,24 @@ def test_train_refuses_an_existing_run_without_resume_or_overwrite(dataset, tmp_
     (run / "last.pt").write_bytes(b"old checkpoint")
     (run / "previews" / "epoch_007.png").write_bytes(b"old preview")
     (run / "notes.md").write_text("mine")
-    args = ("train", dataset, "-o", run, "--image-size", "32x48", "--encoder-width", "8",
-            "--batch-size", "4", "--workers", "0", "--max-steps", "1", "--epochs", "1")
+    args = (
+        "train",
+        dataset,
+        "-o",
+        run,
+        "--image-size",
+        "32x48",
+        "--encoder-width",
+        "8",
+        "--batch-size",
+        "4",
+        "--workers",
+        "0",
+        "--max-steps",
+        "1",
+        "--epochs",
+        "1",
+    )
     assert_clean_error(run_cli(*args), str(run), "--resume", "--overwrite")
     assert (run / "last.pt").read_bytes() == b"old checkpoint"
     assert_clean_error(run_cli(*args, "--overwrite", "--resume"), "choose one")
@@ -450,12 +508,19 @@ def test_train_refuses_an_existing_run_without_resume_or_overwrite(dataset, tmp_
 
 # -- workers of a killed build ----------------------------------------------------------------
 
+
 def _start_worker(w: int) -> None:
-    code = ("import signal; from ipmap.project.backends import die_with_parent; "
-            "die_with_parent(); print('ready', flush=True); signal.pause()")
-    worker = subprocess.Popen([sys.executable, "-c", code], pass_fds=(w,), cwd=ROOT,
-                              stdout=subprocess.PIPE,
-                              env={**os.environ, "PYTHONPATH": str(ROOT)})
+    code = (
+        "import signal; from ipmap.project.backends import die_with_parent; "
+        "die_with_parent(); print('ready', flush=True); signal.pause()"
+    )
+    worker = subprocess.Popen(
+        [sys.executable, "-c", code],
+        pass_fds=(w,),
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
     ready = worker.stdout.readline() == b"ready\n"
     os._exit(0 if ready else 1)  # the coordinator dies; the worker must follow
 
@@ -478,9 +543,11 @@ def test_a_worker_exits_when_its_coordinator_dies():
 
 # -- map folders: only ipmap's own, one writer, nothing half-built left ------------------------
 
+
 def _tree(folder: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*"))
-            if p.is_file()}
+    return {
+        str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()
+    }
 
 
 def test_a_users_map_h5_and_cloud_are_never_overwritten(scene_map, tmp_path):
@@ -510,9 +577,14 @@ def test_a_users_map_h5_and_cloud_are_never_overwritten(scene_map, tmp_path):
 def test_a_failed_environment_keeps_its_previous_copy_in_the_dataset(demo_scene, tmp_path):
     path = tmp_path / "p" / "project.yaml"
     path.parent.mkdir()
-    path.write_text(yaml.safe_dump({
-        "defaults": {"resolution": 0.1, "export": EXPORT},
-        "environments": [{"name": n, "input": str(demo_scene)} for n in ("a", "b")]}))
+    path.write_text(
+        yaml.safe_dump(
+            {
+                "defaults": {"resolution": 0.1, "export": EXPORT},
+                "environments": [{"name": n, "input": str(demo_scene)} for n in ("a", "b")],
+            }
+        )
+    )
     r = run_cli("build", path, "--backend", "inline")
     assert r.exit_code == 0, r.output
     ds = path.parent / "build" / "dataset"
@@ -549,8 +621,20 @@ def test_a_dataset_is_never_taken_for_a_map_or_run_folder(scene_map, dataset, tm
     assert_clean_error(r, str(ds), "not an ipmap map folder", "dataset")
     assert _tree(ds) == before
     pytest.importorskip("torch")
-    args = ("--image-size", "32x48", "--encoder-width", "8", "--batch-size", "4",
-            "--workers", "0", "--max-steps", "1", "--epochs", "1")
+    args = (
+        "--image-size",
+        "32x48",
+        "--encoder-width",
+        "8",
+        "--batch-size",
+        "4",
+        "--workers",
+        "0",
+        "--max-steps",
+        "1",
+        "--epochs",
+        "1",
+    )
     r = run_cli("train", ds, "-o", ds, "--overwrite", *args)
     assert_clean_error(r, str(ds), "dataset")
     assert _tree(ds) == before
@@ -559,13 +643,13 @@ def test_a_dataset_is_never_taken_for_a_map_or_run_folder(scene_map, dataset, tm
 
 
 def test_a_map_build_failing_late_leaves_no_new_folder(scene_map, tmp_path, monkeypatch):
-    import ipmap.render
+    import ipmap.pipeline
     from ipmap.pipeline import build_map
 
     def full(*_a, **_k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(ipmap.render, "write_png", full)
+    monkeypatch.setattr(ipmap.pipeline, "write_png", full)
     out = tmp_path / "new" / "m"
     with pytest.raises(OSError, match="No space"):
         build_map(scene_map / "cloud.ply", out)

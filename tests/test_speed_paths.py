@@ -11,23 +11,32 @@ import sys
 import numpy as np
 import pytest
 
-from tests.conftest import ROOT, run_cli
+from tests.support import ROOT, run_cli
 
 HEAVY = ("open3d", "torch", "ray", "h5py", "numba", "scipy")
 
 
-@pytest.mark.parametrize("statement", ["import cli.main", "import ipmap",
-                                       "import ipmap.fusion, ipmap.iplanner_io"])
+@pytest.mark.parametrize(
+    "statement",
+    ["import cli.main", "import ipmap", "import ipmap.fusion.voxels, ipmap.formats.iplanner_text"],
+)
 def test_start_up_imports_stay_light(statement):
     """``ipmap --help`` (cli.main) and ``import ipmap`` load none of the slow packages;
     fusion loads numba only when it fuses."""
-    code = (f"import sys; {statement}; "
-            f"print([m for m in {(*HEAVY, 'numpy', 'cv2')!r} if m in sys.modules])")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
-                         capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
+    code = (
+        f"import sys; {statement}; "
+        f"print([m for m in {(*HEAVY, 'numpy', 'cv2')!r} if m in sys.modules])"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    ).stdout
     loaded = json.loads(out.strip().replace("'", '"'))
-    if statement.startswith("import ipmap.fusion"):
+    if statement.startswith("import ipmap.fusion.voxels"):
         loaded = [m for m in loaded if m == "numba"]  # numpy's friends are fine there
     assert loaded == []
 
@@ -35,7 +44,7 @@ def test_start_up_imports_stay_light(statement):
 def test_lazy_package_attributes():
     import ipmap
 
-    assert ipmap.Camera.__module__ == "ipmap.camera"
+    assert ipmap.Camera.__module__ == "ipmap.geometry.camera"
     assert ipmap.Sequence.__name__ == "Sequence"
     with pytest.raises(AttributeError):
         ipmap.no_such_thing  # noqa: B018
@@ -53,19 +62,39 @@ def _special_values() -> np.ndarray:
     bits = rng.integers(0, 2**63, 40_000, dtype=np.int64).view(np.float64)
     bits = bits[np.isfinite(bits)]
     bits[::2] *= -1
-    return np.concatenate([
-        bits,  # every magnitude, including subnormals and values beyond 1e+-270
-        rng.normal(size=20_000), np.round(rng.normal(size=5_000) * 100, 2),
-        10.0 ** np.arange(-300, 300), 2.0 ** np.arange(-1070, 1020, 7),
-        [0.0, -0.0, 1.0, 0.1, 1 / 3, np.nan, np.inf, -np.inf, 5e-324, 1.7976931348623157e308,
-         9.999999999999999e22, 1e16, 1e17, 99999999999999999.0, 1278675322477191.75]])
+    return np.concatenate(
+        [
+            bits,  # every magnitude, including subnormals and values beyond 1e+-270
+            rng.normal(size=20_000),
+            np.round(rng.normal(size=5_000) * 100, 2),
+            10.0 ** np.arange(-300, 300),
+            2.0 ** np.arange(-1070, 1020, 7),
+            [
+                0.0,
+                -0.0,
+                1.0,
+                0.1,
+                1 / 3,
+                np.nan,
+                np.inf,
+                -np.inf,
+                5e-324,
+                1.7976931348623157e308,
+                9.999999999999999e22,
+                1e16,
+                1e17,
+                99999999999999999.0,
+                1278675322477191.75,
+            ],
+        ]
+    )
 
 
 @pytest.mark.parametrize("shape", ["column", "rows", "map"])
 def test_text_maps_read_back_exactly(tmp_path, shape):
     """What iPlanner's loader (np.loadtxt) reads from ipmap's text maps is bit for bit what
     it reads from np.savetxt's, for values of every magnitude."""
-    from ipmap.iplanner_io import write_text_map
+    from ipmap.formats.iplanner_text import write_text_map
 
     vals = _special_values()
     if shape == "column":
@@ -86,8 +115,8 @@ def test_text_maps_read_back_exactly(tmp_path, shape):
 
 def test_text_map_compiled_path_covers_ordinary_values():
     """Ordinary values never fall back to Python's repr, and come out short."""
-    from ipmap import _text_kernels as K
-    from ipmap.iplanner_io import format_text_rows
+    from ipmap.formats import _text_kernels as K
+    from ipmap.formats.iplanner_text import format_text_rows
 
     a = np.array([[0.1, 2.5, -3.0, 1e-5, 123456.789, 0.0]])
     buf = np.empty(a.size * K.MAX_VALUE_BYTES + 1, np.uint8)
@@ -99,14 +128,17 @@ def test_text_map_compiled_path_covers_ordinary_values():
 def test_millimetre_pngs_are_copied_not_reencoded(demo_scene, tmp_path, monkeypatch):
     import filecmp
 
-    from ipmap.iplanner_io import write_frames
+    from ipmap.formats.iplanner_text import write_frames
     from ipmap.sources import open_source
 
     seq = open_source(demo_scene).subset(np.arange(0, 12, 3))
     write_frames(tmp_path / "linked", seq)
     for i, j in enumerate(range(0, 12, 3)):
-        assert filecmp.cmp(tmp_path / "linked" / "depth" / f"{i}.png",
-                           demo_scene / "depth" / f"{j}.png", shallow=False)
+        assert filecmp.cmp(
+            tmp_path / "linked" / "depth" / f"{i}.png",
+            demo_scene / "depth" / f"{j}.png",
+            shallow=False,
+        )
 
     def no_links(*_):
         raise OSError("cross-device link")
@@ -125,14 +157,15 @@ def test_other_depth_is_still_converted_to_millimetres(demo_scene, tmp_path):
 
     import cv2
 
-    from ipmap.camera import Camera
-    from ipmap.iplanner_io import depth_as_millimetres, is_millimetre_png, write_frames
+    from ipmap.formats.iplanner_text import depth_as_millimetres, is_millimetre_png, write_frames
+    from ipmap.geometry.camera import Camera
     from ipmap.sources import open_source
 
     seq = open_source(demo_scene).subset(np.arange(2))
     c = seq.camera
-    half_mm = dataclasses.replace(seq, camera=Camera(c.width, c.height, c.fx, c.fy, c.cx, c.cy,
-                                                     depth_scale_m=0.0005))
+    half_mm = dataclasses.replace(
+        seq, camera=Camera(c.width, c.height, c.fx, c.fy, c.cx, c.cy, depth_scale_m=0.0005)
+    )
     write_frames(tmp_path / "out", half_mm)
     raw = seq.read_depth(1)
     got = cv2.imread(str(tmp_path / "out" / "depth" / "1.png"), cv2.IMREAD_UNCHANGED)
@@ -147,18 +180,30 @@ def test_other_depth_is_still_converted_to_millimetres(demo_scene, tmp_path):
 def test_ply_is_binary_exact_and_reused_for_the_training_folder(demo_scene, tmp_path):
     import open3d as o3d
 
-    from ipmap.fusion import read_ply, write_ply
+    from ipmap.formats.ply import read_ply, write_ply
 
     pts = np.random.default_rng(0).normal(size=(500, 3))
     write_ply(tmp_path / "p.ply", pts)
     assert b"binary_little_endian" in (tmp_path / "p.ply").read_bytes()[:80]
     np.testing.assert_array_equal(
-        np.asarray(o3d.io.read_point_cloud(str(tmp_path / "p.ply")).points), pts)
+        np.asarray(o3d.io.read_point_cloud(str(tmp_path / "p.ply")).points), pts
+    )
     np.testing.assert_array_equal(read_ply(tmp_path / "p.ply"), pts)
 
-    r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "map", "--max-frames", "6",
-                "--cost-model", "iplanner", "--terrain", "absolute",
-                "--iplanner-out", tmp_path / "td" / "env")
+    r = run_cli(
+        "build-cost-map",
+        demo_scene,
+        "-o",
+        tmp_path / "map",
+        "--max-frames",
+        "6",
+        "--cost-model",
+        "iplanner",
+        "--terrain",
+        "absolute",
+        "--iplanner-out",
+        tmp_path / "td" / "env",
+    )
     assert r.exit_code == 0, r.output
     first, second = tmp_path / "map" / "cloud.ply", tmp_path / "td" / "env" / "cloud.ply"
     assert first.read_bytes() == second.read_bytes()
@@ -169,11 +214,12 @@ def test_downsampling_and_outliers_match_open3d():
     """ipmap's voxel downsampling and statistical outlier removal keep what Open3D's keep."""
     import open3d as o3d
 
-    from ipmap.fusion import remove_outliers, voxel_down_sample
+    from ipmap.fusion.voxels import remove_outliers, voxel_down_sample
 
     rng = np.random.default_rng(3)
-    pts = np.vstack([rng.normal(size=(4000, 3)) * [2.0, 1.0, 0.3],
-                     rng.uniform(-30, 30, (40, 3))])  # a blob and scattered outliers
+    pts = np.vstack(
+        [rng.normal(size=(4000, 3)) * [2.0, 1.0, 0.3], rng.uniform(-30, 30, (40, 3))]
+    )  # a blob and scattered outliers
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     ref = np.asarray(pcd.voxel_down_sample(0.1).points)
     ours = voxel_down_sample(pts, 0.1)
@@ -187,11 +233,22 @@ def test_downsampling_and_outliers_match_open3d():
 
 def test_training_folder_maps_hold_the_map_values(demo_scene, tmp_path):
     """iPlanner's loader gets the cost map's own values from the TrainingData text maps."""
-    from ipmap.costmap import CostMap
+    from ipmap.maps.costmap import CostMap
 
-    r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "map", "--max-frames", "6",
-                "--cost-model", "iplanner", "--terrain", "absolute",
-                "--iplanner-out", tmp_path / "td" / "env")
+    r = run_cli(
+        "build-cost-map",
+        demo_scene,
+        "-o",
+        tmp_path / "map",
+        "--max-frames",
+        "6",
+        "--cost-model",
+        "iplanner",
+        "--terrain",
+        "absolute",
+        "--iplanner-out",
+        tmp_path / "td" / "env",
+    )
     assert r.exit_code == 0, r.output
     cm = CostMap.load(tmp_path / "map")
     data = tmp_path / "td" / "env" / "maps" / "data"
@@ -206,10 +263,17 @@ def test_info_of_a_map_stays_light(demo_scene, tmp_path):
     """``ipmap info MAP`` reads the map file only: no sources, OpenCV, scipy or numba."""
     r = run_cli("build-cost-map", demo_scene, "-o", tmp_path / "map", "--max-frames", "3")
     assert r.exit_code == 0, r.output
-    code = ("import sys; from ipmap.info import describe; "
-            f"assert describe({str(tmp_path / 'map')!r})['kind']; "
-            f"print([m for m in {(*HEAVY, 'cv2')!r} if m in sys.modules and m != 'h5py'])")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True,
-                         capture_output=True, text=True,
-                         env={**os.environ, "PYTHONPATH": str(ROOT)}).stdout
+    code = (
+        "import sys; from ipmap.inspect.info import describe; "
+        f"assert describe({str(tmp_path / 'map')!r})['kind']; "
+        f"print([m for m in {(*HEAVY, 'cv2')!r} if m in sys.modules and m != 'h5py'])"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    ).stdout
     assert json.loads(out.strip().replace("'", '"')) == []

@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ipmap.costmap import FREE, CostMap
 from ipmap.errors import DataError
+from ipmap.geometry.transforms import invert
+from ipmap.maps.costmap import FREE, CostMap
 from ipmap.registry import COST_MODELS
-from ipmap.transforms import invert
 
 
 @dataclass
@@ -67,14 +67,26 @@ def lookahead_goals(T_world_plan: np.ndarray, lookaheads: tuple[int, ...]) -> Go
     dropped = {"goal is the start frame (end of the trajectory)": int((~keep).sum())}
     start, goal = start[keep], goal[keep]
     p_world = T_world_plan[goal, :3, 3]
-    return Goals(start, goal, p_world, in_frame(T_world_plan[start], p_world),
-                 {k: v for k, v in dropped.items() if v})
+    return Goals(
+        start,
+        goal,
+        p_world,
+        in_frame(T_world_plan[start], p_world),
+        {k: v for k, v in dropped.items() if v},
+    )
 
 
-def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
-                  distance_m: tuple[float, float], per_frame: int, max_bearing_deg: float,
-                  rng: np.random.Generator, tries: int = 32,
-                  max_cost: float = np.inf) -> Goals:
+def costmap_goals(
+    T_world_plan: np.ndarray,
+    cm: CostMap,
+    robot_radius_m: float,
+    distance_m: tuple[float, float],
+    per_frame: int,
+    max_bearing_deg: float,
+    rng: np.random.Generator,
+    tries: int = 32,
+    max_cost: float = np.inf,
+) -> Goals:
     """Goals sampled on the map around each start: distance uniform in ``distance_m``, bearing
     within ``max_bearing_deg`` of the heading, accepted on observed free cells at least
     ``robot_radius_m`` from obstacles whose cost is below ``max_cost`` (so that reaching the
@@ -82,12 +94,12 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
     inflated obstacles (or above ``max_cost``) are left out."""
     xy0 = T_world_plan[:, :2, 3]
     esdf_start = cm.sample("esdf", xy0, outside=-np.inf)
-    ok_start = (esdf_start > robot_radius_m) & (cm.sample("cost", xy0, outside=np.inf)
-                                                < max_cost)
+    ok_start = (esdf_start > robot_radius_m) & (cm.sample("cost", xy0, outside=np.inf) < max_cost)
     dropped = {}
     if (~ok_start).any():
-        dropped["start inside the inflated obstacles, near unobserved space or off the "
-                "map"] = int((~ok_start).sum()) * per_frame
+        dropped["start inside the inflated obstacles, near unobserved space or off the map"] = (
+            int((~ok_start).sum()) * per_frame
+        )
     starts = np.flatnonzero(ok_start)
     heading = np.arctan2(T_world_plan[starts, 1, 0], T_world_plan[starts, 0, 0])
     shape = (len(starts), per_frame, tries)
@@ -97,9 +109,11 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
     gx = xy0[starts, 0, None, None] + d * np.cos(ang)
     gy = xy0[starts, 1, None, None] + d * np.sin(ang)
     gxy = np.stack([gx, gy], -1)
-    good = ((cm.sample("esdf", gxy, outside=-np.inf) > robot_radius_m)
-            & (cm.lookup("occupancy", gxy, outside=-1) == FREE)
-            & (cm.sample("cost", gxy, outside=np.inf) < max_cost))
+    good = (
+        (cm.sample("esdf", gxy, outside=-np.inf) > robot_radius_m)
+        & (cm.lookup("occupancy", gxy, outside=-1) == FREE)
+        & (cm.sample("cost", gxy, outside=np.inf) < max_cost)
+    )
     found = good.any(axis=2)
     first = good.argmax(axis=2)
     if (~found).any():
@@ -115,10 +129,17 @@ def costmap_goals(T_world_plan: np.ndarray, cm: CostMap, robot_radius_m: float,
     z = np.where(np.isfinite(g1), g1, np.nan_to_num(g0, nan=0.0)) + above
     p_world = np.column_stack([goal_xy, z])
     if len(start) == 0:
-        raise DataError("no costmap goal could be placed: every start is inside the inflated "
-                        "obstacles or no free observed cell lies at the goal distances")
-    return Goals(start, np.full(len(start), -1, np.int64), p_world,
-                 in_frame(T_world_plan[start], p_world), dropped)
+        raise DataError(
+            "no costmap goal could be placed: every start is inside the inflated "
+            "obstacles or no free observed cell lies at the goal distances"
+        )
+    return Goals(
+        start,
+        np.full(len(start), -1, np.int64),
+        p_world,
+        in_frame(T_world_plan[start], p_world),
+        dropped,
+    )
 
 
 def collision_cost(cm: CostMap) -> float:
@@ -130,5 +151,11 @@ def collision_cost(cm: CostMap) -> float:
     return 1.0 if model is None else float(model.collision_cost)
 
 
-__all__ = ["Goals", "collision_cost", "costmap_goals", "heading_frames", "in_frame",
-           "lookahead_goals"]
+__all__ = [
+    "Goals",
+    "collision_cost",
+    "costmap_goals",
+    "heading_frames",
+    "in_frame",
+    "lookahead_goals",
+]

@@ -10,20 +10,28 @@ import numpy as np
 
 from ipmap.atomic import DirLock, check_replaceable
 from ipmap.config import ExportConfig, SourceConfig
-from ipmap.costmap import FREE, OBSTACLE, CostMap
 from ipmap.errors import InputError
-from ipmap.iplanner_io import write_text_atomic, write_training_folder
+from ipmap.formats.iplanner_text import write_text_atomic, write_training_folder
+from ipmap.formats.ply import read_ply
+from ipmap.maps.costmap import FREE, OBSTACLE, CostMap
 from ipmap.registry import EXPORT_FORMATS
 from ipmap.sources import open_source
 
 TRAINING_LIST = "training_list.txt"
 
 
-def export_training_folder(source, map_dir: Path, cm: CostMap, out_dir: Path, name: str,
-                    src_cfg: SourceConfig, cfg: ExportConfig, progress_factory=None) -> dict:
+def export_training_folder(
+    source,
+    map_dir: Path,
+    cm: CostMap,
+    out_dir: Path,
+    name: str,
+    src_cfg: SourceConfig,
+    cfg: ExportConfig,
+    progress_factory=None,
+) -> dict:
     """Write ``out_dir/<name>/`` as an iPlanner TrainingData environment (depth, poses,
     intrinsics, cloud.ply, maps/) and list it in ``out_dir/training_list.txt``."""
-    from ipmap.fusion import read_ply
 
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -31,20 +39,21 @@ def export_training_folder(source, map_dir: Path, cm: CostMap, out_dir: Path, na
     check_replaceable(env, cfg.overwrite)
     cloud_file = Path(map_dir) / "cloud.ply"
     if not cloud_file.is_file():
-        raise InputError(f"{map_dir}: no cloud.ply next to the map (build it with "
-                         f"build-cost-map)")
+        raise InputError(f"{map_dir}: no cloud.ply next to the map (build it with build-cost-map)")
     seq = open_source(source, src_cfg)
     points = read_ply(cloud_file)
-    map_points = points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1),
-                                (FREE, OBSTACLE))]
+    map_points = points[
+        np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (FREE, OBSTACLE))
+    ]
     clear = float(cm.setting("cost", "clear_distance_m", 1.0))
     listing = out_dir / TRAINING_LIST
     with DirLock(out_dir, "dataset"):  # one writer of the training list at a time
         check_replaceable(env, cfg.overwrite)
         bar = progress_factory(len(seq), f"iplanner {name}") if progress_factory else None
         try:
-            write_training_folder(env, seq, cm, points, map_points, "tsdf1", clear, bar,
-                                  cloud_file=cloud_file)
+            write_training_folder(
+                env, seq, cm, points, map_points, "tsdf1", clear, bar, cloud_file=cloud_file
+            )
         finally:
             if bar is not None:
                 bar.close()
@@ -52,9 +61,15 @@ def export_training_folder(source, map_dir: Path, cm: CostMap, out_dir: Path, na
         if name not in names:
             names.append(name)
         write_text_atomic(listing, "".join(f"{n}\n" for n in names))
-    return {"dataset": str(out_dir), "environment": name, "format": "iplanner",
-            "frames": len(seq), "training_list": str(listing), "dropped": dict(seq.dropped),
-            "seconds": round(time.perf_counter() - t0, 3)}
+    return {
+        "dataset": str(out_dir),
+        "environment": name,
+        "format": "iplanner",
+        "frames": len(seq),
+        "training_list": str(listing),
+        "dropped": dict(seq.dropped),
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
 
 
 class IPlannerTrainingFolders:
@@ -64,11 +79,21 @@ class IPlannerTrainingFolders:
     name = "iplanner"
     description = "iPlanner TrainingData folders and training_list.txt"
 
-    def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
-              cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+    def write(
+        self,
+        source,
+        map_dir: Path,
+        out_dir: Path,
+        name: str,
+        src_cfg: SourceConfig,
+        cfg: ExportConfig,
+        progress_factory=None,
+        frame_hook=None,
+    ) -> dict:
         # frame_hook is for the hdf5 format's shard writer; these folders are written whole
-        return export_training_folder(source, map_dir, CostMap.load(map_dir), out_dir, name,
-                                      src_cfg, cfg, progress_factory)
+        return export_training_folder(
+            source, map_dir, CostMap.load(map_dir), out_dir, name, src_cfg, cfg, progress_factory
+        )
 
 
 EXPORT_FORMATS.register(IPlannerTrainingFolders())

@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
-from ipmap.camera import Camera
-from ipmap.costmap import check_hdf5_links
 from ipmap.dataset import schema
 from ipmap.dataset.split import TRAIN, VAL
 from ipmap.errors import ConfigError, InputError
+from ipmap.geometry.camera import Camera
+from ipmap.maps.costmap import CostMap, check_hdf5_links
 
 
 @dataclass
@@ -67,14 +67,25 @@ def read_camera(f, where: str) -> Camera:
         raise InputError(f"{where}: camera group missing")
     c = f["camera"].attrs
     values: dict[str, Any] = {}
-    for key, kind in (("width", int), ("height", int), ("fx", float), ("fy", float),
-                      ("cx", float), ("cy", float), ("depth_scale_m", float)):
+    for key, kind in (
+        ("width", int),
+        ("height", int),
+        ("fx", float),
+        ("fy", float),
+        ("cx", float),
+        ("cy", float),
+        ("depth_scale_m", float),
+    ):
         v = c.get(key)
         arr = np.asarray(v) if v is not None else None
-        if arr is None or arr.shape != () or arr.dtype.kind not in ("iuf" if kind is float
-                                                                      else "iu"):
-            raise InputError(f"{where}: camera/{key} missing or not a number "
-                             f"({schema.short_repr(v)})")
+        if (
+            arr is None
+            or arr.shape != ()
+            or arr.dtype.kind not in ("iuf" if kind is float else "iu")
+        ):
+            raise InputError(
+                f"{where}: camera/{key} missing or not a number ({schema.short_repr(v)})"
+            )
         values[key] = kind(arr)
     try:
         cam = Camera(**values)
@@ -82,10 +93,15 @@ def read_camera(f, where: str) -> Camera:
         raise InputError(f"{where}: camera: {exc}") from None
     if "K" in f["camera"]:  # written for other tools; it must say what the attributes say
         K = f["camera"]["K"]
-        if (not hasattr(K, "shape") or K.shape != (3, 3) or K.dtype.kind not in "iuf"
-                or not np.allclose(K[()], cam.K, rtol=1e-6, atol=1e-9)):
-            raise InputError(f"{where}: camera/K disagrees with the camera attributes fx, fy, "
-                             f"cx, cy")
+        if (
+            not hasattr(K, "shape")
+            or K.shape != (3, 3)
+            or K.dtype.kind not in "iuf"
+            or not np.allclose(K[()], cam.K, rtol=1e-6, atol=1e-9)
+        ):
+            raise InputError(
+                f"{where}: camera/K disagrees with the camera attributes fx, fy, cx, cy"
+            )
     return cam
 
 
@@ -101,8 +117,10 @@ def check_env_header(f, entry: dict, where: str) -> None:
     for attr, key in (("environment", "name"), ("goals", "goals")):
         v = _text_attr(f, attr)
         if v != entry.get(key):
-            raise InputError(f"{where}: {attr} is {schema.short_repr(v)}, the manifest says "
-                             f"{schema.short_repr(entry.get(key))}")
+            raise InputError(
+                f"{where}: {attr} is {schema.short_repr(v)}, the manifest says "
+                f"{schema.short_repr(entry.get(key))}"
+            )
 
 
 def read_base_kind(f, where: str) -> str:
@@ -110,8 +128,10 @@ def read_base_kind(f, where: str) -> str:
     if isinstance(kind, bytes):
         kind = kind.decode(errors="replace")
     if kind not in BASE_KINDS:
-        raise InputError(f"{where}: base_kind must be one of {', '.join(BASE_KINDS)}, got "
-                         f"{schema.short_repr(kind)}")
+        raise InputError(
+            f"{where}: base_kind must be one of {', '.join(BASE_KINDS)}, got "
+            f"{schema.short_repr(kind)}"
+        )
     return kind
 
 
@@ -120,13 +140,17 @@ def _array(group, name: str, where: str, shape: tuple, kind: str) -> np.ndarray:
     d = group.get(name) if hasattr(group, "get") else None
     if d is None or not hasattr(d, "shape"):
         raise InputError(f"{where}/{name}: missing")
-    if len(d.shape) != len(shape) or any(w not in (-1, g) for w, g in zip(shape, d.shape,
-                                                                         strict=True)):
-        raise InputError(f"{where}/{name}: shape {d.shape}, expected "
-                         f"{tuple('N' if w == -1 else w for w in shape)}")
+    if len(d.shape) != len(shape) or any(
+        w not in (-1, g) for w, g in zip(shape, d.shape, strict=True)
+    ):
+        raise InputError(
+            f"{where}/{name}: shape {d.shape}, expected "
+            f"{tuple('N' if w == -1 else w for w in shape)}"
+        )
     if d.dtype.kind not in kind:
-        raise InputError(f"{where}/{name}: dtype {d.dtype} is not "
-                         f"{'a float' if kind == 'f' else 'an integer'}")
+        raise InputError(
+            f"{where}/{name}: dtype {d.dtype} is not {'a float' if kind == 'f' else 'an integer'}"
+        )
     a = d[()]
     if a.dtype.kind == "f" and not np.isfinite(a).all():
         raise InputError(f"{where}/{name}: non-finite values")
@@ -155,22 +179,29 @@ def load_environment(root: Path, entry: dict) -> Environment:
             m = len(start)
             goal_frame = _array(sm, "goal_frame", f"{w}:samples", (m,), "iu")
             env = Environment(
-                name=entry["name"], camera=camera, frames=n,
+                name=entry["name"],
+                camera=camera,
+                frames=n,
                 shards=[str(root / s["file"]) for s in entry["shards"]],
-                frame_shard=shard, frame_row=row,
+                frame_shard=shard,
+                frame_row=row,
                 T_world_cam=_array(fr, "T_world_cam", f"{w}:frames", (n, 4, 4), "f"),
                 T_world_base=_array(fr, "T_world_base", f"{w}:frames", (n, 4, 4), "f"),
-                start_frame=start, goal_frame=goal_frame,
+                start_frame=start,
+                goal_frame=goal_frame,
                 goal_start=_array(sm, "goal_start", f"{w}:samples", (m, 3), "f"),
                 goal_world=_array(sm, "goal_world", f"{w}:samples", (m, 3), "f"),
                 sample_split=_array(sm, "split", f"{w}:samples", (m,), "iu"),
-                base_kind=base_kind, env_file=path,
+                base_kind=base_kind,
+                env_file=path,
             )
     except (OSError, KeyError, ValueError, TypeError) as exc:
-        raise InputError(f"{path}: unreadable environment file ({schema.short_repr(str(exc))})"
-                         ) from None
-    if m and (start.min() < 0 or start.max() >= n or goal_frame.min() < -1
-              or goal_frame.max() >= n):
+        raise InputError(
+            f"{path}: unreadable environment file ({schema.short_repr(str(exc))})"
+        ) from None
+    if m and (
+        start.min() < 0 or start.max() >= n or goal_frame.min() < -1 or goal_frame.max() >= n
+    ):
         raise InputError(f"{w}: sample frames out of range [0, {n})")
     if n and (shard.min() < 0 or shard.max() >= len(env.shards) or row.min() < 0):
         raise InputError(f"{w}: frames/shard points outside the {len(env.shards)} shards")
@@ -180,9 +211,14 @@ def load_environment(root: Path, entry: dict) -> Environment:
 class DatasetReader:
     """Random access to the samples of a dataset (optionally one split, some environments)."""
 
-    def __init__(self, path: Path | str, split: str | None = "train",
-                 environments: list[str] | None = None, max_depth_m: float = 10.0,
-                 invalid_value: float = 0.0):
+    def __init__(
+        self,
+        path: Path | str,
+        split: str | None = "train",
+        environments: list[str] | None = None,
+        max_depth_m: float = 10.0,
+        invalid_value: float = 0.0,
+    ):
         if split not in ("train", "val", None):
             raise ConfigError(f"split must be 'train', 'val' or None, got {split!r}")
         self.root = Path(path)
@@ -192,8 +228,9 @@ class DatasetReader:
             known = {e["name"] for e in entries}
             missing = [n for n in environments if n not in known]
             if missing:
-                raise ConfigError(f"{self.root}: no environment {missing[0]!r} (have: "
-                                  f"{', '.join(sorted(known))})")
+                raise ConfigError(
+                    f"{self.root}: no environment {missing[0]!r} (have: {', '.join(sorted(known))})"
+                )
             entries = [e for e in entries if e["name"] in environments]
         self.envs = [load_environment(self.root, e) for e in entries]
         self.split = split
@@ -265,17 +302,20 @@ class DatasetReader:
         k, r, f = self.locate(i)
         env = self.envs[k]
         return Sample(
-            depth_m=self.depth_m(k, f), goal=env.goal_start[r].astype(np.float32),
-            T_world_base=env.T_world_base[f], T_world_cam=env.T_world_cam[f], env_id=k,
-            env=env.name, frame=f, goal_frame=int(env.goal_frame[r]),
+            depth_m=self.depth_m(k, f),
+            goal=env.goal_start[r].astype(np.float32),
+            T_world_base=env.T_world_base[f],
+            T_world_cam=env.T_world_cam[f],
+            env_id=k,
+            env=env.name,
+            frame=f,
+            goal_frame=int(env.goal_frame[r]),
             goal_world=env.goal_world[r],
         )
 
     def cost_map(self, env_id: int):
         """The environment's cost map (loaded once per process)."""
         import h5py
-
-        from ipmap.costmap import CostMap
 
         if env_id not in self._maps:
             path = self.envs[env_id].env_file

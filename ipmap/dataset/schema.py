@@ -16,6 +16,7 @@ import json
 import re
 from pathlib import Path, PurePosixPath
 
+from ipmap.atomic import is_temp_name
 from ipmap.errors import ConfigError, InputError
 
 SCHEMA = "ipmap.dataset"
@@ -74,8 +75,10 @@ def check_env_name(name: object, origin: str | None = None) -> str:
     """``name`` when it follows :data:`NAME_PATTERN`, else a ConfigError (naming ``origin``)."""
     if not isinstance(name, str) or not NAME_RE.fullmatch(name):
         where = f"{origin}: " if origin else ""
-        raise ConfigError(f"{where}environment name {short_repr(name)}: use 1 to 64 letters, "
-                          f"digits, '_', '-', '.' (starting with a letter or digit)")
+        raise ConfigError(
+            f"{where}environment name {short_repr(name)}: use 1 to 64 letters, "
+            f"digits, '_', '-', '.' (starting with a letter or digit)"
+        )
     return name
 
 
@@ -91,7 +94,7 @@ def short_repr(value: object, limit: int = 80) -> str:
         text = r.repr(value)
     except Exception:  # a repr that fails is still worth a message
         text = f"<{type(value).__name__}>"
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _int(v: object) -> bool:
@@ -105,10 +108,17 @@ def check_member(root: Path, rel: object, folder: str, where: str) -> Path:
     if not isinstance(rel, str) or not rel:
         raise InputError(f"{where}: expected a file path, got {short_repr(rel)}")
     pure = PurePosixPath(rel)
-    if (pure.is_absolute() or "\\" in rel or ".." in pure.parts or "" in rel.split("/")
-            or any(ord(c) < 32 for c in rel) or pure.parent != PurePosixPath(folder)):
-        raise InputError(f"{where}: path {short_repr(rel)} is not a file of {folder}/ in the "
-                         f"dataset")
+    if (
+        pure.is_absolute()
+        or "\\" in rel
+        or ".." in pure.parts
+        or "" in rel.split("/")
+        or any(ord(c) < 32 for c in rel)
+        or pure.parent != PurePosixPath(folder)
+    ):
+        raise InputError(
+            f"{where}: path {short_repr(rel)} is not a file of {folder}/ in the dataset"
+        )
     path = Path(root) / pure
     base = Path(root).resolve()
     try:
@@ -116,8 +126,10 @@ def check_member(root: Path, rel: object, folder: str, where: str) -> Path:
     except (OSError, RuntimeError):  # a symlink loop
         inside = False
     if not inside:
-        raise InputError(f"{path}: leads outside the dataset folder {root} (through a "
-                         f"symlink); refusing to read it")
+        raise InputError(
+            f"{path}: leads outside the dataset folder {root} (through a "
+            f"symlink); refusing to read it"
+        )
     return path
 
 
@@ -136,22 +148,26 @@ def _check_entry(root: Path, e: object, where: str) -> list[str]:
         if (key in e or key == "frames") and not _int(e.get(key)):
             out.append(f"{where}: {key} must be a count, got {short_repr(e.get(key))}")
     if not isinstance(e.get("env_sha256"), str) or not _SHA256.fullmatch(e["env_sha256"]):
-        out.append(f"{where}: env_sha256 must be 64 hex digits, got "
-                   f"{short_repr(e.get('env_sha256'))}")
+        out.append(
+            f"{where}: env_sha256 must be 64 hex digits, got {short_repr(e.get('env_sha256'))}"
+        )
     try:
         check_member(root, e.get("env_file"), folder, f"{where}: env_file")
     except InputError as exc:
         out.append(str(exc))
     samples = e.get("samples")
     if not isinstance(samples, dict) or not all(_int(samples.get(k)) for k in ("train", "val")):
-        out.append(f"{where}: samples must be {{train: count, val: count}}, got "
-                   f"{short_repr(samples)}")
+        out.append(
+            f"{where}: samples must be {{train: count, val: count}}, got {short_repr(samples)}"
+        )
     size = e.get("image_size")
     if not (isinstance(size, list) and len(size) == 2 and all(_int(v) and v > 0 for v in size)):
         out.append(f"{where}: image_size must be [height, width], got {short_repr(size)}")
     if e.get("goals") not in GOAL_KINDS:
-        out.append(f"{where}: goals must be one of {', '.join(GOAL_KINDS)}, got "
-                   f"{short_repr(e.get('goals'))}")
+        out.append(
+            f"{where}: goals must be one of {', '.join(GOAL_KINDS)}, got "
+            f"{short_repr(e.get('goals'))}"
+        )
     if "base_kind" in e and not isinstance(e.get("base_kind"), str):
         out.append(f"{where}: base_kind must be a string, got {short_repr(e.get('base_kind'))}")
     shards = e.get("shards")
@@ -172,8 +188,10 @@ def _check_entry(root: Path, e: object, where: str) -> list[str]:
         except InputError as exc:
             out.append(str(exc))
     if not out and sum(sh["frames"] for sh in shards) != e["frames"]:
-        out.append(f"{where}: shards hold {sum(sh['frames'] for sh in shards)} frames, "
-                   f"frames says {e['frames']}")
+        out.append(
+            f"{where}: shards hold {sum(sh['frames'] for sh in shards)} frames, "
+            f"frames says {e['frames']}"
+        )
     return out
 
 
@@ -184,8 +202,10 @@ def manifest_problems(root: Path, data: object, path: Path, totals: bool = True)
     if not isinstance(data, dict) or data.get("schema") != SCHEMA:
         return [f"{path}: not an ipmap dataset manifest"]
     if data.get("schema_version") != SCHEMA_VERSION:
-        return [f"{path}: schema version {short_repr(data.get('schema_version'))} is not "
-                f"{SCHEMA_VERSION} (written by ipmap {short_repr(data.get('ipmap_version'))})"]
+        return [
+            f"{path}: schema version {short_repr(data.get('schema_version'))} is not "
+            f"{SCHEMA_VERSION} (written by ipmap {short_repr(data.get('ipmap_version'))})"
+        ]
     envs = data.get("environments")
     if not isinstance(envs, list):
         return [f"{path}: manifest has no environment list"]
@@ -217,8 +237,10 @@ def parse_manifest(root: Path) -> tuple[object, Path]:
         except (OSError, RuntimeError):  # a symlink loop
             inside = False
         if not inside:
-            raise InputError(f"{path}: leads outside the dataset folder {root} (through a "
-                             f"symlink); refusing to read it")
+            raise InputError(
+                f"{path}: leads outside the dataset folder {root} (through a "
+                f"symlink); refusing to read it"
+            )
     try:
         with open(path, "rb") as f:
             raw = f.read(MAX_MANIFEST_BYTES + 1)
@@ -227,15 +249,15 @@ def parse_manifest(root: Path) -> tuple[object, Path]:
     except OSError as exc:
         raise InputError(f"{path}: unreadable manifest ({exc.strerror or exc})") from None
     if len(raw) > MAX_MANIFEST_BYTES:
-        raise InputError(f"{path}: over {MAX_MANIFEST_BYTES // 1024**2} MB, not a manifest "
-                         f"ipmap wrote")
+        raise InputError(
+            f"{path}: over {MAX_MANIFEST_BYTES // 1024**2} MB, not a manifest ipmap wrote"
+        )
     try:
         data = json.loads(raw.decode("utf-8"), parse_constant=_no_constant)
     except RecursionError:
         raise InputError(f"{path}: unreadable manifest (nested too deeply)") from None
     except (ValueError, UnicodeDecodeError) as exc:
-        raise InputError(f"{path}: unreadable manifest ({short_repr(str(exc), 120)})") \
-            from None
+        raise InputError(f"{path}: unreadable manifest ({short_repr(str(exc), 120)})") from None
     return data, path
 
 
@@ -252,16 +274,33 @@ def read_manifest(root: Path) -> dict:
 
 def stale_manifest_temps(root: Path) -> list[Path]:
     """Temporary manifests (``.manifest.json.tmp<pid>``) an interrupted write left behind."""
-    from ipmap.atomic import is_temp_name
 
     root = Path(root)
     if not root.is_dir():
         return []
-    return sorted(p for p in root.iterdir()
-                  if is_temp_name(p.name) and p.name.startswith(f".{MANIFEST}"))
+    return sorted(
+        p for p in root.iterdir() if is_temp_name(p.name) and p.name.startswith(f".{MANIFEST}")
+    )
 
 
-__all__ = ["COMPRESSIONS", "DEPTH_SCALE_M", "ENVS", "ENV_FILE", "GOAL_KINDS", "MANIFEST",
-           "NAME_PATTERN", "SCHEMA", "SCHEMA_VERSION", "check_env_name", "check_member",
-           "compression_args", "h5py_filters", "manifest_problems", "parse_manifest",
-           "read_manifest", "shard_name", "short_repr", "stale_manifest_temps"]
+__all__ = [
+    "COMPRESSIONS",
+    "DEPTH_SCALE_M",
+    "ENVS",
+    "ENV_FILE",
+    "GOAL_KINDS",
+    "MANIFEST",
+    "NAME_PATTERN",
+    "SCHEMA",
+    "SCHEMA_VERSION",
+    "check_env_name",
+    "check_member",
+    "compression_args",
+    "h5py_filters",
+    "manifest_problems",
+    "parse_manifest",
+    "read_manifest",
+    "shard_name",
+    "short_repr",
+    "stale_manifest_temps",
+]

@@ -7,8 +7,9 @@ import numpy as np
 TRAIN, VAL, UNUSED = 0, 1, -1
 
 
-def split_frames(n_frames: int, val_fraction: float, split_by: str, segment_frames: int,
-                 seed: int) -> tuple[np.ndarray, np.ndarray]:
+def split_frames(
+    n_frames: int, val_fraction: float, split_by: str, segment_frames: int, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(segment id per frame, split per frame). Segments are contiguous blocks of
     ``segment_frames`` frames (or single frames with ``split_by="frame"``); a seeded random
     choice of ``val_fraction`` of them (at least one when there are two or more) is VAL."""
@@ -25,8 +26,9 @@ def split_frames(n_frames: int, val_fraction: float, split_by: str, segment_fram
     return segment, np.where(is_val[segment], VAL, TRAIN).astype(np.int8)
 
 
-def sample_split(start: np.ndarray, goal_frame: np.ndarray, frame_split: np.ndarray,
-                 guard_frames: int) -> tuple[np.ndarray, dict]:
+def sample_split(
+    start: np.ndarray, goal_frame: np.ndarray, frame_split: np.ndarray, guard_frames: int
+) -> tuple[np.ndarray, dict]:
     """Split of each sample (its start frame's), or UNUSED when the sample would tie the two
     sides together: its goal frame lies on the other side, or it is a training sample within
     ``guard_frames`` of a validation frame."""
@@ -45,8 +47,7 @@ def sample_split(start: np.ndarray, goal_frame: np.ndarray, frame_split: np.ndar
         near = np.minimum(np.abs(start - lo), np.abs(hi - start)) <= guard_frames
         guard = near & (split == TRAIN)
         if guard.any():
-            dropped[f"training start within {guard_frames} frames of validation"] = int(
-                guard.sum())
+            dropped[f"training start within {guard_frames} frames of validation"] = int(guard.sum())
         split[guard] = UNUSED
     return split, dropped
 

@@ -6,13 +6,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ipmap.cache import file_sha256
 from ipmap.dataset import schema
 from ipmap.errors import InputError
+from ipmap.maps.costmap import CostMap
 
 
 def validate_map(path: Path) -> tuple[list[str], dict]:
     """A map file is checked by the loader every command uses (:meth:`CostMap.load`)."""
-    from ipmap.costmap import CostMap
 
     try:
         cm = CostMap.load(path)
@@ -21,8 +22,9 @@ def validate_map(path: Path) -> tuple[list[str], dict]:
     return [], {"kind": "map", "cells": list(cm.grid.shape), "layers": sorted(cm.layers)}
 
 
-def _check_array(problems: list, where: str, f, name: str, n: int, dtype_kind: str,
-                 tail: tuple = ()) -> np.ndarray | None:
+def _check_array(
+    problems: list, where: str, f, name: str, n: int, dtype_kind: str, tail: tuple = ()
+) -> np.ndarray | None:
     if name not in f:
         problems.append(f"{where}: dataset {name!r} missing")
         return None
@@ -47,16 +49,16 @@ def _validate_env(root: Path, entry: dict, problems: list) -> None:
         _validate_env_files(root, entry, problems)
     except (OSError, KeyError, ValueError, TypeError) as exc:
         # h5py raises these for objects of the wrong kind (a group where a dataset belongs)
-        problems.append(f"{root / entry['env_file']}: unreadable "
-                        f"({schema.short_repr(str(exc), 120)})")
+        problems.append(
+            f"{root / entry['env_file']}: unreadable ({schema.short_repr(str(exc), 120)})"
+        )
 
 
 def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
     h5py = schema.h5py_filters()
 
-    from ipmap.costmap import CostMap, check_hdf5_links
     from ipmap.dataset.reader import check_env_header, read_base_kind, read_camera
-    from ipmap.dataset.writer import file_sha256
+    from ipmap.maps.costmap import CostMap, check_hdf5_links
 
     n = int(entry["frames"])
     env_path = root / entry["env_file"]
@@ -81,8 +83,10 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
             problems.append(str(exc))
             return
         if entry["image_size"] != [H, W]:
-            problems.append(f"{w}: camera is {H}x{W}, manifest image_size "
-                            f"{entry['image_size'][0]}x{entry['image_size'][1]}")
+            problems.append(
+                f"{w}: camera is {H}x{W}, manifest image_size "
+                f"{entry['image_size'][0]}x{entry['image_size'][1]}"
+            )
         try:
             read_base_kind(f, w)
         except InputError as exc:
@@ -102,8 +106,11 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
         split = _check_array(problems, f"{w}:samples", sm, "split", m, "i")
         if start is not None and len(start) and (start.min() < 0 or start.max() >= n):
             problems.append(f"{w}: sample start frames out of range [0, {n})")
-        if goal_frame is not None and len(goal_frame) and (goal_frame.min() < -1
-                                                           or goal_frame.max() >= n):
+        if (
+            goal_frame is not None
+            and len(goal_frame)
+            and (goal_frame.min() < -1 or goal_frame.max() >= n)
+        ):
             problems.append(f"{w}: goal frames out of range (a goal frame is missing)")
         if split is not None:
             for k, code in (("train", 0), ("val", 1)):
@@ -113,8 +120,9 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
                 elif not np.array_equal(idx, np.flatnonzero(split == code)):
                     problems.append(f"{w}: split/{k} disagrees with samples/split")
                 elif entry["samples"].get(k) != len(idx):
-                    problems.append(f"{w}: {len(idx)} {k} samples, manifest says "
-                                    f"{entry['samples'].get(k)}")
+                    problems.append(
+                        f"{w}: {len(idx)} {k} samples, manifest says {entry['samples'].get(k)}"
+                    )
         if "map" not in f:
             problems.append(f"{w}: map missing")
         else:
@@ -131,8 +139,10 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
             problems.append(f"{path}: shard missing")
             continue
         if path.stat().st_size != sh.get("bytes"):
-            problems.append(f"{path}: {path.stat().st_size} bytes, manifest says "
-                            f"{sh.get('bytes')} (truncated or replaced)")
+            problems.append(
+                f"{path}: {path.stat().st_size} bytes, manifest says "
+                f"{sh.get('bytes')} (truncated or replaced)"
+            )
             continue
         if file_sha256(path) != sh.get("sha256"):
             problems.append(f"{path}: checksum does not match the manifest")
@@ -156,18 +166,27 @@ def _validate_env_files(root: Path, entry: dict, problems: list) -> None:
                 if idx is not None and not np.array_equal(idx, np.arange(first, first + k)):
                     problems.append(f"{path}: frame_index is not {first}..{first + k - 1}")
                 Tc = _check_array(problems, str(path), g, "T_world_cam", k, "f", (4, 4))
-                if Tc is not None and T_cam is not None and not np.array_equal(
-                        Tc, T_cam[first:first + k]):
+                if (
+                    Tc is not None
+                    and T_cam is not None
+                    and not np.array_equal(Tc, T_cam[first : first + k])
+                ):
                     problems.append(f"{path}: poses differ from the environment index")
-                if shard_of is not None and row_of is not None and not (
-                        np.all(shard_of[first:first + k] == s_idx)
-                        and np.array_equal(row_of[first:first + k], np.arange(k))):
+                if (
+                    shard_of is not None
+                    and row_of is not None
+                    and not (
+                        np.all(shard_of[first : first + k] == s_idx)
+                        and np.array_equal(row_of[first : first + k], np.arange(k))
+                    )
+                ):
                     problems.append(f"{path}: frame index does not point into this shard")
         except OSError as exc:
             problems.append(f"{path}: unreadable ({exc})")
     if expected_first != n:
-        problems.append(f"{env_path.parent}: shards hold {expected_first} frames, manifest "
-                        f"says {n}")
+        problems.append(
+            f"{env_path.parent}: shards hold {expected_first} frames, manifest says {n}"
+        )
     for p in sorted(env_path.parent.iterdir()):
         if p.name != schema.ENV_FILE and p.name not in listed:
             problems.append(f"{p}: not listed in the manifest (left by an interrupted export?)")
@@ -179,8 +198,10 @@ def validate_dataset(root: Path) -> tuple[list[str], dict]:
         data, path = schema.parse_manifest(root)
     except InputError as exc:
         return [str(exc)], {}
-    stale = [f"{p}: an unfinished manifest write (left by an interrupted export?)"
-             for p in schema.stale_manifest_temps(root)]
+    stale = [
+        f"{p}: an unfinished manifest write (left by an interrupted export?)"
+        for p in schema.stale_manifest_temps(root)
+    ]
     problems = schema.manifest_problems(root, data, path, totals=False)
     if problems:  # the files cannot be checked against a broken manifest
         return problems + stale, {}
@@ -195,14 +216,17 @@ def validate_dataset(root: Path) -> tuple[list[str], dict]:
     if envs_dir.is_dir():
         for p in sorted(envs_dir.iterdir()):
             if p.name not in names:
-                problems.append(f"{p}: not an environment of the manifest (left by an "
-                                f"interrupted export?)")
+                problems.append(
+                    f"{p}: not an environment of the manifest (left by an interrupted export?)"
+                )
     totals = manifest.get("totals", {})
     frames = sum(e["frames"] for e in manifest["environments"])
     if not isinstance(totals, dict) or totals.get("frames") != frames:
         said = totals.get("frames") if isinstance(totals, dict) else totals
-        problems.append(f"{root / schema.MANIFEST}: totals say {schema.short_repr(said)} "
-                        f"frames, environments {frames}")
+        problems.append(
+            f"{root / schema.MANIFEST}: totals say {schema.short_repr(said)} "
+            f"frames, environments {frames}"
+        )
     return problems, {"kind": "dataset", "environments": names, "frames": frames}
 
 

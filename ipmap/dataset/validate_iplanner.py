@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from ipmap.errors import IpmapError
-from ipmap.iplanner_io import parse_number_line, read_single_line
-from ipmap.transforms import quat_is_unit
+from ipmap.formats.iplanner_text import parse_number_line, read_single_line
+from ipmap.geometry.transforms import quat_is_unit
 
 TRAINING_LIST = "training_list.txt"
 #: Depth images decoded per environment (evenly spaced, the first and last included); every
@@ -41,8 +41,7 @@ def is_environment(path: Path) -> bool:
 
 
 def is_training_root(path: Path) -> bool:
-    return (path / TRAINING_LIST).is_file() or any(
-        is_environment(p) for p in _subfolders(path))
+    return (path / TRAINING_LIST).is_file() or any(is_environment(p) for p in _subfolders(path))
 
 
 def looks_like_iplanner(path: Path) -> bool:
@@ -78,8 +77,10 @@ def _check_odometry(env: Path, problems: list[str]) -> int | None:
             bad = True
             break
         if not (line.startswith("[") and line.endswith("]\n")):
-            problems.append(f"{path}:{no}: must be '[x, y, z, qx, qy, qz, qw]' followed by a "
-                            f"newline (the trainer strips the first character and the last two)")
+            problems.append(
+                f"{path}:{no}: must be '[x, y, z, qx, qy, qz, qw]' followed by a "
+                f"newline (the trainer strips the first character and the last two)"
+            )
             bad = True
             break
     if bad:
@@ -103,8 +104,10 @@ def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
     for name in names:
         m = _INDEX_PNG.match(name)
         if m is None:
-            problems.append(f"{folder / name}: not named <integer>.png (the trainer sorts the "
-                            f"images by that number)")
+            problems.append(
+                f"{folder / name}: not named <integer>.png (the trainer sorts the "
+                f"images by that number)"
+            )
             return {}
         indices.append(int(m.group(1)))
     indices.sort()
@@ -113,14 +116,18 @@ def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
         return {}
     if indices != list(range(len(indices))):
         missing = sorted(set(range(indices[-1] + 1)) - set(indices))
-        problems.append(f"{folder}: images must be 0.png .. {len(indices) - 1}.png; "
-                        + (f"{missing[0]}.png is missing" if missing
-                           else f"{indices[0]}.png is the first"))
+        problems.append(
+            f"{folder}: images must be 0.png .. {len(indices) - 1}.png; "
+            + (f"{missing[0]}.png is missing" if missing else f"{indices[0]}.png is the first")
+        )
     if n_poses is not None and n_poses != len(indices):
-        problems.append(f"{env}: {len(indices)} depth images but {n_poses} poses in "
-                        f"odom_ground_truth.txt (the trainer pairs them in order)")
-    picks = np.unique(np.linspace(0, len(indices) - 1, min(DEPTH_SAMPLES, len(indices)))
-                      .round().astype(int))
+        problems.append(
+            f"{env}: {len(indices)} depth images but {n_poses} poses in "
+            f"odom_ground_truth.txt (the trainer pairs them in order)"
+        )
+    picks = np.unique(
+        np.linspace(0, len(indices) - 1, min(DEPTH_SAMPLES, len(indices))).round().astype(int)
+    )
     size = None
     for k in picks:
         path = folder / f"{indices[k]}.png"
@@ -129,14 +136,18 @@ def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
             problems.append(f"{path}: not a readable image")
             continue
         if img.ndim != 2 or img.dtype != np.uint16:
-            problems.append(f"{path}: {img.dtype} with {1 if img.ndim == 2 else img.shape[2]} "
-                            f"channel(s); iPlanner's depth is single-channel uint16 mm")
+            problems.append(
+                f"{path}: {img.dtype} with {1 if img.ndim == 2 else img.shape[2]} "
+                f"channel(s); iPlanner's depth is single-channel uint16 mm"
+            )
             continue
         if size is None:
             size = img.shape
         elif img.shape != size:
-            problems.append(f"{path}: {img.shape[1]}x{img.shape[0]}, but {indices[picks[0]]}.png "
-                            f"is {size[1]}x{size[0]}")
+            problems.append(
+                f"{path}: {img.shape[1]}x{img.shape[0]}, but {indices[picks[0]]}.png "
+                f"is {size[1]}x{size[0]}"
+            )
     out: dict[str, int | str] = {"frames": len(indices), "depth_images_decoded": len(picks)}
     if size is not None:
         out["image_size"] = f"{size[1]}x{size[0]}"
@@ -171,12 +182,15 @@ def _load_table(path: Path, problems: list[str]) -> np.ndarray | None:
 def _check_maps(env: Path, problems: list[str]) -> list[str]:
     data = env / "maps" / "data"
     if not (env / "maps").is_dir():
-        problems.append(f"{env}: no maps/ folder: this is an iPlanner CollectedData recording, "
-                        f"not TrainingData (ipmap build-cost-map {env} -o MAP --iplanner-out "
-                        f"DIR writes one)")
+        problems.append(
+            f"{env}: no maps/ folder: this is an iPlanner CollectedData recording, "
+            f"not TrainingData (ipmap build-cost-map {env} -o MAP --iplanner-out "
+            f"DIR writes one)"
+        )
         return []
-    names = sorted(p.name[:-len("_map.txt")] for p in data.glob("*_map.txt")) \
-        if data.is_dir() else []
+    names = (
+        sorted(p.name[: -len("_map.txt")] for p in data.glob("*_map.txt")) if data.is_dir() else []
+    )
     if not names:
         problems.append(f"{data}: no <name>_map.txt cost map")
         return []
@@ -184,12 +198,16 @@ def _check_maps(env: Path, problems: list[str]) -> list[str]:
         cost = _load_table(data / f"{name}_map.txt", problems)
         ground = _load_table(data / f"{name}_ground.txt", problems)
         if cost is not None and ground is not None and cost.shape != ground.shape:
-            problems.append(f"{data / (name + '_ground.txt')}: shape {ground.shape}, but the "
-                            f"cost map is {cost.shape}")
+            problems.append(
+                f"{data / (name + '_ground.txt')}: shape {ground.shape}, but the "
+                f"cost map is {cost.shape}"
+            )
         cloud = _load_table(env / "maps" / "cloud" / f"{name}_cloud.txt", problems)
         if cloud is not None and cloud.shape[1] != 3:
-            problems.append(f"{env / 'maps' / 'cloud' / (name + '_cloud.txt')}: "
-                            f"{cloud.shape[1]} columns, expected x y z")
+            problems.append(
+                f"{env / 'maps' / 'cloud' / (name + '_cloud.txt')}: "
+                f"{cloud.shape[1]} columns, expected x y z"
+            )
         params_path = env / "maps" / "params" / f"{name}_param.txt"
         if not params_path.is_file():
             problems.append(f"{params_path}: missing")
@@ -199,8 +217,10 @@ def _check_maps(env: Path, problems: list[str]) -> list[str]:
             continue
         params = params.ravel()
         if len(params) != 4:
-            problems.append(f"{params_path}: {len(params)} numbers, expected 4 (resolution, "
-                            f"origin x, origin y, clearance)")
+            problems.append(
+                f"{params_path}: {len(params)} numbers, expected 4 (resolution, "
+                f"origin x, origin y, clearance)"
+            )
         elif not params[0] > 0:
             problems.append(f"{params_path}: resolution {params[0]} is not positive")
     return names
@@ -210,12 +230,10 @@ def validate_environment(env: Path) -> tuple[list[str], dict]:
     """(problems, summary) of one iPlanner TrainingData environment folder."""
     env = Path(env)
     problems: list[str] = []
-    for need in ("depth", "odom_ground_truth.txt", "camera_extrinsic.txt",
-                 "depth_intrinsic.txt"):
+    for need in ("depth", "odom_ground_truth.txt", "camera_extrinsic.txt", "depth_intrinsic.txt"):
         if not (env / need).exists():
             problems.append(f"{env / need}: missing")
-    n_poses = _check_odometry(env, problems) if (env / "odom_ground_truth.txt").is_file() \
-        else None
+    n_poses = _check_odometry(env, problems) if (env / "odom_ground_truth.txt").is_file() else None
     summary: dict = {"kind": "iPlanner TrainingData environment"}
     if (env / "depth").is_dir():
         summary.update(_check_depth(env, n_poses, problems))
@@ -244,8 +262,10 @@ def validate_iplanner(path: Path) -> tuple[list[str], dict]:
             problems.append(f"{listing}: lists no environment")
     else:
         names = [p.name for p in _subfolders(path) if is_environment(p)]
-        problems.append(f"{listing}: missing (iPlanner's trainer reads the environment names "
-                        f"from it; folders found: {', '.join(names)})")
+        problems.append(
+            f"{listing}: missing (iPlanner's trainer reads the environment names "
+            f"from it; folders found: {', '.join(names)})"
+        )
     envs = {}
     for name in names:
         env = path / name

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -19,7 +18,9 @@ from ipmap import __version__
 from ipmap.atomic import (
     AtomicFolder,
     DirLock,
+    check_replaceable,
     foreign_entries,
+    is_empty,
     leftover_of,
     read_owner,
     refuse_link,
@@ -28,9 +29,8 @@ from ipmap.atomic import (
     temp_path,
     write_owner,
 )
-from ipmap.camera import Camera
+from ipmap.cache import file_sha256
 from ipmap.config import ExportConfig, SourceConfig, to_dict
-from ipmap.costmap import CostMap
 from ipmap.dataset import schema
 from ipmap.dataset.goals import (
     Goals,
@@ -41,8 +41,10 @@ from ipmap.dataset.goals import (
 )
 from ipmap.dataset.split import TRAIN, VAL, sample_split, split_frames
 from ipmap.errors import DataError, InputError, setting
+from ipmap.formats.iplanner_text import depth_as_millimetres, write_text_atomic
 from ipmap.frames import Sequence
-from ipmap.iplanner_io import depth_as_millimetres, write_text_atomic
+from ipmap.geometry.camera import Camera
+from ipmap.maps.costmap import CostMap
 from ipmap.registry import EXPORT_FORMATS
 from ipmap.sources import open_source
 
@@ -54,14 +56,6 @@ _SHARD = re.compile(r"^shard-\d{5}\.h5$")
 def env_folder_own(rel: str) -> bool:
     """Names ipmap writes in an environment folder (an ``env.h5`` and its shards)."""
     return rel == schema.ENV_FILE or _SHARD.match(rel) is not None
-
-
-def file_sha256(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def default_env_name(source) -> str:
@@ -100,29 +94,58 @@ def plan_environment(seq: Sequence, cm: CostMap, cfg: ExportConfig) -> Plan:
         T_plan, base_kind = heading_frames(seq.T_world_cam), "camera_heading"
     inside = cm.grid.inside(cm.grid.cell_of(T_plan[:, :2, 3])).mean()
     if inside < 0.5:
-        raise DataError(f"{seq.path}: only {inside:.0%} of the poses lie on the map; is it "
-                        f"the map of this recording?")
+        raise DataError(
+            f"{seq.path}: only {inside:.0%} of the poses lie on the map; is it "
+            f"the map of this recording?"
+        )
     if cfg.goals == "iplanner":
         goals = lookahead_goals(T_plan, cfg.lookahead_frames)
     else:
         radius = float(cm.setting("cost", "robot_radius_m", 0.3))
-        goals = costmap_goals(T_plan, cm, radius, cfg.goal_distance_m, cfg.goals_per_frame,
-                              cfg.goal_max_bearing_deg, np.random.default_rng(cfg.seed + 1),
-                              max_cost=collision_cost(cm))
-    segment, frame_split = split_frames(n, cfg.val_fraction, cfg.split_by, cfg.segment_frames,
-                                        cfg.seed)
-    s_split, dropped_split = sample_split(goals.start_frame, goals.goal_frame, frame_split,
-                                          cfg.guard_frames if cfg.split_by == "segment" else 0)
+        goals = costmap_goals(
+            T_plan,
+            cm,
+            radius,
+            cfg.goal_distance_m,
+            cfg.goals_per_frame,
+            cfg.goal_max_bearing_deg,
+            np.random.default_rng(cfg.seed + 1),
+            max_cost=collision_cost(cm),
+        )
+    segment, frame_split = split_frames(
+        n, cfg.val_fraction, cfg.split_by, cfg.segment_frames, cfg.seed
+    )
+    s_split, dropped_split = sample_split(
+        goals.start_frame,
+        goals.goal_frame,
+        frame_split,
+        cfg.guard_frames if cfg.split_by == "segment" else 0,
+    )
     camera = seq.camera
     if cfg.image_size is not None:
         h, w = cfg.image_size
         camera = camera.with_size(w, h)
-    return Plan(T_plan, base_kind, goals, segment, frame_split, s_split,
-                {**goals.dropped, **dropped_split}, camera)
+    return Plan(
+        T_plan,
+        base_kind,
+        goals,
+        segment,
+        frame_split,
+        s_split,
+        {**goals.dropped, **dropped_split},
+        camera,
+    )
 
 
-def _write_shards(folder: Path, seq: Sequence, plan: Plan, cfg: ExportConfig, name: str,
-                  progress=None, frame_hook=None) -> list[dict]:
+def _write_shards(
+    folder: Path,
+    seq: Sequence,
+    plan: Plan,
+    cfg: ExportConfig,
+    name: str,
+    progress=None,
+    frame_hook=None,
+) -> list[dict]:
     h5py = schema.h5py_filters()
 
     n = len(seq)
@@ -136,12 +159,24 @@ def _write_shards(folder: Path, seq: Sequence, plan: Plan, cfg: ExportConfig, na
         final = folder / schema.shard_name(s)
         part = folder / f".{final.name}.part"
         with h5py.File(part, "w") as f:
-            f.attrs.update({"schema": schema.SCHEMA, "schema_version": schema.SCHEMA_VERSION,
-                            "environment": name, "shard": s, "first_frame": lo,
-                            "frames": hi - lo, "depth_scale_m": schema.DEPTH_SCALE_M})
-            d = f.create_dataset("depth", (hi - lo, cam.height, cam.width), np.uint16,
-                                 chunks=(1, cam.height, cam.width),
-                                 **schema.compression_args(cfg.compression))
+            f.attrs.update(
+                {
+                    "schema": schema.SCHEMA,
+                    "schema_version": schema.SCHEMA_VERSION,
+                    "environment": name,
+                    "shard": s,
+                    "first_frame": lo,
+                    "frames": hi - lo,
+                    "depth_scale_m": schema.DEPTH_SCALE_M,
+                }
+            )
+            d = f.create_dataset(
+                "depth",
+                (hi - lo, cam.height, cam.width),
+                np.uint16,
+                chunks=(1, cam.height, cam.width),
+                **schema.compression_args(cfg.compression),
+            )
             d.attrs["units"] = "mm (0 = invalid)"
             for j in range(lo, hi):
                 mm = depth_as_millimetres(next(depths), seq.camera)
@@ -158,29 +193,52 @@ def _write_shards(folder: Path, seq: Sequence, plan: Plan, cfg: ExportConfig, na
             f.create_dataset("source_index", data=seq.source_indices[lo:hi].astype(np.int64))
             f.create_dataset("frame_index", data=np.arange(lo, hi, dtype=np.int64))
         os.replace(part, final)
-        shards.append({"file": f"{schema.ENVS}/{name}/{final.name}", "first_frame": lo,
-                       "frames": hi - lo, "bytes": final.stat().st_size,
-                       "sha256": file_sha256(final)})
+        shards.append(
+            {
+                "file": f"{schema.ENVS}/{name}/{final.name}",
+                "first_frame": lo,
+                "frames": hi - lo,
+                "bytes": final.stat().st_size,
+                "sha256": file_sha256(final),
+            }
+        )
     return shards
 
 
-def _write_env_file(path: Path, seq: Sequence, cm: CostMap, plan: Plan, cfg: ExportConfig,
-                    name: str, meta: dict) -> None:
+def _write_env_file(
+    path: Path, seq: Sequence, cm: CostMap, plan: Plan, cfg: ExportConfig, name: str, meta: dict
+) -> None:
     import h5py
 
     n = len(seq)
     part = path.with_name(f".{path.name}.part")
     g = plan.goals
     with h5py.File(part, "w") as f:
-        f.attrs.update({"schema": schema.SCHEMA, "schema_version": schema.SCHEMA_VERSION,
-                        "ipmap_version": __version__, "environment": name,
-                        "base_kind": plan.base_kind, "goals": cfg.goals,
-                        "metadata": json.dumps(meta, default=str)})
+        f.attrs.update(
+            {
+                "schema": schema.SCHEMA,
+                "schema_version": schema.SCHEMA_VERSION,
+                "ipmap_version": __version__,
+                "environment": name,
+                "base_kind": plan.base_kind,
+                "goals": cfg.goals,
+                "metadata": json.dumps(meta, default=str),
+            }
+        )
         cm.write_h5(f.create_group("map"), with_3d=False)
         cam = plan.camera
         c = f.create_group("camera")
-        c.attrs.update({"width": cam.width, "height": cam.height, "fx": cam.fx, "fy": cam.fy,
-                        "cx": cam.cx, "cy": cam.cy, "depth_scale_m": schema.DEPTH_SCALE_M})
+        c.attrs.update(
+            {
+                "width": cam.width,
+                "height": cam.height,
+                "fx": cam.fx,
+                "fy": cam.fy,
+                "cx": cam.cx,
+                "cy": cam.cy,
+                "depth_scale_m": schema.DEPTH_SCALE_M,
+            }
+        )
         c.create_dataset("K", data=cam.K)
         if seq.T_base_cam is not None:
             c.create_dataset("T_base_cam", data=seq.T_base_cam)
@@ -209,8 +267,12 @@ def _write_env_file(path: Path, seq: Sequence, cm: CostMap, plan: Plan, cfg: Exp
 
 
 def new_manifest() -> dict:
-    return {"schema": schema.SCHEMA, "schema_version": schema.SCHEMA_VERSION,
-            "ipmap_version": __version__, "environments": []}
+    return {
+        "schema": schema.SCHEMA,
+        "schema_version": schema.SCHEMA_VERSION,
+        "ipmap_version": __version__,
+        "environments": [],
+    }
 
 
 def _write_manifest(root: Path, manifest: dict) -> None:
@@ -243,7 +305,6 @@ def is_dataset(root: Path) -> bool:
 def check_dataset_folder(root: Path) -> None:
     """Refuse to write a dataset into a folder that holds something else, or whose own
     subfolders are symbolic links (ipmap never deletes through a link)."""
-    from ipmap.atomic import is_empty
 
     root = Path(root)
     if not root.exists():
@@ -251,8 +312,10 @@ def check_dataset_folder(root: Path) -> None:
     if not root.is_dir():
         raise InputError(f"{root}: exists and is not a folder")
     if not is_empty(root) and not is_dataset(root):
-        raise InputError(f"{root}: exists and is not an ipmap dataset (no readable "
-                         f"{schema.MANIFEST}); choose a new or empty folder")
+        raise InputError(
+            f"{root}: exists and is not an ipmap dataset (no readable "
+            f"{schema.MANIFEST}); choose a new or empty folder"
+        )
     for sub in (schema.ENVS, STAGING, schema.MANIFEST):
         refuse_link(root / sub)
 
@@ -274,8 +337,7 @@ def recover_dataset(root: Path) -> None:
     refuse_link(root / STAGING)
     try:
         manifest = schema.read_manifest(root) if (root / schema.MANIFEST).is_file() else {}
-        listed = {e.get("name"): e for e in manifest.get("environments", [])
-                  if isinstance(e, dict)}
+        listed = {e.get("name"): e for e in manifest.get("environments", []) if isinstance(e, dict)}
         readable = True
     except (InputError, AttributeError, TypeError):
         listed, readable = {}, False  # keep every folder: nothing says which are stale
@@ -319,8 +381,9 @@ def open_dataset(root: Path):
         yield root
 
 
-def commit_environments(root: Path, staged: dict[str, Path], manifest: dict,
-                        drop: list[str] | tuple[str, ...] = ()) -> None:
+def commit_environments(
+    root: Path, staged: dict[str, Path], manifest: dict, drop: list[str] | tuple[str, ...] = ()
+) -> None:
     """Make ``manifest`` the dataset's, with the complete folders ``staged`` (name -> folder)
     as its environments: each is swapped in by rename, the manifest is written, and only
     then are the old copies and the ``drop`` environments (ones the old manifest listed)
@@ -344,20 +407,30 @@ def commit_environments(root: Path, staged: dict[str, Path], manifest: dict,
         if not isinstance(name, str) or not schema.NAME_RE.fullmatch(name):
             continue  # not a name ipmap gives an environment: not a folder it made
         p = envs / name
-        if (name not in keep and p.is_dir() and not p.is_symlink()
-                and not foreign_entries(p, env_folder_own)):
+        if (
+            name not in keep
+            and p.is_dir()
+            and not p.is_symlink()
+            and not foreign_entries(p, env_folder_own)
+        ):
             remove_tree(p)
 
 
 def _check_env_replaceable(path: Path) -> None:
-    from ipmap.atomic import check_replaceable
 
     check_replaceable(path, True, env_folder_own)
 
 
-def export_environment(source, map_dir: Path, env_dir: Path, name: str,
-                       src_cfg: SourceConfig | None = None, cfg: ExportConfig | None = None,
-                       progress_factory=None, frame_hook=None) -> tuple[dict, dict]:
+def export_environment(
+    source,
+    map_dir: Path,
+    env_dir: Path,
+    name: str,
+    src_cfg: SourceConfig | None = None,
+    cfg: ExportConfig | None = None,
+    progress_factory=None,
+    frame_hook=None,
+) -> tuple[dict, dict]:
     """Write environment ``name`` (its shards and ``env.h5``) as the folder ``env_dir``,
     assembled under a temporary name and renamed into place. The manifest is the caller's:
     returns (manifest entry, summary); the entry's paths are those under ``envs/<name>/``."""
@@ -371,9 +444,14 @@ def export_environment(source, map_dir: Path, env_dir: Path, name: str,
     seq = open_source(source, src_cfg)
     plan = plan_environment(seq, cm, cfg)
     env_dir.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"ipmap_version": __version__, "source": seq.describe(),
-            "source_config": to_dict(src_cfg), "export_config": to_dict(cfg),
-            "map": str(Path(map_dir)), "map_metadata": cm.metadata}
+    meta = {
+        "ipmap_version": __version__,
+        "source": seq.describe(),
+        "source_config": to_dict(src_cfg),
+        "export_config": to_dict(cfg),
+        "map": str(Path(map_dir)),
+        "map_metadata": cm.metadata,
+    }
     bar = progress_factory(len(seq), f"export {name}") if progress_factory else None
     try:
         with AtomicFolder(env_dir, overwrite=True, own=env_folder_own, marker=False) as tmp:
@@ -406,11 +484,17 @@ def export_environment(source, map_dir: Path, env_dir: Path, name: str,
     }
     seconds = time.perf_counter() - t0
     summary = {
-        "environment": name, "frames": len(seq),
-        "shards": len(shards), "samples_train": n_train, "samples_val": n_val,
-        "image_size": f"{plan.camera.height}x{plan.camera.width}", "goals": cfg.goals,
-        "planning_frame": plan.base_kind, "dropped": dropped,
-        "megabytes": round(entry["bytes"] / 1e6, 2), "seconds": round(seconds, 3),
+        "environment": name,
+        "frames": len(seq),
+        "shards": len(shards),
+        "samples_train": n_train,
+        "samples_val": n_val,
+        "image_size": f"{plan.camera.height}x{plan.camera.width}",
+        "goals": cfg.goals,
+        "planning_frame": plan.base_kind,
+        "dropped": dropped,
+        "megabytes": round(entry["bytes"] / 1e6, 2),
+        "seconds": round(seconds, 3),
         "frames_per_s": round(len(seq) / seconds, 1) if seconds > 0 else None,
     }
     return entry, summary
@@ -419,8 +503,7 @@ def export_environment(source, map_dir: Path, env_dir: Path, name: str,
 def load_manifest(out_dir: Path) -> dict:
     """The dataset's manifest, or a new empty one when there is no dataset yet."""
     out_dir = Path(out_dir)
-    return (schema.read_manifest(out_dir) if (out_dir / schema.MANIFEST).exists()
-            else new_manifest())
+    return schema.read_manifest(out_dir) if (out_dir / schema.MANIFEST).exists() else new_manifest()
 
 
 def write_manifest(out_dir: Path, environments: list[dict], extra: dict | None = None) -> None:
@@ -430,9 +513,15 @@ def write_manifest(out_dir: Path, environments: list[dict], extra: dict | None =
     _write_manifest(Path(out_dir), manifest)
 
 
-def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig | None = None,
-                   cfg: ExportConfig | None = None, progress_factory=None,
-                   frame_hook=None) -> dict:
+def export_dataset(
+    source,
+    map_dir: Path,
+    out_dir: Path,
+    src_cfg: SourceConfig | None = None,
+    cfg: ExportConfig | None = None,
+    progress_factory=None,
+    frame_hook=None,
+) -> dict:
     """Add (or with ``overwrite`` replace) one environment in the dataset at ``out_dir``, in
     the export format ``cfg.format`` names (:data:`ipmap.registry.EXPORT_FORMATS`)."""
     src_cfg = src_cfg or SourceConfig()
@@ -441,27 +530,38 @@ def export_dataset(source, map_dir: Path, out_dir: Path, src_cfg: SourceConfig |
     src_cfg.validate()  # before the map is read or the dataset locked
     out_dir = Path(out_dir)
     name = schema.check_env_name(cfg.env_name or default_env_name(source))
-    return EXPORT_FORMATS.get(cfg.format).write(source, map_dir, out_dir, name, src_cfg, cfg,
-                                                progress_factory, frame_hook)
+    return EXPORT_FORMATS.get(cfg.format).write(
+        source, map_dir, out_dir, name, src_cfg, cfg, progress_factory, frame_hook
+    )
 
 
-def export_hdf5(source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
-                cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
+def export_hdf5(
+    source,
+    map_dir: Path,
+    out_dir: Path,
+    name: str,
+    src_cfg: SourceConfig,
+    cfg: ExportConfig,
+    progress_factory=None,
+    frame_hook=None,
+) -> dict:
     """Export format ``hdf5``: add environment ``name`` to the sharded dataset at
     ``out_dir`` (its manifest, and ``envs/<name>/`` with ``env.h5`` and depth shards)."""
     with open_dataset(out_dir):
         manifest = load_manifest(out_dir)
         if any(e["name"] == name for e in manifest["environments"]) and not cfg.overwrite:
-            raise InputError(f"{out_dir}: environment {name!r} already exists (use "
-                             f"{setting('overwrite', True)} to replace it, or "
-                             f"{setting('env_name')} for another)")
+            raise InputError(
+                f"{out_dir}: environment {name!r} already exists (use "
+                f"{setting('overwrite', True)} to replace it, or "
+                f"{setting('env_name')} for another)"
+            )
         _check_env_replaceable(out_dir / schema.ENVS / name)
         staging = out_dir / STAGING
         try:
-            entry, summary = export_environment(source, map_dir, staging / name, name, src_cfg,
-                                                cfg, progress_factory, frame_hook)
-            manifest["environments"] = [e for e in manifest["environments"]
-                                        if e["name"] != name]
+            entry, summary = export_environment(
+                source, map_dir, staging / name, name, src_cfg, cfg, progress_factory, frame_hook
+            )
+            manifest["environments"] = [e for e in manifest["environments"] if e["name"] != name]
             manifest["environments"].append(entry)
             commit_environments(out_dir, {name: staging / name}, manifest)
         finally:
@@ -475,16 +575,41 @@ class HDF5Shards:
     name = "hdf5"
     description = "ipmap's dataset: HDF5 depth shards and env.h5 per environment, a manifest"
 
-    def write(self, source, map_dir: Path, out_dir: Path, name: str, src_cfg: SourceConfig,
-              cfg: ExportConfig, progress_factory=None, frame_hook=None) -> dict:
-        return export_hdf5(source, map_dir, out_dir, name, src_cfg, cfg, progress_factory,
-                           frame_hook)
+    def write(
+        self,
+        source,
+        map_dir: Path,
+        out_dir: Path,
+        name: str,
+        src_cfg: SourceConfig,
+        cfg: ExportConfig,
+        progress_factory=None,
+        frame_hook=None,
+    ) -> dict:
+        return export_hdf5(
+            source, map_dir, out_dir, name, src_cfg, cfg, progress_factory, frame_hook
+        )
 
 
 EXPORT_FORMATS.register(HDF5Shards())
 
 
-__all__ = ["STAGING", "HDF5Shards", "check_dataset_folder", "commit_environments",
-           "default_env_name", "env_folder_own", "export_dataset", "export_environment",
-           "export_hdf5", "file_sha256", "is_dataset", "load_manifest", "new_manifest",
-           "open_dataset", "plan_environment", "recover_dataset", "write_manifest"]
+__all__ = [
+    "STAGING",
+    "HDF5Shards",
+    "check_dataset_folder",
+    "commit_environments",
+    "default_env_name",
+    "env_folder_own",
+    "export_dataset",
+    "export_environment",
+    "export_hdf5",
+    "file_sha256",
+    "is_dataset",
+    "load_manifest",
+    "new_manifest",
+    "open_dataset",
+    "plan_environment",
+    "recover_dataset",
+    "write_manifest",
+]

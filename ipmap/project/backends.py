@@ -9,7 +9,11 @@ native code) fails its own environment only.
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import pickle
+import signal
+import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -31,9 +35,6 @@ def die_with_parent() -> None:
     """End this process when the process that started it dies (a killed ``ipmap build``
     must not leave workers writing): on Linux the kernel sends SIGKILL
     (``PR_SET_PDEATHSIG``); elsewhere a watchdog thread notices the new parent."""
-    import os
-    import signal
-    import sys
 
     started_by = mp.parent_process()
     parent = started_by.pid if started_by is not None else os.getppid()
@@ -50,7 +51,6 @@ def die_with_parent() -> None:
                 return
         except (OSError, AttributeError):
             pass
-    import threading
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -73,14 +73,16 @@ def _worker(conn: Any) -> None:
 
 
 def _died(name: str, exitcode: int | None, seconds: float) -> EnvResult:
-    why = (f"worker process killed by signal {-exitcode}" + (" (out of memory?)"
-                                                               if exitcode == -9 else "")
-           if exitcode is not None and exitcode < 0 else f"worker process exited ({exitcode})")
+    why = (
+        f"worker process killed by signal {-exitcode}"
+        + (" (out of memory?)" if exitcode == -9 else "")
+        if exitcode is not None and exitcode < 0
+        else f"worker process exited ({exitcode})"
+    )
     return EnvResult(name, FAILED, seconds, error=why)
 
 
-def run_local(tasks: list[EnvTask], on_progress: Report, on_result: OnResult,
-              jobs: int) -> None:
+def run_local(tasks: list[EnvTask], on_progress: Report, on_result: OnResult, jobs: int) -> None:
     """``jobs`` worker processes (spawned: nothing inherited), each given one environment at
     a time. A worker that dies fails the environment it was on, and a new one takes its
     place."""
@@ -142,8 +144,13 @@ def run_local(tasks: list[EnvTask], on_progress: Report, on_result: OnResult,
             conn.close()
 
 
-def run_ray(tasks: list[EnvTask], on_progress: Report, on_result: OnResult, jobs: int,
-            address: str | None = None) -> None:
+def run_ray(
+    tasks: list[EnvTask],
+    on_progress: Report,
+    on_result: OnResult,
+    jobs: int,
+    address: str | None = None,
+) -> None:
     """Each environment as a Ray task (one CPU each). Without ``address`` a local Ray
     instance with ``jobs`` CPUs is started (and stopped after); with one, the tasks go to
     that cluster, whose nodes need ipmap installed and the project's paths on a shared
@@ -159,12 +166,18 @@ def run_ray(tasks: list[EnvTask], on_progress: Report, on_result: OnResult, jobs
 
         kwargs: dict = {"address": address} if address else {"num_cpus": jobs}
         try:
-            ray.init(include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING, **kwargs)
+            ray.init(
+                include_dashboard=False,
+                log_to_driver=False,
+                logging_level=logging.WARNING,
+                **kwargs,
+            )
         except Exception as exc:  # Ray raises many types for a cluster it cannot reach
             msg = str(exc).strip().splitlines()
-            raise ConfigError(f"ray: cannot connect to {address or 'a local instance'}: "
-                              f"{msg[0] if msg else exc.__class__.__name__}") from None
+            raise ConfigError(
+                f"ray: cannot connect to {address or 'a local instance'}: "
+                f"{msg[0] if msg else exc.__class__.__name__}"
+            ) from None
     try:
         events = Queue()
         remote = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
@@ -190,8 +203,12 @@ def run_ray(tasks: list[EnvTask], on_progress: Report, on_result: OnResult, jobs
                     result = ray.get(ref)
                 except Exception as exc:  # the worker died: only its environment fails
                     msg = str(exc).strip().splitlines()
-                    result = EnvResult(name, FAILED, time.perf_counter() - t0,
-                                       error=f"ray task failed: {msg[0] if msg else exc}")
+                    result = EnvResult(
+                        name,
+                        FAILED,
+                        time.perf_counter() - t0,
+                        error=f"ray task failed: {msg[0] if msg else exc}",
+                    )
                 on_result(result)
         drain()
     finally:
@@ -206,8 +223,14 @@ def _ray_task(task: EnvTask, events) -> EnvResult:
     return run_environment(task, report)
 
 
-def run_tasks(tasks: list[EnvTask], backend: str, jobs: int, on_progress: Report,
-              on_result: OnResult, address: str | None = None) -> None:
+def run_tasks(
+    tasks: list[EnvTask],
+    backend: str,
+    jobs: int,
+    on_progress: Report,
+    on_result: OnResult,
+    address: str | None = None,
+) -> None:
     if backend not in BACKENDS:
         raise ConfigError(f"unknown backend {backend!r} (choose from {', '.join(BACKENDS)})")
     if jobs < 1:

@@ -19,9 +19,15 @@ from pathlib import Path
 from ipmap import __version__
 from ipmap.atomic import DirLock, remove_tree
 from ipmap.dataset import schema
-from ipmap.dataset.writer import STAGING
+from ipmap.dataset.writer import (
+    STAGING,
+    check_dataset_folder,
+    commit_environments,
+    new_manifest,
+    open_dataset,
+)
 from ipmap.errors import ConfigError, InputError
-from ipmap.iplanner_io import write_text_atomic
+from ipmap.formats.iplanner_text import write_text_atomic
 from ipmap.project.backends import run_tasks
 from ipmap.project.spec import Project
 from ipmap.project.tasks import FAILED, EnvResult, EnvTask, Report, out_of_date
@@ -49,14 +55,27 @@ class BuildReport:
 
     def as_dict(self) -> dict:
         return {
-            "format": "ipmap.build-report", "ipmap_version": __version__,
-            "project": self.project, "backend": self.backend, "jobs": self.jobs,
-            "ok": self.ok, "counts": self.counts(), "seconds": round(self.seconds, 3),
-            "dataset": self.dataset, "dataset_environments": self.dataset_environments,
+            "format": "ipmap.build-report",
+            "ipmap_version": __version__,
+            "project": self.project,
+            "backend": self.backend,
+            "jobs": self.jobs,
+            "ok": self.ok,
+            "counts": self.counts(),
+            "seconds": round(self.seconds, 3),
+            "dataset": self.dataset,
+            "dataset_environments": self.dataset_environments,
             "environments": [
-                {"name": r.name, "status": r.status, "seconds": round(r.seconds, 3),
-                 "map_key": r.map_key, "export_key": r.export_key, "error": r.error,
-                 "traceback": r.traceback, "summary": r.summary}
+                {
+                    "name": r.name,
+                    "status": r.status,
+                    "seconds": round(r.seconds, 3),
+                    "map_key": r.map_key,
+                    "export_key": r.export_key,
+                    "error": r.error,
+                    "traceback": r.traceback,
+                    "summary": r.summary,
+                }
                 for r in self.results
             ],
         }
@@ -81,18 +100,21 @@ def _previous_entries(dataset_dir: Path | None, manifest: dict) -> dict[str, dic
     return out
 
 
-def _commit_dataset(dataset_dir: Path, project: Project, entries: list[dict],
-                    fresh: set[str], old_names: list[str]) -> None:
+def _commit_dataset(
+    dataset_dir: Path, project: Project, entries: list[dict], fresh: set[str], old_names: list[str]
+) -> None:
     """Swap the freshly exported folders in, write the manifest, then delete the old copies
     and the environments it no longer lists (only ones the old manifest listed: the names
     ipmap itself wrote)."""
-    from ipmap.dataset.writer import commit_environments, new_manifest
 
-    manifest = {**new_manifest(), "project": {"path": str(project.path),
-                                              "sha256": project.sha256},
-                "environments": list(entries)}
-    commit_environments(dataset_dir, {n: dataset_dir / STAGING / n for n in fresh}, manifest,
-                        drop=old_names)
+    manifest = {
+        **new_manifest(),
+        "project": {"path": str(project.path), "sha256": project.sha256},
+        "environments": list(entries),
+    }
+    commit_environments(
+        dataset_dir, {n: dataset_dir / STAGING / n for n in fresh}, manifest, drop=old_names
+    )
 
 
 def check_outputs(project: Project) -> None:
@@ -103,8 +125,10 @@ def check_outputs(project: Project) -> None:
         return
     a, b = project.maps_dir.resolve(), ds.resolve()
     if a == b or a in b.parents or b in a.parents:
-        raise ConfigError(f"{project.path}: 'maps:' ({project.maps_dir}) and 'dataset:' "
-                          f"({ds}) overlap; give them separate folders")
+        raise ConfigError(
+            f"{project.path}: 'maps:' ({project.maps_dir}) and 'dataset:' "
+            f"({ds}) overlap; give them separate folders"
+        )
 
 
 def check_dataset_owner(project: Project) -> dict:
@@ -112,16 +136,17 @@ def check_dataset_owner(project: Project) -> dict:
     known to be separate folders and the dataset folder new, empty or ipmap's. A dataset
     assembled with ``export-dataset`` is refused: a project build keeps exactly its own
     environments and would drop the others."""
-    from ipmap.dataset.writer import check_dataset_folder
 
     check_outputs(project)
     if project.dataset_dir is not None:
         check_dataset_folder(project.dataset_dir)
     manifest = _previous_manifest(project.dataset_dir)
     if manifest.get("environments") and "project" not in manifest:
-        raise ConfigError(f"{project.dataset_dir}: this dataset was not made by a project "
-                          f"build, which keeps only its own environments; set another "
-                          f"'dataset:' in {project.path.name}")
+        raise ConfigError(
+            f"{project.dataset_dir}: this dataset was not made by a project "
+            f"build, which keeps only its own environments; set another "
+            f"'dataset:' in {project.path.name}"
+        )
     return manifest
 
 
@@ -131,14 +156,21 @@ def _selected(project: Project, only: list[str] | None) -> list:
 
 def _tasks(project: Project, selected: list, previous: dict, force: bool) -> list[EnvTask]:
     ds = project.dataset_dir
-    return [EnvTask(spec, project.maps_dir / spec.name,
-                    ds / STAGING if ds is not None else None,
-                    (previous.get(spec.name) or {}).get("build", {}).get("export_key"), force)
-            for spec in selected]
+    return [
+        EnvTask(
+            spec,
+            project.maps_dir / spec.name,
+            ds / STAGING if ds is not None else None,
+            (previous.get(spec.name) or {}).get("build", {}).get("export_key"),
+            force,
+        )
+        for spec in selected
+    ]
 
 
-def plan_project(project: Project, only: list[str] | None = None,
-                 force: bool = False) -> dict[str, str | None]:
+def plan_project(
+    project: Project, only: list[str] | None = None, force: bool = False
+) -> dict[str, str | None]:
     """What a build would do, without doing it: environment -> why it is out of date (None:
     up to date)."""
     selected = _selected(project, only)
@@ -146,13 +178,19 @@ def plan_project(project: Project, only: list[str] | None = None,
     return {t.spec.name: out_of_date(t)[0] for t in _tasks(project, selected, previous, force)}
 
 
-def build_project(project: Project, jobs: int = 1, only: list[str] | None = None,
-                  backend: str = "local", address: str | None = None, force: bool = False,
-                  on_progress: Report | None = None, on_result=None,
-                  on_start=None) -> BuildReport:
+def build_project(
+    project: Project,
+    jobs: int = 1,
+    only: list[str] | None = None,
+    backend: str = "local",
+    address: str | None = None,
+    force: bool = False,
+    on_progress: Report | None = None,
+    on_result=None,
+    on_start=None,
+) -> BuildReport:
     """Bring every (or every ``only``) environment's map and export up to date and write
     the dataset and ``build-report.json``. Returns the report; check ``report.ok``."""
-    from ipmap.dataset.writer import open_dataset
 
     t0 = time.perf_counter()
     check_dataset_owner(project)  # refused before anything is created
@@ -164,17 +202,23 @@ def build_project(project: Project, jobs: int = 1, only: list[str] | None = None
             held.enter_context(open_dataset(ds))  # locked; what a killed run left undone
         if on_start is not None:
             on_start()
-        report = _build_locked(project, jobs, only, backend, address, force, on_progress,
-                               on_result)
+        report = _build_locked(project, jobs, only, backend, address, force, on_progress, on_result)
     report.seconds = time.perf_counter() - t0
     project.report_path.parent.mkdir(parents=True, exist_ok=True)
     write_text_atomic(project.report_path, json.dumps(report.as_dict(), indent=1, default=str))
     return report
 
 
-def _build_locked(project: Project, jobs: int, only: list[str] | None, backend: str,
-                  address: str | None, force: bool, on_progress: Report | None,
-                  on_result) -> BuildReport:
+def _build_locked(
+    project: Project,
+    jobs: int,
+    only: list[str] | None,
+    backend: str,
+    address: str | None,
+    force: bool,
+    on_progress: Report | None,
+    on_result,
+) -> BuildReport:
     selected = _selected(project, only)
     chosen = {e.name for e in selected}
     ds = project.dataset_dir
@@ -213,12 +257,18 @@ def _build_locked(project: Project, jobs: int, only: list[str] | None, backend: 
                 fresh.add(spec.name)
             elif spec.name in previous and (r is not None or spec.name not in chosen):
                 entries.append(previous[spec.name])
-        same = (not fresh and entries == old_manifest.get("environments")
-                and old_manifest.get("project", {}).get("sha256") == project.sha256)
+        same = (
+            not fresh
+            and entries == old_manifest.get("environments")
+            and old_manifest.get("project", {}).get("sha256") == project.sha256
+        )
         if entries:
             if not same:
-                old_names = [e["name"] for e in old_manifest.get("environments", [])
-                             if isinstance(e, dict) and isinstance(e.get("name"), str)]
+                old_names = [
+                    e["name"]
+                    for e in old_manifest.get("environments", [])
+                    if isinstance(e, dict) and isinstance(e.get("name"), str)
+                ]
                 _commit_dataset(ds, project, entries, fresh, old_names)
             report.dataset = str(ds)
         remove_tree(ds / STAGING)  # nothing to export: an existing dataset stays as it was
@@ -226,5 +276,11 @@ def _build_locked(project: Project, jobs: int, only: list[str] | None, backend: 
     return report
 
 
-__all__ = ["STAGING", "BuildReport", "build_project", "check_dataset_owner", "check_outputs",
-           "plan_project"]
+__all__ = [
+    "STAGING",
+    "BuildReport",
+    "build_project",
+    "check_dataset_owner",
+    "check_outputs",
+    "plan_project",
+]

@@ -19,8 +19,8 @@ Settings, in ``defaults`` and per environment (an environment's value wins):
 
 * ``source:`` / ``fusion:`` / ``terrain:`` / ``cost:`` / ``map:`` / ``export:`` mappings of
   the fields of :class:`~ipmap.config.SourceConfig`, :class:`~ipmap.config.FusionConfig`,
-  :class:`~ipmap.terrain.TerrainConfig`, :class:`~ipmap.cost_models.CostConfig`,
-  :class:`~ipmap.mapping.MapConfig` and :class:`~ipmap.config.ExportConfig`;
+  :class:`~ipmap.maps.terrain.TerrainConfig`, :class:`~ipmap.maps.cost_models.CostConfig`,
+  :class:`~ipmap.maps.build.MapConfig` and :class:`~ipmap.config.ExportConfig`;
 * the same fields of SourceConfig and MapConfig directly (``stride: 2``, ``esdf_3d: true``);
 * the command-line short names of :data:`ipmap.pipeline.MAP_SHORTHANDS` (``resolution``,
   ``robot_radius``, ``robot_height``, ``obstacle_height``, ``clear_distance``,
@@ -50,7 +50,7 @@ from ipmap.config import (
 )
 from ipmap.dataset.schema import check_env_name
 from ipmap.errors import ConfigError
-from ipmap.mapping import MapConfig
+from ipmap.maps.build import MapConfig
 from ipmap.pipeline import default_fusion_config, map_configs, map_sections
 
 PROJECT_KEYS = ("output", "maps", "dataset", "defaults", "environments")
@@ -79,8 +79,11 @@ class EnvSpec:
 
     def map_config_dict(self) -> dict:
         """The settings that shape the map (what a rebuild depends on, inputs aside)."""
-        return {"source": to_dict(self.source), "fusion": to_dict(self.fusion),
-                "map": to_dict(self.map)}
+        return {
+            "source": to_dict(self.source),
+            "fusion": to_dict(self.fusion),
+            "map": to_dict(self.map),
+        }
 
 
 @dataclass
@@ -99,8 +102,10 @@ class Project:
         for e in self.environments:
             if e.name == name:
                 return e
-        raise ConfigError(f"{self.path}: no environment named {name!r} (there are: "
-                          f"{', '.join(e.name for e in self.environments)})")
+        raise ConfigError(
+            f"{self.path}: no environment named {name!r} (there are: "
+            f"{', '.join(e.name for e in self.environments)})"
+        )
 
 
 def _sections(data: dict, origin: str) -> dict[str, dict]:
@@ -158,8 +163,7 @@ def _resolve_env(raw, defaults: dict[str, dict], root: Path, origin: str) -> Env
     source = apply_overrides(SourceConfig(), src, f"{origin}: source")
     map_cfg, fusion = map_configs(sections, origin)
     fusion = fusion or default_fusion_config(map_cfg)
-    export = apply_overrides(ExportConfig(env_name=name), sections["export"],
-                             f"{origin}: export")
+    export = apply_overrides(ExportConfig(env_name=name), sections["export"], f"{origin}: export")
     export.validate(f"{origin}: export")
     return EnvSpec(name, paths, source, fusion, map_cfg, export)
 
@@ -172,8 +176,9 @@ def load_project(path: Path | str) -> Project:
     origin = str(path)
     unknown = sorted(set(data) - set(PROJECT_KEYS))
     if unknown:
-        raise ConfigError(f"{origin}: unknown key {unknown[0]!r} (expected "
-                          f"{', '.join(PROJECT_KEYS)})")
+        raise ConfigError(
+            f"{origin}: unknown key {unknown[0]!r} (expected {', '.join(PROJECT_KEYS)})"
+        )
     root = path.resolve().parent
     out = _path(root, data.get("output", "build"), f"{origin}: output")
     maps_dir = _path(root, data["maps"], f"{origin}: maps") if "maps" in data else out / "maps"
@@ -189,17 +194,24 @@ def load_project(path: Path | str) -> Project:
     envs_raw = data.get("environments")
     if not isinstance(envs_raw, list) or not envs_raw:
         raise ConfigError(f"{origin}: 'environments' must be a non-empty list")
-    envs = [_resolve_env(e, defaults, root, f"{origin}: environments[{i}]")
-            for i, e in enumerate(envs_raw)]
+    envs = [
+        _resolve_env(e, defaults, root, f"{origin}: environments[{i}]")
+        for i, e in enumerate(envs_raw)
+    ]
     seen: set[str] = set()
     for e in envs:
         if e.name in seen:
             raise ConfigError(f"{origin}: environment name {e.name!r} appears twice")
         seen.add(e.name)
     text = json.dumps(data, sort_keys=True, default=str)
-    return Project(path=path.resolve(), maps_dir=maps_dir, dataset_dir=dataset_dir,
-                   report_path=out / "build-report.json", environments=envs,
-                   sha256=hashlib.sha256(text.encode()).hexdigest())
+    return Project(
+        path=path.resolve(),
+        maps_dir=maps_dir,
+        dataset_dir=dataset_dir,
+        report_path=out / "build-report.json",
+        environments=envs,
+        sha256=hashlib.sha256(text.encode()).hexdigest(),
+    )
 
 
 __all__ = ["EnvSpec", "Project", "load_project"]

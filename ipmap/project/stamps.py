@@ -8,31 +8,29 @@ that was touched but not changed still counts as unchanged.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from pathlib import Path
 from typing import Literal, overload
 
 from ipmap import __version__
-from ipmap.dataset.writer import file_sha256
+from ipmap.cache import content_key, file_sha256
 
 STAMP = "build.json"
 STAMP_FORMAT = "ipmap.build"
 
 
-def _key(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
-
-
 @overload
-def file_table(files: list[Path], previous: dict | None = None,
-               hash_changed: Literal[True] = True) -> dict[str, list]: ...
+def file_table(
+    files: list[Path], previous: dict | None = None, hash_changed: Literal[True] = True
+) -> dict[str, list]: ...
 @overload
-def file_table(files: list[Path], previous: dict | None = None,
-               hash_changed: bool = True) -> dict[str, list] | None: ...
-def file_table(files: list[Path], previous: dict | None = None,
-               hash_changed: bool = True) -> dict[str, list] | None:
+def file_table(
+    files: list[Path], previous: dict | None = None, hash_changed: bool = True
+) -> dict[str, list] | None: ...
+def file_table(
+    files: list[Path], previous: dict | None = None, hash_changed: bool = True
+) -> dict[str, list] | None:
     """``{path: [size, mtime_ns, sha256]}`` of ``files``; hashes are taken over from
     ``previous`` where size and time are the same, and files whose time changed are hashed.
     With ``hash_changed=False`` (the quick "is anything different?" check) returns None as
@@ -71,16 +69,16 @@ def inputs_digest(table: dict[str, list], roots: list[Path]) -> str:
                 return f"{i}:{path.relative_to(base)}"
         return f"-:{path.name}"
 
-    return _key(sorted((rel(p), v[2]) for p, v in table.items()))
+    return content_key(sorted((rel(p), v[2]) for p, v in table.items()))
 
 
 def map_key(digest: str, map_settings: dict) -> str:
     """What a map depends on: the inputs' contents, the settings and the ipmap version."""
-    return _key({"inputs": digest, "settings": map_settings, "ipmap_version": __version__})
+    return content_key({"inputs": digest, "settings": map_settings, "ipmap_version": __version__})
 
 
 def export_key(map_key_: str, export_settings: dict) -> str:
-    return _key({"map": map_key_, "export": export_settings, "ipmap_version": __version__})
+    return content_key({"map": map_key_, "export": export_settings, "ipmap_version": __version__})
 
 
 def read_stamp(map_dir: Path) -> dict | None:

@@ -18,10 +18,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ipmap import __version__
+from ipmap.atomic import AtomicFolder, add_owned
 from ipmap.config import to_dict
+from ipmap.dataset.writer import export_environment
 from ipmap.errors import IpmapError, user_message
+from ipmap.formats.iplanner_text import write_text_atomic
+from ipmap.pipeline import MAP_FILES, build_map
 from ipmap.project import stamps
 from ipmap.project.spec import EnvSpec
+from ipmap.sources import input_files
 
 BUILT, EXPORTED, UNCHANGED, FAILED = "built", "exported", "unchanged", "failed"
 
@@ -92,7 +97,6 @@ def out_of_date(task: EnvTask) -> tuple[str | None, EnvResult | None]:
     """Why this environment must be worked on (by ``stat`` calls alone), or (None, an
     UNCHANGED result) when nothing it depends on changed since its last build and its export
     is in the dataset. A task that runs may still find touched files' contents unchanged."""
-    from ipmap.sources import input_files
 
     if task.force:
         return "forced", None
@@ -120,8 +124,9 @@ def out_of_date(task: EnvTask) -> tuple[str | None, EnvResult | None]:
             return f"{' and '.join(changed) or 'map'} settings changed", None
         return "ipmap version changed", None
     if task.staging_dir is not None and ek != task.previous_export_key:
-        return ("not in the dataset" if task.previous_export_key is None
-                else "export settings changed"), None
+        return (
+            "not in the dataset" if task.previous_export_key is None else "export settings changed"
+        ), None
     _refresh_stamp(task.map_dir, stamp, table)  # touched, same contents: stat-only next time
     return None, EnvResult(task.spec.name, UNCHANGED, map_key=mk, export_key=ek)
 
@@ -133,9 +138,6 @@ def _map_complete(map_dir: Path) -> bool:
 def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
     """Build into a temporary folder and rename it over the old map only when complete, so
     a failed build leaves the previous map (and its stamp) as they were."""
-    from ipmap.atomic import AtomicFolder, add_owned
-    from ipmap.iplanner_io import write_text_atomic
-    from ipmap.pipeline import MAP_FILES, build_map
 
     spec = task.spec
     own = set(MAP_FILES) | {stamps.STAMP}  # a map folder made before owner records
@@ -149,20 +151,30 @@ def _build_map(task: EnvTask, table: dict, mk: str, progress_factory) -> dict:
                     shutil.copyfile(old, tmp / name)
         # build_map writes only into a map folder ipmap owns: these copies are ipmap's.
         add_owned(tmp, "map", [n for n in ("cloud.ply", "cloud.ply.json") if (tmp / n).exists()])
-        summary = build_map(spec.source_arg, tmp, spec.source, spec.fusion, spec.map,
-                            progress_factory=progress_factory)
+        summary = build_map(
+            spec.source_arg,
+            tmp,
+            spec.source,
+            spec.fusion,
+            spec.map,
+            progress_factory=progress_factory,
+        )
         summary["map"] = str(task.map_dir / "map.h5")
-        stamp = {"format": stamps.STAMP_FORMAT, "ipmap_version": __version__,
-                 "environment": spec.name, "map_key": mk,
-                 "inputs": {"paths": [str(p) for p in spec.inputs], "files": table},
-                 "settings": spec.map_config_dict(), "summary": summary}
+        stamp = {
+            "format": stamps.STAMP_FORMAT,
+            "ipmap_version": __version__,
+            "environment": spec.name,
+            "map_key": mk,
+            "inputs": {"paths": [str(p) for p in spec.inputs], "files": table},
+            "settings": spec.map_config_dict(),
+            "summary": summary,
+        }
         write_text_atomic(tmp / stamps.STAMP, json.dumps(stamp, indent=1, default=str))
     return summary
 
 
 def _refresh_stamp(map_dir: Path, stamp: dict, table: dict) -> None:
     """Same contents, new file times: record them so the next check is ``stat``-only."""
-    from ipmap.iplanner_io import write_text_atomic
 
     if stamp["inputs"]["files"] != table:
         stamp["inputs"]["files"] = table
@@ -171,8 +183,6 @@ def _refresh_stamp(map_dir: Path, stamp: dict, table: dict) -> None:
 
 def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
     """Bring one environment's map and export up to date; never raises."""
-    from ipmap.dataset.writer import export_environment
-    from ipmap.sources import input_files
 
     t0 = time.perf_counter()
     spec = task.spec
@@ -195,19 +205,30 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
             hashing.update(1)
         hashing.close()
         mk, ek = env_keys(spec, table)
-        map_ok = (not task.force and stamp is not None and stamp.get("map_key") == mk
-                  and _map_complete(task.map_dir))
+        map_ok = (
+            not task.force
+            and stamp is not None
+            and stamp.get("map_key") == mk
+            and _map_complete(task.map_dir)
+        )
         if map_ok and stamp is not None:
             _refresh_stamp(task.map_dir, stamp, table)
         else:
             summary["map"] = _build_map(task, table, mk, bar)
             status = BUILT
         entry = None
-        if task.staging_dir is not None and (status == BUILT or task.force
-                                             or ek != task.previous_export_key):
+        if task.staging_dir is not None and (
+            status == BUILT or task.force or ek != task.previous_export_key
+        ):
             entry, summary["export"] = export_environment(
-                spec.source_arg, task.map_dir, task.staging_dir / spec.name, spec.name,
-                spec.source, spec.export, progress_factory=bar)
+                spec.source_arg,
+                task.map_dir,
+                task.staging_dir / spec.name,
+                spec.name,
+                spec.source,
+                spec.export,
+                progress_factory=bar,
+            )
             entry["build"] = {"map_key": mk, "export_key": ek}
             if status == UNCHANGED:
                 status = EXPORTED
@@ -217,9 +238,17 @@ def run_environment(task: EnvTask, report: Report | None = None) -> EnvResult:
         if error is None:  # a bug: keep the traceback for the report
             error = f"internal error: {exc.__class__.__name__}: {exc}"
             tb = traceback.format_exc()
-    return EnvResult(spec.name, FAILED, time.perf_counter() - t0, mk, ek, None, summary,
-                     error, tb)
+    return EnvResult(spec.name, FAILED, time.perf_counter() - t0, mk, ek, None, summary, error, tb)
 
 
-__all__ = ["BUILT", "EXPORTED", "FAILED", "UNCHANGED", "EnvResult", "EnvTask", "ReportBar",
-           "out_of_date", "run_environment"]
+__all__ = [
+    "BUILT",
+    "EXPORTED",
+    "FAILED",
+    "UNCHANGED",
+    "EnvResult",
+    "EnvTask",
+    "ReportBar",
+    "out_of_date",
+    "run_environment",
+]

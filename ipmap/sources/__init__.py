@@ -33,8 +33,10 @@ def detect(path: Path) -> str:
             return kind.name
     if not path.is_dir():
         raise InputError(f"{path}: not a source folder")
-    raise InputError(f"{path}: not a known source (ipmap reads "
-                     f"{join_choices([k.description for k in kinds], 'and')})")
+    raise InputError(
+        f"{path}: not a known source (ipmap reads "
+        f"{join_choices([k.description for k in kinds], 'and')})"
+    )
 
 
 def refused_options(kind: SourceKind, cfg: SourceConfig) -> dict[str, str]:
@@ -60,8 +62,10 @@ def open_source(path: Path | str | list, cfg: SourceConfig | None = None) -> Seq
     given = refused_options(kind, cfg)  # silently ignoring them would hide a wrong recording
     if given:
         owners = [k.description for k in SOURCE_KINDS.entries() if k.own_fields & set(given)]
-        raise ConfigError(f"{paths[0]}: {', '.join(given.values())} only apply to "
-                          f"{join_choices(owners)}, and this is a {kind.name} source")
+        raise ConfigError(
+            f"{paths[0]}: {', '.join(given.values())} only apply to "
+            f"{join_choices(owners)}, and this is a {kind.name} source"
+        )
     return _thin(kind.open(paths, cfg), cfg)
 
 
@@ -91,7 +95,8 @@ def input_files(path: Path | str | list, cfg: SourceConfig | None = None) -> lis
 
 def _thin(seq: Sequence, cfg: SourceConfig) -> Sequence:
     return seq.thin(
-        stride=cfg.stride, max_frames=cfg.max_frames,
+        stride=cfg.stride,
+        max_frames=cfg.max_frames,
         min_translation_m=cfg.min_translation_m,
         min_rotation_rad=math.radians(cfg.min_rotation_deg),
     )

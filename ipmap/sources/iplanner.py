@@ -13,20 +13,20 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ipmap.camera import Camera
 from ipmap.config import SourceConfig
-from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import ConfigError, FormatError, InputError
-from ipmap.frames import Sequence
-from ipmap.iplanner_io import (
+from ipmap.formats.depth_image import DepthFileReader, read_depth_image
+from ipmap.formats.iplanner_text import (
     intrinsics_from_numbers,
     parse_number_line,
     read_number_lines,
     read_single_line,
     read_text,
 )
+from ipmap.frames import Sequence
+from ipmap.geometry.camera import Camera
+from ipmap.geometry.transforms import pose_matrix, quat_is_unit
 from ipmap.registry import SOURCE_KINDS, one_folder
-from ipmap.transforms import pose_matrix, quat_is_unit
 
 KIND = "iplanner"
 ODOM = "odom_ground_truth.txt"
@@ -82,8 +82,9 @@ def read_timestamps(path: Path, n: int) -> np.ndarray:
     return t
 
 
-def iplanner_reference_poses(T_world_base: np.ndarray, T_base_cam: np.ndarray,
-                             flat_ground: bool) -> np.ndarray:
+def iplanner_reference_poses(
+    T_world_base: np.ndarray, T_base_cam: np.ndarray, flat_ground: bool
+) -> np.ndarray:
     """iPlanner's own approximation: R = R_base R_ext; t = t_base + t_ext (unrotated);
     with ``flat_ground`` the base pitch is zeroed and base z set to the sequence mean."""
     T_wb = T_world_base.copy()
@@ -99,8 +100,9 @@ def iplanner_reference_poses(T_world_base: np.ndarray, T_base_cam: np.ndarray,
     return T
 
 
-def open_folder(path: Path, *, iplanner_compat: bool = False,
-                flat_ground: bool | None = None) -> Sequence:
+def open_folder(
+    path: Path, *, iplanner_compat: bool = False, flat_ground: bool | None = None
+) -> Sequence:
     """Open an iPlanner environment folder.
 
     By default the camera pose is the exact rigid composition ``T_world_base @ T_base_cam``.
@@ -143,9 +145,16 @@ def open_folder(path: Path, *, iplanner_compat: bool = False,
 
     read = DepthFileReader(tuple(str(path / "depth" / f"{i}.png") for i in range(n)), (w, h))
     return Sequence(
-        kind=KIND, path=str(path), camera=camera, timestamps_s=stamps,
-        T_world_cam=T_world_cam, read_depth=read, source_indices=np.arange(n),
-        T_world_base=T_world_base, T_base_cam=T_base_cam, notes=notes,
+        kind=KIND,
+        path=str(path),
+        camera=camera,
+        timestamps_s=stamps,
+        T_world_cam=T_world_cam,
+        read_depth=read,
+        source_indices=np.arange(n),
+        T_world_base=T_world_base,
+        T_base_cam=T_base_cam,
+        notes=notes,
     )
 
 
@@ -163,8 +172,11 @@ class IPlannerFolderSource:
         return looks_like(path)
 
     def open(self, paths: list[Path], cfg: SourceConfig) -> Sequence:
-        return open_folder(one_folder(paths, self.name), iplanner_compat=cfg.iplanner_compat,
-                           flat_ground=cfg.flat_ground)
+        return open_folder(
+            one_folder(paths, self.name),
+            iplanner_compat=cfg.iplanner_compat,
+            flat_ground=cfg.flat_ground,
+        )
 
 
 SOURCE = SOURCE_KINDS.register(IPlannerFolderSource())

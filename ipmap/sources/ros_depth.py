@@ -58,11 +58,16 @@ def decode_image(msg, topic: str) -> np.ndarray:
     if h <= 0 or w <= 0:
         raise _size_error(topic, f"image has size {w}x{h}")
     if step < row_bytes:
-        raise _size_error(topic, f"step {step} is smaller than width {w} x {dtype.itemsize} "
-                                 f"bytes ({msg.encoding})")
+        raise _size_error(
+            topic,
+            f"step {step} is smaller than width {w} x {dtype.itemsize} bytes ({msg.encoding})",
+        )
     if data.size != step * h:
-        raise _size_error(topic, f"image data is {data.size} bytes, but {w}x{h} {msg.encoding} "
-                                 f"with step {step} needs {step * h}")
+        raise _size_error(
+            topic,
+            f"image data is {data.size} bytes, but {w}x{h} {msg.encoding} "
+            f"with step {step} needs {step * h}",
+        )
     rows = data.reshape(h, step)[:, :row_bytes]
     img = np.ascontiguousarray(rows).view(dtype).reshape(h, w)
     return img.astype(dtype.newbyteorder("="), copy=not dtype.isnative)
@@ -72,10 +77,12 @@ def _png_payload(data: bytes, topic: str, fmt: str) -> tuple[bytes, tuple | None
     if data[:8] == PNG_MAGIC:
         return data, None
     n = COMPRESSED_DEPTH_HEADER.size
-    if data[n:n + 8] == PNG_MAGIC:
+    if data[n : n + 8] == PNG_MAGIC:
         return data[n:], COMPRESSED_DEPTH_HEADER.unpack(data[:n])
-    raise BagError(f"topic {topic}: compressed image (format {fmt!r}) is not a PNG "
-                   f"(lossy formats such as JPEG cannot carry depth)")
+    raise BagError(
+        f"topic {topic}: compressed image (format {fmt!r}) is not a PNG "
+        f"(lossy formats such as JPEG cannot carry depth)"
+    )
 
 
 def decode_compressed(msg, topic: str) -> np.ndarray:
@@ -84,15 +91,19 @@ def decode_compressed(msg, topic: str) -> np.ndarray:
     fmt = str(msg.format)
     low = fmt.lower()
     if "rvl" in low:
-        raise BagError(f"topic {topic}: compressedDepth RVL format ({fmt!r}) is not supported; "
-                       f"record with the png format")
+        raise BagError(
+            f"topic {topic}: compressedDepth RVL format ({fmt!r}) is not supported; "
+            f"record with the png format"
+        )
     payload, header = _png_payload(bytes(msg.data), topic, fmt)
     img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise BagError(f"topic {topic}: PNG data does not decode (format {fmt!r})")
     if img.ndim != 2 or img.dtype != np.uint16:
-        raise BagError(f"topic {topic}: compressed depth must be single-channel 16-bit, got "
-                       f"{img.dtype} with {1 if img.ndim == 2 else img.shape[2]} channels")
+        raise BagError(
+            f"topic {topic}: compressed depth must be single-channel 16-bit, got "
+            f"{img.dtype} with {1 if img.ndim == 2 else img.shape[2]} channels"
+        )
     if low.startswith("32fc1"):
         if header is None:
             raise BagError(f"topic {topic}: 32FC1 compressedDepth without its quantisation header")

@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from ipmap.camera import Camera
 from ipmap.config import SourceConfig
 from ipmap.errors import (
     PASS_INTRINSICS,
@@ -29,18 +28,19 @@ from ipmap.errors import (
     IpmapError,
     setting,
 )
+from ipmap.formats.iplanner_text import read_single_line
 from ipmap.frames import Sequence
-from ipmap.iplanner_io import read_single_line
-from ipmap.registry import SOURCE_KINDS
-from ipmap.sources.ros_depth import DepthLayout, decode_depth, depth_layout
-from ipmap.sources.tf_tree import Edge, TransformTree, clean_frame
-from ipmap.transforms import (
+from ipmap.geometry.camera import Camera
+from ipmap.geometry.transforms import (
     invert,
     matrix_to_translation_quat,
     pose_matrix,
     quat_is_unit,
     rotation_error,
 )
+from ipmap.registry import SOURCE_KINDS
+from ipmap.sources.ros_depth import DepthLayout, decode_depth, depth_layout
+from ipmap.sources.tf_tree import Edge, TransformTree, clean_frame
 
 KIND = "rosbag"
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
@@ -98,8 +98,10 @@ def check_paths(paths: list[Path]) -> list[Path]:
         if not is_bag(p):
             raise BagError(f"{p}: not a ROS bag (.bag, .db3, .mcap or a ROS 2 bag folder)")
     if len(paths) > 1 and not all(p.suffix == ".bag" for p in paths):
-        raise BagError(f"{_bag_name(paths)}: only ROS 1 .bag files can be given together (a "
-                       f"split ROS 2 bag is read from its folder)")
+        raise BagError(
+            f"{_bag_name(paths)}: only ROS 1 .bag files can be given together (a "
+            f"split ROS 2 bag is read from its folder)"
+        )
     return paths
 
 
@@ -140,7 +142,7 @@ def peek_header(raw: bytes, ros1: bool) -> tuple[int, str] | None:
             n = max(n - 1, 0)
         if n > 4096 or start + n > len(raw) or nsec >= 1_000_000_000:
             return None
-        return sec * 1_000_000_000 + nsec, raw[start:start + n].decode("utf-8", "replace")
+        return sec * 1_000_000_000 + nsec, raw[start : start + n].decode("utf-8", "replace")
     except (struct.error, IndexError):
         return None
 
@@ -162,8 +164,12 @@ class TopicInfo:
     last_ns: int | None = None
 
     def rate_hz(self) -> float | None:
-        if (self.first_ns is None or self.last_ns is None or self.count < 2
-                or self.last_ns == self.first_ns):
+        if (
+            self.first_ns is None
+            or self.last_ns is None
+            or self.count < 2
+            or self.last_ns == self.first_ns
+        ):
             return None
         return (self.count - 1) / ((self.last_ns - self.first_ns) * 1e-9)
 
@@ -178,15 +184,15 @@ def catalogue(reader) -> dict[str, TopicInfo]:
         if t is None:
             t = topics[c.topic] = TopicInfo(c.topic, c.msgtype, 0)
         elif t.msgtype != c.msgtype:
-            raise BagError(f"topic {c.topic}: carries two message types ({t.msgtype}, "
-                           f"{c.msgtype})")
+            raise BagError(f"topic {c.topic}: carries two message types ({t.msgtype}, {c.msgtype})")
         t.count += c.msgcount
         t.connections.append(c)
     return topics
 
 
-def find_topic(topics: dict[str, TopicInfo], name: str, allowed: tuple[str, ...], what: str,
-               option: str) -> TopicInfo:
+def find_topic(
+    topics: dict[str, TopicInfo], name: str, allowed: tuple[str, ...], what: str, option: str
+) -> TopicInfo:
     """A topic by name (a leading slash is optional), checked to carry one of ``allowed``."""
     t = topics.get(name) or topics.get("/" + name.lstrip("/")) or topics.get(name.lstrip("/"))
     if t is None:
@@ -194,8 +200,9 @@ def find_topic(topics: dict[str, TopicInfo], name: str, allowed: tuple[str, ...]
         have = ", ".join(fitting) if fitting else f"none of type {' or '.join(allowed)}"
         raise BagError(f"{setting(option, name)}: no such topic (candidates: {have})")
     if t.msgtype not in allowed:
-        raise BagError(f"{setting(option, t.name)}: carries {t.msgtype}, not {what} "
-                       f"({' or '.join(allowed)})")
+        raise BagError(
+            f"{setting(option, t.name)}: carries {t.msgtype}, not {what} ({' or '.join(allowed)})"
+        )
     return t
 
 
@@ -238,16 +245,20 @@ def _namespace(topic: str) -> str:
     return topic.rsplit("/", 1)[0]
 
 
-def choose_info_topic(topics: dict[str, TopicInfo], name: str | None,
-                      depth: TopicInfo) -> TopicInfo | None:
+def choose_info_topic(
+    topics: dict[str, TopicInfo], name: str | None, depth: TopicInfo
+) -> TopicInfo | None:
     if name:
         return find_topic(topics, name, (INFO_TYPE,), "camera info", "camera_info_topic")
     cands = [t for t in topics.values() if t.msgtype == INFO_TYPE and t.count > 0]
     if len(cands) <= 1:
         return cands[0] if cands else None
     # Prefer the camera_info next to the depth topic (longest namespace that contains it).
-    scored = [(len(_namespace(t.name)), t) for t in cands
-              if depth.name.startswith(_namespace(t.name) + "/")]
+    scored = [
+        (len(_namespace(t.name)), t)
+        for t in cands
+        if depth.name.startswith(_namespace(t.name) + "/")
+    ]
     if scored:
         best = max(s for s, _ in scored)
         top = [t for s, t in scored if s == best]
@@ -294,9 +305,16 @@ def _k_of(info) -> np.ndarray:
     return np.asarray(k, dtype=np.float64).reshape(-1)
 
 
-def gather(reader, topics: dict[str, TopicInfo], depth: TopicInfo | None,
-           info: TopicInfo | None, pose_topics: list[TopicInfo], use_log_time: bool,
-           stats: bool = False, ref_ns: int = 0) -> Gathered:
+def gather(
+    reader,
+    topics: dict[str, TopicInfo],
+    depth: TopicInfo | None,
+    info: TopicInfo | None,
+    pose_topics: list[TopicInfo],
+    use_log_time: bool,
+    stats: bool = False,
+    ref_ns: int = 0,
+) -> Gathered:
     """One pass over the chosen connections (or every connection, with ``stats``).
 
     Transform and pose times are stored as seconds after ``ref_ns``: float seconds since
@@ -349,18 +367,39 @@ def gather(reader, topics: dict[str, TopicInfo], depth: TopicInfo | None,
             for tr in msg.transforms:
                 stamp = log_ns if use_log_time else _stamp_ns(tr.header)
                 v, q = tr.transform.translation, tr.transform.rotation
-                g.tree.add(tr.header.frame_id, tr.child_frame_id, (stamp - ref_ns) * 1e-9,
-                           (v.x, v.y, v.z), (q.x, q.y, q.z, q.w), static=static, source=t.name)
+                g.tree.add(
+                    tr.header.frame_id,
+                    tr.child_frame_id,
+                    (stamp - ref_ns) * 1e-9,
+                    (v.x, v.y, v.z),
+                    (q.x, q.y, q.z, q.w),
+                    static=static,
+                    source=t.name,
+                )
         else:
             p = _pose_of(msg, conn.msgtype)
-            rec = g.poses.setdefault(t.name, {"parent": clean_frame(msg.header.frame_id),
-                                              "child": clean_frame(getattr(msg, "child_frame_id",
-                                                                           "")),
-                                              "stamps": [], "rows": []})
+            rec = g.poses.setdefault(
+                t.name,
+                {
+                    "parent": clean_frame(msg.header.frame_id),
+                    "child": clean_frame(getattr(msg, "child_frame_id", "")),
+                    "stamps": [],
+                    "rows": [],
+                },
+            )
             stamp = log_ns if use_log_time else _stamp_ns(msg.header)
             rec["stamps"].append((stamp - ref_ns) * 1e-9)
-            rec["rows"].append((p.position.x, p.position.y, p.position.z, p.orientation.x,
-                                p.orientation.y, p.orientation.z, p.orientation.w))
+            rec["rows"].append(
+                (
+                    p.position.x,
+                    p.position.y,
+                    p.position.z,
+                    p.orientation.x,
+                    p.orientation.y,
+                    p.orientation.z,
+                    p.orientation.w,
+                )
+            )
     return g
 
 
@@ -406,29 +445,44 @@ def _dynamic_chain(tree: TransformTree, frame: str) -> bool:
     return any(not tree.edges[f].static for f in tree.chain_up(frame)[:-1])
 
 
-def choose_pose_source(tree: TransformTree, topics: dict[str, TopicInfo], camera_frame: str,
-                       name: str | None) -> PoseChoice:
+def choose_pose_source(
+    tree: TransformTree, topics: dict[str, TopicInfo], camera_frame: str, name: str | None
+) -> PoseChoice:
     if name and name.strip("/") == "tf":
         return PoseChoice("tf", None, "camera poses from the TF tree (--pose-topic tf)")
     if name:
         t = find_topic(topics, name, POSE_TYPES, "poses", "pose_topic")
         return PoseChoice("topic", t.name, f"camera poses from {t.name} ({t.msgtype})")
     if _dynamic_chain(tree, camera_frame):
-        return PoseChoice("tf", None, f"camera poses from the TF tree ({camera_frame} is "
-                                      f"connected to {tree.root(camera_frame)} by /tf)")
+        return PoseChoice(
+            "tf",
+            None,
+            f"camera poses from the TF tree ({camera_frame} is "
+            f"connected to {tree.root(camera_frame)} by /tf)",
+        )
     cands = [t for t in topics.values() if t.msgtype in POSE_TYPES and t.count > 0]
     if len(cands) == 1:
-        return PoseChoice("topic", cands[0].name,
-                          f"camera poses from {cands[0].name} ({cands[0].msgtype})")
+        return PoseChoice(
+            "topic", cands[0].name, f"camera poses from {cands[0].name} ({cands[0].msgtype})"
+        )
     if not cands:
-        raise BagError(f"no pose source: the camera frame {camera_frame!r} has no moving TF "
-                       f"chain and there is no Odometry / PoseStamped topic")
-    raise _ambiguous("pose topic", cands,
-                     f"{setting('pose_topic')} (or {setting('pose_topic', 'tf')})")
+        raise BagError(
+            f"no pose source: the camera frame {camera_frame!r} has no moving TF "
+            f"chain and there is no Odometry / PoseStamped topic"
+        )
+    raise _ambiguous(
+        "pose topic", cands, f"{setting('pose_topic')} (or {setting('pose_topic', 'tf')})"
+    )
 
 
-def _install_pose_topic(tree: TransformTree, rec: dict, topic: str, camera_frame: str,
-                        base_frame: str | None, has_extrinsic: bool) -> tuple[str, str, list]:
+def _install_pose_topic(
+    tree: TransformTree,
+    rec: dict,
+    topic: str,
+    camera_frame: str,
+    base_frame: str | None,
+    has_extrinsic: bool,
+) -> tuple[str, str, list]:
     notes = []
     parent = rec["parent"] or "world"
     child = rec["child"] or base_frame
@@ -450,8 +504,9 @@ def _install_pose_topic(tree: TransformTree, rec: dict, topic: str, camera_frame
             child, what = static_base, f"{static_base} (the camera's static TF parent)"
         else:
             child, what = camera_frame, f"the camera ({camera_frame})"
-        notes.append(f"{topic} has no child frame: taken as the pose of {what}; set "
-                     f"--base-frame to change")
+        notes.append(
+            f"{topic} has no child frame: taken as the pose of {what}; set --base-frame to change"
+        )
     tree.remove_child(child)
     edge = Edge(parent, child, static=False, source=topic)
     for s, row in zip(rec["stamps"], rec["rows"], strict=True):
@@ -467,25 +522,31 @@ def _install_pose_topic(tree: TransformTree, rec: dict, topic: str, camera_frame
 # -- the source --------------------------------------------------------------------------------
 
 
-def _camera_from(layout: DepthLayout, info, intrinsics, info_topic: str | None,
-                 notes: list[str]) -> Camera:
+def _camera_from(
+    layout: DepthLayout, info, intrinsics, info_topic: str | None, notes: list[str]
+) -> Camera:
     if intrinsics is not None:
         fx, fy, cx, cy = (float(v) for v in intrinsics)
         notes.append("intrinsics: --intrinsics")
     elif info is not None:
         k = _k_of(info)
         if k.size != 9 or not np.all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0:
-            raise BagError(f"topic {info_topic}: camera info K {list(k)} is not a calibration "
-                           f"(pass {PASS_INTRINSICS})")
+            raise BagError(
+                f"topic {info_topic}: camera info K {list(k)} is not a calibration "
+                f"(pass {PASS_INTRINSICS})"
+            )
         w, h = int(info.width), int(info.height)
         if (w, h) != (0, 0) and (w, h) != (layout.width, layout.height):
-            raise BagError(f"topic {info_topic}: camera info is {w}x{h} but the depth images "
-                           f"are {layout.width}x{layout.height}")
+            raise BagError(
+                f"topic {info_topic}: camera info is {w}x{h} but the depth images "
+                f"are {layout.width}x{layout.height}"
+            )
         fx, fy, cx, cy = (float(v) for v in (k[0], k[4], k[2], k[5]))
         notes.append(f"intrinsics: {info_topic}")
     else:
-        raise BagError(f"no camera info topic: pass {PASS_INTRINSICS} "
-                       f"(or {setting('camera_info_topic')})")
+        raise BagError(
+            f"no camera info topic: pass {PASS_INTRINSICS} (or {setting('camera_info_topic')})"
+        )
     return Camera(layout.width, layout.height, fx, fy, cx, cy, layout.depth_scale_m)
 
 
@@ -525,8 +586,7 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
         info = choose_info_topic(topics, cfg.camera_info_topic, depth)
         pose_cands = [t for t in topics.values() if t.msgtype in POSE_TYPES]
         if cfg.pose_topic and cfg.pose_topic.strip("/") != "tf":
-            pose_cands = [find_topic(topics, cfg.pose_topic, POSE_TYPES, "poses",
-                                     "pose_topic")]
+            pose_cands = [find_topic(topics, cfg.pose_topic, POSE_TYPES, "poses", "pose_topic")]
         # Times are kept relative to the first depth image (bag start times can be 0 when a
         # publisher logs with zero stamps).
         ref_ns = int(next(reader.messages(connections=depth.connections))[1])
@@ -539,11 +599,13 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
     if g.info_changes:
         notes.append(f"camera info K changed {g.info_changes} times; the first one is used")
 
-    camera_frame = clean_frame(cfg.camera_frame
-                               or max(g.depth_frames, key=g.depth_frames.__getitem__))
+    camera_frame = clean_frame(
+        cfg.camera_frame or max(g.depth_frames, key=g.depth_frames.__getitem__)
+    )
     if len(g.depth_frames) > 1 and not cfg.camera_frame:
-        notes.append(f"depth frame ids differ ({', '.join(sorted(g.depth_frames))}); using "
-                     f"{camera_frame}")
+        notes.append(
+            f"depth frame ids differ ({', '.join(sorted(g.depth_frames))}); using {camera_frame}"
+        )
     tree = g.tree
     for reason, n in tree.rejected.items():
         notes.append(f"ignored {n} transforms: {reason}")
@@ -557,16 +619,19 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
         rec = g.poses.get(choice.topic)
         if rec is None:
             raise BagError(f"topic {choice.topic}: no messages")
-        parent, child, more = _install_pose_topic(tree, rec, choice.topic, camera_frame,
-                                                  base_frame, extrinsic is not None)
+        parent, child, more = _install_pose_topic(
+            tree, rec, choice.topic, camera_frame, base_frame, extrinsic is not None
+        )
         notes += more
         world = parent
         if child != camera_frame and base_frame is None:
             base_frame = child
     if extrinsic is not None:
         if base_frame is None:
-            raise ConfigError(f"{setting('extrinsic')} attaches the camera to a base frame: "
-                              f"give {setting('base_frame')} (or a pose topic)")
+            raise ConfigError(
+                f"{setting('extrinsic')} attaches the camera to a base frame: "
+                f"give {setting('base_frame')} (or a pose topic)"
+            )
         tree.remove_child(camera_frame)
         edge = Edge(base_frame, camera_frame, static=True, source="--extrinsic")
         t, q = matrix_to_translation_quat(extrinsic)
@@ -574,19 +639,21 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
         edge.values.append((*t, *q))
         tree.set_edge(edge)
     if camera_frame not in tree.frames():
-        raise BagError(f"{name}: camera frame {camera_frame!r} is not in the TF tree and no "
-                       f"pose topic gives it (frames: {', '.join(sorted(tree.frames()))}); "
-                       f"pass {setting('extrinsic')} with {setting('base_frame')}, or "
-                       f"{setting('camera_frame')}")
-    world = clean_frame(cfg.world_frame) if cfg.world_frame else (world or tree.root(
-        camera_frame))
+        raise BagError(
+            f"{name}: camera frame {camera_frame!r} is not in the TF tree and no "
+            f"pose topic gives it (frames: {', '.join(sorted(tree.frames()))}); "
+            f"pass {setting('extrinsic')} with {setting('base_frame')}, or "
+            f"{setting('camera_frame')}"
+        )
+    world = clean_frame(cfg.world_frame) if cfg.world_frame else (world or tree.root(camera_frame))
 
     stamp_ns = np.asarray(g.depth_log_ns if use_log else g.depth_stamp_ns, dtype=np.int64)
     stamps = (stamp_ns - ref_ns) * 1e-9
     T_world_cam, valid, dropped = tree.lookup(world, camera_frame, stamps, tol)
     if base_frame is None and choice.mode == "tf":
-        base_frame = next((f for f in tree.chain_up(camera_frame)[1:]
-                           if f in BASE_FRAME_NAMES), None)
+        base_frame = next(
+            (f for f in tree.chain_up(camera_frame)[1:] if f in BASE_FRAME_NAMES), None
+        )
     T_base_cam = T_world_base = None
     if base_frame is not None and base_frame in tree.frames():
         if tree.is_static(base_frame, camera_frame):
@@ -595,8 +662,10 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
             T_world_base = T_world_cam @ invert(T_base_cam)
             notes.append(f"base frame: {base_frame}")
         else:
-            notes.append(f"base frame {base_frame}: the camera moves relative to it; base "
-                         f"poses are not recorded")
+            notes.append(
+                f"base frame {base_frame}: the camera moves relative to it; base "
+                f"poses are not recorded"
+            )
     n_msgs = len(stamps)
     keep = np.flatnonzero(valid)
     if len(keep) == 0:
@@ -605,19 +674,30 @@ def _open_bag(paths: list[Path], cfg: SourceConfig, name: str) -> Sequence:
             f"{name}: no depth image of {depth.name} has a {world}->{camera_frame} pose "
             f"within {tol * 1e3:g} ms (seconds after the bag start: images "
             f"{stamps.min():.3f} to {stamps.max():.3f}, poses {span}); try "
-            f"{setting('time_source', 'log')} or a larger {setting('sync_tolerance_s')}")
+            f"{setting('time_source', 'log')} or a larger {setting('sync_tolerance_s')}"
+        )
     order_ok = bool(np.all(np.diff(stamps) >= 0))
     if not order_ok:
         notes.append("depth stamps are not in recording order (kept in recording order)")
-    notes.append(f"world frame {world}, camera frame {camera_frame}, time from "
-                 f"{'log times' if use_log else 'header stamps'}")
+    notes.append(
+        f"world frame {world}, camera frame {camera_frame}, time from "
+        f"{'log times' if use_log else 'header stamps'}"
+    )
     log_ns = np.asarray(g.depth_log_ns, dtype=np.int64)
     reader_fn = _DepthReader(paths, depth.name, layout, log_ns)
     seq = Sequence(
-        kind=KIND, path=name, camera=camera, timestamps_s=stamp_ns[keep] * 1e-9,
-        T_world_cam=T_world_cam[keep], read_depth=reader_fn.read, source_indices=keep,
+        kind=KIND,
+        path=name,
+        camera=camera,
+        timestamps_s=stamp_ns[keep] * 1e-9,
+        T_world_cam=T_world_cam[keep],
+        read_depth=reader_fn.read,
+        source_indices=keep,
         T_world_base=None if T_world_base is None else T_world_base[keep],
-        T_base_cam=T_base_cam, dropped=dropped, notes=notes, stream_depth=reader_fn.stream,
+        T_base_cam=T_base_cam,
+        dropped=dropped,
+        notes=notes,
+        stream_depth=reader_fn.stream,
     )
     if len(keep) < n_msgs:
         notes.append(f"{n_msgs - len(keep)} of {n_msgs} depth images have no pose")
@@ -651,9 +731,11 @@ class _DepthReader:
         img = decode_depth(msg, conn.msgtype, self.topic)
         lay = self.layout
         if img.shape != (lay.height, lay.width) or str(img.dtype) != lay.dtype:
-            raise BagError(f"topic {self.topic}: message {index} is {img.shape[1]}x"
-                           f"{img.shape[0]} {img.dtype}, the first was {lay.width}x"
-                           f"{lay.height} {lay.dtype}")
+            raise BagError(
+                f"topic {self.topic}: message {index} is {img.shape[1]}x"
+                f"{img.shape[0]} {img.dtype}, the first was {lay.width}x"
+                f"{lay.height} {lay.dtype}"
+            )
         return img
 
     def _conns(self, reader) -> list:
@@ -665,13 +747,15 @@ class _DepthReader:
         k = index - int(np.searchsorted(self.log_ns, t, side="left"))
         with open_reader(self.paths) as reader:
             for j, (conn, _, raw) in enumerate(
-                    reader.messages(connections=self._conns(reader), start=t, stop=t + 1)):
+                reader.messages(connections=self._conns(reader), start=t, stop=t + 1)
+            ):
                 if j == k:
                     return self._decode(reader, conn, raw, index)
         raise BagError(f"topic {self.topic}: message {index} is no longer in the bag")
 
-    def stream(self, indices: np.ndarray, prefetch: int = 4, workers: int = 2
-               ) -> Iterator[np.ndarray]:
+    def stream(
+        self, indices: np.ndarray, prefetch: int = 4, workers: int = 2
+    ) -> Iterator[np.ndarray]:
         """Images at increasing positions ``indices``, read in one pass and decoded ahead in
         threads (PNG decoding releases the GIL)."""
         indices = np.asarray(indices, dtype=np.int64)
@@ -697,8 +781,7 @@ class _DepthReader:
             while pending:
                 yield pending.popleft().result()
         if want < len(indices):
-            raise BagError(f"topic {self.topic}: the bag ended before message "
-                           f"{int(indices[want])}")
+            raise BagError(f"topic {self.topic}: the bag ended before message {int(indices[want])}")
 
 
 def inspect_bag(paths: list[Path] | Path, cfg: SourceConfig | None = None) -> dict:
@@ -717,26 +800,36 @@ def inspect_bag(paths: list[Path] | Path, cfg: SourceConfig | None = None) -> di
             "start_s": start * 1e-9 if topics and start < 2**63 - 1 else None,
             "duration_s": (end - start) * 1e-9 if topics and end > start else 0.0,
             "topics": [
-                {"topic": t.name, "type": t.msgtype, "count": t.count,
-                 "rate_hz": None if (hz := t.rate_hz()) is None else round(hz, 3),
-                 "first_s": None if t.first_ns is None else t.first_ns * 1e-9,
-                 "last_s": None if t.last_ns is None else t.last_ns * 1e-9}
+                {
+                    "topic": t.name,
+                    "type": t.msgtype,
+                    "count": t.count,
+                    "rate_hz": None if (hz := t.rate_hz()) is None else round(hz, 3),
+                    "first_s": None if t.first_ns is None else t.first_ns * 1e-9,
+                    "last_s": None if t.last_ns is None else t.last_ns * 1e-9,
+                }
                 for t in sorted(topics.values(), key=lambda t: t.name)
             ],
             "tf_tree": g.tree.describe_lines(),
         }
     try:
         seq = open_bag(paths, cfg)
-        report["selection"] = {"frames_with_pose": len(seq), "dropped": seq.dropped,
-                               "camera": seq.camera.describe(), "notes": seq.notes}
+        report["selection"] = {
+            "frames_with_pose": len(seq),
+            "dropped": seq.dropped,
+            "camera": seq.camera.describe(),
+            "notes": seq.notes,
+        }
     except IpmapError as exc:
         report["selection"] = {"error": str(exc)}
     return report
 
 
 def format_inspect(report: dict) -> list[str]:
-    lines = [f"bag: {report['bag']} ({report['format']}, {report['messages']} messages, "
-             f"{report['duration_s']:.2f} s)"]
+    lines = [
+        f"bag: {report['bag']} ({report['format']}, {report['messages']} messages, "
+        f"{report['duration_s']:.2f} s)"
+    ]
     if report["topics"]:
         w = max(len(t["topic"]) for t in report["topics"])
         wt = max(len(t["type"]) for t in report["topics"])
@@ -744,10 +837,14 @@ def format_inspect(report: dict) -> list[str]:
         lines.append("topics: (span in seconds after the bag start)")
         for t in report["topics"]:
             rate = f"{t['rate_hz']:.2f} Hz" if t["rate_hz"] else "-"
-            span = (f"{t['first_s'] - t_start:8.3f} - {t['last_s'] - t_start:8.3f} s"
-                    if t["first_s"] is not None else "")
-            lines.append(f"  {t['topic']:<{w}}  {t['type']:<{wt}}  {t['count']:>7}  "
-                         f"{rate:>11}  {span}")
+            span = (
+                f"{t['first_s'] - t_start:8.3f} - {t['last_s'] - t_start:8.3f} s"
+                if t["first_s"] is not None
+                else ""
+            )
+            lines.append(
+                f"  {t['topic']:<{w}}  {t['type']:<{wt}}  {t['count']:>7}  {rate:>11}  {span}"
+            )
     else:
         lines.append("topics: none")
     lines.append("tf tree:" if report["tf_tree"] else "tf tree: none")
@@ -756,8 +853,10 @@ def format_inspect(report: dict) -> list[str]:
     if "error" in sel:
         lines.append(f"as a depth source: not usable: {sel['error']}")
     else:
-        lines.append(f"as a depth source: {sel['frames_with_pose']} frames with poses, "
-                     f"camera {sel['camera']}")
+        lines.append(
+            f"as a depth source: {sel['frames_with_pose']} frames with poses, "
+            f"camera {sel['camera']}"
+        )
         lines += [f"  {n}" for n in sel["notes"]]
         for reason, n in sel["dropped"].items():
             lines.append(f"  dropped {n}: {reason}")
@@ -770,8 +869,18 @@ class RosbagSource:
 
     name = KIND
     description = "ROS bags"
-    own_fields = frozenset({"depth_topic", "camera_info_topic", "pose_topic", "world_frame",
-                            "camera_frame", "base_frame", "extrinsic", "time_source"})
+    own_fields = frozenset(
+        {
+            "depth_topic",
+            "camera_info_topic",
+            "pose_topic",
+            "world_frame",
+            "camera_frame",
+            "base_frame",
+            "extrinsic",
+            "time_source",
+        }
+    )
 
     def looks_like(self, path: Path) -> bool:
         return is_bag(path)
@@ -782,5 +891,14 @@ class RosbagSource:
 
 SOURCE = SOURCE_KINDS.register(RosbagSource())
 
-__all__ = ["KIND", "SOURCE", "RosbagSource", "format_inspect", "inspect_bag", "is_bag",
-           "open_bag", "parse_extrinsic", "peek_header"]
+__all__ = [
+    "KIND",
+    "SOURCE",
+    "RosbagSource",
+    "format_inspect",
+    "inspect_bag",
+    "is_bag",
+    "open_bag",
+    "parse_extrinsic",
+    "peek_header",
+]

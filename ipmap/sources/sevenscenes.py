@@ -9,14 +9,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmap.camera import Camera
 from ipmap.config import SourceConfig
-from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import FormatError, InputError
+from ipmap.formats.depth_image import DepthFileReader, read_depth_image
+from ipmap.formats.iplanner_text import intrinsics_from_numbers, read_number_lines
 from ipmap.frames import Sequence
-from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines
+from ipmap.geometry.camera import Camera
+from ipmap.geometry.transforms import orthonormalize, rotation_error
 from ipmap.registry import SOURCE_KINDS, one_folder
-from ipmap.transforms import orthonormalize, rotation_error
 
 KIND = "7scenes"
 INTRINSICS = "camera-intrinsics.txt"
@@ -60,8 +60,14 @@ def open_folder(path: Path) -> Sequence:
     seqs = _seq_folders(path)
     if not seqs:
         raise InputError(f"{path}: no frame-NNNNNN.depth.png files")
-    intr = next((d / INTRINSICS for d in (path, seqs[0], seqs[0].parent, path.parent)
-                 if (d / INTRINSICS).is_file()), None)
+    intr = next(
+        (
+            d / INTRINSICS
+            for d in (path, seqs[0], seqs[0].parent, path.parent)
+            if (d / INTRINSICS).is_file()
+        ),
+        None,
+    )
     if intr is None:
         raise InputError(f"{path}: {INTRINSICS} not found in the folder or its parent")
     fx, fy, cx, cy = intrinsics_from_numbers(read_number_lines(intr, (3,)).reshape(-1))
@@ -88,11 +94,17 @@ def open_folder(path: Path) -> Sequence:
 
     notes = [f"intrinsics: {intr}", f"timestamps: frame number / {NOMINAL_RATE_HZ:g} Hz"]
     if len(seqs) > 1:
-        notes.append(f"{len(seqs)} sequences read as one recording: "
-                     + ", ".join(s.name for s in seqs))
+        notes.append(
+            f"{len(seqs)} sequences read as one recording: " + ", ".join(s.name for s in seqs)
+        )
     return Sequence(
-        kind=KIND, path=str(path), camera=camera, timestamps_s=np.array(stamps),
-        T_world_cam=np.stack(poses), read_depth=read, source_indices=np.arange(len(files)),
+        kind=KIND,
+        path=str(path),
+        camera=camera,
+        timestamps_s=np.array(stamps),
+        T_world_cam=np.stack(poses),
+        read_depth=read,
+        source_indices=np.arange(len(files)),
         notes=notes,
     )
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ipmap.errors import BagError
-from ipmap.transforms import interpolate_poses, invert, pose_matrix, quat_is_unit
+from ipmap.geometry.transforms import interpolate_poses, invert, pose_matrix, quat_is_unit
 
 
 def clean_frame(name: str) -> str:
@@ -72,8 +72,9 @@ class TransformTree:
     def _reject(self, reason: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
 
-    def add(self, parent: str, child: str, stamp_s: float, xyz, quat_xyzw, *, static: bool,
-            source: str) -> None:
+    def add(
+        self, parent: str, child: str, stamp_s: float, xyz, quat_xyzw, *, static: bool, source: str
+    ) -> None:
         parent, child = clean_frame(parent), clean_frame(child)
         if not parent or not child or parent == child:
             self._reject(f"{source}: transform with empty or equal frame ids")
@@ -132,18 +133,21 @@ class TransformTree:
         up_s, up_t = self.chain_up(source), self.chain_up(target)
         common = next((f for f in up_s if f in set(up_t)), None)
         if common is None:
-            raise BagError(f"TF: {source!r} and {target!r} are not connected (their roots are "
-                           f"{up_s[-1]!r} and {up_t[-1]!r})")
-        edges_s = [self.edges[f] for f in up_s[:up_s.index(common)]]
-        edges_t = [self.edges[f] for f in up_t[:up_t.index(common)]]
+            raise BagError(
+                f"TF: {source!r} and {target!r} are not connected (their roots are "
+                f"{up_s[-1]!r} and {up_t[-1]!r})"
+            )
+        edges_s = [self.edges[f] for f in up_s[: up_s.index(common)]]
+        edges_t = [self.edges[f] for f in up_t[: up_t.index(common)]]
         return edges_s, edges_t
 
     def is_static(self, target: str, source: str) -> bool:
         edges_s, edges_t = self.path(target, source)
         return all(e.static for e in edges_s + edges_t)
 
-    def lookup(self, target: str, source: str, stamps_s: np.ndarray, tolerance_s: float
-               ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    def lookup(
+        self, target: str, source: str, stamps_s: np.ndarray, tolerance_s: float
+    ) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
         """``T_target_source`` at each stamp: (poses (N, 4, 4), valid (N,), drops by reason).
 
         A stamp is valid only when every dynamic edge of the chain has a sample within
@@ -161,8 +165,9 @@ class TransformTree:
                 T_e, ok = edge.evaluate(stamps_s, tolerance_s)
                 newly = valid & ~ok
                 if newly.any():
-                    reason = (f"no {edge.name} transform ({edge.source}) within "
-                              f"{tolerance_s * 1e3:g} ms")
+                    reason = (
+                        f"no {edge.name} transform ({edge.source}) within {tolerance_s * 1e3:g} ms"
+                    )
                     dropped[reason] = dropped.get(reason, 0) + int(newly.sum())
                 valid &= ok
                 T_e[~ok] = np.eye(4)

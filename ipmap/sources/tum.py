@@ -7,14 +7,14 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmap.camera import Camera
 from ipmap.config import SourceConfig
-from ipmap.depth_io import DepthFileReader, read_depth_image
 from ipmap.errors import PASS_INTRINSICS, ConfigError, FormatError, InputError, setting
+from ipmap.formats.depth_image import DepthFileReader, read_depth_image
+from ipmap.formats.iplanner_text import intrinsics_from_numbers, read_number_lines, read_text
 from ipmap.frames import Sequence
-from ipmap.iplanner_io import intrinsics_from_numbers, read_number_lines, read_text
+from ipmap.geometry.camera import Camera
+from ipmap.geometry.transforms import interpolate_poses, pose_matrix, quat_is_unit
 from ipmap.registry import SOURCE_KINDS, one_folder
-from ipmap.transforms import interpolate_poses, pose_matrix, quat_is_unit
 
 KIND = "tum"
 #: Published calibrations of the TUM RGB-D Kinects (depth = registered to the colour camera).
@@ -101,16 +101,19 @@ def resolve_intrinsics(path: Path, intrinsics: tuple[float, ...] | None) -> tupl
     camera = freiburg_camera(path)
     if camera is not None:
         k = FREIBURG_INTRINSICS[camera]
-        return k, (f"TUM's published {camera} calibration (fx {k[0]}, fy {k[1]}, cx {k[2]}, "
-                   f"cy {k[3]}; the folder name says {camera}; --intrinsics overrides it)")
+        return k, (
+            f"TUM's published {camera} calibration (fx {k[0]}, fy {k[1]}, cx {k[2]}, "
+            f"cy {k[3]}; the folder name says {camera}; --intrinsics overrides it)"
+        )
     raise ConfigError(
         f"{path}: no intrinsics: pass {PASS_INTRINSICS} or add intrinsics.txt "
         f"(ROS default for a Kinect would be {','.join(map(str, ROS_DEFAULT_INTRINSICS))})"
     )
 
 
-def open_folder(path: Path, *, intrinsics: tuple[float, ...] | None = None,
-                sync_tolerance_s: float = 0.02) -> Sequence:
+def open_folder(
+    path: Path, *, intrinsics: tuple[float, ...] | None = None, sync_tolerance_s: float = 0.02
+) -> Sequence:
     """Open a TUM RGB-D sequence; each depth frame's pose is interpolated from the ground
     truth (slerp), and frames with no ground-truth sample within the tolerance are dropped."""
     path = Path(path)
@@ -137,8 +140,14 @@ def open_folder(path: Path, *, intrinsics: tuple[float, ...] | None = None,
     if len(keep) < len(stamps):
         dropped[f"no ground truth within {sync_tolerance_s * 1e3:g} ms"] = len(stamps) - len(keep)
     return Sequence(
-        kind=KIND, path=str(path), camera=camera, timestamps_s=stamps[keep], T_world_cam=T[keep],
-        read_depth=read, source_indices=keep, dropped=dropped,
+        kind=KIND,
+        path=str(path),
+        camera=camera,
+        timestamps_s=stamps[keep],
+        T_world_cam=T[keep],
+        read_depth=read,
+        source_indices=keep,
+        dropped=dropped,
         notes=[f"intrinsics: {origin}", "depth scale 5000 units/m"],
     )
 
@@ -154,8 +163,11 @@ class TumSource:
         return looks_like(path)
 
     def open(self, paths: list[Path], cfg: SourceConfig) -> Sequence:
-        return open_folder(one_folder(paths, self.name), intrinsics=cfg.intrinsics,
-                           sync_tolerance_s=cfg.sync_tolerance_s)
+        return open_folder(
+            one_folder(paths, self.name),
+            intrinsics=cfg.intrinsics,
+            sync_tolerance_s=cfg.sync_tolerance_s,
+        )
 
 
 SOURCE = SOURCE_KINDS.register(TumSource())

@@ -11,8 +11,10 @@ def require_torch():
     try:
         import torch
     except ImportError:
-        raise ConfigError("training needs torch: pip install 'ipmap[train]' (on CPU-only "
-                          "machines install torch==2.13.0 first, the CPU build)") from None
+        raise ConfigError(
+            "training needs torch: pip install 'ipmap[train]' (on CPU-only "
+            "machines install torch==2.13.0 first, the CPU build)"
+        ) from None
     return torch
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ipmap.camera import Camera, transform_points
+from ipmap.geometry.camera import Camera, transform_points
 
 
 @dataclass(frozen=True)
@@ -55,8 +55,9 @@ class BevGrid:
         return np.meshgrid(x, y, indexing="ij")
 
 
-def bev_image(grid: BevGrid, depth_m: np.ndarray, camera: Camera, T_base_cam: np.ndarray,
-              goal: np.ndarray) -> np.ndarray:
+def bev_image(
+    grid: BevGrid, depth_m: np.ndarray, camera: Camera, T_base_cam: np.ndarray, goal: np.ndarray
+) -> np.ndarray:
     """(channels, H, W) float32: log(1 + points) per cell and height band, then the goal
     line. ``depth_m`` is (h, w) metres (0 = no return) for ``camera`` at that size;
     ``T_base_cam`` the camera pose in the planning frame; ``goal`` (3,) in that frame."""
@@ -84,7 +85,7 @@ def goal_line(grid: BevGrid, goal: np.ndarray) -> np.ndarray:
     length2 = float(g @ g)
     t = np.clip((x * g[0] + y * g[1]) / length2, 0.0, 1.0) if length2 > 0 else 0.0
     d2 = (x - t * g[0]) ** 2 + (y - t * g[1]) ** 2
-    return np.exp(-d2 / grid.goal_line_sigma_m ** 2).astype(np.float32)
+    return np.exp(-d2 / grid.goal_line_sigma_m**2).astype(np.float32)
 
 
 __all__ = ["BevGrid", "bev_image", "goal_line"]

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ipmap.costmap import CostMap
+from ipmap.maps.costmap import CostMap
 
 
 class CostField:
@@ -19,8 +19,14 @@ class CostField:
     through the middle of a box gets no gradient at all and one near its wall is pulled
     inwards; rising with the depth, the cost pushes every point out the shortest way."""
 
-    def __init__(self, cm: CostMap, device, mode: str = "bilinear", descent_slope: float = 0.0,
-                 collision_cost: float = 1.0):
+    def __init__(
+        self,
+        cm: CostMap,
+        device,
+        mode: str = "bilinear",
+        descent_slope: float = 0.0,
+        collision_cost: float = 1.0,
+    ):
         cost = np.asarray(cm.layer("cost"), dtype=np.float32)
         if descent_slope > 0:
             cost = descent_cost(cost, cm.grid.resolution_m, descent_slope, collision_cost)
@@ -39,13 +45,13 @@ class CostField:
         gx = 2.0 * c[:, 1] / max(self.ny - 1, 1) - 1.0
         gy = 2.0 * c[:, 0] / max(self.nx - 1, 1) - 1.0
         grid = torch.stack((gx, gy), dim=-1).view(1, 1, -1, 2)
-        v = F.grid_sample(self.tensor, grid, mode=self.mode, padding_mode="border",
-                          align_corners=True)
+        v = F.grid_sample(
+            self.tensor, grid, mode=self.mode, padding_mode="border", align_corners=True
+        )
         return v.view(shape)
 
 
-def descent_cost(cost: np.ndarray, res_m: float, slope: float, collision_cost: float
-                 ) -> np.ndarray:
+def descent_cost(cost: np.ndarray, res_m: float, slope: float, collision_cost: float) -> np.ndarray:
     """``cost`` with the cells at or above ``collision_cost`` replaced by ``collision_cost``
     plus ``slope`` times their distance to the nearest cell below it (half a cell counts for
     the boundary cells, so that the cost rises on entering the region)."""

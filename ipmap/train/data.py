@@ -7,8 +7,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ipmap.camera import Camera
 from ipmap.dataset import DatasetReader
+from ipmap.geometry.camera import Camera
 from ipmap.train.bev import BevGrid, bev_image
 
 
@@ -18,9 +18,15 @@ class PlannerDataset(Dataset):
     bird's-eye view bev (C, H', W') with ``bev``. Depth is resized to ``image_size``
     (nearest) first."""
 
-    def __init__(self, root, split: str | None = "train", image_size: tuple[int, int] | None
-                 = None, max_depth_m: float = 10.0, goal_channel: bool = False,
-                 bev: BevGrid | None = None):
+    def __init__(
+        self,
+        root,
+        split: str | None = "train",
+        image_size: tuple[int, int] | None = None,
+        max_depth_m: float = 10.0,
+        goal_channel: bool = False,
+        bev: BevGrid | None = None,
+    ):
         self.reader = DatasetReader(root, split=split, max_depth_m=max_depth_m)
         self.image_size = image_size
         self.goal_channel = goal_channel
@@ -43,8 +49,9 @@ class PlannerDataset(Dataset):
             self._rays[env_id] = rays / np.linalg.norm(rays, axis=-1, keepdims=True)
         return self._rays[env_id]
 
-    def goal_angle(self, env_id: int, shape: tuple[int, int], goal: np.ndarray,
-                   T_base_cam: np.ndarray) -> np.ndarray:
+    def goal_angle(
+        self, env_id: int, shape: tuple[int, int], goal: np.ndarray, T_base_cam: np.ndarray
+    ) -> np.ndarray:
         """(H, W) horizontal angle from the goal's direction to each pixel's ray, radians
         in (-pi, pi], both in the planning frame (x forward, y left)."""
         rays = self._camera_rays(env_id, shape) @ T_base_cam[:3, :3].T
@@ -64,11 +71,13 @@ class PlannerDataset(Dataset):
         if self.goal_channel or self.bev is not None:
             T_base_cam = np.linalg.inv(s.T_world_base) @ s.T_world_cam
         if self.goal_channel:
-            out["goal_angle"] = torch.from_numpy(self.goal_angle(
-                s.env_id, depth.shape, s.goal, T_base_cam))[None]
+            out["goal_angle"] = torch.from_numpy(
+                self.goal_angle(s.env_id, depth.shape, s.goal, T_base_cam)
+            )[None]
         if self.bev is not None:
-            out["bev"] = torch.from_numpy(bev_image(
-                self.bev, depth, self.camera(s.env_id, depth.shape), T_base_cam, s.goal))
+            out["bev"] = torch.from_numpy(
+                bev_image(self.bev, depth, self.camera(s.env_id, depth.shape), T_base_cam, s.goal)
+            )
         return out | {
             "depth": torch.from_numpy(np.ascontiguousarray(depth))[None],
             "goal": torch.from_numpy(s.goal.astype(np.float32)),

@@ -44,9 +44,15 @@ def motion_cost(path: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     return (seg - desired).abs().sum(dim=1)
 
 
-def path_cost(path: torch.Tensor, fear: torch.Tensor, goal: torch.Tensor,
-              T_world_base: torch.Tensor, env_id: torch.Tensor, fields: list[CostField],
-              cfg) -> PathCost:
+def path_cost(
+    path: torch.Tensor,
+    fear: torch.Tensor,
+    goal: torch.Tensor,
+    T_world_base: torch.Tensor,
+    env_id: torch.Tensor,
+    fields: list[CostField],
+    cfg,
+) -> PathCost:
     """The loss of paths (B, T, 3) in the start planning frames, per sample. As in iPlanner's
     code the obstacle and motion terms are sums over the path's points, so a path that
     crosses an obstacle is pushed out however finely it is sampled."""
@@ -55,13 +61,19 @@ def path_cost(path: torch.Tensor, fear: torch.Tensor, goal: torch.Tensor,
     obstacle = c.sum(dim=1)
     goal_term = torch.log1p(torch.linalg.norm(path[:, -1] - goal, dim=-1))
     motion = motion_cost(path, goal)
-    arclen = torch.cat([torch.zeros_like(c[:, :1]), torch.cumsum(
-        torch.linalg.norm(path[:, 1:] - path[:, :-1], dim=-1), dim=1)], dim=1)
+    arclen = torch.cat(
+        [
+            torch.zeros_like(c[:, :1]),
+            torch.cumsum(torch.linalg.norm(path[:, 1:] - path[:, :-1], dim=-1), dim=1),
+        ],
+        dim=1,
+    )
     hit = c > cfg.collision_cost
     label = (hit & (arclen <= cfg.fear_horizon_m)).any(dim=1).float().detach()
     fear_loss = F.binary_cross_entropy(fear.clamp(1e-6, 1 - 1e-6), label, reduction="none")
-    total = (cfg.alpha * obstacle + cfg.delta * goal_term + cfg.gamma * motion
-             + cfg.epsilon * fear_loss)
+    total = (
+        cfg.alpha * obstacle + cfg.delta * goal_term + cfg.gamma * motion + cfg.epsilon * fear_loss
+    )
     return PathCost(total, obstacle, goal_term, motion, fear_loss, hit.any(dim=1), label, c)
 
 

@@ -16,8 +16,9 @@ class BasicBlock(nn.Module):
         self.bn2 = nn.BatchNorm2d(cout)
         self.down = None
         if stride != 1 or cin != cout:
-            self.down = nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False),
-                                      nn.BatchNorm2d(cout))
+            self.down = nn.Sequential(
+                nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout)
+            )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = torch.relu(self.bn1(self.conv1(x)))
@@ -31,12 +32,15 @@ class DepthEncoder(nn.Module):
     def __init__(self, width: int = 64, in_channels: int = 1):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, w, 7, 2, 3, bias=False),
-                                  nn.BatchNorm2d(w),
-                                  nn.ReLU(inplace=True), nn.MaxPool2d(3, 2, 1))
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, w, 7, 2, 3, bias=False),
+            nn.BatchNorm2d(w),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2, 1),
+        )
         stages, cin = [], w
         for k, stride in enumerate((1, 2, 2, 2)):
-            cout = w * 2 ** k
+            cout = w * 2**k
             stages += [BasicBlock(cin, cout, stride), BasicBlock(cout, cout, 1)]
             cin = cout
         self.stages = nn.Sequential(*stages)
@@ -53,11 +57,16 @@ class BevEncoder(nn.Module):
     def __init__(self, width: int = 32, in_channels: int = 15):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(nn.Conv2d(in_channels, w, 3, 1, 1, bias=False),
-                                  nn.BatchNorm2d(w), nn.ReLU(inplace=True))
-        self.stages = nn.Sequential(BasicBlock(w, w, 1), BasicBlock(w, 2 * w, 2),
-                                    BasicBlock(2 * w, 2 * w, 1), BasicBlock(2 * w, 4 * w, 2),
-                                    BasicBlock(4 * w, 4 * w, 1))
+        self.stem = nn.Sequential(
+            nn.Conv2d(in_channels, w, 3, 1, 1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)
+        )
+        self.stages = nn.Sequential(
+            BasicBlock(w, w, 1),
+            BasicBlock(w, 2 * w, 2),
+            BasicBlock(2 * w, 2 * w, 1),
+            BasicBlock(2 * w, 4 * w, 2),
+            BasicBlock(4 * w, 4 * w, 1),
+        )
         self.out_channels = 4 * w
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -69,9 +78,16 @@ class PlannerNet(nn.Module):
     (B, n, 3), fear (B,)). With ``bev_shape`` (channels, H, W) the network reads the
     bird's-eye grid instead of the depth image."""
 
-    def __init__(self, n_keypoints: int = 5, width: int = 64, max_depth_m: float = 10.0,
-                 straight_prior: bool = True, image_size: tuple[int, int] = (360, 640),
-                 goal_channel: bool = False, bev_shape: tuple[int, int, int] | None = None):
+    def __init__(
+        self,
+        n_keypoints: int = 5,
+        width: int = 64,
+        max_depth_m: float = 10.0,
+        straight_prior: bool = True,
+        image_size: tuple[int, int] = (360, 640),
+        goal_channel: bool = False,
+        bev_shape: tuple[int, int, int] | None = None,
+    ):
         super().__init__()
         self.n = n_keypoints
         self.max_depth_m = max_depth_m
@@ -92,9 +108,13 @@ class PlannerNet(nn.Module):
         with torch.no_grad():
             fh, fw = self.encoder(probe).shape[2:]
         k = 64
-        self.fuse = nn.Sequential(nn.Conv2d(c + g, c // 2, 3, 1, 1), nn.ReLU(inplace=True),
-                                  nn.Conv2d(c // 2, k, 3, 1, 1), nn.ReLU(inplace=True),
-                                  nn.Flatten())
+        self.fuse = nn.Sequential(
+            nn.Conv2d(c + g, c // 2, 3, 1, 1),
+            nn.ReLU(inplace=True),
+            nn.Conv2d(c // 2, k, 3, 1, 1),
+            nn.ReLU(inplace=True),
+            nn.Flatten(),
+        )
         self.mlp = nn.Sequential(nn.Linear(k * fh * fw, 256), nn.ReLU(inplace=True))
         self.keypoint_head = nn.Linear(256, 3 * n_keypoints)
         self.fear_head = nn.Linear(256, 1)
@@ -102,8 +122,13 @@ class PlannerNet(nn.Module):
             nn.init.zeros_(self.keypoint_head.weight)
             nn.init.zeros_(self.keypoint_head.bias)
 
-    def forward(self, depth: torch.Tensor, goal: torch.Tensor,
-                goal_angle: torch.Tensor | None = None, bev: torch.Tensor | None = None):
+    def forward(
+        self,
+        depth: torch.Tensor,
+        goal: torch.Tensor,
+        goal_angle: torch.Tensor | None = None,
+        bev: torch.Tensor | None = None,
+    ):
         """``goal_angle`` (B, 1, H, W), radians: required with ``goal_channel``; ``bev``
         (B, C, H', W'): required with ``bev_shape``."""
         if self.bev:

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import torch
 
-from ipmap.render import (
+from ipmap.inspect.render import (
     LEGEND_PX,
     PATH_BGR,
     TITLE_PX,
@@ -34,13 +34,22 @@ DEPTH_STYLE = LayerStyle("depth", "m", cv2.COLORMAP_VIRIDIS, reverse=True, range
 NO_DEPTH_BGR = (40, 40, 40)
 
 
-def _depth_panel(depth_m: np.ndarray, path_world: np.ndarray, T_world_cam: np.ndarray,
-                 camera, max_depth_m: float, height: int) -> np.ndarray:
+def _depth_panel(
+    depth_m: np.ndarray,
+    path_world: np.ndarray,
+    T_world_cam: np.ndarray,
+    camera,
+    max_depth_m: float,
+    height: int,
+) -> np.ndarray:
     """The depth image (near yellow, far purple) with the path projected, under a title, with
     a colour bar in metres beside it."""
     valid = depth_m > 0
-    sc = Scale(DEPTH_STYLE, LinearNorm(0.0, max_depth_m),
-               swatches=[("no depth", NO_DEPTH_BGR)] if (~valid).any() else [])
+    sc = Scale(
+        DEPTH_STYLE,
+        LinearNorm(0.0, max_depth_m),
+        swatches=[("no depth", NO_DEPTH_BGR)] if (~valid).any() else [],
+    )
     if valid.any():
         sc.data_min, sc.data_max = float(depth_m[valid].min()), float(depth_m[valid].max())
     img = sc.bgr(depth_m)
@@ -56,14 +65,15 @@ def _depth_panel(depth_m: np.ndarray, path_world: np.ndarray, T_world_cam: np.nd
         cv2.polylines(img, [pts], False, PATH_BGR, 1, cv2.LINE_AA)
     img = _fit(img, MAP_PX)
     out = np.full((height, img.shape[1] + LEGEND_PX, 3), 255, np.uint8)
-    out[TITLE_PX:TITLE_PX + img.shape[0], :img.shape[1]] = img
-    out[TITLE_PX:, img.shape[1]:] = legend(height - TITLE_PX, sc, "depth", north=False)
+    out[TITLE_PX : TITLE_PX + img.shape[0], : img.shape[1]] = img
+    out[TITLE_PX:, img.shape[1] :] = legend(height - TITLE_PX, sc, "depth", north=False)
     titled_line(out, "depth image, predicted path (blue, as on the map)")
     return out
 
 
-def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, height: int,
-               scale: int = 6) -> np.ndarray:
+def _bev_panel(
+    bev: np.ndarray, grid, path_base: np.ndarray, height: int, scale: int = 6
+) -> np.ndarray:
     """The bird's-eye input as the network sees it (points per cell, all height bands, in
     grey; the goal line in blue) with the predicted path (red); forward is up, left is left."""
     h, w = grid.shape
@@ -78,14 +88,15 @@ def _bev_panel(bev: np.ndarray, grid, path_base: np.ndarray, height: int,
     cv2.polylines(img, [pts], False, (0, 0, 255), 2, cv2.LINE_AA)
     img = _fit(img, MAP_PX)
     out = np.full((height, img.shape[1] + 10, 3), 255, np.uint8)
-    out[TITLE_PX:TITLE_PX + img.shape[0], :img.shape[1]] = img
+    out[TITLE_PX : TITLE_PX + img.shape[0], : img.shape[1]] = img
     titled_line(out, f"bird's-eye input, {grid.cell_m:g} m cells, forward up, path red")
     return out
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
-    return cv2.resize(img, (max(1, round(img.shape[1] * h / img.shape[0])), h),
-                      interpolation=cv2.INTER_AREA)
+    return cv2.resize(
+        img, (max(1, round(img.shape[1] * h / img.shape[0])), h), interpolation=cv2.INTER_AREA
+    )
 
 
 @torch.no_grad()
@@ -95,19 +106,35 @@ def _predict(planner, ds, index: int) -> dict:
     item = ds[index]
     batch = {k: v[None] for k, v in item.items()}
     path, fear, c = planner.run(batch)
-    return _sample(ds, index, item, path[0].cpu().numpy(), float(fear[0]),
-                   float(c.point_cost.max()), bool(c.collides[0]))
+    return _sample(
+        ds,
+        index,
+        item,
+        path[0].cpu().numpy(),
+        float(fear[0]),
+        float(c.point_cost.max()),
+        bool(c.collides[0]),
+    )
 
 
-def _sample(ds, index: int, item: dict, path_base: np.ndarray, fear: float, max_cost: float,
-            collides: bool) -> dict:
+def _sample(
+    ds, index: int, item: dict, path_base: np.ndarray, fear: float, max_cost: float, collides: bool
+) -> dict:
     """What a row shows of sample ``index`` and a path (N, 3) in its planning frame."""
     T_wb = item["T_world_base"].numpy().astype(np.float64)
     p = np.asarray(path_base, np.float64)
     env_id, _, frame = ds.reader.locate(index)
-    return {"item": item, "path_base": p, "world": p @ T_wb[:3, :3].T + T_wb[:3, 3],
-            "goal": T_wb[:3, :3] @ item["goal"].numpy() + T_wb[:3, 3], "env_id": env_id,
-            "frame": frame, "fear": fear, "max_cost": max_cost, "collides": collides}
+    return {
+        "item": item,
+        "path_base": p,
+        "world": p @ T_wb[:3, :3].T + T_wb[:3, 3],
+        "goal": T_wb[:3, :3] @ item["goal"].numpy() + T_wb[:3, 3],
+        "env_id": env_id,
+        "frame": frame,
+        "fear": fear,
+        "max_cost": max_cost,
+        "collides": collides,
+    }
 
 
 def _extent(smp: dict) -> tuple[np.ndarray, float]:
@@ -131,20 +158,40 @@ def _row(planner, ds, smp: dict, half_m: float, limits: tuple[float, float]) -> 
     sub = crop_window(cm, centre, half_m)
     world, goal_w = smp["world"], smp["goal"]
     threshold = getattr(planner.cfg, "collision_cost", None)
-    m = render_layer(sub, "cost", world, np.array([[world[0], goal_w]]), max_px=MAP_PX,
-                     min_px=MAP_PX, title=f"cost map, {2 * half_m:.0f} m square",
-                     limits=limits, threshold=threshold, path_ends=False)
+    m = render_layer(
+        sub,
+        "cost",
+        world,
+        np.array([[world[0], goal_w]]),
+        max_px=MAP_PX,
+        min_px=MAP_PX,
+        title=f"cost map, {2 * half_m:.0f} m square",
+        limits=limits,
+        threshold=threshold,
+        path_ends=False,
+    )
     item = smp["item"]
     h, w = ds.image_size or item["depth"].shape[1:]
     camera = ds.camera(smp["env_id"], (h, w))
-    panels = [m, _depth_panel(item["depth"][0].numpy(), world, env.T_world_cam[smp["frame"]],
-                              camera, planner.cfg.max_depth_m, m.shape[0])]
+    panels = [
+        m,
+        _depth_panel(
+            item["depth"][0].numpy(),
+            world,
+            env.T_world_cam[smp["frame"]],
+            camera,
+            planner.cfg.max_depth_m,
+            m.shape[0],
+        ),
+    ]
     if "bev" in item:
         panels.append(_bev_panel(item["bev"].numpy(), ds.bev, smp["path_base"], m.shape[0]))
     height = max(p.shape[0] for p in panels)
     thr = "" if threshold is None else f" (collision > {threshold:g})"
-    text = (f"{env.name} frame {smp['frame']}: fear {smp['fear']:.2f}, max cost on the path "
-            f"{smp['max_cost']:.2f}{thr}{' COLLIDES' if smp['collides'] else ''}")
+    text = (
+        f"{env.name} frame {smp['frame']}: fear {smp['fear']:.2f}, max cost on the path "
+        f"{smp['max_cost']:.2f}{thr}{' COLLIDES' if smp['collides'] else ''}"
+    )
     return titled(np.hstack([pad_to(p, height, p.shape[1]) for p in panels]), text)
 
 

@@ -22,8 +22,12 @@ def spline_basis(n_keypoints: int, points_per_segment: int) -> np.ndarray:
     t = np.linspace(0.0, n, n * m + 1)
     seg = np.minimum(np.floor(t).astype(int), n - 1)
     u = (t - seg)[:, None]
-    B = ((1 - u) * P[seg] + u * P[seg + 1]
-         + ((1 - u) ** 3 - (1 - u)) * M[seg] / 6.0 + (u ** 3 - u) * M[seg + 1] / 6.0)
+    B = (
+        (1 - u) * P[seg]
+        + u * P[seg + 1]
+        + ((1 - u) ** 3 - (1 - u)) * M[seg] / 6.0
+        + (u**3 - u) * M[seg + 1] / 6.0
+    )
     return B
 
 
@@ -39,8 +43,9 @@ class Spline:
 
         key = (keypoints.dtype, keypoints.device)
         if key not in self._cache:
-            self._cache[key] = torch.as_tensor(self.basis[:, 1:], dtype=keypoints.dtype,
-                                               device=keypoints.device)
+            self._cache[key] = torch.as_tensor(
+                self.basis[:, 1:], dtype=keypoints.dtype, device=keypoints.device
+            )
         # The origin's column multiplies zeros: only the key points' columns matter.
         return torch.einsum("tk,bkd->btd", self._cache[key], keypoints)
 

@@ -1,0 +1,434 @@
+"""Streaming fusion of depth frames into a voxel map.
+
+Every valid pixel of every frame is back-projected and added to a hash table of occupied
+voxels (point sums and counts) by one compiled pass per frame (:mod:`ipmap.fusion._kernels`):
+no per-point arrays are formed. Frames are added in frame order by one thread while worker
+threads decode the next images, so the sums, and every output bit, are the same for any
+number of workers. Memory grows with the mapped volume (occupied voxels), never with the
+number of frames or raw points.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ipmap.config import FusionConfig
+from ipmap.errors import DataError
+from ipmap.frames import Sequence
+from ipmap.geometry.bounds import column_bounds
+from ipmap.geometry.camera import Camera
+
+#: Voxel coordinates are packed into one int64 key, 21 bits per axis (+-2^20 voxels).
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+
+
+def pack_keys(vox: np.ndarray) -> np.ndarray:
+    """(N, 3) int voxel coordinates -> (N,) int64 keys; order is lexicographic in (x, y, z)."""
+    v = vox.astype(np.int64) + _OFFSET
+    return (v[:, 0] << (2 * _BITS)) | (v[:, 1] << _BITS) | v[:, 2]
+
+
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`pack_keys`."""
+    out = np.empty((len(keys), 3), dtype=np.int64)
+    out[:, 0] = (keys >> (2 * _BITS)) & _MASK
+    out[:, 1] = (keys >> _BITS) & _MASK
+    out[:, 2] = keys & _MASK
+    return out - _OFFSET
+
+
+def _kernels():
+    """The compiled kernels, imported on first use (numba is slow to import)."""
+    from ipmap.fusion import _kernels as _fusion_kernels
+
+    return _fusion_kernels
+
+
+class VoxelTable:
+    """Occupied voxels with running point sums and counts: an open-addressing hash table
+    (one record per slot: int64 key, float64 x/y/z sums and count), grown by doubling.
+
+    ``reserve`` is how many new voxels one call may add at most (a frame's pixel count):
+    the table keeps that much room, so the compiled passes never need to grow it.
+    """
+
+    #: Grow once the table would be fuller than this with a whole reserve added: linear
+    #: probing stays short and memory stays within 1.2-2.4 slots per voxel.
+    MAX_LOAD = 0.85
+
+    def __init__(self, voxel_size_m: float, reserve: int = 1 << 16) -> None:
+        self.voxel_size_m = float(voxel_size_m)
+        self.reserve = int(reserve)
+        self._k = _kernels()
+        cap = 1 << 12
+        while cap * self.MAX_LOAD < self.reserve:
+            cap *= 2
+        self._alloc(cap)
+        # (voxels used, hash shift): shared with the kernels, which update the count.
+        self.state = np.array([0, 64 - (cap.bit_length() - 1)], dtype=np.int64)
+        self.points_added = 0
+
+    def _alloc(self, cap: int) -> None:
+        self.table = np.zeros((cap, 5), dtype=np.float64)
+        self.table.view(np.int64)[:, 0] = self._k.EMPTY
+
+    def make_room(self) -> None:
+        """Grow (rehash into twice the slots) unless a full reserve still fits."""
+        cap = self.slots
+        if self.state[0] + self.reserve <= self.MAX_LOAD * cap:
+            return
+        while self.state[0] + self.reserve > self.MAX_LOAD * cap:
+            cap *= 2
+        old = self.table
+        self._alloc(cap)
+        shift = 64 - (cap.bit_length() - 1)
+        self._k.rehash(old, self.table, shift)
+        self.state[1] = shift
+
+    def add_points(self, points: np.ndarray) -> None:
+        """Add (N, 3) world points, any order."""
+        points = np.ascontiguousarray(points, dtype=np.float64)
+        keys = pack_keys(np.floor(points / self.voxel_size_m))
+        for start in range(0, len(points), self.reserve):
+            self.make_room()
+            self._k.add_points(
+                self.table,
+                self.state,
+                keys[start : start + self.reserve],
+                points[start : start + self.reserve],
+            )
+        self.points_added += len(points)
+
+    @property
+    def slots(self) -> int:
+        return len(self.table)
+
+    @property
+    def n_voxels(self) -> int:
+        return int(self.state[0])
+
+    def nbytes(self) -> int:
+        return self.table.nbytes
+
+    def centroids(
+        self, min_points: int = 1, release: bool = False
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(points (M, 3) float64, counts (M,), voxel coords (M, 3)) of voxels with at least
+        ``min_points`` points, in key order (lexicographic in voxel x, y, z). ``release``:
+        empty the table as soon as it is copied out (lower peak memory)."""
+        keys, vals = self._k.compact(self.table, self.n_voxels)
+        if release:
+            self._alloc(4096)
+            self.state[:] = (0, 64 - 12)
+        return self._k.gather_centroids(keys, vals, np.argsort(keys), float(min_points))
+
+
+class FrameIntegrator:
+    """Adds depth frames of one camera to a :class:`VoxelTable`, one compiled pass each.
+
+    Not thread-safe (it owns row buffers): one integrator per consuming thread.
+    """
+
+    def __init__(self, camera: Camera, cfg: FusionConfig) -> None:
+        self.camera = camera
+        self.cfg = cfg
+        # Depth range in raw integer units for 16-bit images (exact integer comparisons).
+        lo = max(1, int(np.ceil(round(cfg.min_depth_m / camera.depth_scale_m, 6))))
+        hi = min(65535, int(np.floor(round(cfg.max_depth_m / camera.depth_scale_m, 6))))
+        self._raw_range = (float(lo), float(hi))
+        w = camera.width
+        self._row_keys = np.empty(w, np.int64)
+
+    def new_table(self) -> VoxelTable:
+        return VoxelTable(self.cfg.voxel_size_m, reserve=self.camera.width * self.camera.height)
+
+    def _coefficients(self, T_world_cam: np.ndarray, scale: float) -> np.ndarray:
+        """(3, 4): per world axis k, (a_k, b_k, c_k, t_k) such that the pixel (u, v) with
+        value d lies at d (a_k u + b_k + c_k v) + t_k (see ``integrate_frame``)."""
+        cam = self.camera
+        T = np.asarray(T_world_cam, dtype=np.float64)
+        R, t = T[:3, :3], T[:3, 3]
+        coef = np.empty((3, 4))
+        coef[:, 0] = R[:, 0] * scale / cam.fx
+        coef[:, 1] = scale * (R[:, 2] - R[:, 0] * cam.cx / cam.fx - R[:, 1] * cam.cy / cam.fy)
+        coef[:, 2] = R[:, 1] * scale / cam.fy
+        coef[:, 3] = t
+        return coef
+
+    def integrate(self, table: VoxelTable, depth: np.ndarray, T_world_cam: np.ndarray) -> int:
+        """Add one frame's valid pixels; returns how many were added."""
+        cam, cfg = self.camera, self.cfg
+        if depth.shape != (cam.height, cam.width):
+            raise DataError(
+                f"depth image is {depth.shape[1]}x{depth.shape[0]} but the "
+                f"camera is {cam.width}x{cam.height}"
+            )
+        if depth.dtype == np.uint16:
+            lo, hi = self._raw_range
+            scale = cam.depth_scale_m
+        else:
+            # Float (32FC1) and other images in metres; NaN (invalid) fails the range test.
+            depth = cam.depth_to_metres(depth)
+            lo, hi, scale = cfg.min_depth_m, cfg.max_depth_m, 1.0
+        table.make_room()
+        n = table._k.integrate_frame(
+            np.ascontiguousarray(depth),
+            self._coefficients(T_world_cam, scale),
+            cfg.voxel_size_m,
+            lo,
+            hi,
+            table.table,
+            table.state,
+            self._row_keys,
+        )
+        table.points_added += n
+        return n
+
+
+@dataclass
+class FusionResult:
+    """A fused cloud: one point (centroid) per occupied voxel, plus bookkeeping."""
+
+    points: np.ndarray
+    """(M, 3) float64 voxel centroids, world frame, metres."""
+    counts: np.ndarray | None
+    """(M,) number of raw points that fell in each voxel."""
+    voxel_size_m: float
+    voxel_coords: np.ndarray | None = None
+    """(M, 3) integer voxel index of each point (voxel = floor(p / voxel_size))."""
+    frames_used: int = 0
+    dropped: dict[str, int] = field(default_factory=dict)
+    points_integrated: int = 0
+    voxels_before_filter: int = 0
+    seconds: float = 0.0
+    peak_table_bytes: int = 0
+    tsdf: bool = False
+    """The points are a TSDF's extracted surface (one per voxel), not voxel centroids."""
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        if len(self.points) == 0:
+            return np.zeros(3), np.zeros(3)
+
+        return column_bounds(self.points)
+
+    def summary(self) -> dict:
+        lo, hi = self.bounds
+        if self.tsdf:
+            cloud = {"surface_points": int(len(self.points))}
+        else:
+            cloud = {
+                "voxels": int(len(self.points)),
+                "voxels_before_filter": int(self.voxels_before_filter),
+            }
+        return {
+            "frames_used": self.frames_used,
+            "frames_dropped": dict(self.dropped),
+            "points_integrated": int(self.points_integrated),
+            **cloud,
+            "voxel_size_m": self.voxel_size_m,
+            "bounds_min_m": [round(float(v), 4) for v in lo],
+            "bounds_max_m": [round(float(v), 4) for v in hi],
+            "seconds": round(self.seconds, 3),
+        }
+
+
+ProgressFactory = Callable[[int], "Progress"]
+
+
+class Progress:
+    """Minimal progress interface: ``update(n)`` and ``close()`` (tqdm satisfies it)."""
+
+    def update(self, n: int = 1) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def fuse(
+    seq: Sequence,
+    cfg: FusionConfig | None = None,
+    progress: Progress | None = None,
+    workers: int = 2,
+) -> FusionResult:
+    """Fuse every valid pixel of every frame into a voxel-centroid cloud (streaming).
+
+    ``workers`` threads decode frames ahead while this thread adds them to the voxel table
+    in frame order (the compiled pass releases the GIL): the result does not depend on how
+    many workers there are.
+    """
+    cfg = cfg or FusionConfig()
+    cfg.validate()
+    if cfg.tsdf:
+        return fuse_tsdf(seq, cfg, progress)
+    t0 = time.perf_counter()
+    # Decoding starts before the compiled kernels load (importing numba and loading its
+    # cached machine code take 0.3-0.5 s of one core, holding the GIL; OpenCV's decoding
+    # does not need it), so the other core fills the queue meanwhile. (A longer queue gains
+    # nothing measurable: the decoders wait for the GIL while numba loads.)
+    depths = seq.iter_depth(prefetch=2 * workers + 2, workers=workers)
+    first = next(depths, None)
+    integ = FrameIntegrator(seq.camera, cfg)
+    table = integ.new_table()
+    dropped = dict(seq.dropped)
+    used = 0
+    peak = 0
+    n_frames = 0
+    frames = depths if first is None else itertools.chain((first,), depths)
+    for i, depth in enumerate(frames):
+        n_frames += 1
+        if integ.integrate(table, depth, seq.T_world_cam[i]):
+            used += 1
+        else:
+            key = "no valid depth in range"
+            dropped[key] = dropped.get(key, 0) + 1
+        peak = max(peak, table.nbytes())
+        if progress is not None:
+            progress.update(1)
+    if n_frames != len(seq):
+        raise DataError(f"{seq.path}: the depth stream ended early")
+    pts, counts, vox = table.centroids(cfg.min_points_per_voxel, release=True)
+    n_before = len(pts)
+    if cfg.outlier_nb_neighbors > 0 and len(pts) > cfg.outlier_nb_neighbors:
+        keep = remove_outliers(pts, cfg.outlier_nb_neighbors, cfg.outlier_std_ratio)
+        pts, counts, vox = pts[keep], counts[keep], vox[keep]
+    return FusionResult(
+        points=pts,
+        counts=counts,
+        voxel_size_m=cfg.voxel_size_m,
+        voxel_coords=vox,
+        frames_used=used,
+        dropped=dropped,
+        points_integrated=table.points_added,
+        voxels_before_filter=n_before,
+        seconds=time.perf_counter() - t0,
+        peak_table_bytes=peak,
+    )
+
+
+def remove_outliers(
+    pts: np.ndarray, nb_neighbors: int, std_ratio: float, chunk: int = 16_384
+) -> np.ndarray:
+    """Indices (increasing) of the points Open3D's statistical outlier removal keeps: those
+    whose mean distance to their ``nb_neighbors`` nearest points (the point itself among
+    them) is positive and below the mean of those distances plus ``std_ratio`` sample
+    standard deviations. scipy's KD-tree, queried a chunk of points at a time (bounded
+    memory), instead of importing Open3D for it."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(pts, dtype=np.float64)
+    k = min(int(nb_neighbors), len(pts))
+    if k <= 0:
+        return np.arange(len(pts))
+    tree = cKDTree(pts)
+    avg = np.empty(len(pts))
+    for start in range(0, len(pts), chunk):
+        dist, _ = tree.query(pts[start : start + chunk], k=k, workers=-1)
+        avg[start : start + chunk] = dist.reshape(len(dist), -1).mean(axis=1)
+    valid = avg > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        return np.empty(0, np.int64)
+    mean = avg[valid].sum() / n_valid
+    std = np.sqrt(((avg[valid] - mean) ** 2).sum() / (n_valid - 1)) if n_valid > 1 else 0.0
+    return np.flatnonzero(valid & (avg < mean + std_ratio * std))
+
+
+def voxel_down_sample(pts: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """Open3D's ``voxel_down_sample``: the mean of the points in each voxel of a grid whose
+    corner is half a voxel below the cloud's minimum (same sums in the same order, so the
+    same means), in voxel order rather than Open3D's hash order."""
+    pts = np.asarray(pts, dtype=np.float64)
+    if len(pts) == 0:
+        return pts.reshape(0, 3)
+    lo = pts.min(axis=0) - voxel_size_m * 0.5
+    vox = np.floor((pts - lo) / voxel_size_m).astype(np.int64)
+    _, inverse, counts = np.unique(pack_keys(vox), return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    sums = np.stack(
+        [np.bincount(inverse, weights=pts[:, k], minlength=len(counts)) for k in range(3)], axis=1
+    )
+    return sums / counts[:, None]
+
+
+def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None) -> FusionResult:
+    """Integrate frames into an Open3D VoxelBlockGrid TSDF and extract its surface points."""
+    from ipmap._o3d import o3d as _load_o3d
+
+    o3d = _load_o3d()
+    import open3d.core as o3c
+
+    t0 = time.perf_counter()
+    device = o3c.Device("CPU:0")
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight"),
+        attr_dtypes=(o3c.float32, o3c.float32),
+        attr_channels=((1,), (1,)),
+        voxel_size=cfg.voxel_size_m,
+        block_resolution=8,
+        block_count=50_000,
+        device=device,
+    )
+    K = o3c.Tensor(seq.camera.K, o3c.float64)
+    dropped = dict(seq.dropped)
+    used, n_points = 0, 0
+    for frame in seq.frames():
+        z = frame.depth_m()
+        valid = seq.camera.valid_mask(z, cfg.min_depth_m, cfg.max_depth_m)
+        if not valid.any():
+            dropped["no valid depth in range"] = dropped.get("no valid depth in range", 0) + 1
+            if progress is not None:
+                progress.update(1)
+            continue
+        z = np.where(valid, z, 0.0).astype(np.float32)
+        depth = o3d.t.geometry.Image(o3c.Tensor(z))
+        extrinsic = o3c.Tensor(np.linalg.inv(frame.T_world_cam), o3c.float64)
+        coords = vbg.compute_unique_block_coordinates(
+            depth,
+            K,
+            extrinsic,
+            depth_scale=1.0,
+            depth_max=cfg.max_depth_m,
+            trunc_voxel_multiplier=cfg.tsdf_trunc_voxels,
+        )
+        vbg.integrate(
+            coords,
+            depth,
+            K,
+            extrinsic,
+            depth_scale=1.0,
+            depth_max=cfg.max_depth_m,
+            trunc_voxel_multiplier=cfg.tsdf_trunc_voxels,
+        )
+        used += 1
+        n_points += int(valid.sum())
+        if progress is not None:
+            progress.update(1)
+    pcd = vbg.extract_point_cloud()
+    pts = (
+        pcd.point.positions.numpy().astype(np.float64)
+        if "positions" in pcd.point
+        else np.empty((0, 3))
+    )
+    # One point per voxel, as in the default mode.
+    table = VoxelTable(cfg.voxel_size_m)
+    table.add_points(pts)
+    pts, counts, vox = table.centroids()
+    return FusionResult(
+        points=pts,
+        counts=counts,
+        voxel_size_m=cfg.voxel_size_m,
+        voxel_coords=vox,
+        frames_used=used,
+        dropped=dropped,
+        points_integrated=n_points,
+        voxels_before_filter=len(pts),
+        seconds=time.perf_counter() - t0,
+        tsdf=True,
+    )

@@ -1,0 +1,43 @@
+"""Helpers shared by the tests: the repository root, the shared test data, the CLI runner and
+the one-line error contract. Fixtures live in ``tests/conftest.py``; tests import these."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner, Result
+
+ROOT = Path(__file__).resolve().parents[2]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def shared(*parts: str) -> Path:
+    """A path under ../shared/data; the test skips (with the reason) when it is absent."""
+    p = SHARED_DATA.joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"shared test data not found: {p}")
+    return p
+
+
+def run_cli(*args: object) -> Result:
+    """Run ``ipmap ARGS`` in this process (exceptions propagate: a traceback fails the test)."""
+    from cli.main import cli
+
+    return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+
+def assert_clean_error(result: Result, *fragments: str) -> str:
+    """Non-zero exit, exactly one line of output that starts with 'error:', no traceback."""
+    text = (result.output or "").strip()
+    assert result.exit_code != 0, text
+    assert "Traceback" not in text, text
+    lines = [ln for ln in text.splitlines() if ln.strip()]
+    assert len(lines) == 1, text
+    assert lines[0].startswith("error:"), text
+    for frag in fragments:
+        assert frag in lines[0], (frag, lines[0])
+    return lines[0]
+
+
+__all__ = ["ROOT", "SHARED_DATA", "assert_clean_error", "run_cli", "shared"]
