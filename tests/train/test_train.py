@@ -127,7 +127,7 @@ def test_descent_slope_option_is_checked_and_recorded(train_dataset, tmp_path):
     r = run_cli(
         "train", train_dataset, "-o", tmp_path / "bad", "--descent-slope", "nan", "--max-steps", "1"
     )
-    assert_clean_error(r, "descent_slope")
+    assert_clean_error(r, "--descent-slope")
     run = tmp_path / "run"
     r = run_cli(
         "train",
