@@ -14,13 +14,14 @@ def cli() -> None:
 
 
 def _register() -> None:
-    from .bags import extract_cmd, inspect_cmd
+    from .bags import inspect_cmd
     from .build import build_cmd
     from .build_cost_map import build_cost_map_cmd
     from .config import config_cmd
     from .dataset import export_dataset_cmd, validate_cmd
     from .demo import demo_cmd
     from .evaluate import evaluate_cmd
+    from .extract import extract_cmd
     from .fuse import fuse_cmd
     from .info import info_cmd
     from .render import render_cmd
