@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from pathlib import Path
 
@@ -19,18 +20,30 @@ from .common import echo_summary, handle_errors, progress
     show_default=True,
     help="Output folder.",
 )
-@click.option("--frames", type=int, default=300, show_default=True, help="Frames to render.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Scene seed.")
+@click.option(
+    "--frames",
+    type=click.IntRange(1, 100_000),
+    default=300,
+    show_default=True,
+    help="Frames to render.",
+)
+@click.option(
+    "--seed", type=click.IntRange(0, 2**32 - 1), default=0, show_default=True, help="Scene seed."
+)
 @click.option("--ramp", is_flag=True, help="Sloped-ground variant of the scene.")
 @handle_errors
 def demo_cmd(output: Path, frames: int, seed: int, ramp: bool):
     """Render a synthetic garage (known geometry) and run the pipeline on it."""
+    from ipmap.atomic import check_replaceable, remove_tree
     from ipmap.config import FusionConfig
     from ipmap.pipeline import fuse_source
     from ipmap.sim.synth import write_demo_scene
 
     t0 = time.perf_counter()
     scene_dir = output / "scene"
+    # A second demo run replaces the first; a folder holding anything else is refused.
+    check_replaceable(output, overwrite=True, own=_demo_wrote)
+    remove_tree(scene_dir)  # all of it the demo's (checked): no frames of a longer earlier run
     bar = progress(frames, "render")
     write_demo_scene(scene_dir, seed=seed, n_frames=frames, ramp=ramp, progress=bar)
     bar.close()
@@ -41,6 +54,36 @@ def demo_cmd(output: Path, frames: int, seed: int, ramp: bool):
     echo_summary(f"fused cloud: {output / 'cloud.ply'}", result.summary())
     _later_stages(output, scene_dir)
     click.echo(f"demo done in {time.perf_counter() - t0:.1f} s; outputs in {output}")
+
+
+#: What the demo writes into its folder: the later stages' outputs check their own contents
+#: when they replace them; the scene's files are listed here.
+_DEMO_OUTPUTS = (
+    "cloud.ply",
+    "cloud.ply.json",
+    "map",
+    "iplanner_env",
+    "dataset",
+    "dataset_garage.png",
+    "dataset_costmap",
+)
+_SCENE_FILES = (
+    "",
+    "depth",
+    "camera_extrinsic.txt",
+    "depth_intrinsic.txt",
+    "odom_ground_truth.txt",
+    "scene.json",
+)
+
+
+def _demo_wrote(rel: str) -> bool:
+    top, _, rest = rel.partition("/")
+    if top in _DEMO_OUTPUTS:
+        return True
+    return top == "scene" and (
+        rest in _SCENE_FILES or re.fullmatch(r"depth/\d+\.png", rest) is not None
+    )
 
 
 def _later_stages(output: Path, scene_dir: Path) -> None:

@@ -36,8 +36,9 @@ def run(entry: Callable[[], None]) -> None:
         ]
         if _allowed and not others and (code is None or isinstance(code, int)):
             try:
-                sys.stdout.flush()
-                sys.stderr.flush()
+                for stream in (sys.stdout, sys.stderr):
+                    if stream is not None:  # None: started with the stream closed
+                        stream.flush()
             except (OSError, ValueError):
                 raise exc from None  # let the interpreter report a closed or broken stream
             os._exit(code or 0)

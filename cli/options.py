@@ -96,9 +96,12 @@ class Numbers(click.ParamType):
         if isinstance(value, tuple | list):
             return tuple(value)
         text = str(value).strip()
-        parts = re.split(r"[,\s]+|x" if self.sep == "x" else r"[,\s]+", text.lower())
+        pattern = r"\s*[,x]\s*|\s+" if self.sep == "x" else r"\s*,\s*|\s+"
+        parts = re.split(pattern, text.lower())
         try:
-            out = tuple(self.kind(p) for p in parts if p)
+            if "" in parts:  # "1,,2": one typo would shift every later value along
+                raise ValueError("empty value")
+            out = tuple(self.kind(p) for p in parts)
         except ValueError:
             example = "360x640" if self.sep == "x" else "1,2"
             self.fail(

@@ -386,6 +386,12 @@ class TrainConfig(ConfigBase):
                 f"{setting('bev_forward_m')} and {setting('bev_lateral_m')} >= 8 x "
                 f"{setting('bev_cell_m')} ({8 * self.bev_cell_m:g})"
             )
+        if max(self.bev_forward_m, self.bev_lateral_m) > 1024 * self.bev_cell_m:
+            problems.append(
+                f"the bev grid may have at most 1024 cells each way: "
+                f"{setting('bev_forward_m')} and {setting('bev_lateral_m')} <= 1024 x "
+                f"{setting('bev_cell_m')} ({1024 * self.bev_cell_m:g})"
+            )
         return problems
 
 
@@ -667,8 +673,14 @@ def _int(v: Any) -> bool:
 POSITIVE = (lambda v: _num(v) and v > 0, "a positive number")
 NON_NEGATIVE = (lambda v: _num(v) and v >= 0, "a number >= 0")
 FINITE = (_num, "a finite number")
-COUNT = (lambda v: _int(v) and v >= 0, "an integer >= 0")
-AT_LEAST_1 = (lambda v: _int(v) and v >= 1, "an integer >= 1")
+#: Counts, sizes and seeds stay below 2^31: larger ones overflow numpy's and torch's integers
+#: deep inside the work instead of failing here.
+MAX_COUNT = 2**31 - 1
+COUNT = (lambda v: _int(v) and 0 <= v <= MAX_COUNT, "an integer >= 0 (below 2^31)")
+AT_LEAST_1 = (lambda v: _int(v) and 1 <= v <= MAX_COUNT, "an integer >= 1 (below 2^31)")
+#: Heights above the ground: beyond a kilometre they are not a robot's (and overflow the
+#: terrain kernels' integer cell heights).
+HEIGHT = (lambda v: _num(v) and 0 < v <= 1000, "a positive number of metres, at most 1000")
 FRACTION = (lambda v: _num(v) and 0 <= v <= 1, "a number in [0, 1]")
 
 
@@ -765,7 +777,7 @@ RANGES: dict[str, dict[str, tuple]] = {
     },
     "TerrainConfig": {
         "obstacle_height_m": NON_NEGATIVE,
-        "robot_height_m": POSITIVE,
+        "robot_height_m": HEIGHT,
         "ground_quantile": FRACTION,
         "max_step_m": NON_NEGATIVE,
         "max_slope_rad": NON_NEGATIVE,
@@ -806,14 +818,16 @@ RANGES: dict[str, dict[str, tuple]] = {
         "bev_cell_m": POSITIVE,
         "bev_forward_m": POSITIVE,
         "bev_lateral_m": POSITIVE,
-        "image_size": numbers(2, (lambda v: _int(v) and v >= 32, "an integer >= 32")),
-        "workers": COUNT,
+        "image_size": numbers(
+            2, (lambda v: _int(v) and 32 <= v <= 4096, "an integer >= 32 (at most 4096)")
+        ),
+        "workers": (lambda v: _int(v) and 0 <= v <= 64, "an integer in [0, 64]"),
         "max_steps": optional(AT_LEAST_1),
         "max_seconds": optional(POSITIVE),
         "seed": COUNT,
         "keypoints": AT_LEAST_1,
         "points_per_segment": AT_LEAST_1,
-        "encoder_width": (lambda v: _int(v) and v >= 4, "an integer >= 4"),
+        "encoder_width": (lambda v: _int(v) and 4 <= v <= 1024, "an integer in [4, 1024]"),
         "alpha": NON_NEGATIVE,
         "delta": NON_NEGATIVE,
         "gamma": NON_NEGATIVE,
