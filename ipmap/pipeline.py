@@ -154,17 +154,29 @@ def map_sections(data: dict, origin: str) -> tuple[dict[str, dict], dict]:
 
     own = {f.name for f in dataclasses.fields(MapConfig)} - {"terrain", "cost"}
     sections: dict[str, dict] = {name: {} for name in MAP_SECTIONS}
+    said: dict[tuple[str, str], str] = {}  # (section, field) -> the key that set it
+
+    def put(section: str, name: str, value: object, key: str) -> None:
+        if (section, name) in said:  # which one wins would be a silent surprise
+            raise ConfigError(
+                f"{origin}: {said[section, name]!r} and {key!r} both set {section}.{name}"
+            )
+        said[section, name] = key
+        sections[section][name] = value
+
     rest = {}
     for key, value in data.items():
         if key in ("terrain", "cost", "fusion") and (isinstance(value, dict) or value is None):
-            sections[key].update(value or {})
+            for name, v in (value or {}).items():
+                put(key, str(name), v, f"{key}: {name}")
         elif key == "map" and isinstance(value, dict):
-            sections["map"].update(value)
+            for name, v in value.items():
+                put("map", str(name), v, f"map: {name}")
         elif key in MAP_SHORTHANDS:
             section, name = MAP_SHORTHANDS[key]
-            sections[section][name] = value
+            put(section, name, value, key)
         elif key in own:
-            sections["map"][key] = value
+            put("map", key, value, key)
         elif key in ("cost", "fusion", "map"):
             raise ConfigError(f"{origin}: {key!r} must be a mapping of settings")
         else:

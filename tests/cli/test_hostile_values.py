@@ -84,3 +84,11 @@ def test_fast_exit_with_the_standard_streams_closed(monkeypatch):
     with pytest.raises(SystemExit):  # (os._exit returns here: it is the test's stand-in)
         fast_exit.run(entry)
     assert exits == [0]
+
+
+def test_a_config_file_setting_one_value_twice_is_refused(scene_map, tmp_path):
+    cfg = tmp_path / "map.yaml"
+    cfg.write_text("resolution: 0.1\ncost: {resolution_m: 0.2}\n")
+    r = run_cli("build-cost-map", scene_map / "cloud.ply", "-o", tmp_path / "m", "--config", cfg)
+    assert_clean_error(r, "'resolution' and 'cost: resolution_m' both set cost.resolution_m")
+    assert not (tmp_path / "m").exists()
