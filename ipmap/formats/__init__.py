@@ -1,13 +1,10 @@
 """File formats shared by several stages: depth PNGs, iPlanner's text files, PLY.
 
-Names are imported from their modules on first use (PEP 562), so that importing
-one module of the package does not import the others (and their numpy, scipy,
-numba or Open3D)."""
+Names are imported from their modules on first use (:mod:`ipmap._lazy`)."""
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from ipmap._lazy import lazy_exports
 
 #: Public name -> the module of this package that defines it.
 _EXPORTS: dict[str, str] = {
@@ -38,14 +35,4 @@ _EXPORTS: dict[str, str] = {
 
 __all__ = sorted(_EXPORTS)
 
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        value = getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
