@@ -334,7 +334,6 @@ class DirLock:
         self.created = False
 
     def __enter__(self) -> DirLock:
-
         root = self.root
         if root.exists() and not root.is_dir():
             raise InputError(f"{root}: exists and is not a folder")

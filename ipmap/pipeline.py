@@ -98,7 +98,6 @@ def _write_cloud(
 
 
 def _fingerprint(seq_desc: dict, src_cfg: SourceConfig, fus_cfg: FusionConfig) -> str:
-
     return content_key(
         {"source": seq_desc, "source_config": to_dict(src_cfg), "fusion_config": to_dict(fus_cfg)}
     )

@@ -417,7 +417,6 @@ def commit_environments(
 
 
 def _check_env_replaceable(path: Path) -> None:
-
     check_replaceable(path, True, env_folder_own)
 
 

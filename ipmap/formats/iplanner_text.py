@@ -322,7 +322,6 @@ class TrainingFolderWriter:
         self._complete = False
 
     def __enter__(self) -> TrainingFolderWriter:
-
         self.tmp = self._atomic.__enter__()
         try:
             for sub in ("data", "cloud", "params"):

@@ -134,7 +134,6 @@ def colours(lut_bgr: np.ndarray, frac: np.ndarray) -> np.ndarray:
 
 
 def _cost_marks(cm: CostMap) -> list[tuple[float, str]]:
-
     return [(collision_cost(cm), "collision")]
 
 

@@ -369,7 +369,6 @@ class TrainedPlanner:
 
     @torch.no_grad()
     def plan(self, xy, yaw, ep, rng):
-
         t0, c0 = time.perf_counter(), time.process_time()
         T_wb = base_pose(self.world, xy, yaw, self.base_height_m)
         T_wc = T_wb @ self.rc.T_base_cam
