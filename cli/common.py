@@ -18,22 +18,6 @@ from ipmap.registry import SOURCE_KINDS, Registry
 from .options import cli_spelling, config_options, make_config
 
 
-def parse_floats(text: str | None, n: tuple[int, ...], name: str) -> tuple[float, ...] | None:
-    if text is None:
-        return None
-    try:
-        vals = tuple(float(v) for v in text.replace(",", " ").split())
-    except ValueError:
-        raise click.BadParameter(
-            f"{text!r}: expected numbers separated by commas", param_hint=name
-        ) from None
-    if len(vals) not in n:
-        raise click.BadParameter(
-            f"expected {' or '.join(map(str, n))} numbers, got {len(vals)}", param_hint=name
-        )
-    return vals
-
-
 class Extrinsic(click.ParamType):
     """Seven numbers, or else the name of a file."""
 

@@ -688,12 +688,6 @@ def optional(rule: tuple) -> tuple:
     return (lambda v: v is None or rule[0](v), f"{rule[1]} or null")
 
 
-def one_of(*names: str) -> tuple:
-    """A choice among ``names``, for a field that is not typed ``Literal[...]`` (a typed one
-    needs no rule: :func:`choices` reads it from the type)."""
-    return (lambda v: v in names, f"one of {', '.join(names)}")
-
-
 class _Registered:
     """The text of a :func:`registered` rule, read when an error is raised (so that it lists
     entries registered after this module was imported)."""

@@ -34,12 +34,11 @@ relative to the project file.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ipmap.cache import content_key
 from ipmap.config import (
     ExportConfig,
     FusionConfig,
@@ -203,14 +202,13 @@ def load_project(path: Path | str) -> Project:
         if e.name in seen:
             raise ConfigError(f"{origin}: environment name {e.name!r} appears twice")
         seen.add(e.name)
-    text = json.dumps(data, sort_keys=True, default=str)
     return Project(
         path=path.resolve(),
         maps_dir=maps_dir,
         dataset_dir=dataset_dir,
         report_path=out / "build-report.json",
         environments=envs,
-        sha256=hashlib.sha256(text.encode()).hexdigest(),
+        sha256=content_key(data),
     )
 
 
