@@ -19,7 +19,7 @@ import yaml
 from ipmap.cache import file_sha256
 from ipmap.dataset import DatasetReader, validate
 from ipmap.errors import InputError
-from tests.support import ROOT, assert_clean_error, run_cli
+from tests.support import ROOT, assert_clean_error, run_cli, tiny_train_args
 
 
 @pytest.fixture(scope="module")
@@ -568,20 +568,7 @@ def test_export_seed_must_not_be_negative(demo_scene, scene_map, tmp_path):
 
 
 # -- I / J: checkpoints and --resume --------------------------------------------------------
-TRAIN_ARGS = (
-    "--image-size",
-    "32x48",
-    "--encoder-width",
-    "8",
-    "--batch-size",
-    "8",
-    "--workers",
-    "0",
-    "--max-steps",
-    "2",
-    "--epochs",
-    "1",
-)
+TRAIN_ARGS = tiny_train_args(batch_size=8, max_steps=2)
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ import yaml
 from ipmap.cache import file_sha256
 from ipmap.config import ExportConfig
 from ipmap.dataset import export_dataset, validate
-from tests.support import ROOT, assert_clean_error, run_cli
+from tests.support import ROOT, assert_clean_error, run_cli, tiny_train_args
 
 CFG = ExportConfig(segment_frames=5, shard_frames=16)
 EXPORT = {"segment_frames": 5, "shard_frames": 16, "image_size": [36, 64]}
@@ -483,18 +483,7 @@ def test_train_refuses_an_existing_run_without_resume_or_overwrite(dataset, tmp_
         dataset,
         "-o",
         run,
-        "--image-size",
-        "32x48",
-        "--encoder-width",
-        "8",
-        "--batch-size",
-        "4",
-        "--workers",
-        "0",
-        "--max-steps",
-        "1",
-        "--epochs",
-        "1",
+        *tiny_train_args(batch_size=4, max_steps=1),
     )
     assert_clean_error(run_cli(*args), str(run), "--resume", "--overwrite")
     assert (run / "last.pt").read_bytes() == b"old checkpoint"
@@ -621,20 +610,7 @@ def test_a_dataset_is_never_taken_for_a_map_or_run_folder(scene_map, dataset, tm
     assert_clean_error(r, str(ds), "not an ipmap map folder", "dataset")
     assert _tree(ds) == before
     pytest.importorskip("torch")
-    args = (
-        "--image-size",
-        "32x48",
-        "--encoder-width",
-        "8",
-        "--batch-size",
-        "4",
-        "--workers",
-        "0",
-        "--max-steps",
-        "1",
-        "--epochs",
-        "1",
-    )
+    args = tiny_train_args(batch_size=4, max_steps=1)
     r = run_cli("train", ds, "-o", ds, "--overwrite", *args)
     assert_clean_error(r, str(ds), "dataset")
     assert _tree(ds) == before

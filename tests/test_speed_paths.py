@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -177,7 +178,30 @@ def test_other_depth_is_still_converted_to_millimetres(demo_scene, tmp_path):
     assert not is_millimetre_png(tmp_path / "out" / "depth" / "1.png", (c.width + 1, c.height))
 
 
-def test_ply_is_binary_exact_and_reused_for_the_training_folder(demo_scene, tmp_path):
+@pytest.fixture(scope="module")
+def iplanner_job(demo_scene, tmp_path_factory) -> Path:
+    """The iPlanner-compatible build of 6 demo frames: ``map/`` and ``td/env/`` under the
+    returned folder (the tests below only read them)."""
+    root = tmp_path_factory.mktemp("iplanner_job")
+    r = run_cli(
+        "build-cost-map",
+        demo_scene,
+        "-o",
+        root / "map",
+        "--max-frames",
+        "6",
+        "--cost-model",
+        "iplanner",
+        "--terrain",
+        "absolute",
+        "--iplanner-out",
+        root / "td" / "env",
+    )
+    assert r.exit_code == 0, r.output
+    return root
+
+
+def test_ply_is_binary_exact_and_reused_for_the_training_folder(iplanner_job, tmp_path):
     import open3d as o3d
 
     from ipmap.formats.ply import read_ply, write_ply
@@ -190,22 +214,7 @@ def test_ply_is_binary_exact_and_reused_for_the_training_folder(demo_scene, tmp_
     )
     np.testing.assert_array_equal(read_ply(tmp_path / "p.ply"), pts)
 
-    r = run_cli(
-        "build-cost-map",
-        demo_scene,
-        "-o",
-        tmp_path / "map",
-        "--max-frames",
-        "6",
-        "--cost-model",
-        "iplanner",
-        "--terrain",
-        "absolute",
-        "--iplanner-out",
-        tmp_path / "td" / "env",
-    )
-    assert r.exit_code == 0, r.output
-    first, second = tmp_path / "map" / "cloud.ply", tmp_path / "td" / "env" / "cloud.ply"
+    first, second = iplanner_job / "map" / "cloud.ply", iplanner_job / "td" / "env" / "cloud.ply"
     assert first.read_bytes() == second.read_bytes()
     np.testing.assert_array_equal(read_ply(second), read_ply(first))
 
@@ -231,31 +240,16 @@ def test_downsampling_and_outliers_match_open3d():
     assert len(mine) < len(pts) - 20
 
 
-def test_training_folder_maps_hold_the_map_values(demo_scene, tmp_path):
+def test_training_folder_maps_hold_the_map_values(iplanner_job):
     """iPlanner's loader gets the cost map's own values from the TrainingData text maps."""
     from ipmap.maps.costmap import CostMap
 
-    r = run_cli(
-        "build-cost-map",
-        demo_scene,
-        "-o",
-        tmp_path / "map",
-        "--max-frames",
-        "6",
-        "--cost-model",
-        "iplanner",
-        "--terrain",
-        "absolute",
-        "--iplanner-out",
-        tmp_path / "td" / "env",
-    )
-    assert r.exit_code == 0, r.output
-    cm = CostMap.load(tmp_path / "map")
-    data = tmp_path / "td" / "env" / "maps" / "data"
+    cm = CostMap.load(iplanner_job / "map")
+    data = iplanner_job / "td" / "env" / "maps" / "data"
     for fname, layer in (("tsdf1_map.txt", "cost"), ("tsdf1_ground.txt", "ground_height")):
         want = np.asarray(cm.layer(layer), dtype=np.float64)
         np.testing.assert_array_equal(np.loadtxt(data / fname), want)
-    cloud = np.loadtxt(tmp_path / "td" / "env" / "maps" / "cloud" / "tsdf1_cloud.txt")
+    cloud = np.loadtxt(iplanner_job / "td" / "env" / "maps" / "cloud" / "tsdf1_cloud.txt")
     assert cloud.ndim == 2 and cloud.shape[1] == 3 and len(cloud) > 100
 
 

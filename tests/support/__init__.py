@@ -40,4 +40,12 @@ def assert_clean_error(result: Result, *fragments: str) -> str:
     return lines[0]
 
 
-__all__ = ["ROOT", "SHARED_DATA", "assert_clean_error", "run_cli", "shared"]
+def tiny_train_args(batch_size: int = 8, max_steps: int = 2) -> tuple[str, ...]:
+    """``ipmap train`` options for a run of a few steps on a tiny network (seconds on a CPU)."""
+    return (
+        "--image-size", "32x48", "--encoder-width", "8", "--batch-size", str(batch_size),
+        "--workers", "0", "--max-steps", str(max_steps), "--epochs", "1",
+    )  # fmt: skip
+
+
+__all__ = ["ROOT", "SHARED_DATA", "assert_clean_error", "run_cli", "shared", "tiny_train_args"]

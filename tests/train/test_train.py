@@ -17,7 +17,7 @@ from ipmap.config import ExportConfig  # noqa: E402
 from ipmap.dataset import export_dataset  # noqa: E402
 from ipmap.errors import ConfigError  # noqa: E402
 from ipmap.train.config import TrainConfig  # noqa: E402
-from tests.support import ROOT, assert_clean_error, run_cli  # noqa: E402
+from tests.support import ROOT, assert_clean_error, run_cli, tiny_train_args  # noqa: E402
 
 TINY = TrainConfig(
     image_size=(32, 48),
@@ -134,18 +134,7 @@ def test_descent_slope_option_is_checked_and_recorded(train_dataset, tmp_path):
         train_dataset,
         "-o",
         run,
-        "--image-size",
-        "32x48",
-        "--encoder-width",
-        "8",
-        "--batch-size",
-        "8",
-        "--workers",
-        "0",
-        "--max-steps",
-        "2",
-        "--epochs",
-        "1",
+        *tiny_train_args(batch_size=8, max_steps=2),
         "--descent-slope",
         "20",
     )
@@ -379,18 +368,7 @@ def test_cli_train_predict_and_refusals(train_dataset, tmp_path):
         train_dataset,
         "-o",
         run,
-        "--image-size",
-        "32x48",
-        "--encoder-width",
-        "8",
-        "--batch-size",
-        "8",
-        "--workers",
-        "0",
-        "--max-steps",
-        "3",
-        "--epochs",
-        "1",
+        *tiny_train_args(batch_size=8, max_steps=3),
     )
     assert r.exit_code == 0, r.output
     assert "epoch 1" in r.output
