@@ -329,7 +329,6 @@ def _build_map_locked(
     progress_factory,
     t0: float,
 ) -> dict:
-
     # Leaving the stack (also on an error) waits for the background writes, then completes
     # (or removes) the TrainingData folder.
     with ExitStack() as stack:
@@ -362,7 +361,6 @@ def _build_map_steps(
     progress_factory,
     t0: float,
 ) -> dict:
-
     import numpy as np
 
     cloud_path = out_dir / "cloud.ply"
