@@ -7,10 +7,11 @@ FULL := $(VENV)/.ipmap-full
 
 .PHONY: setup setup-full demo test test-quick lint typecheck docs bench clean
 
-$(CORE): pyproject.toml scripts/setup.sh
+# The C source too: a stale fusion library would otherwise outlive an edit of it.
+$(CORE): pyproject.toml scripts/setup.sh ipmap/fusion/_cfusion.c
 	@VENV=$(VENV) bash scripts/setup.sh core
 
-$(FULL): pyproject.toml scripts/setup.sh
+$(FULL): pyproject.toml scripts/setup.sh ipmap/fusion/_cfusion.c
 	@VENV=$(VENV) bash scripts/setup.sh full
 
 setup: $(CORE)

@@ -32,7 +32,7 @@ from .common import (
 def fuse_cmd(source, output, overwrite, as_json, **kw):
     """Fuse depth frames of SOURCE into a world point cloud (one point per voxel)."""
     from ipmap.errors import ConfigError
-    from ipmap.pipeline import fuse_source
+    from ipmap.fusion.cloud import fuse_source  # not ipmap.pipeline: no mapping modules
 
     # Checked before any work: a cloud that a map was built from is not silently replaced.
     if output.is_dir():

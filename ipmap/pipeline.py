@@ -23,78 +23,19 @@ from ipmap.atomic import (
     remove_tree,
     temp_path,
 )
-from ipmap.cache import content_key, file_sha256
+from ipmap.cache import content_key
 from ipmap.config import FusionConfig, SourceConfig, apply_overrides, to_dict
 from ipmap.errors import ConfigError, InputError, setting
 from ipmap.formats.iplanner_text import write_text_atomic
 from ipmap.formats.ply import read_ply, write_ply
 from ipmap.frames import Sequence
-from ipmap.fusion.voxels import FusionResult, fuse
+from ipmap.fusion.cloud import cloud_stamp, fuse_source, write_cloud
 from ipmap.inspect.render import render_panel, write_png
 from ipmap.maps.build import MapConfig, build_cost_map
 from ipmap.maps.cost_models import CostConfig
 from ipmap.maps.terrain import TerrainConfig
 from ipmap.registry import COST_MODELS
 from ipmap.sources import open_source
-
-
-def fuse_source(
-    source,
-    output: Path | None,
-    src_cfg: SourceConfig | None = None,
-    fus_cfg: FusionConfig | None = None,
-    progress_factory=None,
-    seq: Sequence | None = None,
-) -> tuple[FusionResult, Sequence]:
-    """Open ``source`` (unless already opened as ``seq``), fuse it and (if ``output``) write
-    the PLY plus a ``.json`` sidecar recording the config and ipmap version."""
-    src_cfg = src_cfg or SourceConfig()
-    fus_cfg = fus_cfg or FusionConfig()
-    fus_cfg.validate()
-    seq = seq if seq is not None else open_source(source, src_cfg)
-    bar = progress_factory(len(seq), "fuse") if progress_factory else None
-    try:
-        result = fuse(seq, fus_cfg, progress=bar)
-    finally:
-        if bar is not None:
-            bar.close()
-    if output is not None:
-        output = Path(output)
-        output.parent.mkdir(parents=True, exist_ok=True)
-        write_ply(output, result.points)
-        side = output.with_suffix(output.suffix + ".json")
-        write_text_atomic(side, json.dumps(cloud_record(result, seq, src_cfg, fus_cfg), indent=1))
-    return result, seq
-
-
-def cloud_record(
-    result: FusionResult, seq: Sequence, src_cfg: SourceConfig, fus_cfg: FusionConfig
-) -> dict:
-    """What a fused cloud's ``.json`` sidecar records: config, source, ipmap version."""
-    return {
-        "ipmap_version": __version__,
-        "source": seq.describe(),
-        "source_config": to_dict(src_cfg),
-        "fusion_config": to_dict(fus_cfg),
-        "summary": result.summary(),
-    }
-
-
-def _write_cloud(
-    cloud_path: Path,
-    result: FusionResult,
-    seq: Sequence,
-    src_cfg: SourceConfig,
-    fus_cfg: FusionConfig,
-    fingerprint: str,
-) -> None:
-    """A map folder's ``cloud.ply`` and its sidecar, which ties it to its source and config
-    (the fingerprint) and to its own bytes (size, checksum)."""
-    write_ply(cloud_path, result.points)
-    meta = cloud_record(result, seq, src_cfg, fus_cfg)
-    meta["fingerprint"] = fingerprint
-    meta.update(_cloud_stamp(cloud_path))
-    write_text_atomic(cloud_path.with_suffix(".ply.json"), json.dumps(meta, indent=1))
 
 
 def _fingerprint(seq_desc: dict, src_cfg: SourceConfig, fus_cfg: FusionConfig) -> str:
@@ -200,12 +141,6 @@ def map_configs(sections: dict[str, dict], origin: str):
 MAP_FILES = ("map.h5", "cloud.ply", "cloud.ply.json", "preview.png")
 
 
-def _cloud_stamp(path: Path) -> dict:
-    """What ties a sidecar to its cloud: the cloud file's size and SHA-256."""
-
-    return {"cloud_bytes": path.stat().st_size, "cloud_sha256": file_sha256(path)}
-
-
 def _cached_cloud(cloud: Path, side: Path, fingerprint: str) -> bool:
     """Whether ``cloud`` is the fusion of this source and config: its sidecar must carry the
     fingerprint and the cloud file's own size and checksum, so a cloud copied, fused from
@@ -218,7 +153,7 @@ def _cached_cloud(cloud: Path, side: Path, fingerprint: str) -> bool:
             return False
         if meta.get("cloud_bytes") != cloud.stat().st_size:
             return False
-        return meta.get("cloud_sha256") == _cloud_stamp(cloud)["cloud_sha256"]
+        return meta.get("cloud_sha256") == cloud_stamp(cloud)["cloud_sha256"]
     except (OSError, ValueError):
         return False
 
@@ -310,7 +245,15 @@ def build_map(
         check_map_folder(out_dir)  # again, now that no other run can change it
         try:
             return _build_map_locked(
-                source, out_dir, src_cfg, fus_cfg, map_cfg, iplanner_out, name, progress_factory, t0
+                source,
+                out_dir,
+                src_cfg,
+                fus_cfg,
+                map_cfg,
+                iplanner_out,
+                name,
+                progress_factory,
+                t0,
             )
         except BaseException:
             if created:  # leave no half-built map (and no unowned files) behind
@@ -402,7 +345,7 @@ def _build_map_steps(
         write_text_atomic(
             side,
             json.dumps(
-                {"ipmap_version": __version__, "source": source_desc, **_cloud_stamp(cloud_path)},
+                {"ipmap_version": __version__, "source": source_desc, **cloud_stamp(cloud_path)},
                 indent=1,
             ),
         )
@@ -424,7 +367,7 @@ def _build_map_steps(
                 write_ply(cloud_path, result.points)  # its error: nothing to write
             # written (and checksummed) by a second thread while the map is built
             cloud_job = background.submit(
-                _write_cloud, cloud_path, result, seq, src_cfg, fus_cfg, fp
+                write_cloud, cloud_path, result, seq, src_cfg, fus_cfg, fp
             )
             points = result.points
             fusion_summary = {"reused": False, **result.summary()}

@@ -61,6 +61,11 @@ if [ "$LEVEL" = full ] && [ "${IPMAP_TRAIN:-1}" = "1" ] && [ -f ipmap/train/__in
         || echo "setup: torch not installed (trainer tests will skip)"
 fi
 "$VENV/bin/python" -c "import open3d, cv2, h5py, rosbags"
+# The C fusion kernels are optional (built when a C compiler is there); say which ones run.
+"$VENV/bin/python" -c "
+from ipmap.fusion import _ckernels
+print('setup: fusion kernels: C' if _ckernels.load() else
+      'setup: fusion kernels: numba (no C compiler found: fusion starts 0.3 s slower)')"
 touch "$VENV/.ipmap-core"
 [ "$LEVEL" = full ] && touch "$VENV/.ipmap-full"
 echo "setup: $LEVEL set-up ready in $VENV (run commands as $VENV/bin/ipmap, or first: \

@@ -12,12 +12,16 @@ _EXPORTS: dict[str, str] = {
     "FusionResult": "voxels",
     "Progress": "voxels",
     "VoxelTable": "voxels",
+    "cloud_record": "cloud",
+    "cloud_stamp": "cloud",
+    "fuse_source": "cloud",
     "fuse": "voxels",
     "fuse_tsdf": "voxels",
     "pack_keys": "voxels",
     "remove_outliers": "voxels",
     "unpack_keys": "voxels",
     "voxel_down_sample": "voxels",
+    "write_cloud": "cloud",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -1,16 +1,18 @@
 """Streaming fusion of depth frames into a voxel map.
 
 Every valid pixel of every frame is back-projected and added to a hash table of occupied
-voxels (point sums and counts) by one compiled pass per frame (:mod:`ipmap.fusion._kernels`):
-no per-point arrays are formed. Frames are added in frame order by one thread while worker
-threads decode the next images, so the sums, and every output bit, are the same for any
-number of workers. Memory grows with the mapped volume (occupied voxels), never with the
-number of frames or raw points.
+voxels (point sums and counts) by one compiled pass per frame: no per-point arrays are
+formed. The kernels are C where ipmap's install compiled them (:mod:`ipmap.fusion._ckernels`),
+else numba's (:mod:`ipmap.fusion._kernels`); the two agree bit for bit. Frames are added in
+frame order by one thread while worker threads decode the next images, so the sums, and every
+output bit, are the same for any number of workers. Memory grows with the mapped volume
+(occupied voxels), never with the number of frames or raw points.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -18,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ipmap.config import FusionConfig
-from ipmap.errors import DataError
+from ipmap.errors import ConfigError, DataError
 from ipmap.frames import Sequence
 from ipmap.geometry.bounds import column_bounds
 from ipmap.geometry.camera import Camera
@@ -44,8 +46,28 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return out - _OFFSET
 
 
+#: ``IPMAP_FUSION_KERNELS``: ``auto`` (the C kernels where ipmap's install built them, else
+#: numba's), ``c`` (the C kernels or an error) or ``numba``. Both give the same table bit for bit.
+KERNELS_ENV = "IPMAP_FUSION_KERNELS"
+
+
 def _kernels():
-    """The compiled kernels, imported on first use (numba is slow to import)."""
+    """The compiled kernels, loaded on first use: C (:mod:`ipmap.fusion._ckernels`, loaded in
+    a millisecond) where ipmap's install built them, else numba's (0.25-0.5 s to import and
+    load on the first call)."""
+    choice = os.environ.get(KERNELS_ENV, "auto").strip().lower() or "auto"
+    if choice not in ("auto", "c", "numba"):
+        raise ConfigError(f"{KERNELS_ENV}={choice!r}: use auto, c or numba")
+    if choice != "numba":
+        from ipmap.fusion import _ckernels
+
+        if _ckernels.load():
+            return _ckernels
+        if choice == "c":
+            raise ConfigError(
+                f"{KERNELS_ENV}=c, but ipmap's C fusion kernels were not built when it was "
+                "installed (no C compiler?): reinstall ipmap with one, or use numba"
+            )
     from ipmap.fusion import _kernels as _fusion_kernels
 
     return _fusion_kernels

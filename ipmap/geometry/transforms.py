@@ -2,12 +2,16 @@
 
 Conventions: ``T_a_b`` maps points from frame b into frame a (``p_a = T_a_b @ p_b``).
 Quaternions are scalar-last (x, y, z, w), as in ROS and scipy.
+
+The conversions are written here in numpy (a few lines each, checked against
+``scipy.spatial.transform.Rotation`` in the tests) rather than imported from scipy: importing
+``scipy.spatial`` takes about 0.25 s, half the time it takes to decode 300 depth images, and
+every command that opens a recording would pay it.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation, Slerp
 
 #: A quaternion whose norm is further than this from 1 is rejected rather than normalised.
 QUAT_NORM_TOLERANCE = 1e-3
@@ -20,12 +24,114 @@ def quat_is_unit(q: np.ndarray, tol: float = QUAT_NORM_TOLERANCE) -> np.ndarray:
     return np.all(np.isfinite(q), axis=-1) & (np.abs(norm - 1.0) <= tol)
 
 
+def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4), x-y-z-w, normalised first."""
+    q = np.asarray(quat_xyzw, dtype=np.float64)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    x, y, z, w = np.moveaxis(q, -1, 0)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    rows = (
+        (x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)),
+        (2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)),
+        (2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2),
+    )
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4), x-y-z-w, of rotation matrices (..., 3, 3).
+
+    A block that is not orthogonal to 1e-12 is first replaced by the nearest rotation (SVD),
+    as scipy does. Each quaternion is built from the largest of its four squared components
+    (trace or a diagonal entry: Shepperd's method, numerically safe at every angle), so
+    the sign of w is not normalised, again as scipy's ``as_quat()``."""
+    R = np.array(R, dtype=np.float64, copy=True)
+    batch = R.shape[:-2]
+    m = R.reshape(-1, 3, 3)
+    gram = m @ np.swapaxes(m, -1, -2)
+    bad = ~np.all(np.abs(gram - np.eye(3)) <= 1e-12, axis=(-2, -1))
+    if np.any(bad):
+        U, _, Vt = np.linalg.svd(m[bad])
+        m[bad] = U @ Vt
+    diag = np.stack([m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=-1)
+    trace = diag.sum(axis=-1)
+    choice = np.argmax(np.concatenate([diag, trace[:, None]], axis=-1), axis=-1)
+    q = np.empty((len(m), 4))
+    n = np.arange(len(m))
+    for i in range(3):  # the largest component is x, y or z
+        rows = n[choice == i]
+        j, k = (i + 1) % 3, (i + 2) % 3
+        mm = m[rows]
+        q[rows, i] = 1.0 - trace[rows] + 2.0 * mm[:, i, i]
+        q[rows, j] = mm[:, j, i] + mm[:, i, j]
+        q[rows, k] = mm[:, k, i] + mm[:, i, k]
+        q[rows, 3] = mm[:, k, j] - mm[:, j, k]
+    rows = n[choice == 3]  # the largest is w
+    mm = m[rows]
+    q[rows, 0] = mm[:, 2, 1] - mm[:, 1, 2]
+    q[rows, 1] = mm[:, 0, 2] - mm[:, 2, 0]
+    q[rows, 2] = mm[:, 1, 0] - mm[:, 0, 1]
+    q[rows, 3] = 1.0 + trace[rows]
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q.reshape(*batch, 4)
+
+
+def slerp(q0: np.ndarray, q1: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Spherical linear interpolation between unit quaternions (N, 4) at fractions t (N,),
+    along the shorter arc; t = 0 and t = 1 give q0 and (up to sign) q1."""
+    q0 = np.asarray(q0, dtype=np.float64)
+    q1 = np.array(q1, dtype=np.float64, copy=True)
+    t = np.asarray(t, dtype=np.float64)[:, None]
+    dot = np.sum(q0 * q1, axis=-1, keepdims=True)
+    q1 = np.where(dot < 0, -q1, q1)
+    dot = np.minimum(np.abs(dot), 1.0)
+    theta = np.arccos(dot)
+    sin = np.sin(theta)
+    small = sin < 1e-9  # nearly equal: linear interpolation is exact to rounding there
+    safe = np.where(small, 1.0, sin)
+    w0 = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / safe)
+    w1 = np.where(small, t, np.sin(t * theta) / safe)
+    q = w0 * q0 + w1 * q1
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
+    """Rotation matrices (N, 3, 3) from extrinsic x-y-z Euler angles (N, 3), in radians:
+    R = Rz(angles[2]) Ry(angles[1]) Rx(angles[0])."""
+    a = np.asarray(angles, dtype=np.float64)
+    ca, cb, cc = np.cos(a[:, 0]), np.cos(a[:, 1]), np.cos(a[:, 2])
+    sa, sb, sc = np.sin(a[:, 0]), np.sin(a[:, 1]), np.sin(a[:, 2])
+    R = np.empty((len(a), 3, 3))
+    R[:, 0] = np.stack([cc * cb, cc * sb * sa - sc * ca, cc * sb * ca + sc * sa], axis=-1)
+    R[:, 1] = np.stack([sc * cb, sc * sb * sa + cc * ca, sc * sb * ca - cc * sa], axis=-1)
+    R[:, 2] = np.stack([-sb, cb * sa, cb * ca], axis=-1)
+    return R
+
+
+def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
+    """Extrinsic x-y-z Euler angles (N, 3) of rotation matrices (N, 3, 3), the inverse of
+    :func:`euler_xyz_to_matrix` with the middle (y) angle in [-pi/2, pi/2]. At that angle's
+    limits (gimbal lock) the x angle is set to 0 and z carries the rest."""
+    R = np.asarray(R, dtype=np.float64)
+    sb = np.clip(-R[:, 2, 0], -1.0, 1.0)
+    b = np.arcsin(sb)
+    locked = np.abs(sb) > 1.0 - 1e-12
+    a = np.where(locked, 0.0, np.arctan2(R[:, 2, 1], R[:, 2, 2]))
+    c = np.where(
+        locked,
+        np.arctan2(-R[:, 0, 1], R[:, 1, 1]),
+        np.arctan2(R[:, 1, 0], R[:, 0, 0]),
+    )
+    return np.stack([a, b, c], axis=-1)
+
+
 def pose_matrix(translation: np.ndarray, quat_xyzw: np.ndarray) -> np.ndarray:
     """4x4 pose(s) from translation(s) (..., 3) and quaternion(s) (..., 4), x-y-z-w order."""
     translation = np.asarray(translation, dtype=np.float64)
     quat = np.asarray(quat_xyzw, dtype=np.float64)
     batch = translation.shape[:-1]
-    rot = Rotation.from_quat(quat.reshape(-1, 4)).as_matrix().reshape(*batch, 3, 3)
+    rot = quat_to_matrix(quat.reshape(-1, 4)).reshape(*batch, 3, 3)
     T = np.zeros((*batch, 4, 4))
     T[..., :3, :3] = rot
     T[..., :3, 3] = translation
@@ -37,7 +143,7 @@ def matrix_to_translation_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Split 4x4 pose(s) into translation (..., 3) and x-y-z-w quaternion (..., 4)."""
     T = np.asarray(T, dtype=np.float64)
     batch = T.shape[:-2]
-    quat = Rotation.from_matrix(T[..., :3, :3].reshape(-1, 3, 3)).as_quat().reshape(*batch, 4)
+    quat = matrix_to_quat(T[..., :3, :3].reshape(-1, 3, 3)).reshape(*batch, 4)
     return T[..., :3, 3].copy(), quat
 
 
@@ -102,14 +208,18 @@ def interpolate_poses(
     if len(stamps) == 1:
         out[valid] = poses[0]
         return out, valid
-    rots = Rotation.from_matrix(poses[:, :3, :3])
-    slerp = Slerp(stamps, rots)
+    quats = matrix_to_quat(poses[:, :3, :3])
     q = query[valid]
-    out[valid, :3, :3] = slerp(q).as_matrix()
+    i = np.clip(np.searchsorted(stamps, q, side="right") - 1, 0, len(stamps) - 2)
+    frac = np.clip((q - stamps[i]) / (stamps[i + 1] - stamps[i]), 0.0, 1.0)
+    out[valid, :3, :3] = quat_to_matrix(slerp(quats[i], quats[i + 1], frac))
     out[valid, :3, 3] = np.stack(
         [np.interp(q, stamps, poses[:, :3, 3][:, k]) for k in range(3)], axis=-1
     )
     out[valid, 3, :] = (0.0, 0.0, 0.0, 1.0)
+    # a query at a sample's own time gets that sample's pose, bit for bit
+    hit = exact[valid]
+    out[np.flatnonzero(valid)[hit]] = poses[np.minimum(hi[valid][hit], len(stamps) - 1)]
     return out, valid
 
 

@@ -11,7 +11,6 @@ import re
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from ipmap.config import SourceConfig
 from ipmap.errors import ConfigError, FormatError, InputError
@@ -25,7 +24,12 @@ from ipmap.formats.iplanner_text import (
 )
 from ipmap.frames import Sequence
 from ipmap.geometry.camera import Camera
-from ipmap.geometry.transforms import pose_matrix, quat_is_unit
+from ipmap.geometry.transforms import (
+    euler_xyz_to_matrix,
+    matrix_to_euler_xyz,
+    pose_matrix,
+    quat_is_unit,
+)
 from ipmap.registry import SOURCE_KINDS, one_folder
 
 KIND = "iplanner"
@@ -89,9 +93,9 @@ def iplanner_reference_poses(
     with ``flat_ground`` the base pitch is zeroed and base z set to the sequence mean."""
     T_wb = T_world_base.copy()
     if flat_ground:
-        euler = Rotation.from_matrix(T_wb[:, :3, :3]).as_euler("xyz")
+        euler = matrix_to_euler_xyz(T_wb[:, :3, :3])
         euler[:, 1] = 0.0
-        T_wb[:, :3, :3] = Rotation.from_euler("xyz", euler).as_matrix()
+        T_wb[:, :3, :3] = euler_xyz_to_matrix(euler)
         T_wb[:, 2, 3] = T_wb[:, 2, 3].mean()
     T = np.zeros_like(T_wb)
     T[:, :3, :3] = T_wb[:, :3, :3] @ T_base_cam[:3, :3]

@@ -267,15 +267,15 @@ def test_every_config_refuses_a_bad_choice_naming_the_field(cls):
 
 
 def test_bad_cost_model_is_refused_before_fusion_and_terrain(demo_scene, tmp_path, monkeypatch):
+    import ipmap.fusion.cloud
     import ipmap.maps.build
-    import ipmap.pipeline
     from ipmap.maps.build import build_cost_map
     from ipmap.pipeline import build_map
 
     def must_not_run(*args, **kwargs):
         raise AssertionError("work started before the config was checked")
 
-    monkeypatch.setattr(ipmap.pipeline, "fuse", must_not_run)
+    monkeypatch.setattr(ipmap.fusion.cloud, "fuse", must_not_run)
     monkeypatch.setattr(ipmap.maps.build, "classify", must_not_run)
     bad = MapConfig(cost=CostConfig(model="bogus"))
     with pytest.raises(ConfigError, match="cost: model must be one of esdf, iplanner"):

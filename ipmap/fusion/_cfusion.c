@@ -1,0 +1,210 @@
+/* The fusion kernels of ipmap/fusion/_kernels.py in C, compiled when ipmap is installed.
+ *
+ * Why a second implementation: numba's import and first call cost 0.25-0.5 s of one core in
+ * every `ipmap fuse` (a quarter of the time to decode 1000 depth images), while this library
+ * loads in a millisecond. Each function follows its numba twin operation for operation, in
+ * the same order, with floating-point contraction off (-ffp-contract=off), so the voxel table
+ * comes out bit for bit the same (tests/fusion/test_native.py checks it on real frames).
+ * Python calls these through ctypes (ipmap/fusion/_ckernels.py), which releases the GIL for
+ * the call, as numba's nogil does. The table layout is documented in _kernels.py: one record
+ * of five doubles per slot (key bits, sum x, sum y, sum z, count).
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <stdint.h>
+
+#define EMPTY ((int64_t)-1)
+#define BITS 21
+#define REC 5
+static const uint64_t GOLDEN = 0x9E3779B97F4A7C15ULL;
+static const double OFFSET = (double)(1 << (BITS - 1));
+
+/* Per-row key pass: the one loop worth compiling for several instruction sets (numba compiles
+ * for the machine it runs on; this picks AVX-512, AVX2 or the baseline when loaded). */
+#if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__)
+#define CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#else
+#define CLONES
+#endif
+
+static inline int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned shift) {
+    const int64_t mask = cap - 1;
+    int64_t i = (int64_t)(((uint64_t)key * GOLDEN) >> shift);
+    for (;;) {
+        const int64_t k = keys[i * REC];
+        if (k == key) return i;
+        if (k == EMPTY) return -1 - i;
+        i = (i + 1) & mask;
+    }
+}
+
+/* Keys of one row; invalid pixels (out of [lo, hi], NaN) get EMPTY. Their coordinates are
+ * computed from depth 0 so that no NaN or huge value is converted to an integer. */
+#define ROW_KEYS(T)                                                                           \
+    static inline __attribute__((always_inline)) void row_keys_##T(                          \
+        const T *restrict row, int64_t w, const double *restrict abt, double s, double lo,   \
+        double hi, int64_t *restrict out) {                                                   \
+        const double a0 = abt[0], a1 = abt[1], a2 = abt[2];                                   \
+        const double b0 = abt[3], b1 = abt[4], b2 = abt[5];                                   \
+        const double t0 = abt[6], t1 = abt[7], t2 = abt[8];                                   \
+        for (int64_t u = 0; u < w; u++) {                                                     \
+            const double raw = (double)row[u];                                                \
+            const int64_t ok = -(int64_t)((raw >= lo) & (raw <= hi));                         \
+            const double d = ok ? raw : 0.0;                                                  \
+            const double fu = (double)u;                                                      \
+            const int64_t ix = (int64_t)(int32_t)((d * (a0 * fu + b0) + t0) / s + OFFSET);    \
+            const int64_t iy = (int64_t)(int32_t)((d * (a1 * fu + b1) + t1) / s + OFFSET);    \
+            const int64_t iz = (int64_t)(int32_t)((d * (a2 * fu + b2) + t2) / s + OFFSET);    \
+            const int64_t key = (ix << (2 * BITS)) | (iy << BITS) | iz;                       \
+            out[u] = (key & ok) | ~ok;                                                        \
+        }                                                                                     \
+    }
+
+ROW_KEYS(uint16_t)
+ROW_KEYS(float)
+
+/* See integrate_frame in _kernels.py: keys per row, then one table look-up per run of equal
+ * keys, adding the run's point sum a_k sum(u d) + b_k(v) sum(d) + t_k n. */
+#define INTEGRATE(T)                                                                          \
+    CLONES int64_t integrate_##T(const T *depth, int64_t h, int64_t w, const double *coef,    \
+                                 double s, double lo, double hi, double *table, int64_t cap,  \
+                                 int64_t *state, int64_t *row_keys) {                         \
+        int64_t *keys = (int64_t *)table;                                                     \
+        const unsigned shift = (unsigned)state[1];                                            \
+        int64_t used = state[0];                                                              \
+        const double a0 = coef[0], a1 = coef[4], a2 = coef[8];                                \
+        const double t0 = coef[3], t1 = coef[7], t2 = coef[11];                               \
+        int64_t n_added = 0;                                                                  \
+        for (int64_t v = 0; v < h; v++) {                                                     \
+            const double fv = (double)v;                                                      \
+            const double b0 = coef[1] + coef[2] * fv;                                         \
+            const double b1 = coef[5] + coef[6] * fv;                                         \
+            const double b2 = coef[9] + coef[10] * fv;                                        \
+            const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};                       \
+            const T *row = depth + v * w;                                                     \
+            row_keys_##T(row, w, abt, s, lo, hi, row_keys);                                   \
+            int64_t u = 0;                                                                    \
+            while (u < w) {                                                                   \
+                const int64_t key = row_keys[u];                                              \
+                if (key == EMPTY) {                                                           \
+                    u++;                                                                      \
+                    continue;                                                                 \
+                }                                                                             \
+                const int64_t u0 = u;                                                         \
+                double sum_d = 0.0, sum_ud = 0.0;                                             \
+                while (u < w && row_keys[u] == key) {                                         \
+                    const double d = (double)row[u];                                          \
+                    sum_d += d;                                                               \
+                    sum_ud += d * (double)u;                                                  \
+                    u++;                                                                      \
+                }                                                                             \
+                const int64_t n = u - u0;                                                     \
+                const double fn = (double)n;                                                  \
+                int64_t slot = find_slot(keys, cap, key, shift);                              \
+                if (slot < 0) {                                                               \
+                    slot = -1 - slot;                                                         \
+                    keys[slot * REC] = key;                                                   \
+                    used++;                                                                   \
+                }                                                                             \
+                double *rec = table + slot * REC;                                             \
+                rec[1] += a0 * sum_ud + b0 * sum_d + t0 * fn;                                 \
+                rec[2] += a1 * sum_ud + b1 * sum_d + t1 * fn;                                 \
+                rec[3] += a2 * sum_ud + b2 * sum_d + t2 * fn;                                 \
+                rec[4] += fn;                                                                 \
+                n_added += n;                                                                 \
+            }                                                                                 \
+        }                                                                                     \
+        state[0] = used;                                                                      \
+        return n_added;                                                                       \
+    }
+
+INTEGRATE(uint16_t)
+INTEGRATE(float)
+
+/* (n, 3) points with their packed keys, one slot per key. */
+void add_points(double *table, int64_t cap, int64_t *state, const int64_t *point_keys,
+                const double *points, int64_t n) {
+    int64_t *keys = (int64_t *)table;
+    const unsigned shift = (unsigned)state[1];
+    int64_t used = state[0];
+    for (int64_t i = 0; i < n; i++) {
+        int64_t slot = find_slot(keys, cap, point_keys[i], shift);
+        if (slot < 0) {
+            slot = -1 - slot;
+            keys[slot * REC] = point_keys[i];
+            used++;
+        }
+        double *rec = table + slot * REC;
+        for (int k = 0; k < 3; k++) rec[1 + k] += points[i * 3 + k];
+        rec[4] += 1.0;
+    }
+    state[0] = used;
+}
+
+/* Every entry of table into the empty new_table. */
+void rehash(const double *table, int64_t cap, double *new_table, int64_t new_cap,
+            int64_t new_shift) {
+    const int64_t *keys = (const int64_t *)table;
+    const int64_t *new_keys = (const int64_t *)new_table;
+    for (int64_t i = 0; i < cap; i++) {
+        const int64_t key = keys[i * REC];
+        if (key != EMPTY) {
+            const int64_t slot = -1 - find_slot(new_keys, new_cap, key, (unsigned)new_shift);
+            for (int k = 0; k < REC; k++) new_table[slot * REC + k] = table[i * REC + k];
+        }
+    }
+}
+
+/* The used entries in slot order, at most n of them: keys (n,) and sums with counts (n, 4).
+ * Returns how many slots are used (the caller checks that it is n). */
+int64_t compact(const double *table, int64_t cap, int64_t n, int64_t *out_keys,
+                double *out_vals) {
+    const int64_t *keys = (const int64_t *)table;
+    int64_t j = 0;
+    for (int64_t i = 0; i < cap; i++) {
+        if (keys[i * REC] != EMPTY) {
+            if (j < n) {
+                out_keys[j] = keys[i * REC];
+                for (int k = 0; k < 4; k++) out_vals[j * 4 + k] = table[i * REC + 1 + k];
+            }
+            j++;
+        }
+    }
+    return j;
+}
+
+/* How many of the voxels `order` lists hold at least min_points points. */
+int64_t count_at_least(const double *vals, const int64_t *order, int64_t n, double min_points) {
+    int64_t m = 0;
+    for (int64_t i = 0; i < n; i++) m += vals[order[i] * 4 + 3] >= min_points;
+    return m;
+}
+
+/* Those voxels in that order: centroids (m, 3), counts (m,), voxel coordinates (m, 3). */
+void gather_centroids(const int64_t *keys, const double *vals, const int64_t *order, int64_t n,
+                      double min_points, double *pts, int64_t *counts, int64_t *vox) {
+    const int64_t mask = ((int64_t)1 << BITS) - 1;
+    const int64_t off = (int64_t)1 << (BITS - 1);
+    int64_t j = 0;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t o = order[i];
+        const double c = vals[o * 4 + 3];
+        if (c >= min_points) {
+            for (int k = 0; k < 3; k++) pts[j * 3 + k] = vals[o * 4 + k] / c;
+            counts[j] = (int64_t)c;
+            const int64_t key = keys[o];
+            vox[j * 3 + 0] = ((key >> (2 * BITS)) & mask) - off;
+            vox[j * 3 + 1] = ((key >> BITS) & mask) - off;
+            vox[j * 3 + 2] = (key & mask) - off;
+            j++;
+        }
+    }
+}
+
+/* An importable module, so that the library installs and is found like any extension; its
+ * functions are reached through ctypes. */
+static struct PyModuleDef module = {
+    PyModuleDef_HEAD_INIT, "_cfusion", "ipmap's fusion kernels in C (see _ckernels.py).", -1,
+    NULL, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__cfusion(void) { return PyModule_Create(&module); }

@@ -1,0 +1,180 @@
+"""The fusion kernels compiled from C (``_cfusion.c``), with the interface of their numba
+twins in :mod:`ipmap.fusion._kernels`: the same functions, arguments and results, and the
+same voxel table bit for bit.
+
+Loading them takes about a millisecond where numba's import and first call take 0.25-0.5 s,
+which every ``ipmap fuse`` and ``build-cost-map`` would pay. ``ipmap`` builds the library when
+it is installed, if a C compiler is there; :func:`load` returns None when it is not (then
+numba's kernels run). ctypes releases the GIL for each call, so one thread integrates while
+others decode.
+
+The arguments are checked here (dtype, layout, shape) before any pointer reaches C.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+from typing import Any
+
+import numpy as np
+
+#: Marks a free slot (see :mod:`ipmap.fusion._kernels`).
+EMPTY = -1
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+_D = ctypes.c_double
+_SIGNATURES = {
+    "integrate_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
+    "integrate_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
+    "add_points": (None, [_P, _I, _P, _P, _P, _I]),
+    "rehash": (None, [_P, _I, _P, _I, _I]),
+    "compact": (_I, [_P, _I, _I, _P, _P]),
+    "count_at_least": (_I, [_P, _P, _I, _D]),
+    "gather_centroids": (None, [_P, _P, _P, _I, _D, _P, _P, _P]),
+}
+_lib: Any = None  # the ctypes library once loaded
+
+
+def load() -> bool:
+    """Load the compiled library; False when it was not built (or cannot be loaded)."""
+    global _lib
+    if _lib is not None:
+        return True
+    try:
+        spec = importlib.util.find_spec("ipmap.fusion._cfusion")
+    except (ImportError, ValueError):
+        return False
+    if spec is None or not spec.origin or not spec.has_location:
+        return False
+    try:
+        lib = ctypes.CDLL(spec.origin)
+        for name, (restype, argtypes) in _SIGNATURES.items():
+            fn = getattr(lib, name)
+            fn.restype, fn.argtypes = restype, argtypes
+    except (OSError, AttributeError):
+        return False
+    _lib = lib
+    return True
+
+
+def _ptr(a: np.ndarray, dtype, what: str, ndim: int | None = None, cols: int | None = None):
+    if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
+        raise TypeError(f"{what}: a C-contiguous {np.dtype(dtype)} array is needed")
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{what}: {ndim}-D array expected, got {a.ndim}-D")
+    if cols is not None and a.shape[-1] != cols:
+        raise ValueError(f"{what}: {cols} columns expected, got {a.shape[-1]}")
+    return a.ctypes.data
+
+
+def _table(table: np.ndarray, state: np.ndarray | None = None) -> tuple[int, int]:
+    cap = table.shape[0]
+    if cap & (cap - 1):
+        raise ValueError("voxel table: its slot count must be a power of two")
+    p = _ptr(table, np.float64, "voxel table", 2, 5)
+    if state is not None:
+        _ptr(state, np.int64, "table state", 1)
+        if state.size != 2 or not 0 < state[1] < 64 or cap != 1 << (64 - int(state[1])):
+            raise ValueError("table state: (voxels used, hash shift) must match the table")
+    return p, cap
+
+
+def _room(state: np.ndarray, new: int, cap: int) -> None:
+    # A full table would make the C probe loop search forever.
+    if int(state[0]) + new >= cap:
+        raise ValueError("voxel table: no room kept for this many new voxels")
+
+
+def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys) -> int:
+    """See :func:`ipmap.fusion._kernels.integrate_frame`."""
+    if depth.dtype == np.uint16:
+        fn = _lib.integrate_uint16_t
+    elif depth.dtype == np.float32:
+        fn = _lib.integrate_float
+    else:
+        raise TypeError("depth: uint16 or float32 images only")
+    h, w = depth.shape
+    coef = np.ascontiguousarray(coef, dtype=np.float64)
+    if coef.shape != (3, 4):
+        raise ValueError("coef: (3, 4) expected")
+    if row_keys.shape[0] < w:
+        raise ValueError("row_keys: shorter than an image row")
+    tp, cap = _table(table, state)
+    _room(state, h * w, cap)
+    return fn(
+        _ptr(depth, depth.dtype, "depth", 2),
+        h,
+        w,
+        coef.ctypes.data,
+        float(s),
+        float(lo),
+        float(hi),
+        tp,
+        cap,
+        state.ctypes.data,
+        _ptr(row_keys, np.int64, "row_keys", 1),
+    )
+
+
+def add_points(table, state, point_keys, points) -> None:
+    """See :func:`ipmap.fusion._kernels.add_points`."""
+    tp, cap = _table(table, state)
+    n = len(point_keys)
+    _room(state, n, cap)
+    if points.shape != (n, 3):
+        raise ValueError("points: (N, 3) expected, one row per key")
+    _lib.add_points(
+        tp,
+        cap,
+        state.ctypes.data,
+        _ptr(point_keys, np.int64, "point_keys", 1),
+        _ptr(points, np.float64, "points", 2, 3),
+        n,
+    )
+
+
+def rehash(table, new_table, new_shift) -> None:
+    """See :func:`ipmap.fusion._kernels.rehash`."""
+    tp, cap = _table(table)
+    np_, new_cap = _table(new_table)
+    if new_cap != 1 << (64 - int(new_shift)):
+        raise ValueError("new_shift does not match the new table")
+    _lib.rehash(tp, cap, np_, new_cap, int(new_shift))
+
+
+def compact(table, n):
+    """See :func:`ipmap.fusion._kernels.compact`."""
+    tp, cap = _table(table)
+    n = int(n)
+    keys = np.empty(n, np.int64)
+    vals = np.empty((n, 4), np.float64)
+    if _lib.compact(tp, cap, n, keys.ctypes.data, vals.ctypes.data) != n:
+        raise ValueError("compact: n is not the table's number of used slots")
+    return keys, vals
+
+
+def gather_centroids(keys, vals, order, min_points):
+    """See :func:`ipmap.fusion._kernels.gather_centroids`."""
+    n = len(order)
+    kp = _ptr(keys, np.int64, "keys", 1)
+    vp = _ptr(vals, np.float64, "vals", 2, 4)
+    order = np.ascontiguousarray(order, dtype=np.int64)
+    if n and (order.min() < 0 or order.max() >= len(keys) or len(vals) != len(keys)):
+        raise ValueError("order: indices outside keys")
+    m = _lib.count_at_least(vp, order.ctypes.data, n, float(min_points))
+    pts = np.empty((m, 3), np.float64)
+    counts = np.empty(m, np.int64)
+    vox = np.empty((m, 3), np.int64)
+    _lib.gather_centroids(
+        kp,
+        vp,
+        order.ctypes.data,
+        n,
+        float(min_points),
+        pts.ctypes.data,
+        counts.ctypes.data,
+        vox.ctypes.data,
+    )
+    return pts, counts, vox

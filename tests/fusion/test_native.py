@@ -1,0 +1,130 @@
+"""The C fusion kernels against their numba twins: the same voxel table, bit for bit."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ipmap.config import FusionConfig, SourceConfig
+from ipmap.errors import ConfigError
+from ipmap.fusion import _ckernels as C
+from ipmap.fusion import _kernels as N
+from ipmap.fusion.voxels import KERNELS_ENV, FrameIntegrator, VoxelTable, fuse, pack_keys
+from ipmap.sources import open_source
+from tests.support import shared
+
+if not C.load():
+    if os.environ.get("CI"):
+        pytest.fail("the C fusion kernels were not built (is there a C compiler?)")
+    pytest.skip("the C fusion kernels were not built (no C compiler)", allow_module_level=True)
+
+
+def _fresh(cap: int = 1 << 16) -> tuple[np.ndarray, np.ndarray]:
+    table = np.zeros((cap, 5))
+    table.view(np.int64)[:, 0] = N.EMPTY
+    return table, np.array([0, 64 - (cap.bit_length() - 1)], np.int64)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    # as integers: the free slots' keys (-1) are NaN as doubles
+    return a.shape == b.shape and np.array_equal(a.view(np.int64), b.view(np.int64))
+
+
+def _frames(seq, n):
+    integ = FrameIntegrator(seq.camera, FusionConfig(voxel_size_m=0.04))
+    for i in range(min(n, len(seq))):
+        depth = seq.read_depth(int(seq.source_indices[i]))
+        yield integ, depth, integ._coefficients(seq.T_world_cam[i], seq.camera.depth_scale_m)
+
+
+@pytest.mark.parametrize("scene", ["3dmatch", "demo", "demo-float"])
+def test_integrate_frame_table_is_bit_identical(scene, demo_scene):
+    seq = open_source(shared("3dmatch") if scene == "3dmatch" else demo_scene)
+    tables = {k: _fresh(1 << 21) for k in (C, N)}
+    rows = np.empty(4096, np.int64)
+    for integ, depth, coef in _frames(seq, 6):
+        lo, hi, s = *integ._raw_range, integ.cfg.voxel_size_m
+        if scene == "demo-float":  # 32FC1 images in metres, with NaN holes
+            depth = depth.astype(np.float32) * np.float32(seq.camera.depth_scale_m)
+            depth[::7, ::5] = np.nan
+            lo, hi = integ.cfg.min_depth_m, integ.cfg.max_depth_m
+            coef = integ._coefficients(seq.T_world_cam[0], 1.0)
+        added = {k: k.integrate_frame(depth, coef, s, lo, hi, *tables[k], rows) for k in (C, N)}
+        assert added[C] == added[N] > 0
+    assert _same(tables[C][0], tables[N][0])
+    assert np.array_equal(tables[C][1], tables[N][1])
+
+
+def test_table_operations_are_bit_identical():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-3, 3, size=(20_000, 3))
+    keys = pack_keys(np.floor(pts / 0.1))
+    out = {}
+    for k in (C, N):
+        table, state = _fresh()
+        k.add_points(table, state, keys, pts)
+        k.add_points(table, state, keys[::3].copy(), pts[::3].copy())
+        big, shift = _fresh(1 << 17)[0], 64 - 17
+        k.rehash(table, big, shift)
+        ck, cv = k.compact(big, int(state[0]))
+        order = np.argsort(ck)
+        out[k] = (big, state, ck, cv, *k.gather_centroids(ck, cv, order, 2.0))
+    for a, b in zip(out[C], out[N], strict=True):
+        assert _same(a, b) if a.dtype == np.float64 else np.array_equal(a, b)
+    _, counts = np.unique(np.concatenate([keys, keys[::3]]), return_counts=True)
+    assert len(out[C][4]) == np.count_nonzero(counts >= 2)  # the voxels holding two points
+
+
+def test_fuse_gives_the_same_cloud_either_way(demo_scene, monkeypatch):
+    seq = open_source(demo_scene, SourceConfig(max_frames=10))
+    got = {}
+    for choice in ("c", "numba"):
+        monkeypatch.setenv(KERNELS_ENV, choice)
+        res = fuse(seq, FusionConfig(voxel_size_m=0.05))
+        got[choice] = (res.points, res.counts, res.voxel_coords, res.points_integrated)
+    for a, b in zip(got["c"], got["numba"], strict=True):
+        assert np.array_equal(a, b)
+    monkeypatch.setenv(KERNELS_ENV, "auto")
+    assert VoxelTable(0.05)._k is C
+
+
+def test_kernel_choice_is_checked(monkeypatch):
+    monkeypatch.setenv(KERNELS_ENV, "fortran")
+    with pytest.raises(ConfigError, match="IPMAP_FUSION_KERNELS='fortran'"):
+        VoxelTable(0.05)
+
+
+def test_bad_arguments_never_reach_c():
+    table, state = _fresh(1 << 12)
+    rows, wide = np.empty(8, np.int64), np.empty(64, np.int64)
+    coef = np.zeros((3, 4))
+    with pytest.raises(TypeError, match="uint16 or float32"):
+        C.integrate_frame(np.zeros((4, 4), np.int32), coef, 0.1, 1, 9, table, state, rows)
+    with pytest.raises(TypeError, match="C-contiguous"):
+        C.integrate_frame(np.zeros((4, 8), np.uint16)[:, ::2], coef, 0.1, 1, 9, table, state, rows)
+    with pytest.raises(ValueError, match="no room"):  # a full table would probe forever
+        C.integrate_frame(np.zeros((64, 64), np.uint16), coef, 0.1, 1, 9, table, state, wide)
+    with pytest.raises(ValueError, match="power of two"):
+        C.compact(np.zeros((3000, 5)), 0)
+    with pytest.raises(ValueError, match="must match the table"):
+        C.add_points(table, np.array([0, 40], np.int64), np.zeros(1, np.int64), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="number of used slots"):
+        C.compact(table, 5)
+
+
+def test_fusion_alone_never_imports_numba(demo_scene):
+    """What the C kernels are for: ``ipmap fuse`` starts without numba's 0.25-0.5 s."""
+    code = (
+        "import sys; from ipmap.fusion.cloud import fuse_source;"
+        f"fuse_source({str(demo_scene)!r}, None);"
+        "print('numba' in sys.modules)"
+    )
+    env = {**os.environ, KERNELS_ENV: "auto"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+    )
+    assert out.stdout.strip() == "False"
