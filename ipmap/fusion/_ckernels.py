@@ -141,6 +141,10 @@ def rehash(table, new_table, new_shift) -> None:
     np_, new_cap = _table(new_table)
     if new_cap != 1 << (64 - int(new_shift)):
         raise ValueError("new_shift does not match the new table")
+    # every entry must find a free slot (a full table would make the probe loop search
+    # forever): the new table is empty and no smaller (growing is the only use)
+    if new_cap < cap or np.any(new_table.view(np.int64)[:, 0] != EMPTY):
+        raise ValueError("rehash: the new table must be empty and at least as large")
     _lib.rehash(tp, cap, np_, new_cap, int(new_shift))
 
 

@@ -114,6 +114,10 @@ def test_bad_arguments_never_reach_c():
         C.add_points(table, np.array([0, 40], np.int64), np.zeros(1, np.int64), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="number of used slots"):
         C.compact(table, 5)
+    full, _ = _fresh(1 << 12)
+    full.view(np.int64)[:, 0] = 7
+    with pytest.raises(ValueError, match="must be empty"):
+        C.rehash(table, full, 64 - 12)
 
 
 def test_fusion_alone_never_imports_numba(demo_scene):
@@ -128,3 +132,12 @@ def test_fusion_alone_never_imports_numba(demo_scene):
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
     )
     assert out.stdout.strip() == "False"
+
+
+def test_numba_runs_where_the_library_was_not_built(monkeypatch):
+    monkeypatch.setattr(C, "load", lambda: False)
+    monkeypatch.setenv(KERNELS_ENV, "auto")
+    assert VoxelTable(0.05)._k is N
+    monkeypatch.setenv(KERNELS_ENV, "c")
+    with pytest.raises(ConfigError, match="were not built"):
+        VoxelTable(0.05)
