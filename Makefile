@@ -8,10 +8,10 @@ FULL := $(VENV)/.ipmap-full
 .PHONY: setup setup-full demo test test-quick lint typecheck docs bench clean
 
 # The C source too: a stale fusion library would otherwise outlive an edit of it.
-$(CORE): pyproject.toml scripts/setup.sh ipmap/fusion/_cfusion.c
+$(CORE): pyproject.toml setup.py scripts/setup.sh ipmap/fusion/_cfusion.c
 	@VENV=$(VENV) bash scripts/setup.sh core
 
-$(FULL): pyproject.toml scripts/setup.sh ipmap/fusion/_cfusion.c
+$(FULL): pyproject.toml setup.py scripts/setup.sh ipmap/fusion/_cfusion.c
 	@VENV=$(VENV) bash scripts/setup.sh full
 
 setup: $(CORE)
@@ -37,8 +37,8 @@ test-quick: $(FULL)
 	$(PY) -m pytest tests -p no:cacheprovider -n 2 -m "not slow"
 
 lint: $(FULL)
-	$(VENV)/bin/ruff check ipmap cli tests bench examples docs
-	$(VENV)/bin/ruff format --check ipmap cli tests bench examples docs
+	$(VENV)/bin/ruff check setup.py ipmap cli tests bench examples docs
+	$(VENV)/bin/ruff format --check setup.py ipmap cli tests bench examples docs
 
 # Settings in pyproject.toml ([tool.mypy]).
 typecheck: $(FULL)

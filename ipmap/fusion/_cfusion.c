@@ -26,8 +26,18 @@ static const double OFFSET = (double)(1 << (BITS - 1));
 #else
 #define CLONES
 #endif
+#if defined(__GNUC__) || defined(__clang__)
+#define INLINE static inline __attribute__((always_inline))
+#define RESTRICT __restrict__
+#elif defined(_MSC_VER)
+#define INLINE static __forceinline
+#define RESTRICT __restrict
+#else
+#define INLINE static inline
+#define RESTRICT
+#endif
 
-static inline int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned shift) {
+INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned shift) {
     const int64_t mask = cap - 1;
     int64_t i = (int64_t)(((uint64_t)key * GOLDEN) >> shift);
     for (;;) {
@@ -41,9 +51,8 @@ static inline int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, u
 /* Keys of one row; invalid pixels (out of [lo, hi], NaN) get EMPTY. Their coordinates are
  * computed from depth 0 so that no NaN or huge value is converted to an integer. */
 #define ROW_KEYS(T)                                                                           \
-    static inline __attribute__((always_inline)) void row_keys_##T(                          \
-        const T *restrict row, int64_t w, const double *restrict abt, double s, double lo,   \
-        double hi, int64_t *restrict out) {                                                   \
+    INLINE void row_keys_##T(const T *RESTRICT row, int64_t w, const double *RESTRICT abt,     \
+                             double s, double lo, double hi, int64_t *RESTRICT out) {         \
         const double a0 = abt[0], a1 = abt[1], a2 = abt[2];                                   \
         const double b0 = abt[3], b1 = abt[4], b2 = abt[5];                                   \
         const double t0 = abt[6], t1 = abt[7], t2 = abt[8];                                   \
