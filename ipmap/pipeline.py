@@ -245,15 +245,7 @@ def build_map(
         check_map_folder(out_dir)  # again, now that no other run can change it
         try:
             return _build_map_locked(
-                source,
-                out_dir,
-                src_cfg,
-                fus_cfg,
-                map_cfg,
-                iplanner_out,
-                name,
-                progress_factory,
-                t0,
+                source, out_dir, src_cfg, fus_cfg, map_cfg, iplanner_out, name, progress_factory, t0
             )
         except BaseException:
             if created:  # leave no half-built map (and no unowned files) behind
