@@ -65,7 +65,8 @@ fi
 "$VENV/bin/python" -c "
 from ipmap.fusion import _ckernels
 print('setup: fusion kernels: C' if _ckernels.load() else
-      'setup: fusion kernels: numba (no C compiler found: fusion starts 0.3 s slower)')"
+      'setup: fusion kernels: numba (the C library did not build: no C compiler? Fusion '
+      'starts 0.3-0.5 s slower, with the same results)')"
 touch "$VENV/.ipmap-core"
 [ "$LEVEL" = full ] && touch "$VENV/.ipmap-full"
 echo "setup: $LEVEL set-up ready in $VENV (run commands as $VENV/bin/ipmap, or first: \

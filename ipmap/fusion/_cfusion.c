@@ -6,14 +6,23 @@
  * the same order, with floating-point contraction off (-ffp-contract=off), so the voxel table
  * comes out bit for bit the same (tests/fusion/test_native.py checks it on real frames).
  * Python calls these through ctypes (ipmap/fusion/_ckernels.py), which releases the GIL for
- * the call, as numba's nogil does. The table layout is documented in _kernels.py: one record
+ * the call, as numba's nogil does. A plain C library: setuptools builds it as an extension
+ * module (so that it installs where the package is), but it needs no Python headers and is
+ * never imported. The table layout is documented in _kernels.py: one record
  * of five doubles per slot (key bits, sum x, sum y, sum z, count).
  */
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
 #include <stdint.h>
 
+#ifdef __FAST_MATH__
+/* -ffast-math (say, in CFLAGS) reorders sums, so the results would no longer match the numba
+ * kernels bit for bit, and its start-up code would flush subnormal floats to zero for the
+ * whole process. Failing here makes the optional build fall back to numba. */
+#error "ipmap's fusion kernels must not be built with -ffast-math"
+#endif
+
 #define EMPTY ((int64_t)-1)
+/* find_slot's answer when the table has no free slot: a corrupt table, never a hang. */
+#define NO_SLOT INT64_MIN
 #define BITS 21
 #define REC 5
 static const uint64_t GOLDEN = 0x9E3779B97F4A7C15ULL;
@@ -40,12 +49,13 @@ static const double OFFSET = (double)(1 << (BITS - 1));
 INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned shift) {
     const int64_t mask = cap - 1;
     int64_t i = (int64_t)(((uint64_t)key * GOLDEN) >> shift);
-    for (;;) {
+    for (int64_t probes = 0; probes < cap; probes++) {
         const int64_t k = keys[i * REC];
         if (k == key) return i;
         if (k == EMPTY) return -1 - i;
         i = (i + 1) & mask;
     }
+    return NO_SLOT;
 }
 
 /* Keys of one row; invalid pixels (out of [lo, hi], NaN) get EMPTY. Their coordinates are
@@ -73,7 +83,8 @@ ROW_KEYS(uint16_t)
 ROW_KEYS(float)
 
 /* See integrate_frame in _kernels.py: keys per row, then one table look-up per run of equal
- * keys, adding the run's point sum a_k sum(u d) + b_k(v) sum(d) + t_k n. */
+ * keys, adding the run's point sum a_k sum(u d) + b_k(v) sum(d) + t_k n. Returns the number
+ * of pixels added, or -1 if the table had no free slot left (the caller keeps room). */
 #define INTEGRATE(T)                                                                          \
     CLONES int64_t integrate_##T(const T *depth, int64_t h, int64_t w, const double *coef,    \
                                  double s, double lo, double hi, double *table, int64_t cap,  \
@@ -110,6 +121,10 @@ ROW_KEYS(float)
                 const int64_t n = u - u0;                                                     \
                 const double fn = (double)n;                                                  \
                 int64_t slot = find_slot(keys, cap, key, shift);                              \
+                if (slot == NO_SLOT) {                                                        \
+                    state[0] = used;                                                          \
+                    return -1;                                                                \
+                }                                                                             \
                 if (slot < 0) {                                                               \
                     slot = -1 - slot;                                                         \
                     keys[slot * REC] = key;                                                   \
@@ -130,14 +145,18 @@ ROW_KEYS(float)
 INTEGRATE(uint16_t)
 INTEGRATE(float)
 
-/* (n, 3) points with their packed keys, one slot per key. */
-void add_points(double *table, int64_t cap, int64_t *state, const int64_t *point_keys,
-                const double *points, int64_t n) {
+/* (n, 3) points with their packed keys, one slot per key. 0, or -1 if the table filled up. */
+int64_t add_points(double *table, int64_t cap, int64_t *state, const int64_t *point_keys,
+                   const double *points, int64_t n) {
     int64_t *keys = (int64_t *)table;
     const unsigned shift = (unsigned)state[1];
     int64_t used = state[0];
     for (int64_t i = 0; i < n; i++) {
         int64_t slot = find_slot(keys, cap, point_keys[i], shift);
+        if (slot == NO_SLOT) {
+            state[0] = used;
+            return -1;
+        }
         if (slot < 0) {
             slot = -1 - slot;
             keys[slot * REC] = point_keys[i];
@@ -148,20 +167,25 @@ void add_points(double *table, int64_t cap, int64_t *state, const int64_t *point
         rec[4] += 1.0;
     }
     state[0] = used;
+    return 0;
 }
 
-/* Every entry of table into the empty new_table. */
-void rehash(const double *table, int64_t cap, double *new_table, int64_t new_cap,
-            int64_t new_shift) {
+/* Every entry of table into the empty new_table. 0, or -1 for a key found twice or no free
+ * slot (a corrupt table: VoxelTable never makes one). */
+int64_t rehash(const double *table, int64_t cap, double *new_table, int64_t new_cap,
+               int64_t new_shift) {
     const int64_t *keys = (const int64_t *)table;
     const int64_t *new_keys = (const int64_t *)new_table;
     for (int64_t i = 0; i < cap; i++) {
         const int64_t key = keys[i * REC];
         if (key != EMPTY) {
-            const int64_t slot = -1 - find_slot(new_keys, new_cap, key, (unsigned)new_shift);
+            const int64_t found = find_slot(new_keys, new_cap, key, (unsigned)new_shift);
+            if (found >= 0 || found == NO_SLOT) return -1;
+            const int64_t slot = -1 - found;
             for (int k = 0; k < REC; k++) new_table[slot * REC + k] = table[i * REC + k];
         }
     }
+    return 0;
 }
 
 /* The used entries in slot order, at most n of them: keys (n,) and sums with counts (n, 4).
@@ -209,11 +233,3 @@ void gather_centroids(const int64_t *keys, const double *vals, const int64_t *or
         }
     }
 }
-
-/* An importable module, so that the library installs and is found like any extension; its
- * functions are reached through ctypes. */
-static struct PyModuleDef module = {
-    PyModuleDef_HEAD_INIT, "_cfusion", "ipmap's fusion kernels in C (see _ckernels.py).", -1,
-    NULL, NULL, NULL, NULL, NULL};
-
-PyMODINIT_FUNC PyInit__cfusion(void) { return PyModule_Create(&module); }

@@ -8,7 +8,10 @@ it is installed, if a C compiler is there; :func:`load` returns None when it is 
 numba's kernels run). ctypes releases the GIL for each call, so one thread integrates while
 others decode.
 
-The arguments are checked here (dtype, layout, shape) before any pointer reaches C.
+The arguments are checked here (dtype, layout, shape, writability, room in the table) before
+any pointer reaches C, and C reports a table without a free slot instead of searching it
+forever. The library needs no Python headers: it is never imported as a module, only found
+(``importlib.util.find_spec``) and loaded with ctypes.
 """
 
 from __future__ import annotations
@@ -28,8 +31,8 @@ _D = ctypes.c_double
 _SIGNATURES = {
     "integrate_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
     "integrate_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
-    "add_points": (None, [_P, _I, _P, _P, _P, _I]),
-    "rehash": (None, [_P, _I, _P, _I, _I]),
+    "add_points": (_I, [_P, _I, _P, _P, _P, _I]),
+    "rehash": (_I, [_P, _I, _P, _I, _I]),
     "compact": (_I, [_P, _I, _I, _P, _P]),
     "count_at_least": (_I, [_P, _P, _I, _D]),
     "gather_centroids": (None, [_P, _P, _P, _I, _D, _P, _P, _P]),
@@ -59,9 +62,18 @@ def load() -> bool:
     return True
 
 
-def _ptr(a: np.ndarray, dtype, what: str, ndim: int | None = None, cols: int | None = None):
+def _ptr(
+    a: np.ndarray,
+    dtype,
+    what: str,
+    ndim: int | None = None,
+    cols: int | None = None,
+    written: bool = False,
+):
     if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
         raise TypeError(f"{what}: a C-contiguous {np.dtype(dtype)} array is needed")
+    if written and not a.flags.writeable:
+        raise ValueError(f"{what}: the array is read-only, and the kernel writes to it")
     if ndim is not None and a.ndim != ndim:
         raise ValueError(f"{what}: {ndim}-D array expected, got {a.ndim}-D")
     if cols is not None and a.shape[-1] != cols:
@@ -69,22 +81,32 @@ def _ptr(a: np.ndarray, dtype, what: str, ndim: int | None = None, cols: int | N
     return a.ctypes.data
 
 
-def _table(table: np.ndarray, state: np.ndarray | None = None) -> tuple[int, int]:
+def _table(
+    table: np.ndarray, state: np.ndarray | None = None, written: bool = True
+) -> tuple[int, int]:
     cap = table.shape[0]
     if cap & (cap - 1):
         raise ValueError("voxel table: its slot count must be a power of two")
-    p = _ptr(table, np.float64, "voxel table", 2, 5)
+    p = _ptr(table, np.float64, "voxel table", 2, 5, written=written)
     if state is not None:
-        _ptr(state, np.int64, "table state", 1)
+        _ptr(state, np.int64, "table state", 1, written=True)
         if state.size != 2 or not 0 < state[1] < 64 or cap != 1 << (64 - int(state[1])):
             raise ValueError("table state: (voxels used, hash shift) must match the table")
+        if not 0 <= state[0] < cap:
+            raise ValueError("table state: the count of voxels used is out of range")
     return p, cap
 
 
 def _room(state: np.ndarray, new: int, cap: int) -> None:
-    # A full table would make the C probe loop search forever.
+    # The caller keeps room for every new voxel (the C probe loop also stops after a full
+    # round, should a table be fuller than its state says).
     if int(state[0]) + new >= cap:
         raise ValueError("voxel table: no room kept for this many new voxels")
+
+
+def _no_slot(status: int) -> None:
+    if status < 0:
+        raise ValueError("voxel table: no free slot left (fuller than its state says)")
 
 
 def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys) -> int:
@@ -97,13 +119,15 @@ def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys) -> int:
         raise TypeError("depth: uint16 or float32 images only")
     h, w = depth.shape
     coef = np.ascontiguousarray(coef, dtype=np.float64)
-    if coef.shape != (3, 4):
-        raise ValueError("coef: (3, 4) expected")
+    if coef.shape != (3, 4) or not np.isfinite(coef).all():
+        raise ValueError("coef: (3, 4) finite values expected")
+    if not (np.isfinite(s) and s > 0) or np.isnan(lo) or np.isnan(hi):
+        raise ValueError("voxel size must be positive and finite, the depth range a number")
     if row_keys.shape[0] < w:
         raise ValueError("row_keys: shorter than an image row")
     tp, cap = _table(table, state)
     _room(state, h * w, cap)
-    return fn(
+    added = fn(
         _ptr(depth, depth.dtype, "depth", 2),
         h,
         w,
@@ -114,8 +138,10 @@ def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys) -> int:
         tp,
         cap,
         state.ctypes.data,
-        _ptr(row_keys, np.int64, "row_keys", 1),
+        _ptr(row_keys, np.int64, "row_keys", 1, written=True),
     )
+    _no_slot(added)
+    return added
 
 
 def add_points(table, state, point_keys, points) -> None:
@@ -125,32 +151,34 @@ def add_points(table, state, point_keys, points) -> None:
     _room(state, n, cap)
     if points.shape != (n, 3):
         raise ValueError("points: (N, 3) expected, one row per key")
-    _lib.add_points(
-        tp,
-        cap,
-        state.ctypes.data,
-        _ptr(point_keys, np.int64, "point_keys", 1),
-        _ptr(points, np.float64, "points", 2, 3),
-        n,
+    _no_slot(
+        _lib.add_points(
+            tp,
+            cap,
+            state.ctypes.data,
+            _ptr(point_keys, np.int64, "point_keys", 1),
+            _ptr(points, np.float64, "points", 2, 3),
+            n,
+        )
     )
 
 
 def rehash(table, new_table, new_shift) -> None:
     """See :func:`ipmap.fusion._kernels.rehash`."""
-    tp, cap = _table(table)
+    tp, cap = _table(table, written=False)
     np_, new_cap = _table(new_table)
     if new_cap != 1 << (64 - int(new_shift)):
         raise ValueError("new_shift does not match the new table")
-    # every entry must find a free slot (a full table would make the probe loop search
-    # forever): the new table is empty and no smaller (growing is the only use)
+    # growing is the only use: an empty table, no smaller, has a slot for every entry
     if new_cap < cap or np.any(new_table.view(np.int64)[:, 0] != EMPTY):
         raise ValueError("rehash: the new table must be empty and at least as large")
-    _lib.rehash(tp, cap, np_, new_cap, int(new_shift))
+    if _lib.rehash(tp, cap, np_, new_cap, int(new_shift)) < 0:
+        raise ValueError("rehash: the table holds a key twice (a corrupt table)")
 
 
 def compact(table, n):
     """See :func:`ipmap.fusion._kernels.compact`."""
-    tp, cap = _table(table)
+    tp, cap = _table(table, written=False)
     n = int(n)
     keys = np.empty(n, np.int64)
     vals = np.empty((n, 4), np.float64)

@@ -37,6 +37,28 @@ def pack_keys(vox: np.ndarray) -> np.ndarray:
     return (v[:, 0] << (2 * _BITS)) | (v[:, 1] << _BITS) | v[:, 2]
 
 
+#: Voxel indices the keys hold on each axis: [-KEY_REACH, KEY_REACH - 1].
+KEY_REACH = _OFFSET
+
+
+def check_key_range(lo_m: np.ndarray, hi_m: np.ndarray, voxel_size_m: float) -> None:
+    """Refuse points between ``lo_m`` and ``hi_m`` (per axis) that the 21-bit voxel keys
+    cannot hold: they would wrap around and merge with voxels far away, silently."""
+    lo = np.floor(np.asarray(lo_m, dtype=np.float64) / voxel_size_m)
+    hi = np.floor(np.asarray(hi_m, dtype=np.float64) / voxel_size_m)
+    # one voxel of margin: the kernels' rounding may differ from this bound's in the last bit
+    bad = ~((lo >= 1 - KEY_REACH) & (hi <= KEY_REACH - 2))  # NaN fails too
+    if np.any(bad):
+        k = int(np.flatnonzero(bad)[0])
+        reach = KEY_REACH * voxel_size_m
+        far = hi_m[k] if abs(hi_m[k]) >= abs(lo_m[k]) else lo_m[k]
+        raise DataError(
+            f"points reach {float(far):.6g} m on {'xyz'[k]}, beyond the +-{reach:.6g} m "
+            f"the voxel keys hold at {voxel_size_m:g} m voxels: move the poses' origin near "
+            "the recording (subtract the first pose's position, say) or use larger voxels"
+        )
+
+
 def unpack_keys(keys: np.ndarray) -> np.ndarray:
     """Inverse of :func:`pack_keys`."""
     out = np.empty((len(keys), 3), dtype=np.int64)
@@ -117,6 +139,8 @@ class VoxelTable:
     def add_points(self, points: np.ndarray) -> None:
         """Add (N, 3) world points, any order."""
         points = np.ascontiguousarray(points, dtype=np.float64)
+        if len(points):
+            check_key_range(*column_bounds(points), self.voxel_size_m)
         keys = pack_keys(np.floor(points / self.voxel_size_m))
         for start in range(0, len(points), self.reserve):
             self.make_room()
@@ -184,6 +208,21 @@ class FrameIntegrator:
         coef[:, 3] = t
         return coef
 
+    def _check_reach(self, depth: np.ndarray, coef: np.ndarray, hi: float) -> None:
+        """Refuse a frame whose points the voxel keys cannot hold (far from the origin, or
+        tiny voxels). Every point lies in the pyramid from the camera to the image corners
+        at the frame's largest depth, so those five points bound the frame."""
+        d_max = float(np.fmax.reduce(depth, axis=None)) if depth.size else 0.0  # NaN skipped
+        if not d_max > 0:
+            return  # no valid pixel (all NaN or zero)
+        d = min(d_max, hi)
+        h, w = depth.shape
+        u = np.array([0.0, w - 1.0, 0.0, w - 1.0])
+        v = np.array([0.0, 0.0, h - 1.0, h - 1.0])
+        corners = d * (coef[:, :1] * u + coef[:, 1:2] + coef[:, 2:3] * v) + coef[:, 3:]
+        pts = np.concatenate([corners, coef[:, 3:]], axis=1)
+        check_key_range(pts.min(axis=1), pts.max(axis=1), self.cfg.voxel_size_m)
+
     def integrate(self, table: VoxelTable, depth: np.ndarray, T_world_cam: np.ndarray) -> int:
         """Add one frame's valid pixels; returns how many were added."""
         cam, cfg = self.camera, self.cfg
@@ -199,10 +238,12 @@ class FrameIntegrator:
             # Float (32FC1) and other images in metres; NaN (invalid) fails the range test.
             depth = cam.depth_to_metres(depth)
             lo, hi, scale = cfg.min_depth_m, cfg.max_depth_m, 1.0
+        coef = self._coefficients(T_world_cam, scale)
+        self._check_reach(depth, coef, hi)
         table.make_room()
         n = table._k.integrate_frame(
             np.ascontiguousarray(depth),
-            self._coefficients(T_world_cam, scale),
+            coef,
             cfg.voxel_size_m,
             lo,
             hi,
@@ -305,7 +346,11 @@ def fuse(
     frames = depths if first is None else itertools.chain((first,), depths)
     for i, depth in enumerate(frames):
         n_frames += 1
-        if integ.integrate(table, depth, seq.T_world_cam[i]):
+        try:
+            added = integ.integrate(table, depth, seq.T_world_cam[i])
+        except DataError as exc:
+            raise DataError(f"{seq.path}: frame {i}: {exc}") from None
+        if added:
             used += 1
         else:
             key = "no valid depth in range"

@@ -25,9 +25,13 @@ def quat_is_unit(q: np.ndarray, tol: float = QUAT_NORM_TOLERANCE) -> np.ndarray:
 
 
 def quat_to_matrix(quat_xyzw: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) of quaternions (..., 4), x-y-z-w, normalised first."""
+    """Rotation matrices (..., 3, 3) of quaternions (..., 4), x-y-z-w, normalised first.
+    A zero or non-finite quaternion is a ValueError (as in scipy)."""
     q = np.asarray(quat_xyzw, dtype=np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    norm = np.linalg.norm(q, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(norm) & (norm > 0)):
+        raise ValueError("a quaternion of zero norm (or not finite) is no rotation")
+    q = q / norm
     x, y, z, w = np.moveaxis(q, -1, 0)
     x2, y2, z2, w2 = x * x, y * y, z * z, w * w
     xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
@@ -45,10 +49,14 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     A block that is not orthogonal to 1e-12 is first replaced by the nearest rotation (SVD),
     as scipy does. Each quaternion is built from the largest of its four squared components
     (trace or a diagonal entry: Shepperd's method, numerically safe at every angle), so
-    the sign of w is not normalised, again as scipy's ``as_quat()``."""
+    the sign of w is not normalised, again as scipy's ``as_quat()``. A matrix whose
+    determinant is not positive (a reflection, a degenerate or non-finite block) is a
+    ValueError, as in scipy."""
     R = np.array(R, dtype=np.float64, copy=True)
     batch = R.shape[:-2]
     m = R.reshape(-1, 3, 3)
+    if len(m) and not np.all(np.linalg.det(m) > 0):
+        raise ValueError("not a rotation matrix: its determinant is not positive")
     gram = m @ np.swapaxes(m, -1, -2)
     bad = ~np.all(np.abs(gram - np.eye(3)) <= 1e-12, axis=(-2, -1))
     if np.any(bad):
@@ -112,17 +120,18 @@ def euler_xyz_to_matrix(angles: np.ndarray) -> np.ndarray:
 def matrix_to_euler_xyz(R: np.ndarray) -> np.ndarray:
     """Extrinsic x-y-z Euler angles (N, 3) of rotation matrices (N, 3, 3), the inverse of
     :func:`euler_xyz_to_matrix` with the middle (y) angle in [-pi/2, pi/2]. At that angle's
-    limits (gimbal lock) the x angle is set to 0 and z carries the rest."""
+    limits (gimbal lock) the z angle is set to 0 and x carries the rest, as scipy does."""
     R = np.asarray(R, dtype=np.float64)
     sb = np.clip(-R[:, 2, 0], -1.0, 1.0)
     b = np.arcsin(sb)
     locked = np.abs(sb) > 1.0 - 1e-12
-    a = np.where(locked, 0.0, np.arctan2(R[:, 2, 1], R[:, 2, 2]))
-    c = np.where(
+    # locked: R = Ry(+-pi/2) Rx(a), whose second row is (0, cos a, -sin a)
+    a = np.where(
         locked,
-        np.arctan2(-R[:, 0, 1], R[:, 1, 1]),
-        np.arctan2(R[:, 1, 0], R[:, 0, 0]),
+        np.arctan2(-R[:, 1, 2], R[:, 1, 1]),
+        np.arctan2(R[:, 2, 1], R[:, 2, 2]),
     )
+    c = np.where(locked, 0.0, np.arctan2(R[:, 1, 0], R[:, 0, 0]))
     return np.stack([a, b, c], axis=-1)
 
 
@@ -192,6 +201,8 @@ def interpolate_poses(
     """
     stamps = np.asarray(stamps, dtype=np.float64)
     query = np.asarray(query, dtype=np.float64)
+    if len(stamps) > 1 and not np.all(np.diff(stamps) > 0):
+        raise ValueError("interpolate_poses: the stamps must be strictly increasing")
     out = np.full((len(query), 4, 4), np.nan)
     valid = np.zeros(len(query), dtype=bool)
     if len(stamps) == 0 or len(query) == 0:

@@ -257,3 +257,47 @@ def test_bad_voxel_size(demo_scene, tmp_path, voxel):
 
     r = run_cli("fuse", demo_scene, "-o", tmp_path / "x.ply", "--voxel-size", voxel)
     assert_clean_error(r, f"--voxel-size must be a positive number, got {float(voxel)}")
+
+
+def _shifted(seq, dx_m: float, dy_m: float):
+    import dataclasses
+
+    T = seq.T_world_cam.copy()
+    T[:, 0, 3] += dx_m
+    T[:, 1, 3] += dy_m
+    return dataclasses.replace(seq, T_world_cam=T, T_world_base=None)
+
+
+def test_points_beyond_the_voxel_keys_reach_are_refused(demo_scene, tmp_path):
+    """21 bits per axis hold +-2^20 voxels (52 km at 5 cm): UTM-sized poses used to wrap
+    around and merge with voxels far away, silently."""
+    from ipmap.errors import DataError
+    from ipmap.fusion.voxels import KEY_REACH, VoxelTable
+
+    seq = open_source(demo_scene, SourceConfig(max_frames=3))
+    cfg = FusionConfig(voxel_size_m=0.05)
+    with pytest.raises(DataError, match=r"frame 0: points reach 5\d+ m on x, beyond the \+-52428"):
+        fuse(_shifted(seq, 500_000.0, 0.0), cfg)
+    with pytest.raises(DataError, match="on y"):
+        fuse(_shifted(seq, 0.0, -60_000.0), cfg)
+    with pytest.raises(DataError, match="larger voxels"):
+        fuse(seq, FusionConfig(voxel_size_m=1e-6))
+    # 40 km out is inside the reach: the same cloud, moved by exactly the shift
+    near = fuse(_shifted(seq, 40_000.0, 0.0), cfg)
+    base = fuse(seq, cfg)
+    assert len(near.points) == pytest.approx(len(base.points), rel=0.01)
+    # points handed over directly (the TSDF path) are checked too
+    table = VoxelTable(0.05)
+    with pytest.raises(DataError, match="on z"):
+        table.add_points(np.array([[0.0, 0.0, (KEY_REACH + 5) * 0.05]]))
+    # from the command line: one clean line naming the frame
+    far = tmp_path / "far"
+    import shutil
+
+    shutil.copytree(demo_scene, far)
+    odom = far / "odom_ground_truth.txt"
+    rows = [line.strip(" []").split(",") for line in odom.read_text().splitlines() if line]
+    odom.write_text("".join(f"[{float(r[0]) + 5e5}, {','.join(r[1:])}]\n" for r in rows))
+    r = run_cli("fuse", far, "-o", tmp_path / "far.ply", "--max-frames", "2")
+    assert_clean_error(r, "frame 0", "beyond the")
+    assert not (tmp_path / "far.ply").exists()

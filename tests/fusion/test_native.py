@@ -141,3 +141,39 @@ def test_numba_runs_where_the_library_was_not_built(monkeypatch):
     monkeypatch.setenv(KERNELS_ENV, "c")
     with pytest.raises(ConfigError, match="were not built"):
         VoxelTable(0.05)
+
+
+def test_corrupt_or_read_only_tables_raise_instead_of_crashing():
+    """Found by probing: each of these segfaulted, hung or wrote into read-only memory."""
+    rows = np.empty(64, np.int64)
+    coef = np.zeros((3, 4))
+    depth = np.zeros((4, 4), np.uint16)
+    dup = np.zeros((4096, 5))  # every slot holds key 0: a key twice
+    with pytest.raises(ValueError, match="key twice"):
+        C.rehash(dup, _fresh(1 << 13)[0], 64 - 13)
+    table, state = _fresh(1 << 12)
+    frozen = table.copy()
+    frozen.flags.writeable = False
+    with pytest.raises(ValueError, match="read-only"):
+        C.integrate_frame(depth, coef, 0.1, 1, 9, frozen, state, rows)
+    with pytest.raises(ValueError, match="read-only"):
+        C.integrate_frame(depth, coef, 0.1, 1, 9, table, state, _frozen(rows))
+    with pytest.raises(ValueError, match="out of range"):
+        C.integrate_frame(depth, coef, 0.1, 1, 9, table, np.array([-(10**9), 52]), rows)
+    full = np.zeros((4096, 5))
+    full.view(np.int64)[:, 0] = np.arange(10, 4106)  # no free slot, although state says 0
+    with pytest.raises(ValueError, match="no free slot"):
+        C.integrate_frame(np.full((4, 4), 5, np.uint16), coef, 0.1, 1, 9, full, state, rows)
+    with pytest.raises(ValueError, match="no free slot"):
+        C.add_points(full, state, np.array([1], np.int64), np.zeros((1, 3)))
+    for bad_s in (0.0, -1.0, np.nan, np.inf):
+        with pytest.raises(ValueError, match="voxel size"):
+            C.integrate_frame(depth, coef, bad_s, 1, 9, table, state, rows)
+    with pytest.raises(ValueError, match="finite"):
+        C.integrate_frame(depth, np.full((3, 4), np.nan), 0.1, 1, 9, table, state, rows)
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    b = a.copy()
+    b.flags.writeable = False
+    return b

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
 from ipmap.geometry.transforms import (
@@ -139,3 +140,27 @@ def test_source_path_does_not_import_scipy_spatial():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_invalid_rotations_are_refused_as_scipy_refuses_them():
+    with pytest.raises(ValueError, match="zero norm"):
+        pose_matrix(np.zeros(3), np.zeros(4))
+    with pytest.raises(ValueError, match="zero norm"):
+        quat_to_matrix(np.array([[np.nan, 0, 0, 1.0]]))
+    for bad in (np.diag([1.0, 1.0, -1.0]), np.zeros((3, 3)), np.ones((3, 3))):
+        with pytest.raises(ValueError, match="determinant"):
+            matrix_to_quat(bad[None])
+    poses = np.stack([np.eye(4)] * 3)
+    with pytest.raises(ValueError, match="strictly increasing"):
+        interpolate_poses(np.array([0.0, 2.0, 1.0]), poses, np.array([0.5]), 1.0)
+
+
+@pytest.mark.parametrize("pitch", [np.pi / 2, -np.pi / 2])
+def test_euler_at_gimbal_lock_follows_scipy(pitch):
+    import warnings
+
+    R = euler_xyz_to_matrix(np.array([[0.3, pitch, 0.2]]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # scipy warns about the lock
+        want = Rotation.from_matrix(R).as_euler("xyz")
+    np.testing.assert_allclose(matrix_to_euler_xyz(R), want, atol=1e-12)
