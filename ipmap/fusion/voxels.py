@@ -191,6 +191,15 @@ class FrameIntegrator:
         self._raw_range = (float(lo), float(hi))
         w = camera.width
         self._row_keys = np.empty(w, np.int64)
+        # A quick bound for the key-range check: no point is further from the camera than
+        # the depth limit times the longest ray (an image corner's) of the unit depth.
+        ray = max(
+            np.hypot((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy)
+            for u in (0.0, camera.width - 1.0)
+            for v in (0.0, camera.height - 1.0)
+        )
+        self._max_range_m = min(cfg.max_depth_m, 65535 * camera.depth_scale_m) * np.hypot(1, ray)
+        self._reach_m = (KEY_REACH - 2) * cfg.voxel_size_m
 
     def new_table(self) -> VoxelTable:
         return VoxelTable(self.cfg.voxel_size_m, reserve=self.camera.width * self.camera.height)
@@ -212,6 +221,9 @@ class FrameIntegrator:
         """Refuse a frame whose points the voxel keys cannot hold (far from the origin, or
         tiny voxels). Every point lies in the pyramid from the camera to the image corners
         at the frame's largest depth, so those five points bound the frame."""
+        t = coef[:, 3]
+        if max(abs(t[0]), abs(t[1]), abs(t[2])) + self._max_range_m < self._reach_m:
+            return  # the usual case, decided without looking at the image
         d_max = float(np.fmax.reduce(depth, axis=None)) if depth.size else 0.0  # NaN skipped
         if not d_max > 0:
             return  # no valid pixel (all NaN or zero)
