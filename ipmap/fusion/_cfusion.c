@@ -13,11 +13,13 @@
  */
 #include <stdint.h>
 
-#ifdef __FAST_MATH__
-/* -ffast-math (say, in CFLAGS) reorders sums, so the results would no longer match the numba
- * kernels bit for bit, and its start-up code would flush subnormal floats to zero for the
- * whole process. Failing here makes the optional build fall back to numba. */
-#error "ipmap's fusion kernels must not be built with -ffast-math"
+#if defined(__FAST_MATH__) || defined(__ASSOCIATIVE_MATH__) || defined(__RECIPROCAL_MATH__) || \
+    (defined(__FINITE_MATH_ONLY__) && __FINITE_MATH_ONLY__)
+/* -ffast-math, -funsafe-math-optimizations and their parts (say, in CFLAGS) reorder sums or
+ * assume no NaN, so the results would no longer match the numba kernels bit for bit, and
+ * the unsafe-math start-up code would flush subnormal floats to zero for the whole process.
+ * Failing here makes the optional build fall back to numba. */
+#error "ipmap's fusion kernels must be built with IEEE arithmetic (no fast or unsafe math)"
 #endif
 
 #define EMPTY ((int64_t)-1)

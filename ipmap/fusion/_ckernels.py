@@ -149,6 +149,8 @@ def add_points(table, state, point_keys, points) -> None:
     tp, cap = _table(table, state)
     n = len(point_keys)
     _room(state, n, cap)
+    if n and point_keys.min() < 0:  # packed keys never are; -1 would mark a free slot
+        raise ValueError("point_keys: a negative key")
     if points.shape != (n, 3):
         raise ValueError("points: (N, 3) expected, one row per key")
     _no_slot(

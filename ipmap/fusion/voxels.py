@@ -41,9 +41,13 @@ def pack_keys(vox: np.ndarray) -> np.ndarray:
 KEY_REACH = _OFFSET
 
 
-def check_key_range(lo_m: np.ndarray, hi_m: np.ndarray, voxel_size_m: float) -> None:
+def check_key_range(
+    lo_m: np.ndarray, hi_m: np.ndarray, voxel_size_m: float, bound: bool = False
+) -> None:
     """Refuse points between ``lo_m`` and ``hi_m`` (per axis) that the 21-bit voxel keys
-    cannot hold: they would wrap around and merge with voxels far away, silently."""
+    cannot hold: they would wrap around and merge with voxels far away, silently.
+    ``bound``: the extent is a frame's bound (its farthest depth at every image corner),
+    not a point's."""
     lo = np.floor(np.asarray(lo_m, dtype=np.float64) / voxel_size_m)
     hi = np.floor(np.asarray(hi_m, dtype=np.float64) / voxel_size_m)
     # one voxel of margin: the kernels' rounding may differ from this bound's in the last bit
@@ -52,8 +56,9 @@ def check_key_range(lo_m: np.ndarray, hi_m: np.ndarray, voxel_size_m: float) -> 
         k = int(np.flatnonzero(bad)[0])
         reach = KEY_REACH * voxel_size_m
         far = hi_m[k] if abs(hi_m[k]) >= abs(lo_m[k]) else lo_m[k]
+        what = "points may reach (at its largest depth)" if bound else "points reach"
         raise DataError(
-            f"points reach {float(far):.6g} m on {'xyz'[k]}, beyond the +-{reach:.6g} m "
+            f"{what} {float(far):.6g} m on {'xyz'[k]}, beyond the +-{reach:.6g} m "
             f"the voxel keys hold at {voxel_size_m:g} m voxels: move the poses' origin near "
             "the recording (subtract the first pose's position, say) or use larger voxels"
         )
@@ -198,7 +203,11 @@ class FrameIntegrator:
             for u in (0.0, camera.width - 1.0)
             for v in (0.0, camera.height - 1.0)
         )
-        self._max_range_m = min(cfg.max_depth_m, 65535 * camera.depth_scale_m) * np.hypot(1, ray)
+        # (16-bit images stop at 65535 units; float images at the depth limit itself)
+        self._max_range_m = {
+            "uint16": min(cfg.max_depth_m, 65535 * camera.depth_scale_m) * np.hypot(1, ray),
+            "float": cfg.max_depth_m * np.hypot(1, ray),
+        }
         self._reach_m = (KEY_REACH - 2) * cfg.voxel_size_m
 
     def new_table(self) -> VoxelTable:
@@ -222,7 +231,8 @@ class FrameIntegrator:
         tiny voxels). Every point lies in the pyramid from the camera to the image corners
         at the frame's largest depth, so those five points bound the frame."""
         t = coef[:, 3]
-        if max(abs(t[0]), abs(t[1]), abs(t[2])) + self._max_range_m < self._reach_m:
+        far = self._max_range_m["uint16" if depth.dtype == np.uint16 else "float"]
+        if max(abs(t[0]), abs(t[1]), abs(t[2])) + far < self._reach_m:
             return  # the usual case, decided without looking at the image
         d_max = float(np.fmax.reduce(depth, axis=None)) if depth.size else 0.0  # NaN skipped
         if not d_max > 0:
@@ -233,7 +243,7 @@ class FrameIntegrator:
         v = np.array([0.0, 0.0, h - 1.0, h - 1.0])
         corners = d * (coef[:, :1] * u + coef[:, 1:2] + coef[:, 2:3] * v) + coef[:, 3:]
         pts = np.concatenate([corners, coef[:, 3:]], axis=1)
-        check_key_range(pts.min(axis=1), pts.max(axis=1), self.cfg.voxel_size_m)
+        check_key_range(pts.min(axis=1), pts.max(axis=1), self.cfg.voxel_size_m, bound=True)
 
     def integrate(self, table: VoxelTable, depth: np.ndarray, T_world_cam: np.ndarray) -> int:
         """Add one frame's valid pixels; returns how many were added."""
@@ -497,7 +507,10 @@ def fuse_tsdf(seq: Sequence, cfg: FusionConfig, progress: Progress | None = None
     )
     # One point per voxel, as in the default mode.
     table = VoxelTable(cfg.voxel_size_m)
-    table.add_points(pts)
+    try:
+        table.add_points(pts)
+    except DataError as exc:
+        raise DataError(f"{seq.path}: the TSDF's surface: {exc}") from None
     pts, counts, vox = table.centroids()
     return FusionResult(
         points=pts,

@@ -55,8 +55,9 @@ def matrix_to_quat(R: np.ndarray) -> np.ndarray:
     R = np.array(R, dtype=np.float64, copy=True)
     batch = R.shape[:-2]
     m = R.reshape(-1, 3, 3)
-    if len(m) and not np.all(np.linalg.det(m) > 0):
-        raise ValueError("not a rotation matrix: its determinant is not positive")
+    # (non-finite first: numpy's SVD below does not return on inf)
+    if len(m) and not (np.isfinite(m).all() and np.all(np.linalg.det(m) > 0)):
+        raise ValueError("not a rotation matrix: not finite, or its determinant not positive")
     gram = m @ np.swapaxes(m, -1, -2)
     bad = ~np.all(np.abs(gram - np.eye(3)) <= 1e-12, axis=(-2, -1))
     if np.any(bad):

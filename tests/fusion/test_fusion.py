@@ -276,7 +276,9 @@ def test_points_beyond_the_voxel_keys_reach_are_refused(demo_scene, tmp_path):
 
     seq = open_source(demo_scene, SourceConfig(max_frames=3))
     cfg = FusionConfig(voxel_size_m=0.05)
-    with pytest.raises(DataError, match=r"frame 0: points reach 5\d+ m on x, beyond the \+-52428"):
+    with pytest.raises(
+        DataError, match=r"frame 0: points may reach \(at its largest depth\) 5\d+ m on x, beyond"
+    ):
         fuse(_shifted(seq, 500_000.0, 0.0), cfg)
     with pytest.raises(DataError, match="on y"):
         fuse(_shifted(seq, 0.0, -60_000.0), cfg)
@@ -286,6 +288,15 @@ def test_points_beyond_the_voxel_keys_reach_are_refused(demo_scene, tmp_path):
     near = fuse(_shifted(seq, 40_000.0, 0.0), cfg)
     base = fuse(seq, cfg)
     assert len(near.points) == pytest.approx(len(base.points), rel=0.01)
+    # float images in a camera whose depth unit is not 1 m reach as far as the depth limit
+    from ipmap.geometry.camera import Camera
+
+    cam = Camera(64, 48, 50.0, 50.0, 32.0, 24.0, 0.001)
+    integ = FrameIntegrator(cam, FusionConfig(voxel_size_m=1e-4, max_depth_m=200.0))
+    frame = np.full((48, 64), np.nan, np.float32)
+    frame[24, 32] = 150_000.0  # 150 m in millimetre units: valid, and beyond the +-104.9 m
+    with pytest.raises(DataError, match="on z"):
+        integ.integrate(integ.new_table(), frame, np.eye(4))
     # points handed over directly (the TSDF path) are checked too
     table = VoxelTable(0.05)
     with pytest.raises(DataError, match="on z"):

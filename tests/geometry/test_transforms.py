@@ -147,7 +147,8 @@ def test_invalid_rotations_are_refused_as_scipy_refuses_them():
         pose_matrix(np.zeros(3), np.zeros(4))
     with pytest.raises(ValueError, match="zero norm"):
         quat_to_matrix(np.array([[np.nan, 0, 0, 1.0]]))
-    for bad in (np.diag([1.0, 1.0, -1.0]), np.zeros((3, 3)), np.ones((3, 3))):
+    inf = np.diag([np.inf, 1.0, 1.0])  # numpy's SVD never returns on it
+    for bad in (np.diag([1.0, 1.0, -1.0]), np.zeros((3, 3)), np.ones((3, 3)), inf):
         with pytest.raises(ValueError, match="determinant"):
             matrix_to_quat(bad[None])
     poses = np.stack([np.eye(4)] * 3)
