@@ -81,5 +81,4 @@ def write_cloud(
 
 def cloud_stamp(path: Path) -> dict:
     """What ties a sidecar to its cloud: the cloud file's size and SHA-256."""
-
     return {"cloud_bytes": path.stat().st_size, "cloud_sha256": file_sha256(path)}

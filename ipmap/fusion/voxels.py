@@ -197,17 +197,13 @@ class FrameIntegrator:
         w = camera.width
         self._row_keys = np.empty(w, np.int64)
         # A quick bound for the key-range check: no point is further from the camera than
-        # the depth limit times the longest ray (an image corner's) of the unit depth.
-        ray = max(
-            np.hypot((u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy)
+        # the depth limit times this, the length of the longest ray (an image corner's) per
+        # unit of depth.
+        self._ray_length = max(
+            np.sqrt(((u - camera.cx) / camera.fx) ** 2 + ((v - camera.cy) / camera.fy) ** 2 + 1)
             for u in (0.0, camera.width - 1.0)
             for v in (0.0, camera.height - 1.0)
         )
-        # (16-bit images stop at 65535 units; float images at the depth limit itself)
-        self._max_range_m = {
-            "uint16": min(cfg.max_depth_m, 65535 * camera.depth_scale_m) * np.hypot(1, ray),
-            "float": cfg.max_depth_m * np.hypot(1, ray),
-        }
         self._reach_m = (KEY_REACH - 2) * cfg.voxel_size_m
 
     def new_table(self) -> VoxelTable:
@@ -226,12 +222,13 @@ class FrameIntegrator:
         coef[:, 3] = t
         return coef
 
-    def _check_reach(self, depth: np.ndarray, coef: np.ndarray, hi: float) -> None:
+    def _check_reach(self, depth: np.ndarray, coef: np.ndarray, hi: float, scale: float) -> None:
         """Refuse a frame whose points the voxel keys cannot hold (far from the origin, or
         tiny voxels). Every point lies in the pyramid from the camera to the image corners
-        at the frame's largest depth, so those five points bound the frame."""
+        at the frame's largest depth (at most ``hi``, in the image's units of ``scale`` m),
+        so those five points bound the frame."""
         t = coef[:, 3]
-        far = self._max_range_m["uint16" if depth.dtype == np.uint16 else "float"]
+        far = hi * scale * self._ray_length
         if max(abs(t[0]), abs(t[1]), abs(t[2])) + far < self._reach_m:
             return  # the usual case, decided without looking at the image
         d_max = float(np.fmax.reduce(depth, axis=None)) if depth.size else 0.0  # NaN skipped
@@ -261,7 +258,7 @@ class FrameIntegrator:
             depth = cam.depth_to_metres(depth)
             lo, hi, scale = cfg.min_depth_m, cfg.max_depth_m, 1.0
         coef = self._coefficients(T_world_cam, scale)
-        self._check_reach(depth, coef, hi)
+        self._check_reach(depth, coef, hi, scale)
         table.make_room()
         n = table._k.integrate_frame(
             np.ascontiguousarray(depth),

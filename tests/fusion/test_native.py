@@ -143,6 +143,12 @@ def test_numba_runs_where_the_library_was_not_built(monkeypatch):
         VoxelTable(0.05)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    b = a.copy()
+    b.flags.writeable = False
+    return b
+
+
 def test_corrupt_or_read_only_tables_raise_instead_of_crashing():
     """Found by probing: each of these segfaulted, hung or wrote into read-only memory."""
     rows = np.empty(64, np.int64)
@@ -152,10 +158,8 @@ def test_corrupt_or_read_only_tables_raise_instead_of_crashing():
     with pytest.raises(ValueError, match="key twice"):
         C.rehash(dup, _fresh(1 << 13)[0], 64 - 13)
     table, state = _fresh(1 << 12)
-    frozen = table.copy()
-    frozen.flags.writeable = False
     with pytest.raises(ValueError, match="read-only"):
-        C.integrate_frame(depth, coef, 0.1, 1, 9, frozen, state, rows)
+        C.integrate_frame(depth, coef, 0.1, 1, 9, _frozen(table), state, rows)
     with pytest.raises(ValueError, match="read-only"):
         C.integrate_frame(depth, coef, 0.1, 1, 9, table, state, _frozen(rows))
     with pytest.raises(ValueError, match="out of range"):
@@ -171,9 +175,3 @@ def test_corrupt_or_read_only_tables_raise_instead_of_crashing():
             C.integrate_frame(depth, coef, bad_s, 1, 9, table, state, rows)
     with pytest.raises(ValueError, match="finite"):
         C.integrate_frame(depth, np.full((3, 4), np.nan), 0.1, 1, 9, table, state, rows)
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    b = a.copy()
-    b.flags.writeable = False
-    return b
