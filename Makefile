@@ -7,11 +7,13 @@ FULL := $(VENV)/.ipmap-full
 
 .PHONY: setup setup-full demo test test-quick lint typecheck docs bench clean
 
-# The C source too: a stale fusion library would otherwise outlive an edit of it.
-$(CORE): pyproject.toml setup.py scripts/setup.sh ipmap/fusion/_cfusion.c
+# The C sources too: a stale kernel library would otherwise outlive an edit of its source.
+CSRC := ipmap/fusion/_cfusion.c ipmap/maps/_cmaps.c ipmap/formats/_ctext.c
+
+$(CORE): pyproject.toml setup.py scripts/setup.sh $(CSRC)
 	@VENV=$(VENV) bash scripts/setup.sh core
 
-$(FULL): pyproject.toml setup.py scripts/setup.sh ipmap/fusion/_cfusion.c
+$(FULL): pyproject.toml setup.py scripts/setup.sh $(CSRC)
 	@VENV=$(VENV) bash scripts/setup.sh full
 
 setup: $(CORE)

@@ -1,13 +1,15 @@
-"""The C fusion kernels (ipmap/fusion/_cfusion.c); everything else is in pyproject.toml.
+"""ipmap's C kernels; everything else is in pyproject.toml.
 
-They load with ctypes in a millisecond where numba's import and first call take 0.3-0.5 s
-(docs/architecture.md). The extension is optional: without a C compiler the build goes on and
-ipmap runs the numba kernels instead, with the same results bit for bit. It is a plain C
-library (no Python headers needed), found and loaded with ctypes, never imported. A CFLAGS
-with -ffast-math makes its build fail on purpose (see the source), so numba runs then too.
+Three plain C libraries: fusion (ipmap/fusion/_cfusion.c), terrain analysis and the exact
+distance transforms (ipmap/maps/_cmaps.c), and text maps (ipmap/formats/_ctext.c). They load
+with ctypes in a millisecond where numba's import and cache loading take 0.3-0.5 s per
+process (docs/architecture.md). Each extension is optional: without a C compiler the build
+goes on and ipmap runs the numba twins instead, with the same results bit for bit. They need
+no Python headers and are found and loaded with ctypes, never imported. A CFLAGS with
+-ffast-math makes their build fail on purpose (see the sources), so numba runs then too.
 Declared here rather than in pyproject.toml, whose ext-modules table setuptools still calls
 experimental. -ffp-contract=off keeps the compiler from fusing multiplies and adds (FMA),
-which would change the sums' last bits.
+which would change the results' last bits.
 """
 
 import sys
@@ -15,13 +17,15 @@ import sys
 from setuptools import Extension, setup
 
 args = [] if sys.platform == "win32" else ["-O3", "-ffp-contract=off"]
+#: (module, source): the fusion, map (terrain, distance transform) and text-map kernels
+KERNELS = [
+    ("ipmap.fusion._cfusion", "ipmap/fusion/_cfusion.c"),
+    ("ipmap.maps._cmaps", "ipmap/maps/_cmaps.c"),
+    ("ipmap.formats._ctext", "ipmap/formats/_ctext.c"),
+]
 setup(
     ext_modules=[
-        Extension(
-            "ipmap.fusion._cfusion",
-            sources=["ipmap/fusion/_cfusion.c"],
-            extra_compile_args=args,
-            optional=True,
-        )
+        Extension(name, sources=[source], extra_compile_args=args, optional=True)
+        for name, source in KERNELS
     ]
 )

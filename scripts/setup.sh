@@ -61,12 +61,17 @@ if [ "$LEVEL" = full ] && [ "${IPMAP_TRAIN:-1}" = "1" ] && [ -f ipmap/train/__in
         || echo "setup: torch not installed (trainer tests will skip)"
 fi
 "$VENV/bin/python" -c "import open3d, cv2, h5py, rosbags"
-# The C fusion kernels are optional (built when a C compiler is there); say which ones run.
+# The C kernels are optional (built when a C compiler is there); say which ones run.
 "$VENV/bin/python" -c "
-from ipmap.fusion import _ckernels
-print('setup: fusion kernels: C' if _ckernels.load() else
-      'setup: fusion kernels: numba (the C library did not build: no C compiler? Fusion '
-      'starts 0.3-0.5 s slower, with the same results)')"
+from ipmap.formats import _ckernels as text
+from ipmap.fusion import _ckernels as fusion
+from ipmap.maps import _ckernels as maps
+built = {'fusion': fusion.load(), 'map': maps.load(), 'text-map': text.load()}
+c = [k for k, ok in built.items() if ok]
+missing = [k for k, ok in built.items() if not ok]
+print('setup: compiled kernels: C for ' + (', '.join(c) or 'none') + (
+    '; numba for ' + ', '.join(missing) + ' (the C libraries did not build: no C compiler? '
+    'Each command starts 0.3-0.5 s slower, with the same results)' if missing else ''))"
 touch "$VENV/.ipmap-core"
 [ "$LEVEL" = full ] && touch "$VENV/.ipmap-full"
 echo "setup: $LEVEL set-up ready in $VENV (run commands as $VENV/bin/ipmap, or first: \

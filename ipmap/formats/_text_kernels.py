@@ -1,4 +1,5 @@
-"""Compiled decimal formatting of float64 arrays for text maps (numba).
+"""Compiled decimal formatting of float64 arrays for text maps (numba; the C twin, which
+writes the same bytes, is ``_ctext.c``, see :mod:`ipmap.formats._ckernels`).
 
 Each value is written with 17 correctly rounded significant digits, or 15 or 16 where those
 are as close (trailing zeros dropped), which any correctly rounding parser (``np.loadtxt``,
@@ -12,32 +13,12 @@ Imported lazily: numba is slow to import.
 from __future__ import annotations
 
 import math
-from fractions import Fraction
 
 import numpy as np
 from numba import njit
 
-#: Fast-path range of |x|: 10^k for the needed k stays below 1e290, where Dekker's split
-#: (x * 2^27) cannot overflow.
-_MIN_ABS, _MAX_ABS = 1e-270, 1e270
-_K_MIN, _K_MAX = -290, 290
-
-
-def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
-    """10^k for k in [_K_MIN, _K_MAX] as (hi, lo) doubles: hi the nearest double, lo the
-    nearest double to the remainder (exact rational arithmetic)."""
-    ks = range(_K_MIN, _K_MAX + 1)
-    hi = np.empty(len(ks))
-    lo = np.empty(len(ks))
-    for i, k in enumerate(ks):
-        exact = Fraction(10) ** k
-        hi[i] = float(exact)
-        lo[i] = float(exact - Fraction(hi[i]))
-    return hi, lo
-
-
-_P10_HI, _P10_LO = _powers_of_ten()
-_SPLIT = 134217729.0  # 2^27 + 1
+from ipmap.formats._decimal import _K_MIN, _MAX_ABS, _MIN_ABS, _P10_HI, _P10_LO, _SPLIT
+from ipmap.formats._decimal import MAX_VALUE_BYTES as MAX_VALUE_BYTES
 
 
 @njit(cache=True, nogil=True)
@@ -145,10 +126,6 @@ def _write_value(x, buf, pos, p10_hi, p10_lo, digits):
         buf[pos] = 48 + e10 % 10
         pos += 1
     return pos
-
-
-#: Most bytes one value takes: sign, 17 digits, point, 'e', sign, 3 exponent digits, space.
-MAX_VALUE_BYTES = 25
 
 
 @njit(cache=True, nogil=True)

@@ -14,8 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ipmap import _native
 from ipmap.atomic import AtomicFolder, temp_path
 from ipmap.errors import FormatError, InputError
+from ipmap.formats._decimal import MAX_VALUE_BYTES
 from ipmap.formats.depth_image import DepthFileReader
 from ipmap.formats.ply import own_ply_layout, write_ply
 from ipmap.frames import ordered_map
@@ -90,21 +92,32 @@ def format_text_rows(values: np.ndarray) -> bytes:
     """``values`` (1-D: one per line, or 2-D: one row per line) as the lines ``np.savetxt``
     would write, but with the shortest of 15-17 significant digits that reads back exactly
     (``np.loadtxt`` returns the same doubles), about 5x faster (compiled, see
-    ``ipmap.formats._text_kernels``)."""
+    :func:`_format_rows`)."""
     return bytes(_format_text_rows(values))
+
+
+def _format_rows():
+    """The compiled formatting pass: C (:mod:`ipmap.formats._ckernels`) where ipmap's install
+    built it, else numba's (:mod:`ipmap.formats._text_kernels`, 0.3-0.5 s to load); the same
+    bytes either way (see :mod:`ipmap._native`)."""
+    from ipmap.formats import _ckernels as C
+
+    if _native.use_c(C.load, "text-map kernels"):
+        return C.format_rows
+    from ipmap.formats import _text_kernels as K
+
+    return K.format_rows
 
 
 def _format_text_rows(values: np.ndarray, buf: np.ndarray | None = None) -> memoryview | bytes:
     """:func:`format_text_rows` as a view of the compiled pass's buffer (no copy); ``buf``:
     a uint8 buffer to reuse, when large enough."""
-    from ipmap.formats import _text_kernels as K
-
     a = np.asarray(values, dtype=np.float64)
     a = np.ascontiguousarray(a.reshape(-1, 1) if a.ndim <= 1 else a.reshape(len(a), -1))
-    need = a.size * K.MAX_VALUE_BYTES + len(a)
+    need = a.size * MAX_VALUE_BYTES + len(a)
     if buf is None or len(buf) < need:
         buf = np.empty(need, np.uint8)
-    n = K.format_rows(a, buf)
+    n = _format_rows()(a, buf)
     if n >= 0:
         return buf.data[:n]
     # Values beyond 1e+-270 or subnormal: Python's repr (shortest exact) for every row.
@@ -126,8 +139,6 @@ def write_text_map(path: Path, values: np.ndarray, chunk_rows: int | None = None
             for start in range(0, max(len(a), 1), chunk_rows):
                 block = a[start : start + chunk_rows]
                 if buf is None and len(a):  # one buffer for every block: no fresh pages
-                    from ipmap.formats._text_kernels import MAX_VALUE_BYTES
-
                     buf = np.empty(block.size * MAX_VALUE_BYTES + len(block), np.uint8)
                 fh.write(_format_text_rows(block, buf) if len(a) else b"")
         os.replace(tmp, path)

@@ -11,23 +11,24 @@ others decode.
 The arguments are checked here (dtype, layout, shape, writability, room in the table) before
 any pointer reaches C, and C reports a table without a free slot instead of searching it
 forever. The library needs no Python headers: it is never imported as a module, only found
-(``importlib.util.find_spec``) and loaded with ctypes.
+(``importlib.util.find_spec``) and loaded with ctypes (:mod:`ipmap._native`).
 """
 
 from __future__ import annotations
 
-import ctypes
-import importlib.util
 from typing import Any
 
 import numpy as np
 
+from ipmap._native import F64 as _D
+from ipmap._native import I64 as _I
+from ipmap._native import P as _P
+from ipmap._native import load_library
+from ipmap._native import ptr as _ptr
+
 #: Marks a free slot (see :mod:`ipmap.fusion._kernels`).
 EMPTY = -1
 
-_P = ctypes.c_void_p
-_I = ctypes.c_int64
-_D = ctypes.c_double
 _SIGNATURES = {
     "integrate_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
     "integrate_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
@@ -43,42 +44,9 @@ _lib: Any = None  # the ctypes library once loaded
 def load() -> bool:
     """Load the compiled library; False when it was not built (or cannot be loaded)."""
     global _lib
-    if _lib is not None:
-        return True
-    try:
-        spec = importlib.util.find_spec("ipmap.fusion._cfusion")
-    except (ImportError, ValueError):
-        return False
-    if spec is None or not spec.origin or not spec.has_location:
-        return False
-    try:
-        lib = ctypes.CDLL(spec.origin)
-        for name, (restype, argtypes) in _SIGNATURES.items():
-            fn = getattr(lib, name)
-            fn.restype, fn.argtypes = restype, argtypes
-    except (OSError, AttributeError):
-        return False
-    _lib = lib
-    return True
-
-
-def _ptr(
-    a: np.ndarray,
-    dtype,
-    what: str,
-    ndim: int | None = None,
-    cols: int | None = None,
-    written: bool = False,
-):
-    if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
-        raise TypeError(f"{what}: a C-contiguous {np.dtype(dtype)} array is needed")
-    if written and not a.flags.writeable:
-        raise ValueError(f"{what}: the array is read-only, and the kernel writes to it")
-    if ndim is not None and a.ndim != ndim:
-        raise ValueError(f"{what}: {ndim}-D array expected, got {a.ndim}-D")
-    if cols is not None and a.shape[-1] != cols:
-        raise ValueError(f"{what}: {cols} columns expected, got {a.shape[-1]}")
-    return a.ctypes.data
+    if _lib is None:
+        _lib = load_library("ipmap.fusion._cfusion", _SIGNATURES)
+    return _lib is not None
 
 
 def _table(

@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ipmap import _native
 from ipmap.config import FusionConfig
-from ipmap.errors import ConfigError, DataError
+from ipmap.errors import DataError
 from ipmap.frames import Sequence
 from ipmap.geometry.bounds import column_bounds
 from ipmap.geometry.camera import Camera
@@ -73,28 +74,23 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
     return out - _OFFSET
 
 
-#: ``IPMAP_FUSION_KERNELS``: ``auto`` (the C kernels where ipmap's install built them, else
-#: numba's), ``c`` (the C kernels or an error) or ``numba``. Both give the same table bit for bit.
-KERNELS_ENV = "IPMAP_FUSION_KERNELS"
+#: ``IPMAP_KERNELS`` (all compiled kernels, see :mod:`ipmap._native`): ``auto`` (the C kernels
+#: where ipmap's install built them, else numba's), ``c`` (the C kernels or an error) or
+#: ``numba``. Both give the same table bit for bit.
+KERNELS_ENV = _native.KERNELS_ENV
+#: 0.5.0's name, for the fusion kernels alone; where set, it wins over ``IPMAP_KERNELS``.
+FUSION_KERNELS_ENV = "IPMAP_FUSION_KERNELS"
 
 
 def _kernels():
     """The compiled kernels, loaded on first use: C (:mod:`ipmap.fusion._ckernels`, loaded in
     a millisecond) where ipmap's install built them, else numba's (0.25-0.5 s to import and
     load on the first call)."""
-    choice = os.environ.get(KERNELS_ENV, "auto").strip().lower() or "auto"
-    if choice not in ("auto", "c", "numba"):
-        raise ConfigError(f"{KERNELS_ENV}={choice!r}: use auto, c or numba")
-    if choice != "numba":
-        from ipmap.fusion import _ckernels
+    env = FUSION_KERNELS_ENV if os.environ.get(FUSION_KERNELS_ENV, "").strip() else KERNELS_ENV
+    from ipmap.fusion import _ckernels
 
-        if _ckernels.load():
-            return _ckernels
-        if choice == "c":
-            raise ConfigError(
-                f"{KERNELS_ENV}=c, but ipmap's C fusion kernels were not built when it was "
-                "installed (no C compiler?): reinstall ipmap with one, or use numba"
-            )
+    if _native.use_c(_ckernels.load, "fusion kernels", env):
+        return _ckernels
     from ipmap.fusion import _kernels as _fusion_kernels
 
     return _fusion_kernels

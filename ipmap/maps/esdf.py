@@ -21,6 +21,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from ipmap import _native
 from ipmap.errors import ConfigError
 
 #: numba.prange once the kernels are compiled (see :func:`numba_module`); plain range before,
@@ -213,6 +214,16 @@ _PARALLEL_CELLS = 4_000_000
 
 @functools.cache
 def _kernels() -> SimpleNamespace:
+    """(serial, parallel) kernels, loaded on first use: C (:mod:`ipmap.maps._ckernels`, a
+    millisecond, threads over grid lines) where ipmap's install built them, else numba's
+    (0.3-0.5 s to load); see :mod:`ipmap._native`."""
+    from ipmap.maps import _ckernels as C
+
+    if _native.use_c(C.load, "map kernels"):
+        return SimpleNamespace(
+            ft=(C.feature_transform, functools.partial(C.feature_transform, parallel=True)),
+            sd=(C.surface_distance, functools.partial(C.surface_distance, parallel=True)),
+        )
     numba = numba_module()
     g = globals()
     g["prange"] = numba.prange

@@ -43,6 +43,7 @@ from types import SimpleNamespace
 import numpy as np
 from scipy import ndimage
 
+from ipmap import _native
 from ipmap.config import TerrainConfig
 from ipmap.errors import DataError
 from ipmap.maps.costmap import Grid2D
@@ -92,9 +93,15 @@ def _run_top_py(keys, starts, counts, pick, mask, span):
 
 @functools.cache
 def _kernels() -> SimpleNamespace:
-    """The numba-compiled kernels of this module (compiled, or loaded from numba's cache, on
-    first use: importing ipmap does not import numba)."""
+    """The compiled kernels of this module, loaded on first use: C (:mod:`ipmap.maps._ckernels`,
+    a millisecond) where ipmap's install built them, else numba's (compiled, or loaded from
+    numba's cache: 0.3-0.5 s); see :mod:`ipmap._native`. Importing ipmap loads neither."""
+    from ipmap.maps import _ckernels as C
 
+    if _native.use_c(C.load, "map kernels"):
+        return SimpleNamespace(
+            run_top=C.run_top, link_labels=C.link_labels, plane_fit=C.plane_fit, edges=C.edges
+        )
     jit = numba_module().njit(cache=True)
     globals()["_find"] = jit(_find_py)
     return SimpleNamespace(

@@ -13,7 +13,14 @@ from ipmap.config import FusionConfig, SourceConfig
 from ipmap.errors import ConfigError
 from ipmap.fusion import _ckernels as C
 from ipmap.fusion import _kernels as N
-from ipmap.fusion.voxels import KERNELS_ENV, FrameIntegrator, VoxelTable, fuse, pack_keys
+from ipmap.fusion.voxels import (
+    FUSION_KERNELS_ENV,
+    KERNELS_ENV,
+    FrameIntegrator,
+    VoxelTable,
+    fuse,
+    pack_keys,
+)
 from ipmap.sources import open_source
 from tests.support import shared
 
@@ -94,6 +101,12 @@ def test_fuse_gives_the_same_cloud_either_way(demo_scene, monkeypatch):
 
 def test_kernel_choice_is_checked(monkeypatch):
     monkeypatch.setenv(KERNELS_ENV, "fortran")
+    with pytest.raises(ConfigError, match="IPMAP_KERNELS='fortran'"):
+        VoxelTable(0.05)
+    # 0.5.0's variable still picks the fusion kernels, over IPMAP_KERNELS
+    monkeypatch.setenv(FUSION_KERNELS_ENV, "numba")
+    assert VoxelTable(0.05)._k is N
+    monkeypatch.setenv(FUSION_KERNELS_ENV, "fortran")
     with pytest.raises(ConfigError, match="IPMAP_FUSION_KERNELS='fortran'"):
         VoxelTable(0.05)
 

@@ -1,0 +1,114 @@
+"""Loading ipmap's compiled C kernels (plain C libraries built when ipmap is installed) and
+checking arrays before their pointers reach C.
+
+Three libraries, each the twin of numba kernels that give the same results bit for bit:
+``ipmap.fusion._cfusion`` (depth integration), ``ipmap.maps._cmaps`` (terrain analysis and the
+exact distance transforms) and ``ipmap.formats._ctext`` (text maps). They load with ctypes in
+about a millisecond, where numba's import and cache loading take 0.3-0.5 s per process and
+about 100 MB. ctypes releases the GIL for each call. A library that was not built (no C
+compiler at install time) is None here, and numba's kernels run instead.
+
+``IPMAP_KERNELS`` picks: ``auto`` (C where built, else numba; the default), ``c`` (C, or a
+one-line error where a library is missing) or ``numba``. ``IPMAP_FUSION_KERNELS`` (0.5.0's
+name) still sets the fusion kernels' choice on its own.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import importlib.util
+import os
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ipmap.errors import ConfigError
+
+KERNELS_ENV = "IPMAP_KERNELS"
+CHOICES = ("auto", "c", "numba")
+
+P = ctypes.c_void_p
+I64 = ctypes.c_int64
+F64 = ctypes.c_double
+
+_loaded: dict[str, Any] = {}
+
+
+def kernel_choice(env: str = KERNELS_ENV) -> str:
+    """``auto``, ``c`` or ``numba`` from the environment variable ``env`` (empty: auto)."""
+    choice = os.environ.get(env, "auto").strip().lower() or "auto"
+    if choice not in CHOICES:
+        raise ConfigError(f"{env}={choice!r}: use auto, c or numba")
+    return choice
+
+
+def load_library(module: str, signatures: dict[str, tuple[Any, list[Any]]]) -> Any:
+    """The ctypes library of the compiled extension ``module`` with ``signatures`` (name:
+    (restype, argtypes)) set, or None where it was not built or cannot be loaded."""
+    if module in _loaded:
+        return _loaded[module]
+    lib = None
+    try:
+        spec = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        spec = None
+    if spec is not None and spec.origin and spec.has_location:
+        try:
+            lib = ctypes.CDLL(spec.origin)
+            for name, (restype, argtypes) in signatures.items():
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = restype, argtypes
+        except (OSError, AttributeError):
+            lib = None
+    _loaded[module] = lib
+    return lib
+
+
+def use_c(load: Callable[[], bool], what: str, env: str = KERNELS_ENV) -> bool:
+    """Whether to run the C kernels for ``what`` (e.g. "map kernels") as the environment
+    chooses; ``load`` loads their library (False: not built). ``c`` with no library is a
+    ConfigError."""
+    choice = kernel_choice(env)
+    if choice == "numba":
+        return False
+    if load():
+        return True
+    if choice == "c":
+        raise ConfigError(
+            f"{env}=c, but ipmap's C {what} were not built when it was installed (no C "
+            "compiler?): reinstall ipmap with one, or use numba"
+        )
+    return False
+
+
+def ptr(
+    a: np.ndarray,
+    dtype: Any,
+    what: str,
+    ndim: int | None = None,
+    cols: int | None = None,
+    written: bool = False,
+    shape: tuple[int, ...] | None = None,
+) -> int:
+    """The data pointer of ``a`` once it is a C-contiguous ``dtype`` array (of ``ndim``
+    dimensions, ``cols`` columns, ``shape``; writable where the kernel writes to it)."""
+    if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
+        raise TypeError(f"{what}: a C-contiguous {np.dtype(dtype)} array is needed")
+    if written and not a.flags.writeable:
+        raise ValueError(f"{what}: the array is read-only, and the kernel writes to it")
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{what}: {ndim}-D array expected, got {a.ndim}-D")
+    if cols is not None and a.shape[-1] != cols:
+        raise ValueError(f"{what}: {cols} columns expected, got {a.shape[-1]}")
+    if shape is not None and a.shape != shape:
+        raise ValueError(f"{what}: shape {shape} expected, got {a.shape}")
+    return a.ctypes.data
+
+
+def worker_count() -> int:
+    """CPUs this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)

@@ -1,0 +1,230 @@
+"""The C map kernels (terrain, exact distance transforms) against their numba twins: the same
+maps, bit for bit, and arguments checked before they reach C."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from ipmap import _native
+from ipmap.config import FusionConfig, SourceConfig
+from ipmap.errors import ConfigError
+from ipmap.fusion.voxels import fuse
+from ipmap.maps import _ckernels as C
+from ipmap.maps import esdf, terrain
+from ipmap.maps.build import MapConfig, build_cost_map
+from ipmap.maps.cost_models import CostConfig
+from ipmap.maps.terrain import TerrainConfig
+from ipmap.sources import open_source
+from tests.support import shared
+
+if not C.load():
+    if os.environ.get("CI"):
+        pytest.fail("the C map kernels were not built (is there a C compiler?)")
+    pytest.skip("the C map kernels were not built (no C compiler)", allow_module_level=True)
+
+
+@pytest.fixture
+def kernels(monkeypatch):
+    """kernels(choice) -> (terrain's, esdf's) kernels as IPMAP_KERNELS=choice picks them."""
+
+    def pick(choice: str):
+        monkeypatch.setenv(_native.KERNELS_ENV, choice)
+        terrain._kernels.cache_clear()
+        esdf._kernels.cache_clear()
+        return terrain._kernels(), esdf._kernels()
+
+    yield pick
+    terrain._kernels.cache_clear()
+    esdf._kernels.cache_clear()
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal bit for bit (NaN included), in dtype and shape too."""
+    a, b = np.asarray(a), np.asarray(b)
+    if a.dtype != b.dtype or a.shape != b.shape:
+        return False
+    if a.dtype.kind == "f":
+        return np.array_equal(a.view(f"i{a.itemsize}"), b.view(f"i{b.itemsize}"))
+    return np.array_equal(a, b)
+
+
+def _maps(points, traj, cfg, kernels, choice):
+    kernels(choice)
+    cm, _ = build_cost_map(points, cfg, base_heights=traj[:, 2] - 0.5, trajectory_xyz=traj)
+    return cm
+
+
+@pytest.mark.parametrize(
+    "scene, mode, model",
+    [
+        ("demo", "relative", "esdf"),
+        ("demo", "absolute", "iplanner"),
+        ("3dmatch", "relative", "esdf"),
+    ],
+)
+def test_cost_map_is_bit_identical_either_way(scene, mode, model, demo_scene, kernels):
+    seq = open_source(
+        shared("3dmatch") if scene == "3dmatch" else demo_scene, SourceConfig(max_frames=20)
+    )
+    if scene == "3dmatch":  # z up: 3DMatch's camera frame has y down
+        seq.T_world_cam = np.einsum("ij,njk->nik", _y_down_to_z_up(), seq.T_world_cam)
+    points = fuse(seq, FusionConfig(voxel_size_m=0.05)).points
+    traj = seq.T_world_cam[:, :3, 3]
+    cfg = MapConfig(
+        terrain=TerrainConfig(mode=mode),
+        cost=CostConfig(model=model, resolution_m=0.05),
+        esdf_3d=model == "esdf",
+        esdf_3d_voxel_m=0.1,
+    )
+    c = _maps(points, traj, cfg, kernels, "c")
+    n = _maps(points, traj, cfg, kernels, "numba")
+    assert set(c.layers) == set(n.layers)
+    for name in c.layers:
+        assert _same(c.layers[name], n.layers[name]), name
+    if cfg.esdf_3d:
+        assert c.esdf3d is not None and np.isfinite(c.esdf3d).any()
+        assert _same(c.esdf3d, n.esdf3d)
+    # a map that means something: obstacles, free cells and a support surface
+    assert 0 < np.count_nonzero(c.layers["occupancy"] == 1) < c.layers["occupancy"].size
+
+
+def _y_down_to_z_up() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
+    return T
+
+
+def test_terrain_kernels_are_bit_identical_on_random_grids(kernels):
+    rng = np.random.default_rng(7)
+    (tc, _), (tn, _) = kernels("c"), kernels("numba")
+    nx, ny = 37, 53
+    # run_top: sorted keys of random cells and heights
+    keys = np.sort(rng.integers(0, 1 << 30, 5000)).astype(np.int64)
+    cell = keys >> 12
+    starts = np.flatnonzero(np.concatenate(([True], cell[1:] != cell[:-1])))
+    counts = np.diff(np.append(starts, len(keys)))
+    pick = starts + (counts - 1) // 3
+    args = (keys, starts, counts, pick, (1 << 12) - 1, 400)
+    assert _same(tc.run_top(*args), tn.run_top(*args))
+    # heights with steps, NaN-free as terrain passes them; a sparse support set
+    filled = np.round(rng.normal(0, 0.2, (nx, ny)), 2) + (np.arange(ny) > 20) * 0.3
+    linkable = rng.random((nx, ny)) < 0.8
+    assert _same(tc.link_labels(filled, linkable, 0.15), tn.link_labels(filled, linkable, 0.15))
+    support = rng.random((nx, ny)) < 0.6
+    halves = np.array([0, 1, 2, 7], np.int64)
+    fits = tc.plane_fit(filled, support, halves), tn.plane_fit(filled, support, halves)
+    for a, b in zip(*fits, strict=True):
+        assert _same(a, b) and np.isfinite(a).any() and np.isnan(a).any()
+    gx, gy = tc.plane_fit(filled, support, np.array([2], np.int64))
+    limit = np.where(rng.random((nx, ny)) < 0.5, 0.1, 0.2)
+    observed = support | (rng.random((nx, ny)) < 0.2)
+    top = filled + rng.random((nx, ny)) * 0.5
+    out = []
+    for k in (tc, tn):
+        edge, off = np.zeros((nx, ny), bool), np.zeros((nx, ny, 2), np.float32)
+        k.edges(filled, top, observed, support, limit, gx[0], gy[0], 0.8, 4, edge, off)
+        out.append((edge, off))
+    assert _same(out[0][0], out[1][0]) and out[0][0].any()
+    assert _same(out[0][1], out[1][1]) and out[0][1].any()
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (5, 1, 1), (1, 7, 3), (23, 17, 9), (40, 31, 1)])
+def test_feature_transform_is_exact_and_bit_identical(shape, kernels):
+    rng = np.random.default_rng(sum(shape))
+    occ = rng.random(shape) < 0.03
+    (_, ec), (_, en) = kernels("c"), kernels("numba")
+    d_n, f_n = en.ft[0](occ)
+    for k in (ec.ft[0], ec.ft[1]):  # serial, and threads over grid lines
+        d, f = k(occ)
+        assert _same(d, d_n) and _same(f, f_n)
+    if occ.any():  # against scipy's exact transform
+        ref = ndimage.distance_transform_edt(~occ)
+        np.testing.assert_allclose(np.sqrt(d_n), ref, rtol=1e-6)
+        assert occ.ravel()[f_n.ravel()].all()
+    else:
+        assert np.isinf(d_n).all() and (f_n == -1).all()
+    sub = rng.uniform(-0.5, 0.5, shape + (3,)).astype(np.float32)
+    ref_sd = en.sd[0](d_n, f_n, occ, sub, 4.0)
+    for k in (ec.sd[0], ec.sd[1]):
+        assert _same(k(d_n, f_n, occ, sub, 4.0), ref_sd)
+
+
+def test_signed_distance_of_a_volume_uses_threads_and_agrees(kernels, monkeypatch):
+    """Above the parallel threshold the C passes run over several threads: same values."""
+    rng = np.random.default_rng(3)
+    occ = np.zeros((60, 50, 40), bool)
+    occ[rng.integers(0, 60, 300), rng.integers(0, 50, 300), rng.integers(0, 40, 300)] = True
+    got = {}
+    for choice in ("c", "numba"):
+        kernels(choice)
+        monkeypatch.setattr(esdf, "_PARALLEL_CELLS", 1000)
+        got[choice] = esdf.signed_distance(occ, 0.05, depth_to_surface=True)
+    assert _same(got["c"], got["numba"])
+
+
+def test_bad_arguments_never_reach_c():
+    g = np.zeros((4, 5))
+    b = np.zeros((4, 5), bool)
+    with pytest.raises(TypeError, match="C-contiguous float64"):
+        C.link_labels(g.astype(np.float32), b, 0.1)
+    with pytest.raises(ValueError, match="shape"):
+        C.link_labels(g, np.zeros((5, 4), bool), 0.1)
+    with pytest.raises(TypeError, match="C-contiguous"):
+        C.plane_fit(np.zeros((4, 10))[:, ::2], b, np.array([1]))
+    with pytest.raises(ValueError, match="negative"):
+        C.plane_fit(g, b, np.array([-1], np.int64))
+    with pytest.raises(ValueError, match="read-only"):
+        edge = np.zeros((4, 5), bool)
+        edge.flags.writeable = False
+        C.edges(g, g, b, b, g, g, g, 1.0, 2, edge, np.zeros((4, 5, 2), np.float32))
+    with pytest.raises(ValueError, match="runs outside"):
+        k = np.arange(4, dtype=np.int64)
+        C.run_top(k, np.array([0]), np.array([9]), np.array([0]), 3, 1)
+    occ = np.zeros((3, 3, 3), bool)
+    with pytest.raises(ValueError, match="3-D"):
+        C.feature_transform(np.zeros((3, 3), bool))
+    with pytest.raises(ValueError, match="outside the grid"):
+        C.surface_distance(
+            np.zeros((3, 3, 3), np.float32),
+            np.full((3, 3, 3), 99, np.int32),
+            occ,
+            np.zeros((3, 3, 3, 3), np.float32),
+            4.0,
+        )
+
+
+def test_kernel_choice(monkeypatch, kernels):
+    monkeypatch.setenv(_native.KERNELS_ENV, "fortran")
+    terrain._kernels.cache_clear()
+    with pytest.raises(ConfigError, match="IPMAP_KERNELS='fortran'"):
+        terrain._kernels()
+    monkeypatch.setattr(C, "load", lambda: False)  # as where no C compiler built it
+    kernels("auto")
+    assert terrain._kernels().run_top is not C.run_top
+    with pytest.raises(ConfigError, match="were not built"):
+        kernels("c")
+
+
+def test_the_iplanner_job_never_imports_numba(demo_scene, tmp_path):
+    """What the C kernels are for: ``build-cost-map --iplanner-out`` starts without numba's
+    0.3-0.5 s and 100 MB."""
+    code = (
+        "import sys; from cli.main import cli;"
+        f"cli([{str(demo_scene)!r}, '-o', {str(tmp_path / 'map')!r}, '--cost-model', 'iplanner',"
+        f"'--terrain', 'absolute', '--iplanner-out', {str(tmp_path / 'out' / 'env')!r},"
+        "'--esdf-3d'], standalone_mode=False);"
+        "print('numba' in sys.modules)"
+    )
+    code = code.replace("cli([", "cli(['build-cost-map', ")
+    env = {**os.environ, _native.KERNELS_ENV: "auto"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=os.getcwd()
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"
