@@ -15,10 +15,16 @@ previous release) in a subprocess, alternating with this one, and prints the rat
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
-import numpy as np
+# As the ipmap command does (cli/__init__.py): no transparent huge pages for numpy's arrays,
+# which made first builds 2-3x slower on the VMs measured; set before numpy is imported, and
+# inherited by the child processes. An explicit NUMPY_MADVISE_HUGEPAGE wins.
+os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+
+import numpy as np  # noqa: E402
 
 
 def naive_pipeline(pts: np.ndarray, res: float) -> float:

@@ -32,7 +32,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
+# As the ipmap command does (cli/__init__.py): no transparent huge pages for numpy's arrays,
+# which made first builds 2-3x slower on the VMs measured; set before numpy is imported, and
+# inherited by the child processes. An explicit NUMPY_MADVISE_HUGEPAGE wins.
+os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+
+import cv2  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The environment that makes ipmap fuse with its numba kernels instead of the C ones.

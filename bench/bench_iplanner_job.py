@@ -34,7 +34,12 @@ import sys
 import time
 from pathlib import Path
 
-import cv2
+# As the ipmap command does (cli/__init__.py): no transparent huge pages for numpy's arrays,
+# which made first builds 2-3x slower on the VMs measured; set before numpy is imported, and
+# inherited by the child processes. An explicit NUMPY_MADVISE_HUGEPAGE wins.
+os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+
+import cv2  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 JOB_ARGS = ["--cost-model", "iplanner", "--terrain", "absolute"]

@@ -10,6 +10,7 @@ from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -169,14 +170,33 @@ class Sequence:
             T_world_base=None if self.T_world_base is None else self.T_world_base[i],
         )
 
-    def iter_depth(self, prefetch: int = 4, workers: int = 2) -> Iterator[np.ndarray]:
+    def iter_depth(
+        self,
+        prefetch: int = 4,
+        workers: int = 2,
+        then: Callable[[int, np.ndarray], Any] | None = None,
+    ) -> Iterator:
         """Raw depth of every frame in order, decoded ahead (in threads) by up to
-        ``prefetch`` images."""
+        ``prefetch`` images. ``then(i, depth)``, if given, runs on frame i in the decoding
+        threads too, and its result is yielded instead of the depth."""
         if self.stream_depth is not None:
-            yield from self.stream_depth(self.source_indices, prefetch=prefetch, workers=workers)
+            depths = self.stream_depth(self.source_indices, prefetch=prefetch, workers=workers)
+            if then is None:
+                yield from depths
+            else:
+                yield from ordered_map(
+                    lambda item: then(*item), enumerate(depths), workers, prefetch
+                )
+            return
+        indices = (int(i) for i in self.source_indices)
+        if then is None:
+            yield from ordered_map(self.read_depth, indices, workers, prefetch)
             return
         yield from ordered_map(
-            self.read_depth, (int(i) for i in self.source_indices), workers, prefetch
+            lambda item: then(item[0], self.read_depth(item[1])),
+            enumerate(indices),
+            workers,
+            prefetch,
         )
 
     def frames(self, prefetch: int = 4, workers: int = 2) -> Iterator[Frame]:

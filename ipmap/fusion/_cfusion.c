@@ -48,6 +48,13 @@ static const double OFFSET = (double)(1 << (BITS - 1));
 #define RESTRICT
 #endif
 
+#define PREFETCH 16
+#if defined(__GNUC__) || defined(__clang__)
+#define PREFETCH_RW(p) __builtin_prefetch((p), 1, 1)
+#else
+#define PREFETCH_RW(p) ((void)(p))
+#endif
+
 INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned shift) {
     const int64_t mask = cap - 1;
     int64_t i = (int64_t)(((uint64_t)key * GOLDEN) >> shift);
@@ -146,6 +153,91 @@ ROW_KEYS(float)
 
 INTEGRATE(uint16_t)
 INTEGRATE(float)
+
+/* The first half of integrate_* for the decoding threads: the frame's runs (see
+ * integrate_frame in _kernels.py), each as its key and point sum with count,
+ * (a_k sum(u d) + b_k(v) sum(d) + t_k n, k = x, y, z; n), the very terms integrate_* adds
+ * to the table, without touching the table. Returns the number of runs; n_pixels receives
+ * the pixels they hold. out_keys and out_vals (4 per run) have room for h * w runs. */
+#define FRAME_RUNS(T)                                                                         \
+    CLONES int64_t frame_runs_##T(const T *depth, int64_t h, int64_t w, const double *coef,   \
+                                  double s, double lo, double hi, int64_t *row_keys,          \
+                                  int64_t *out_keys, double *out_vals, int64_t *n_pixels) {   \
+        const double a0 = coef[0], a1 = coef[4], a2 = coef[8];                                \
+        const double t0 = coef[3], t1 = coef[7], t2 = coef[11];                               \
+        int64_t n_runs = 0, n_added = 0;                                                      \
+        for (int64_t v = 0; v < h; v++) {                                                     \
+            const double fv = (double)v;                                                      \
+            const double b0 = coef[1] + coef[2] * fv;                                         \
+            const double b1 = coef[5] + coef[6] * fv;                                         \
+            const double b2 = coef[9] + coef[10] * fv;                                        \
+            const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};                       \
+            const T *row = depth + v * w;                                                     \
+            row_keys_##T(row, w, abt, s, lo, hi, row_keys);                                   \
+            int64_t u = 0;                                                                    \
+            while (u < w) {                                                                   \
+                const int64_t key = row_keys[u];                                              \
+                if (key == EMPTY) {                                                           \
+                    u++;                                                                      \
+                    continue;                                                                 \
+                }                                                                             \
+                const int64_t u0 = u;                                                         \
+                double sum_d = 0.0, sum_ud = 0.0;                                             \
+                while (u < w && row_keys[u] == key) {                                         \
+                    const double d = (double)row[u];                                          \
+                    sum_d += d;                                                               \
+                    sum_ud += d * (double)u;                                                  \
+                    u++;                                                                      \
+                }                                                                             \
+                const int64_t n = u - u0;                                                     \
+                const double fn = (double)n;                                                  \
+                double *val = out_vals + n_runs * 4;                                          \
+                out_keys[n_runs] = key;                                                       \
+                val[0] = a0 * sum_ud + b0 * sum_d + t0 * fn;                                  \
+                val[1] = a1 * sum_ud + b1 * sum_d + t1 * fn;                                  \
+                val[2] = a2 * sum_ud + b2 * sum_d + t2 * fn;                                  \
+                val[3] = fn;                                                                  \
+                n_runs++;                                                                     \
+                n_added += n;                                                                 \
+            }                                                                                 \
+        }                                                                                     \
+        *n_pixels = n_added;                                                                  \
+        return n_runs;                                                                        \
+    }
+
+FRAME_RUNS(uint16_t)
+FRAME_RUNS(float)
+
+/* The second half, for the thread that owns the table: each run's sums added to its key's
+ * slot, in order. 0, or -1 if the table filled up. */
+int64_t add_runs(double *table, int64_t cap, int64_t *state, const int64_t *run_keys,
+                 const double *run_vals, int64_t n) {
+    int64_t *keys = (int64_t *)table;
+    const unsigned shift = (unsigned)state[1];
+    int64_t used = state[0];
+    for (int64_t i = 0; i < n; i++) {
+        /* The keys are known ahead: ask for the slot PREFETCH runs on now, so that many
+         * cache misses are under way at once instead of one after another. */
+        if (i + PREFETCH < n) {
+            const uint64_t ahead = ((uint64_t)run_keys[i + PREFETCH] * GOLDEN) >> shift;
+            PREFETCH_RW(table + ahead * REC);
+        }
+        int64_t slot = find_slot(keys, cap, run_keys[i], shift);
+        if (slot == NO_SLOT) {
+            state[0] = used;
+            return -1;
+        }
+        if (slot < 0) {
+            slot = -1 - slot;
+            keys[slot * REC] = run_keys[i];
+            used++;
+        }
+        double *rec = table + slot * REC;
+        for (int k = 0; k < 4; k++) rec[1 + k] += run_vals[i * 4 + k];
+    }
+    state[0] = used;
+    return 0;
+}
 
 /* (n, 3) points with their packed keys, one slot per key. 0, or -1 if the table filled up. */
 int64_t add_points(double *table, int64_t cap, int64_t *state, const int64_t *point_keys,

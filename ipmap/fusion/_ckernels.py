@@ -32,6 +32,9 @@ EMPTY = -1
 _SIGNATURES = {
     "integrate_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
     "integrate_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
+    "frame_runs_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P]),
+    "frame_runs_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P]),
+    "add_runs": (_I, [_P, _I, _P, _P, _P, _I]),
     "add_points": (_I, [_P, _I, _P, _P, _P, _I]),
     "rehash": (_I, [_P, _I, _P, _I, _I]),
     "compact": (_I, [_P, _I, _I, _P, _P]),
@@ -110,6 +113,64 @@ def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys) -> int:
     )
     _no_slot(added)
     return added
+
+
+def _frame_args(depth, coef, s, lo, hi):
+    if depth.dtype not in (np.uint16, np.float32):
+        raise TypeError("depth: uint16 or float32 images only")
+    coef = np.ascontiguousarray(coef, dtype=np.float64)
+    if coef.shape != (3, 4) or not np.isfinite(coef).all():
+        raise ValueError("coef: (3, 4) finite values expected")
+    if not (np.isfinite(s) and s > 0) or np.isnan(lo) or np.isnan(hi):
+        raise ValueError("voxel size must be positive and finite, the depth range a number")
+    return coef
+
+
+def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals) -> tuple[int, int]:
+    """See :func:`ipmap.fusion._kernels.frame_runs`."""
+    coef = _frame_args(depth, coef, s, lo, hi)
+    h, w = depth.shape
+    if row_keys.shape[0] < w:
+        raise ValueError("row_keys: shorter than an image row")
+    if out_keys.shape[0] < h * w or out_vals.shape[0] < h * w:
+        raise ValueError("out_keys, out_vals: room for a run per pixel is needed")
+    fn = _lib.frame_runs_uint16_t if depth.dtype == np.uint16 else _lib.frame_runs_float
+    n_pixels = np.zeros(1, np.int64)
+    n_runs = fn(
+        _ptr(depth, depth.dtype, "depth", 2),
+        h,
+        w,
+        coef.ctypes.data,
+        float(s),
+        float(lo),
+        float(hi),
+        _ptr(row_keys, np.int64, "row_keys", 1, written=True),
+        _ptr(out_keys, np.int64, "out_keys", 1, written=True),
+        _ptr(out_vals, np.float64, "out_vals", 2, 4, written=True),
+        n_pixels.ctypes.data,
+    )
+    return int(n_runs), int(n_pixels[0])
+
+
+def add_runs(table, state, run_keys, run_vals) -> None:
+    """See :func:`ipmap.fusion._kernels.add_runs`."""
+    tp, cap = _table(table, state)
+    n = len(run_keys)
+    _room(state, n, cap)
+    if n and run_keys.min() < 0:  # packed keys never are; -1 would mark a free slot
+        raise ValueError("run_keys: a negative key")
+    if run_vals.shape != (n, 4):
+        raise ValueError("run_vals: (N, 4) expected, one row per key")
+    _no_slot(
+        _lib.add_runs(
+            tp,
+            cap,
+            state.ctypes.data,
+            _ptr(run_keys, np.int64, "run_keys", 1),
+            _ptr(run_vals, np.float64, "run_vals", 2, 4),
+            n,
+        )
+    )
 
 
 def add_points(table, state, point_keys, points) -> None:

@@ -106,6 +106,73 @@ def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys):
 
 
 @njit(cache=True, nogil=True)
+def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals):
+    """The first half of :func:`integrate_frame`, for the decoding threads: the frame's runs,
+    each as its key (``out_keys``) and the very sums integrate_frame adds to its slot
+    (``out_vals`` rows: x, y, z point sums and the pixel count), without the table. Returns
+    (runs, pixels they hold); the outputs have room for every pixel."""
+    h, w = depth.shape
+    a0, a1, a2 = coef[0, 0], coef[1, 0], coef[2, 0]
+    t0, t1, t2 = coef[0, 3], coef[1, 3], coef[2, 3]
+    n_runs = 0
+    n_added = 0
+    for v in range(h):
+        b0 = coef[0, 1] + coef[0, 2] * v
+        b1 = coef[1, 1] + coef[1, 2] * v
+        b2 = coef[2, 1] + coef[2, 2] * v
+        row = depth[v]
+        for u in range(w):
+            d = np.float64(row[u])
+            ok = (d >= lo) & (d <= hi)
+            fu = np.float64(u)
+            ix = np.int32((d * (a0 * fu + b0) + t0) / s + _OFFSET)
+            iy = np.int32((d * (a1 * fu + b1) + t1) / s + _OFFSET)
+            iz = np.int32((d * (a2 * fu + b2) + t2) / s + _OFFSET)
+            key = (np.int64(ix) << 42) | (np.int64(iy) << 21) | np.int64(iz)
+            row_keys[u] = key if ok else EMPTY
+        u = 0
+        while u < w:
+            key = row_keys[u]
+            if key == EMPTY:
+                u += 1
+                continue
+            u0 = u
+            sum_d = 0.0
+            sum_ud = 0.0
+            while u < w and row_keys[u] == key:
+                d = np.float64(row[u])
+                sum_d += d
+                sum_ud += d * u
+                u += 1
+            n = u - u0
+            out_keys[n_runs] = key
+            out_vals[n_runs, 0] = a0 * sum_ud + b0 * sum_d + t0 * n
+            out_vals[n_runs, 1] = a1 * sum_ud + b1 * sum_d + t1 * n
+            out_vals[n_runs, 2] = a2 * sum_ud + b2 * sum_d + t2 * n
+            out_vals[n_runs, 3] = n
+            n_runs += 1
+            n_added += n
+    return n_runs, n_added
+
+
+@njit(cache=True, nogil=True)
+def add_runs(table, state, run_keys, run_vals):
+    """The second half, for the thread that owns the table: each run's sums into its slot."""
+    keys = table.view(np.int64)
+    shift = np.uint64(state[1])
+    used = state[0]
+    for i in range(run_keys.size):
+        slot = _find(keys, run_keys[i], shift)
+        if slot < 0:
+            slot = -1 - slot
+            keys[slot, 0] = run_keys[i]
+            used += 1
+        for k in range(4):
+            table[slot, 1 + k] += run_vals[i, k]
+    state[0] = used
+
+
+@njit(cache=True, nogil=True)
 def add_points(table, state, point_keys, points):
     """Add (N, 3) points with their packed voxel keys to the table (one slot per key)."""
     keys = table.view(np.int64)

@@ -11,8 +11,8 @@ output bit, are the same for any number of workers. Memory grows with the mapped
 
 from __future__ import annotations
 
-import itertools
 import os
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -124,12 +124,14 @@ class VoxelTable:
         self.table = np.zeros((cap, 5), dtype=np.float64)
         self.table.view(np.int64)[:, 0] = self._k.EMPTY
 
-    def make_room(self) -> None:
-        """Grow (rehash into twice the slots) unless a full reserve still fits."""
+    def make_room(self, new: int | None = None) -> None:
+        """Grow (rehash into twice the slots) unless ``new`` voxels (default: a full
+        reserve) still fit."""
         cap = self.slots
-        if self.state[0] + self.reserve <= self.MAX_LOAD * cap:
+        need = self.reserve if new is None else int(new)
+        if self.state[0] + need <= self.MAX_LOAD * cap:
             return
-        while self.state[0] + self.reserve > self.MAX_LOAD * cap:
+        while self.state[0] + need > self.MAX_LOAD * cap:
             cap *= 2
         old = self.table
         self._alloc(cap)
@@ -180,7 +182,9 @@ class VoxelTable:
 class FrameIntegrator:
     """Adds depth frames of one camera to a :class:`VoxelTable`, one compiled pass each.
 
-    Not thread-safe (it owns row buffers): one integrator per consuming thread.
+    :meth:`integrate` is for one thread at a time (it owns a row buffer); :meth:`runs` may
+    run in any number of threads at once (each has buffers of its own), and
+    :meth:`add_runs` in the one thread that owns the table.
     """
 
     def __init__(self, camera: Camera, cfg: FusionConfig) -> None:
@@ -201,6 +205,8 @@ class FrameIntegrator:
             for v in (0.0, camera.height - 1.0)
         )
         self._reach_m = (KEY_REACH - 2) * cfg.voxel_size_m
+        self._k = _kernels()
+        self._scratch = threading.local()
 
     def new_table(self) -> VoxelTable:
         return VoxelTable(self.cfg.voxel_size_m, reserve=self.camera.width * self.camera.height)
@@ -238,8 +244,10 @@ class FrameIntegrator:
         pts = np.concatenate([corners, coef[:, 3:]], axis=1)
         check_key_range(pts.min(axis=1), pts.max(axis=1), self.cfg.voxel_size_m, bound=True)
 
-    def integrate(self, table: VoxelTable, depth: np.ndarray, T_world_cam: np.ndarray) -> int:
-        """Add one frame's valid pixels; returns how many were added."""
+    def _prepared(
+        self, depth: np.ndarray, T_world_cam: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """(depth, coefficients, valid range) of a frame, checked."""
         cam, cfg = self.camera, self.cfg
         if depth.shape != (cam.height, cam.width):
             raise DataError(
@@ -255,19 +263,65 @@ class FrameIntegrator:
             lo, hi, scale = cfg.min_depth_m, cfg.max_depth_m, 1.0
         coef = self._coefficients(T_world_cam, scale)
         self._check_reach(depth, coef, hi, scale)
+        return np.ascontiguousarray(depth), coef, lo, hi
+
+    def integrate(self, table: VoxelTable, depth: np.ndarray, T_world_cam: np.ndarray) -> int:
+        """Add one frame's valid pixels; returns how many were added."""
+        depth, coef, lo, hi = self._prepared(depth, T_world_cam)
         table.make_room()
         n = table._k.integrate_frame(
-            np.ascontiguousarray(depth),
-            coef,
-            cfg.voxel_size_m,
-            lo,
-            hi,
-            table.table,
-            table.state,
-            self._row_keys,
+            depth, coef, self.cfg.voxel_size_m, lo, hi, table.table, table.state, self._row_keys
         )
         table.points_added += n
         return n
+
+    def runs(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameRuns:
+        """The first half of :meth:`integrate`, safe in any thread (the decoding threads run
+        it): the frame's runs of pixels that share a voxel, with their point sums, ready for
+        :meth:`add_runs`. The keys and sums are the ones ``integrate`` computes, so
+        ``add_runs(table, runs(depth, T))`` leaves the table as ``integrate`` does, bit for
+        bit."""
+        depth, coef, lo, hi = self._prepared(depth, T_world_cam)
+        scratch = self._scratch.__dict__
+        if "keys" not in scratch:  # this thread's buffers, reused for every frame
+            n = self.camera.width * self.camera.height
+            scratch.update(
+                rows=np.empty(self.camera.width, np.int64),
+                keys=np.empty(n, np.int64),
+                vals=np.empty((n, 4), np.float64),
+            )
+        n_runs, n_pixels = self._k.frame_runs(
+            depth,
+            coef,
+            self.cfg.voxel_size_m,
+            lo,
+            hi,
+            scratch["rows"],
+            scratch["keys"],
+            scratch["vals"],
+        )
+        return FrameRuns(scratch["keys"][:n_runs].copy(), scratch["vals"][:n_runs].copy(), n_pixels)
+
+    def add_runs(self, table: VoxelTable, runs: FrameRuns) -> int:
+        """The second half of :meth:`integrate`: add a frame's runs to the table (the thread
+        that owns it); returns the pixels added."""
+        table.make_room(len(runs.keys))
+        table._k.add_runs(table.table, table.state, runs.keys, runs.vals)
+        table.points_added += runs.pixels
+        return runs.pixels
+
+
+@dataclass
+class FrameRuns:
+    """One frame's pixels, grouped in runs along image rows that fall in one voxel (see
+    :meth:`FrameIntegrator.runs`)."""
+
+    keys: np.ndarray
+    """(R,) packed voxel key of each run."""
+    vals: np.ndarray
+    """(R, 4) the run's x, y, z point sums (world frame, metres) and its pixel count."""
+    pixels: int
+    """Valid pixels in all runs."""
 
 
 @dataclass
@@ -346,26 +400,25 @@ def fuse(
     if cfg.tsdf:
         return fuse_tsdf(seq, cfg, progress)
     t0 = time.perf_counter()
-    # Decoding starts before the compiled kernels load (importing numba and loading its
-    # cached machine code take 0.3-0.5 s of one core, holding the GIL; OpenCV's decoding
-    # does not need it), so the other core fills the queue meanwhile. (A longer queue gains
-    # nothing measurable: the decoders wait for the GIL while numba loads.)
-    depths = seq.iter_depth(prefetch=2 * workers + 2, workers=workers)
-    first = next(depths, None)
     integ = FrameIntegrator(seq.camera, cfg)
+
+    def frame_runs(i: int, depth: np.ndarray) -> FrameRuns:
+        # In the decoding threads: decoding a frame and grouping its pixels into runs are
+        # ~60 % of the work, so this thread is left only the table look-ups.
+        try:
+            return integ.runs(depth, seq.T_world_cam[i])
+        except DataError as exc:
+            raise DataError(f"{seq.path}: frame {i}: {exc}") from None
+
+    frames = seq.iter_depth(prefetch=2 * workers + 2, workers=workers, then=frame_runs)
     table = integ.new_table()
     dropped = dict(seq.dropped)
     used = 0
     peak = 0
     n_frames = 0
-    frames = depths if first is None else itertools.chain((first,), depths)
-    for i, depth in enumerate(frames):
+    for runs in frames:
         n_frames += 1
-        try:
-            added = integ.integrate(table, depth, seq.T_world_cam[i])
-        except DataError as exc:
-            raise DataError(f"{seq.path}: frame {i}: {exc}") from None
-        if added:
+        if integ.add_runs(table, runs):
             used += 1
         else:
             key = "no valid depth in range"

@@ -283,17 +283,25 @@ def signed_distance(
     if not obstacle.any():
         return np.full(obstacle.shape, np.inf, dtype=np.float32)
     occ3 = obstacle[..., None] if obstacle.ndim == 2 else obstacle
-    sub = np.zeros(occ3.shape + (3,), np.float32)
-    if surface_offset is not None:
-        off = np.asarray(surface_offset, dtype=np.float32)
-        sub[..., : obstacle.ndim] = off.reshape(occ3.shape + (obstacle.ndim,))
+    if (
+        isinstance(surface_offset, np.ndarray)
+        and surface_offset.dtype == np.float32
+        and surface_offset.shape == occ3.shape + (3,)
+        and surface_offset.flags.c_contiguous
+    ):
+        sub = surface_offset  # read only (a volume's offsets: no second copy of them)
+    else:
+        sub = np.zeros(occ3.shape + (3,), np.float32)
+        if surface_offset is not None:
+            off = np.asarray(surface_offset, dtype=np.float32)
+            sub[..., : obstacle.ndim] = off.reshape(occ3.shape + (obstacle.ndim,))
     d2, feat = _feature_transform(occ3)
     outside = _surface_distance(d2, feat, occ3, sub, float(band_cells) ** 2)
     outside = outside.reshape(obstacle.shape)
     sdf = outside
     sdf *= res
     if depth_to_surface:
-        sdf[inside] *= -1.0
+        np.negative(sdf, out=sdf, where=inside)  # in place: no copy of the inside's values
         sdf[obstacle] = -0.5 * res
         return sdf
     if inside.all():
@@ -319,14 +327,19 @@ def voxel_surface(
     p = points[ok]
     n = int(np.prod(shape))
     lin = (v[:, 0] * shape[1] + v[:, 1]) * shape[2] + v[:, 2]
-    cnt = np.bincount(lin, minlength=n)
-    occ = (cnt > 0).reshape(tuple(shape))
+    # Sums over the occupied voxels only (a volume has 20-50x more voxels than points): the
+    # same sums, in the same point order per voxel, as a bincount over the whole volume.
+    cells, inverse, cnt = np.unique(lin, return_inverse=True, return_counts=True)
+    inverse = inverse.reshape(-1)
+    occ = np.zeros(n, bool)
+    occ[cells] = True
     off = np.zeros((n, 3), np.float32)
-    have = cnt > 0
     for a in range(3):
-        s = np.bincount(lin, weights=p[:, a] / voxel_m - (v[:, a] + lo_v[a] + 0.5), minlength=n)
-        off[have, a] = np.clip(s[have] / cnt[have], -0.5, 0.5)
-    return occ, off.reshape(tuple(shape) + (3,))
+        s = np.bincount(
+            inverse, weights=p[:, a] / voxel_m - (v[:, a] + lo_v[a] + 0.5), minlength=len(cells)
+        )
+        off[cells, a] = np.clip(s / cnt, -0.5, 0.5)
+    return occ.reshape(tuple(shape)), off.reshape(tuple(shape) + (3,))
 
 
 def esdf_3d(

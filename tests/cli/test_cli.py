@@ -28,3 +28,24 @@ def test_info_json_for_source(demo_scene):
 def test_version():
     r = run_cli("--version")
     assert "ipmap" in r.output
+
+
+def test_commands_run_without_numpy_huge_pages_unless_told(tmp_path):
+    """The command line turns numpy's huge-page advice off (cli/__init__.py), and an explicit
+    NUMPY_MADVISE_HUGEPAGE still wins."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import ipmap.cli.main, numpy;"
+        "from numpy._core import multiarray as m; print(m._get_madvise_hugepage())"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "NUMPY_MADVISE_HUGEPAGE"}
+    for setting, expected in ((None, "False"), ("1", "True")):
+        if setting is not None:
+            env["NUMPY_MADVISE_HUGEPAGE"] = setting
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+        )
+        assert out.stdout.strip() == expected

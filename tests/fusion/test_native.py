@@ -66,6 +66,55 @@ def test_integrate_frame_table_is_bit_identical(scene, demo_scene):
     assert np.array_equal(tables[C][1], tables[N][1])
 
 
+@pytest.mark.parametrize("scene", ["3dmatch", "demo-float"])
+def test_runs_then_add_runs_is_integrate_frame_bit_for_bit(scene, demo_scene):
+    """fuse() splits integrate_frame in two (runs in the decoding threads, look-ups in the
+    table's thread): the same table, with either kernels."""
+    seq = open_source(shared("3dmatch") if scene == "3dmatch" else demo_scene)
+    whole = {k: _fresh(1 << 21) for k in (C, N)}
+    split = {k: _fresh(1 << 21) for k in (C, N)}
+    rows = np.empty(4096, np.int64)
+    for integ, depth, coef in _frames(seq, 5):
+        lo, hi, s = *integ._raw_range, integ.cfg.voxel_size_m
+        if scene == "demo-float":
+            depth = depth.astype(np.float32) * np.float32(seq.camera.depth_scale_m)
+            depth[::3, ::7] = np.nan
+            lo, hi = integ.cfg.min_depth_m, integ.cfg.max_depth_m
+            coef = integ._coefficients(seq.T_world_cam[0], 1.0)
+        n = depth.size
+        for k in (C, N):
+            added = k.integrate_frame(depth, coef, s, lo, hi, *whole[k], rows)
+            keys, vals = np.empty(n, np.int64), np.empty((n, 4))
+            n_runs, pixels = k.frame_runs(depth, coef, s, lo, hi, rows, keys, vals)
+            assert pixels == added > 0 and 0 < n_runs <= pixels
+            k.add_runs(*split[k], keys[:n_runs].copy(), vals[:n_runs].copy())
+    for k in (C, N):
+        assert _same(whole[k][0], split[k][0])
+        assert np.array_equal(whole[k][1], split[k][1])
+    assert _same(split[C][0], split[N][0])
+
+
+def test_run_kernels_refuse_bad_arguments():
+    table, state = _fresh(1 << 12)
+    rows, coef = np.empty(8, np.int64), np.zeros((3, 4))
+    keys, vals = np.empty(16, np.int64), np.empty((16, 4))
+    depth = np.zeros((4, 4), np.uint16)
+    with pytest.raises(TypeError, match="uint16 or float32"):
+        C.frame_runs(depth.astype(np.int32), coef, 0.1, 1, 9, rows, keys, vals)
+    with pytest.raises(ValueError, match="room for a run per pixel"):
+        C.frame_runs(depth, coef, 0.1, 1, 9, rows, keys[:15], vals)
+    with pytest.raises(ValueError, match="read-only"):
+        C.frame_runs(depth, coef, 0.1, 1, 9, rows, keys, _frozen(vals))
+    with pytest.raises(ValueError, match="voxel size"):
+        C.frame_runs(depth, coef, 0.0, 1, 9, rows, keys, vals)
+    with pytest.raises(ValueError, match="negative key"):
+        C.add_runs(table, state, np.array([-1], np.int64), np.zeros((1, 4)))
+    with pytest.raises(ValueError, match="one row per key"):
+        C.add_runs(table, state, np.array([1], np.int64), np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="no room"):
+        C.add_runs(table, state, np.arange(5000, dtype=np.int64), np.zeros((5000, 4)))
+
+
 def test_table_operations_are_bit_identical():
     rng = np.random.default_rng(0)
     pts = rng.uniform(-3, 3, size=(20_000, 3))
