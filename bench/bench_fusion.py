@@ -4,7 +4,7 @@ Prints, in one run: time to merely decode the PNGs with OpenCV (one thread), tim
 same frames (two decode threads feeding the compiled integration pass), their ratio, the same
 with one thread (the single-thread profile: decode and integrate in turn), ``ipmap fuse`` from
 the command line including interpreter start-up and imports, both again with the numba kernels
-instead of the C ones (``IPMAP_FUSION_KERNELS=numba``: the measurement behind the choice), the
+instead of the C ones (``IPMAP_KERNELS=numba``: the measurement behind the choice), the
 kernels' first-call cost (C: loading the library; numba: from a cold and a warm cache), and
 peak RSS of fusion runs over 250 and 1000 frames (each in a fresh
 process, so the peaks are comparable), and of the first 250 frames fused four times over:
@@ -41,7 +41,7 @@ import cv2  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The environment that makes ipmap fuse with its numba kernels instead of the C ones.
-NUMBA_ENV = {**os.environ, "IPMAP_FUSION_KERNELS": "numba"}
+NUMBA_ENV = {**os.environ, "IPMAP_KERNELS": "numba"}
 
 
 def cpu_seconds(who: int = resource.RUSAGE_SELF) -> float:

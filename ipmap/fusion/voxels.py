@@ -207,6 +207,9 @@ class FrameIntegrator:
         self._reach_m = (KEY_REACH - 2) * cfg.voxel_size_m
         self._k = _kernels()
         self._scratch = threading.local()
+        # Run buffers (one frame's worth each) that add_runs is done with: as many exist as
+        # frames are in flight between the decoding threads and add_runs.
+        self._free_buffers: list[tuple[np.ndarray, np.ndarray]] = []
 
     def new_table(self) -> VoxelTable:
         return VoxelTable(self.cfg.voxel_size_m, reserve=self.camera.width * self.camera.height)
@@ -282,25 +285,18 @@ class FrameIntegrator:
         ``add_runs(table, runs(depth, T))`` leaves the table as ``integrate`` does, bit for
         bit."""
         depth, coef, lo, hi = self._prepared(depth, T_world_cam)
-        scratch = self._scratch.__dict__
-        if "keys" not in scratch:  # this thread's buffers, reused for every frame
+        rows = getattr(self._scratch, "rows", None)
+        if rows is None:  # this thread's row buffer
+            rows = self._scratch.rows = np.empty(self.camera.width, np.int64)
+        try:  # a buffer pair add_runs has finished with (no copy, no fresh pages per frame)
+            keys, vals = self._free_buffers.pop()
+        except IndexError:
             n = self.camera.width * self.camera.height
-            scratch.update(
-                rows=np.empty(self.camera.width, np.int64),
-                keys=np.empty(n, np.int64),
-                vals=np.empty((n, 4), np.float64),
-            )
+            keys, vals = np.empty(n, np.int64), np.empty((n, 4), np.float64)
         n_runs, n_pixels = self._k.frame_runs(
-            depth,
-            coef,
-            self.cfg.voxel_size_m,
-            lo,
-            hi,
-            scratch["rows"],
-            scratch["keys"],
-            scratch["vals"],
+            depth, coef, self.cfg.voxel_size_m, lo, hi, rows, keys, vals
         )
-        return FrameRuns(scratch["keys"][:n_runs].copy(), scratch["vals"][:n_runs].copy(), n_pixels)
+        return FrameRuns(keys[:n_runs], vals[:n_runs], n_pixels, (keys, vals))
 
     def add_runs(self, table: VoxelTable, runs: FrameRuns) -> int:
         """The second half of :meth:`integrate`: add a frame's runs to the table (the thread
@@ -308,6 +304,9 @@ class FrameIntegrator:
         table.make_room(len(runs.keys))
         table._k.add_runs(table.table, table.state, runs.keys, runs.vals)
         table.points_added += runs.pixels
+        if runs.buffers is not None:  # for the next frame's runs (list.append is atomic)
+            self._free_buffers.append(runs.buffers)
+            runs.keys = runs.vals = runs.buffers = None  # type: ignore[assignment]
         return runs.pixels
 
 
@@ -322,6 +321,8 @@ class FrameRuns:
     """(R, 4) the run's x, y, z point sums (world frame, metres) and its pixel count."""
     pixels: int
     """Valid pixels in all runs."""
+    buffers: tuple[np.ndarray, np.ndarray] | None = None
+    """The integrator's buffers the runs lie in, handed back by :meth:`FrameIntegrator.add_runs`."""
 
 
 @dataclass
