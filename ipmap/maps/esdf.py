@@ -1,7 +1,7 @@
 """Euclidean signed distance fields measured to the fused surface (2-D and 3-D).
 
 Distances are exact Euclidean transforms on the grid (Felzenszwalb-Huttenlocher lower
-envelopes, one pass per axis, compiled with numba and run in parallel over grid lines) that
+envelopes, one pass per axis, compiled in C or numba and run in parallel over grid lines) that
 also return each cell's nearest occupied cell (the feature transform). Every occupied cell
 carries a point inside it: where the surface actually is (the mean of the fused points that
 fell in it, or a sub-cell edge). The positive distance of a free cell is measured from its
