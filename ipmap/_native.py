@@ -93,8 +93,13 @@ def ptr(
 ) -> int:
     """The data pointer of ``a`` once it is a C-contiguous ``dtype`` array (of ``ndim``
     dimensions, ``cols`` columns, ``shape``; writable where the kernel writes to it)."""
-    if not isinstance(a, np.ndarray) or a.dtype != dtype or not a.flags.c_contiguous:
-        raise TypeError(f"{what}: a C-contiguous {np.dtype(dtype)} array is needed")
+    if (
+        not isinstance(a, np.ndarray)
+        or a.dtype != dtype
+        or not a.flags.c_contiguous
+        or not a.flags.aligned
+    ):
+        raise TypeError(f"{what}: an aligned, C-contiguous {np.dtype(dtype)} array is needed")
     if written and not a.flags.writeable:
         raise ValueError(f"{what}: the array is read-only, and the kernel writes to it")
     if ndim is not None and a.ndim != ndim:
@@ -104,6 +109,40 @@ def ptr(
     if shape is not None and a.shape != shape:
         raise ValueError(f"{what}: shape {shape} expected, got {a.shape}")
     return a.ctypes.data
+
+
+def int64(value: Any, what: str, lo: int = -(2**63), hi: int = 2**63 - 1) -> int:
+    """``value`` as a Python int within [lo, hi] (ctypes would wrap a larger one silently)."""
+    v = int(value)
+    if not lo <= v <= hi:
+        raise ValueError(f"{what}: {v} is out of range [{lo}, {hi}]")
+    return v
+
+
+def array(a: Any, what: str, ndim: int | None = None) -> np.ndarray:
+    """``a`` itself when it is a numpy array (of ``ndim`` dimensions), else a TypeError naming
+    it: the wrappers read shapes before they check the rest."""
+    if not isinstance(a, np.ndarray):
+        raise TypeError(f"{what}: a numpy array is needed, got {type(a).__name__}")
+    if ndim is not None and a.ndim != ndim:
+        raise ValueError(f"{what}: {ndim}-D array expected, got {a.ndim}-D")
+    return a
+
+
+def check_kernels() -> None:
+    """Refuse a bad ``IPMAP_KERNELS`` (or ``IPMAP_FUSION_KERNELS``), or ``c`` where a C library
+    was not built, before any work starts (each stage would refuse it only when it begins)."""
+    from ipmap.formats import _ckernels as text
+    from ipmap.fusion import _ckernels as fusion
+    from ipmap.maps import _ckernels as maps
+
+    fusion_env = "IPMAP_FUSION_KERNELS"
+    if os.environ.get(fusion_env, "").strip():
+        use_c(fusion.load, "fusion kernels", fusion_env)
+    else:
+        use_c(fusion.load, "fusion kernels")
+    use_c(maps.load, "map kernels")
+    use_c(text.load, "text-map kernels")
 
 
 def worker_count() -> int:

@@ -11,7 +11,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 
-from ipmap import __version__
+from ipmap import __version__, _native
 from ipmap.atomic import (
     OWNER_FILE,
     DirLock,
@@ -230,6 +230,7 @@ def build_map(
     src_cfg.validate()
     if fus_cfg is not None:
         fus_cfg.validate()
+    _native.check_kernels()  # IPMAP_KERNELS, before any fusion work
     out_dir = Path(out_dir)
     check_map_folder(out_dir)
     if iplanner_out is not None:

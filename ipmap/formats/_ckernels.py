@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ipmap._native import I64, P, load_library, ptr
+from ipmap._native import I64, P, array, load_library, ptr
 from ipmap.formats._decimal import _P10_HI, _P10_LO, MAX_VALUE_BYTES
 
 _SIGNATURES = {"format_rows": (I64, [P, I64, I64, P, P, P])}
@@ -25,7 +25,7 @@ def load() -> bool:
 
 def format_rows(values: np.ndarray, buf: np.ndarray) -> int:
     """See :func:`ipmap.formats._text_kernels.format_rows`."""
-    vp = ptr(values, np.float64, "values", 2)
+    vp = ptr(array(values, "values", 2), np.float64, "values", 2)
     rows, cols = values.shape
     bp = ptr(buf, np.uint8, "buf", 1, written=True)
     if len(buf) < rows * cols * MAX_VALUE_BYTES + rows:

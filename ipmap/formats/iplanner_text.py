@@ -113,7 +113,8 @@ def _format_text_rows(values: np.ndarray, buf: np.ndarray | None = None) -> memo
     """:func:`format_text_rows` as a view of the compiled pass's buffer (no copy); ``buf``:
     a uint8 buffer to reuse, when large enough."""
     a = np.asarray(values, dtype=np.float64)
-    a = np.ascontiguousarray(a.reshape(-1, 1) if a.ndim <= 1 else a.reshape(len(a), -1))
+    rows = a.reshape(-1, 1) if a.ndim <= 1 else a.reshape(a.shape[0], int(np.prod(a.shape[1:])))
+    a = np.ascontiguousarray(rows)
     need = a.size * MAX_VALUE_BYTES + len(a)
     if buf is None or len(buf) < need:
         buf = np.empty(need, np.uint8)

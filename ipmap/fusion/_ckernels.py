@@ -23,7 +23,7 @@ import numpy as np
 from ipmap._native import F64 as _D
 from ipmap._native import I64 as _I
 from ipmap._native import P as _P
-from ipmap._native import load_library
+from ipmap._native import array, load_library
 from ipmap._native import ptr as _ptr
 
 #: Marks a free slot (see :mod:`ipmap.fusion._kernels`).
@@ -121,6 +121,7 @@ def _frame_args(depth, coef, s, lo, hi):
     coef = np.ascontiguousarray(coef, dtype=np.float64)
     if coef.shape != (3, 4) or not np.isfinite(coef).all():
         raise ValueError("coef: (3, 4) finite values expected")
+    s, lo, hi = (float(v) for v in (s, lo, hi))
     if not (np.isfinite(s) and s > 0) or np.isnan(lo) or np.isnan(hi):
         raise ValueError("voxel size must be positive and finite, the depth range a number")
     return coef
@@ -128,6 +129,9 @@ def _frame_args(depth, coef, s, lo, hi):
 
 def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals) -> tuple[int, int]:
     """See :func:`ipmap.fusion._kernels.frame_runs`."""
+    depth = array(depth, "depth", 2)
+    for a, what in ((row_keys, "row_keys"), (out_keys, "out_keys"), (out_vals, "out_vals")):
+        array(a, what, 2 if what == "out_vals" else 1)
     coef = _frame_args(depth, coef, s, lo, hi)
     h, w = depth.shape
     if row_keys.shape[0] < w:
@@ -155,7 +159,8 @@ def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals) -> tuple[in
 def add_runs(table, state, run_keys, run_vals) -> None:
     """See :func:`ipmap.fusion._kernels.add_runs`."""
     tp, cap = _table(table, state)
-    n = len(run_keys)
+    n = len(array(run_keys, "run_keys", 1))
+    array(run_vals, "run_vals")
     _room(state, n, cap)
     if n and run_keys.min() < 0:  # packed keys never are; -1 would mark a free slot
         raise ValueError("run_keys: a negative key")
@@ -198,7 +203,7 @@ def rehash(table, new_table, new_shift) -> None:
     """See :func:`ipmap.fusion._kernels.rehash`."""
     tp, cap = _table(table, written=False)
     np_, new_cap = _table(new_table)
-    if new_cap != 1 << (64 - int(new_shift)):
+    if not 0 < int(new_shift) < 64 or new_cap != 1 << (64 - int(new_shift)):
         raise ValueError("new_shift does not match the new table")
     # growing is the only use: an empty table, no smaller, has a slot for every entry
     if new_cap < cap or np.any(new_table.view(np.int64)[:, 0] != EMPTY):
@@ -224,6 +229,8 @@ def gather_centroids(keys, vals, order, min_points):
     kp = _ptr(keys, np.int64, "keys", 1)
     vp = _ptr(vals, np.float64, "vals", 2, 4)
     order = np.ascontiguousarray(order, dtype=np.int64)
+    if order.ndim != 1:
+        raise ValueError("order: a 1-D array of indices is needed")
     if n and (order.min() < 0 or order.max() >= len(keys) or len(vals) != len(keys)):
         raise ValueError("order: indices outside keys")
     m = _lib.count_at_least(vp, order.ctypes.data, n, float(min_points))

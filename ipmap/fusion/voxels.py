@@ -210,6 +210,7 @@ class FrameIntegrator:
         # Run buffers (one frame's worth each) that add_runs is done with: as many exist as
         # frames are in flight between the decoding threads and add_runs.
         self._free_buffers: list[tuple[np.ndarray, np.ndarray]] = []
+        self._own_buffers: list[np.ndarray] = []
 
     def new_table(self) -> VoxelTable:
         return VoxelTable(self.cfg.voxel_size_m, reserve=self.camera.width * self.camera.height)
@@ -293,6 +294,7 @@ class FrameIntegrator:
         except IndexError:
             n = self.camera.width * self.camera.height
             keys, vals = np.empty(n, np.int64), np.empty((n, 4), np.float64)
+            self._own_buffers.append(keys)  # only these are ever reused
         n_runs, n_pixels = self._k.frame_runs(
             depth, coef, self.cfg.voxel_size_m, lo, hi, rows, keys, vals
         )
@@ -301,12 +303,16 @@ class FrameIntegrator:
     def add_runs(self, table: VoxelTable, runs: FrameRuns) -> int:
         """The second half of :meth:`integrate`: add a frame's runs to the table (the thread
         that owns it); returns the pixels added."""
+        if runs.keys is None:
+            raise ValueError("these runs were added to a table already")
         table.make_room(len(runs.keys))
         table._k.add_runs(table.table, table.state, runs.keys, runs.vals)
         table.points_added += runs.pixels
-        if runs.buffers is not None:  # for the next frame's runs (list.append is atomic)
-            self._free_buffers.append(runs.buffers)
-            runs.keys = runs.vals = runs.buffers = None  # type: ignore[assignment]
+        buffers = runs.buffers
+        runs.keys = runs.vals = runs.buffers = None  # type: ignore[assignment]
+        # for the next frame's runs (list.append is atomic), if this integrator made them
+        if buffers is not None and any(buffers[0] is b for b in self._own_buffers):
+            self._free_buffers.append(buffers)
         return runs.pixels
 
 

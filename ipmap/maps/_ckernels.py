@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ipmap._native import F64, I64, P, load_library, ptr, worker_count
+from ipmap._native import F64, I64, P, array, int64, load_library, ptr, worker_count
 
 _SIGNATURES = {
     "run_top": (None, [P, P, P, P, I64, I64, I64, P]),
@@ -47,7 +47,7 @@ def _grid(a: np.ndarray, dtype: Any, what: str, shape: tuple[int, ...], written=
 
 def run_top(keys, starts, counts, pick, mask, span) -> np.ndarray:
     """See :func:`ipmap.maps.terrain._run_top_py`."""
-    n = len(starts)
+    n = len(array(starts, "starts", 1))
     kp = ptr(keys, np.int64, "keys", 1)
     runs = [
         ptr(a, np.int64, what, 1, shape=(n,))
@@ -61,15 +61,13 @@ def run_top(keys, starts, counts, pick, mask, span) -> np.ndarray:
     ):
         raise ValueError("run_top: runs outside the keys")
     out = np.empty(n, np.int64)
-    _lib.run_top(kp, *runs, n, int(mask), int(span), out.ctypes.data)
+    _lib.run_top(kp, *runs, n, int64(mask, "mask"), int64(span, "span"), out.ctypes.data)
     return out
 
 
 def link_labels(filled, linkable, max_step) -> np.ndarray:
     """See :func:`ipmap.maps.terrain._link_labels_py`."""
-    shape = filled.shape
-    if len(shape) != 2:
-        raise ValueError("filled: a 2-D grid is needed")
+    shape = array(filled, "filled", 2).shape
     parent = np.empty(shape, np.int64)
     _lib.link_labels(
         _grid(filled, np.float64, "filled", shape),
@@ -84,13 +82,12 @@ def link_labels(filled, linkable, max_step) -> np.ndarray:
 
 def plane_fit(ground, support, halves) -> tuple[np.ndarray, np.ndarray]:
     """See :func:`ipmap.maps.terrain._plane_fit_py`."""
-    shape = ground.shape
-    if len(shape) != 2:
-        raise ValueError("ground: a 2-D grid is needed")
+    shape = array(ground, "ground", 2).shape
     nx, ny = shape
     hp = ptr(halves, np.int64, "halves", 1)
-    if len(halves) and halves.min() < 0:
-        raise ValueError("halves: negative window half-width")
+    # a window 2^20 cells wide is wider than any grid; above 2^31 the C sums would overflow
+    if len(halves) and (halves.min() < 0 or halves.max() > 2**20):
+        raise ValueError("halves: window half-widths must lie in [0, 2^20] cells")
     nh = len(halves)
     scratch = np.empty((nx + 1) * (ny + 1) * 9, np.float64)
     gx = np.full((nh, nx, ny), np.nan)
@@ -111,9 +108,7 @@ def plane_fit(ground, support, halves) -> tuple[np.ndarray, np.ndarray]:
 
 def edges(low, top, observed, support, limit, gx, gy, robot_h, reach, edge, off) -> None:
     """See :func:`ipmap.maps.terrain._edges_py`: updates ``edge`` and ``off`` in place."""
-    shape = low.shape
-    if len(shape) != 2:
-        raise ValueError("low: a 2-D grid is needed")
+    shape = array(low, "low", 2).shape
     grids = [
         _grid(a, dtype, what, shape)
         for a, dtype, what in (
@@ -131,7 +126,7 @@ def edges(low, top, observed, support, limit, gx, gy, robot_h, reach, edge, off)
         shape[0],
         shape[1],
         float(robot_h),
-        int(reach),
+        int64(reach, "reach"),
         _grid(edge, np.bool_, "edge", shape, written=True),
         _grid(off, np.float32, "off", (*shape, 2), written=True),
     )
@@ -156,8 +151,7 @@ def _run(fn, parts: list[tuple[int, int]]) -> list:
 
 
 def _volume(occ: np.ndarray) -> tuple[int, int, int]:
-    if occ.ndim != 3:
-        raise ValueError("occ: a 3-D grid is needed")
+    array(occ, "occ", 3)
     if occ.size >= 2**31:
         raise ValueError("occ: more than 2^31 cells (the nearest-cell indices are int32)")
     return occ.shape
@@ -192,7 +186,7 @@ def surface_distance(d2, feat, occ, sub, band2, parallel: bool = False) -> np.nd
         _grid(occ, np.bool_, "occ", shape),
         _grid(sub, np.float32, "sub", (*shape, 3)),
     )
-    if feat.size and (feat.max() >= feat.size or feat.min() < -1):
+    if feat.size and (int(feat.max()) >= feat.size or int(feat.min()) < -1):
         raise ValueError("feat: cell indices outside the grid")
     out = np.empty(shape, np.float32)
     _run(

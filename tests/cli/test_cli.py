@@ -49,3 +49,16 @@ def test_commands_run_without_numpy_huge_pages_unless_told(tmp_path):
             [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
         )
         assert out.stdout.strip() == expected
+
+
+def test_a_bad_huge_page_setting_is_one_line(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMPY_MADVISE_HUGEPAGE": "abc"}
+    out = subprocess.run(
+        [sys.executable, "-m", "cli.main", "--help"], capture_output=True, text=True, env=env
+    )
+    assert out.returncode == 2
+    assert out.stderr.strip() == "error: NUMPY_MADVISE_HUGEPAGE='abc': use 0 or 1"

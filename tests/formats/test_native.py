@@ -103,3 +103,10 @@ def test_bad_arguments_never_reach_c():
     frozen.flags.writeable = False
     with pytest.raises(ValueError, match="read-only"):
         C.format_rows(np.ones((2, 2)), frozen)
+
+
+def test_empty_maps_and_non_arrays():
+    """Found by probing: an empty 2-D map failed in a reshape; a list reached a shape read."""
+    assert iplanner_text.format_text_rows(np.zeros((0, 5))) == b""
+    with pytest.raises(TypeError, match="values: a numpy array"):
+        C.format_rows([[1.0]], np.empty(100, np.uint8))

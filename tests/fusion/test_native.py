@@ -237,3 +237,31 @@ def test_corrupt_or_read_only_tables_raise_instead_of_crashing():
             C.integrate_frame(depth, coef, bad_s, 1, 9, table, state, rows)
     with pytest.raises(ValueError, match="finite"):
         C.integrate_frame(depth, np.full((3, 4), np.nan), 0.1, 1, 9, table, state, rows)
+
+
+def test_found_by_probing_foreign_or_spent_runs_and_bad_shifts_are_refused(demo_scene):
+    """Found by a hostile probe: add_runs recycled buffers it had not made (the numba pass
+    then wrote past their end), a spent FrameRuns failed obscurely, and rehash took a shift
+    of 64 (undefined in C)."""
+    from ipmap.fusion.voxels import FrameRuns
+
+    seq = open_source(demo_scene)
+    integ = FrameIntegrator(seq.camera, FusionConfig(voxel_size_m=0.05))
+    table = integ.new_table()
+    small = (np.empty(16, np.int64), np.empty((16, 4)))
+    integ.add_runs(table, FrameRuns(small[0][:0], small[1][:0], 0, small))
+    assert not integ._free_buffers  # not ours: never reused
+    runs = integ.runs(seq.read_depth(0), seq.T_world_cam[0])
+    assert integ.add_runs(table, runs) > 0
+    assert len(integ._free_buffers) == 1  # ours, for the next frame
+    with pytest.raises(ValueError, match="added to a table already"):
+        integ.add_runs(table, runs)
+    t = np.zeros((1, 5))
+    t.view(np.int64)[0, 0] = 12345
+    new = np.zeros((1, 5))
+    new.view(np.int64)[:, 0] = -1
+    with pytest.raises(ValueError, match="new_shift"):
+        C.rehash(t, new, 64)
+    with pytest.raises(ValueError, match="1-D"):
+        keys, vals = np.zeros(2, np.int64), np.zeros((2, 4))
+        C.gather_centroids(keys, vals, np.zeros((1, 2), np.int64), 1.0)

@@ -177,7 +177,7 @@ def test_bad_arguments_never_reach_c():
         C.link_labels(g, np.zeros((5, 4), bool), 0.1)
     with pytest.raises(TypeError, match="C-contiguous"):
         C.plane_fit(np.zeros((4, 10))[:, ::2], b, np.array([1]))
-    with pytest.raises(ValueError, match="negative"):
+    with pytest.raises(ValueError, match="half-widths must lie"):
         C.plane_fit(g, b, np.array([-1], np.int64))
     with pytest.raises(ValueError, match="read-only"):
         edge = np.zeros((4, 5), bool)
@@ -211,6 +211,18 @@ def test_kernel_choice(monkeypatch, kernels):
         kernels("c")
 
 
+def test_a_missing_library_is_refused_before_any_work(demo_scene, tmp_path, monkeypatch):
+    """Found by probing: with IPMAP_KERNELS=c and the map library missing, build-cost-map
+    fused the whole recording first and then failed, leaving the cloud behind."""
+    from ipmap.pipeline import build_map
+
+    monkeypatch.setattr(C, "load", lambda: False)
+    monkeypatch.setenv(_native.KERNELS_ENV, "c")
+    with pytest.raises(ConfigError, match="C map kernels were not built"):
+        build_map(demo_scene, tmp_path / "map")
+    assert not (tmp_path / "map").exists()
+
+
 def test_the_iplanner_job_never_imports_numba(demo_scene, tmp_path):
     """What the C kernels are for: ``build-cost-map --iplanner-out`` starts without numba's
     0.3-0.5 s and 100 MB."""
@@ -228,3 +240,25 @@ def test_the_iplanner_job_never_imports_numba(demo_scene, tmp_path):
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_found_by_probing_out_of_range_integers_and_non_arrays_are_refused():
+    """Found by a hostile probe: ctypes wrapped integers beyond int64 silently, huge window
+    half-widths overflowed in C, and lists failed with AttributeErrors."""
+    k = np.arange(4, dtype=np.int64)
+    one = np.array([0], np.int64)
+    with pytest.raises(ValueError, match="mask"):
+        C.run_top(k, one, np.array([3]), one, 2**70, 2)
+    g, b = np.zeros((4, 5)), np.zeros((4, 5), bool)
+    with pytest.raises(ValueError, match="half-widths"):
+        C.plane_fit(g, b, np.array([2**62], np.int64))
+    edge, off = np.zeros((4, 5), bool), np.zeros((4, 5, 2), np.float32)
+    with pytest.raises(ValueError, match="reach"):
+        C.edges(g, g, b, b, g, g, g, 1.0, 2**70, edge, off)
+    with pytest.raises(TypeError, match="filled: a numpy array"):
+        C.link_labels([[0.0]], b, 0.1)
+    with pytest.raises(TypeError, match="occ: a numpy array"):
+        C.feature_transform([[[True]]])
+    misaligned = np.frombuffer(bytearray(8 * 20 + 1), np.uint8)[1:].view(np.float64).reshape(4, 5)
+    with pytest.raises(TypeError, match="aligned"):
+        C.link_labels(misaligned, b, 0.1)
