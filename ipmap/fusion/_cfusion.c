@@ -11,7 +11,9 @@
  * never imported. The table layout is documented in _kernels.py: one record
  * of five doubles per slot (key bits, sum x, sum y, sum z, count).
  */
+#include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #if defined(__FAST_MATH__) || defined(__ASSOCIATIVE_MATH__) || defined(__RECIPROCAL_MATH__) || \
     (defined(__FINITE_MATH_ONLY__) && __FINITE_MATH_ONLY__)
@@ -326,4 +328,147 @@ void gather_centroids(const int64_t *keys, const double *vals, const int64_t *or
             j++;
         }
     }
+}
+
+/* ---- exact k nearest neighbours on a grid (statistical outlier removal) ------------------
+ *
+ * The points come sorted by grid cell (cell size h, integer cell coordinates packed like
+ * voxel keys); cells lists each occupied cell's key, first point and point count. For each
+ * query point the cells are visited ring by ring (Chebyshev distance r from its own cell):
+ * once ring r is done and k candidates are held, every point not yet seen lies at least
+ * r * h away, so if the k-th smallest squared distance is at most (r h)^2 the k are final.
+ * Squared distances are summed in axis order, as scipy's cKDTree does, so the distances are
+ * the ones it returns, bit for bit. */
+
+static void heap_push(double *heap, int64_t *size, int64_t k, double d2) {
+    /* a max-heap of the k smallest values seen */
+    if (*size < k) {
+        int64_t i = (*size)++;
+        heap[i] = d2;
+        while (i > 0) {
+            const int64_t parent = (i - 1) / 2;
+            if (heap[parent] >= heap[i]) break;
+            const double t = heap[parent];
+            heap[parent] = heap[i];
+            heap[i] = t;
+            i = parent;
+        }
+    } else if (d2 < heap[0]) {
+        heap[0] = d2;
+        int64_t i = 0;
+        for (;;) {
+            const int64_t l = 2 * i + 1, r = l + 1;
+            int64_t m = i;
+            if (l < k && heap[l] > heap[m]) m = l;
+            if (r < k && heap[r] > heap[m]) m = r;
+            if (m == i) break;
+            const double t = heap[m];
+            heap[m] = heap[i];
+            heap[i] = t;
+            i = m;
+        }
+    }
+}
+
+/* The heap's k values in ascending order, in place (heapsort's second half). */
+static void heap_sort(double *heap, int64_t k) {
+    for (int64_t end = k - 1; end > 0; end--) {
+        const double top = heap[0];
+        heap[0] = heap[end];
+        heap[end] = top;
+        int64_t i = 0;
+        for (;;) {
+            const int64_t l = 2 * i + 1, r = l + 1;
+            int64_t m = i;
+            if (l < end && heap[l] > heap[m]) m = l;
+            if (r < end && heap[r] > heap[m]) m = r;
+            if (m == i) break;
+            const double t = heap[m];
+            heap[m] = heap[i];
+            heap[i] = t;
+            i = m;
+        }
+    }
+}
+
+/* The cell table: open addressing from cell key to cell index (cap a power of two). */
+int64_t knn_cell_table(const int64_t *cell_keys, int64_t n_cells, int64_t *table, int64_t cap,
+                       int64_t shift) {
+    for (int64_t i = 0; i < cap; i++) table[i] = -1;
+    for (int64_t c = 0; c < n_cells; c++) {
+        int64_t i = (int64_t)(((uint64_t)cell_keys[c] * GOLDEN) >> shift);
+        int64_t probes = 0;
+        while (table[i] >= 0) {
+            i = (i + 1) & (cap - 1);
+            if (++probes >= cap) return -1;
+        }
+        table[i] = c;
+    }
+    return 0;
+}
+
+static int64_t knn_find_cell(const int64_t *table, int64_t cap, int64_t shift,
+                             const int64_t *cell_keys, int64_t key) {
+    int64_t i = (int64_t)(((uint64_t)key * GOLDEN) >> shift);
+    for (int64_t probes = 0; probes < cap; probes++) {
+        const int64_t c = table[i];
+        if (c < 0) return -1;
+        if (cell_keys[c] == key) return c;
+        i = (i + 1) & (cap - 1);
+    }
+    return -1;
+}
+
+/* For the query points q0 <= q < q1 (indices into pts): their k smallest distances to pts,
+ * ascending, in out (k per query). pts (n, 3) sorted by cell; cell (n, 3) their integer
+ * cells; cell_keys, cell_start, cell_count per occupied cell; the cell table from
+ * knn_cell_table. A query whose k nearest are not all within max_ring rings gets NaN (the
+ * caller answers it otherwise). Returns 0, or -2 out of memory. */
+int64_t knn_distances(const double *pts, const int64_t *cell, int64_t n, int64_t k, double h,
+                      const int64_t *cell_keys, const int64_t *cell_start,
+                      const int64_t *cell_count, const int64_t *table, int64_t cap,
+                      int64_t shift, int64_t max_ring, int64_t q0, int64_t q1, double *out) {
+    double *heap = malloc(sizeof(double) * (size_t)(k > 0 ? k : 1));
+    if (!heap) return -2;
+    const int64_t mask = ((int64_t)1 << BITS) - 1;
+    for (int64_t q = q0; q < q1; q++) {
+        const double *p = pts + q * 3;
+        const int64_t cx = cell[q * 3], cy = cell[q * 3 + 1], cz = cell[q * 3 + 2];
+        int64_t size = 0;
+        int done = 0;
+        for (int64_t r = 0; r <= max_ring && !done; r++) {
+            for (int64_t dx = -r; dx <= r; dx++) {
+                for (int64_t dy = -r; dy <= r; dy++) {
+                    const int64_t on_shell = dx == -r || dx == r || dy == -r || dy == r;
+                    for (int64_t dz = -r; dz <= r; dz += (on_shell || r == 0) ? 1 : 2 * r) {
+                        const int64_t key = (((cx + dx) & mask) << (2 * BITS)) |
+                                            (((cy + dy) & mask) << BITS) | ((cz + dz) & mask);
+                        const int64_t c = knn_find_cell(table, cap, shift, cell_keys, key);
+                        if (c < 0) continue;
+                        const int64_t end = cell_start[c] + cell_count[c];
+                        for (int64_t j = cell_start[c]; j < end; j++) {
+                            const double *o = pts + j * 3;
+                            const double d0 = p[0] - o[0], d1 = p[1] - o[1], d2 = p[2] - o[2];
+                            double s = 0.0;
+                            s += d0 * d0;
+                            s += d1 * d1;
+                            s += d2 * d2;
+                            heap_push(heap, &size, k, s);
+                        }
+                    }
+                }
+            }
+            /* (a margin for the rounding of the squared distances) */
+            const double reach = (double)r * h;
+            if (size == k && heap[0] < reach * reach * (1.0 - 1e-9)) done = 1;
+        }
+        if (!done) { /* isolated beyond max_ring cells: left to the caller (NaN) */
+            for (int64_t i = 0; i < k; i++) out[(q - q0) * k + i] = NAN;
+            continue;
+        }
+        heap_sort(heap, k);
+        for (int64_t i = 0; i < k; i++) out[(q - q0) * k + i] = sqrt(heap[i]);
+    }
+    free(heap);
+    return 0;
 }

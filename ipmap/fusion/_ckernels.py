@@ -16,6 +16,7 @@ forever. The library needs no Python headers: it is never imported as a module, 
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -23,7 +24,7 @@ import numpy as np
 from ipmap._native import F64 as _D
 from ipmap._native import I64 as _I
 from ipmap._native import P as _P
-from ipmap._native import array, load_library
+from ipmap._native import array, load_library, worker_count
 from ipmap._native import ptr as _ptr
 
 #: Marks a free slot (see :mod:`ipmap.fusion._kernels`).
@@ -40,6 +41,11 @@ _SIGNATURES = {
     "compact": (_I, [_P, _I, _I, _P, _P]),
     "count_at_least": (_I, [_P, _P, _I, _D]),
     "gather_centroids": (None, [_P, _P, _P, _I, _D, _P, _P, _P]),
+    "knn_cell_table": (_I, [_P, _I, _P, _I, _I]),
+    "knn_distances": (
+        _I,
+        [_P, _P, _I, _I, _D, _P, _P, _P, _P, _I, _I, _I, _I, _I, _P],
+    ),
 }
 _lib: Any = None  # the ctypes library once loaded
 
@@ -248,3 +254,110 @@ def gather_centroids(keys, vals, order, min_points):
         vox.ctypes.data,
     )
     return pts, counts, vox
+
+
+#: Cells per axis the grid of :func:`knn_distances` may span (packed like voxel keys).
+KNN_MAX_CELLS = 1 << 20
+
+
+def knn_grid(pts: np.ndarray, k: int) -> tuple | None:
+    """The grid :func:`knn_distances` searches: cells sized so that an occupied cell holds
+    about k / 2 points (a few passes of np.unique), the points sorted by cell. None where the
+    cloud spans more than :data:`KNN_MAX_CELLS` cells on an axis (the caller uses a k-d
+    tree then)."""
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    n = len(pts)
+    if pts.ndim != 2 or pts.shape[1] != 3 or n == 0 or not np.isfinite(pts).all():
+        return None
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    extent = float(np.max(hi - lo))
+    h = max(extent / max(n, 1) ** (1 / 3), 1e-9) if extent > 0 else 1.0
+    for _ in range(4):  # per cell count ~ h^2 on a surface, h^3 in a volume
+        if extent / h >= KNN_MAX_CELLS - 2:
+            return None
+        cells = np.floor((pts - lo) / h).astype(np.int64)
+        keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+        per_cell = n / len(np.unique(keys))
+        if 0.25 * k <= per_cell <= k:
+            break
+        h *= (0.5 * k / per_cell) ** 0.5
+    if extent / h >= KNN_MAX_CELLS - 2:
+        return None
+    cells = np.floor((pts - lo) / h).astype(np.int64) + 1  # >= 1: a ring never wraps below 0
+    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    cell_keys, start, count = np.unique(keys, return_index=True, return_counts=True)
+    return order, pts[order], np.ascontiguousarray(cells[order]), h, cell_keys, start, count
+
+
+def knn_mean_distances(pts: np.ndarray, k: int, chunk: int = 16_384) -> np.ndarray | None:
+    """Per point, the mean distance to its k nearest points (itself included), computed as
+    scipy's cKDTree query and numpy's mean do it, bit for bit; a chunk of queries at a time
+    (bounded memory), on all cores. None where the grid cannot hold the cloud (the caller
+    uses a k-d tree then)."""
+    grid = knn_grid(pts, k)
+    if grid is None:
+        return None
+    order, spts, cells, h, cell_keys, start, count = grid
+    n = len(spts)
+    k = int(k)
+    if not 0 < k <= n:
+        raise ValueError("k: between 1 and the number of points")
+    cap = 1 << max(4, (2 * len(cell_keys)).bit_length())
+    shift = 64 - (cap.bit_length() - 1)
+    table = np.empty(cap, np.int64)
+    ck = np.ascontiguousarray(cell_keys, np.int64)
+    st = np.ascontiguousarray(start, np.int64)
+    ct = np.ascontiguousarray(count, np.int64)
+    if _lib.knn_cell_table(ck.ctypes.data, len(ck), table.ctypes.data, cap, shift) < 0:
+        raise ValueError("knn: no free slot in the cell table")
+    # an isolated point's rings would grow as their cube: beyond this many, the caller's
+    # k-d tree answers it
+    max_ring = 6
+    out = np.empty((min(chunk, n), k), np.float64)
+    avg = np.empty(n, np.float64)
+    workers = worker_count()
+    tree: Any = None
+
+    def run(q0: int, q1: int, base: int) -> int:
+        return int(
+            _lib.knn_distances(
+                spts.ctypes.data,
+                cells.ctypes.data,
+                n,
+                k,
+                float(h),
+                ck.ctypes.data,
+                st.ctypes.data,
+                ct.ctypes.data,
+                table.ctypes.data,
+                cap,
+                shift,
+                max_ring,
+                q0,
+                q1,
+                out[q0 - base :].ctypes.data,
+            )
+        )
+
+    with ThreadPoolExecutor(workers) as pool:
+        for c0 in range(0, n, chunk):
+            c1 = min(n, c0 + chunk)
+            bounds = np.linspace(c0, c1, min(c1 - c0, 4 * workers) + 1).astype(np.int64)
+            parts = [(int(a), int(b), c0) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            status = list(pool.map(lambda p: run(*p), [p for p in parts if p[1] > p[0]]))
+            if any(s < 0 for s in status):
+                raise MemoryError("knn: out of memory")
+            block = out[: c1 - c0]
+            isolated = np.flatnonzero(np.isnan(block[:, 0]))
+            if len(isolated):  # a few points far from the rest: scipy's k-d tree
+                if tree is None:
+                    from scipy.spatial import cKDTree
+
+                    tree = cKDTree(spts)
+                dist, _ = tree.query(spts[c0 + isolated], k=k, workers=-1)
+                block[isolated] = dist.reshape(len(isolated), -1)
+            # numpy's mean of each row, as after a cKDTree query: the same sums, the same order
+            avg[order[c0:c1]] = block.mean(axis=1)
+    return avg

@@ -460,19 +460,28 @@ def remove_outliers(
     """Indices (increasing) of the points Open3D's statistical outlier removal keeps: those
     whose mean distance to their ``nb_neighbors`` nearest points (the point itself among
     them) is positive and below the mean of those distances plus ``std_ratio`` sample
-    standard deviations. scipy's KD-tree, queried a chunk of points at a time (bounded
+    standard deviations. An exact grid search in C (or scipy's k-d tree where the C kernels
+    are not used; the same distances), a chunk of points at a time (bounded
     memory), instead of importing Open3D for it."""
-    from scipy.spatial import cKDTree
-
     pts = np.asarray(pts, dtype=np.float64)
     k = min(int(nb_neighbors), len(pts))
     if k <= 0:
         return np.arange(len(pts))
-    tree = cKDTree(pts)
-    avg = np.empty(len(pts))
-    for start in range(0, len(pts), chunk):
-        dist, _ = tree.query(pts[start : start + chunk], k=k, workers=-1)
-        avg[start : start + chunk] = dist.reshape(len(dist), -1).mean(axis=1)
+    avg = None
+    from ipmap.fusion import _ckernels
+
+    if _kernels() is _ckernels:
+        # exact k nearest on a grid, in C: the same distances as the k-d tree's, without
+        # importing scipy.spatial (0.07 s, about as long as the query itself)
+        avg = _ckernels.knn_mean_distances(pts, k, chunk)
+    if avg is None:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(pts)
+        avg = np.empty(len(pts))
+        for start in range(0, len(pts), chunk):
+            dist, _ = tree.query(pts[start : start + chunk], k=k, workers=-1)
+            avg[start : start + chunk] = dist.reshape(len(dist), -1).mean(axis=1)
     valid = avg > 0
     n_valid = int(valid.sum())
     if n_valid == 0:

@@ -265,3 +265,47 @@ def test_found_by_probing_foreign_or_spent_runs_and_bad_shifts_are_refused(demo_
     with pytest.raises(ValueError, match="1-D"):
         keys, vals = np.zeros(2, np.int64), np.zeros((2, 4))
         C.gather_centroids(keys, vals, np.zeros((1, 2), np.int64), 1.0)
+
+
+def _kd_mean_distances(pts: np.ndarray, k: int) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(pts).query(pts, k=k)
+    return dist.reshape(len(pts), -1).mean(axis=1)  # as remove_outliers does
+
+
+@pytest.mark.parametrize("case", ["3dmatch", "plane+outliers", "duplicates", "line", "tiny"])
+def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case):
+    """The statistical outlier filter's k nearest neighbours, found on a grid in C (no
+    scipy.spatial import): the same mean distances as scipy's cKDTree, so the same points kept."""
+    rng = np.random.default_rng(5)
+    if case == "3dmatch":
+        seq = open_source(shared("3dmatch"), SourceConfig(max_frames=10))
+        pts = fuse(seq, FusionConfig(voxel_size_m=0.03)).points
+    elif case == "plane+outliers":  # outliers beyond the grid search's rings: the k-d tree
+        plane = np.c_[rng.uniform(0, 10, (20_000, 2)), np.zeros(20_000)]
+        pts = np.vstack([plane, rng.uniform(-50, 50, (200, 3))])
+    elif case == "duplicates":
+        pts = np.repeat(rng.normal(size=(300, 3)), 7, axis=0)
+    elif case == "line":
+        pts = np.c_[np.linspace(0, 100, 5000), np.zeros(5000), np.zeros(5000)]
+    else:
+        pts = rng.normal(size=(60, 3))
+    for k in (1, 8, 50):
+        got = C.knn_mean_distances(pts, k, chunk=4096)
+        assert got is not None
+        assert np.array_equal(got, _kd_mean_distances(pts, k)), (case, k)
+
+
+def test_outlier_removal_keeps_the_same_points_either_way(monkeypatch):
+    from ipmap.fusion import voxels
+
+    rng = np.random.default_rng(6)
+    pts = np.vstack([rng.normal(size=(5000, 3)), rng.uniform(-30, 30, (50, 3))])
+    monkeypatch.setenv(KERNELS_ENV, "c")
+    kept_c = voxels.remove_outliers(pts, 20, 2.0)
+    monkeypatch.setenv(KERNELS_ENV, "numba")
+    kept_kd = voxels.remove_outliers(pts, 20, 2.0)
+    assert np.array_equal(kept_c, kept_kd) and 4900 < len(kept_c) < 5050
+    # no grid for non-finite input: the k-d tree's answer (and its error) stand
+    assert C.knn_mean_distances(np.array([[0.0, 0.0, np.nan]] * 5), 2) is None
