@@ -61,4 +61,4 @@ bench: $(FULL)
 	$(PY) bench/bench_project.py
 
 clean:
-	rm -rf demo_out out .pytest_cache .mypy_cache
+	rm -rf demo_out project_out out .pytest_cache .mypy_cache

@@ -1,7 +1,7 @@
 # A two-environment project over the demo scene: run `make demo` first, then
 #   ipmap build examples/project.yaml
 # Paths are relative to this file.
-output: ../demo_out/project
+output: ../project_out
 defaults:
   resolution: 0.05
   export: {goals: costmap, image_size: [180, 320]}

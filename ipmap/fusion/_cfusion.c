@@ -93,74 +93,10 @@ INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned
 ROW_KEYS(uint16_t)
 ROW_KEYS(float)
 
-/* See integrate_frame in _kernels.py: keys per row, then one table look-up per run of equal
- * keys, adding the run's point sum a_k sum(u d) + b_k(v) sum(d) + t_k n. Returns the number
- * of pixels added, or -1 if the table had no free slot left (the caller keeps room). */
-#define INTEGRATE(T)                                                                          \
-    CLONES int64_t integrate_##T(const T *depth, int64_t h, int64_t w, const double *coef,    \
-                                 double s, double lo, double hi, double *table, int64_t cap,  \
-                                 int64_t *state, int64_t *row_keys) {                         \
-        int64_t *keys = (int64_t *)table;                                                     \
-        const unsigned shift = (unsigned)state[1];                                            \
-        int64_t used = state[0];                                                              \
-        const double a0 = coef[0], a1 = coef[4], a2 = coef[8];                                \
-        const double t0 = coef[3], t1 = coef[7], t2 = coef[11];                               \
-        int64_t n_added = 0;                                                                  \
-        for (int64_t v = 0; v < h; v++) {                                                     \
-            const double fv = (double)v;                                                      \
-            const double b0 = coef[1] + coef[2] * fv;                                         \
-            const double b1 = coef[5] + coef[6] * fv;                                         \
-            const double b2 = coef[9] + coef[10] * fv;                                        \
-            const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};                       \
-            const T *row = depth + v * w;                                                     \
-            row_keys_##T(row, w, abt, s, lo, hi, row_keys);                                   \
-            int64_t u = 0;                                                                    \
-            while (u < w) {                                                                   \
-                const int64_t key = row_keys[u];                                              \
-                if (key == EMPTY) {                                                           \
-                    u++;                                                                      \
-                    continue;                                                                 \
-                }                                                                             \
-                const int64_t u0 = u;                                                         \
-                double sum_d = 0.0, sum_ud = 0.0;                                             \
-                while (u < w && row_keys[u] == key) {                                         \
-                    const double d = (double)row[u];                                          \
-                    sum_d += d;                                                               \
-                    sum_ud += d * (double)u;                                                  \
-                    u++;                                                                      \
-                }                                                                             \
-                const int64_t n = u - u0;                                                     \
-                const double fn = (double)n;                                                  \
-                int64_t slot = find_slot(keys, cap, key, shift);                              \
-                if (slot == NO_SLOT) {                                                        \
-                    state[0] = used;                                                          \
-                    return -1;                                                                \
-                }                                                                             \
-                if (slot < 0) {                                                               \
-                    slot = -1 - slot;                                                         \
-                    keys[slot * REC] = key;                                                   \
-                    used++;                                                                   \
-                }                                                                             \
-                double *rec = table + slot * REC;                                             \
-                rec[1] += a0 * sum_ud + b0 * sum_d + t0 * fn;                                 \
-                rec[2] += a1 * sum_ud + b1 * sum_d + t1 * fn;                                 \
-                rec[3] += a2 * sum_ud + b2 * sum_d + t2 * fn;                                 \
-                rec[4] += fn;                                                                 \
-                n_added += n;                                                                 \
-            }                                                                                 \
-        }                                                                                     \
-        state[0] = used;                                                                      \
-        return n_added;                                                                       \
-    }
-
-INTEGRATE(uint16_t)
-INTEGRATE(float)
-
-/* The first half of integrate_* for the decoding threads: the frame's runs (see
- * integrate_frame in _kernels.py), each as its key and point sum with count,
- * (a_k sum(u d) + b_k(v) sum(d) + t_k n, k = x, y, z; n), the very terms integrate_* adds
- * to the table, without touching the table. Returns the number of runs; n_pixels receives
- * the pixels they hold. out_keys and out_vals (4 per run) have room for h * w runs. */
+/* See frame_runs in _kernels.py, for the decoding threads: keys per row, then the frame's
+ * runs of equal keys, each as its key and point sum with count (a_k sum(u d) + b_k(v) sum(d)
+ * + t_k n, k = x, y, z; n), without touching the table. Returns the number of runs; n_pixels
+ * receives the pixels they hold. out_keys and out_vals (4 per run) have room for h * w. */
 #define FRAME_RUNS(T)                                                                         \
     CLONES int64_t frame_runs_##T(const T *depth, int64_t h, int64_t w, const double *coef,   \
                                   double s, double lo, double hi, int64_t *row_keys,          \
@@ -210,8 +146,8 @@ INTEGRATE(float)
 FRAME_RUNS(uint16_t)
 FRAME_RUNS(float)
 
-/* The second half, for the thread that owns the table: each run's sums added to its key's
- * slot, in order. 0, or -1 if the table filled up. */
+/* For the thread that owns the table: each run's sums added to its key's slot, in order.
+ * 0, or -1 if the table filled up (the caller keeps room). */
 int64_t add_runs(double *table, int64_t cap, int64_t *state, const int64_t *run_keys,
                  const double *run_vals, int64_t n) {
     int64_t *keys = (int64_t *)table;

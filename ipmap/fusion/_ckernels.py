@@ -31,8 +31,6 @@ from ipmap._native import ptr as _ptr
 EMPTY = -1
 
 _SIGNATURES = {
-    "integrate_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
-    "integrate_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _I, _P, _P]),
     "frame_runs_uint16_t": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P]),
     "frame_runs_float": (_I, [_P, _I, _I, _P, _D, _D, _D, _P, _P, _P, _P]),
     "add_runs": (_I, [_P, _I, _P, _P, _P, _I]),
@@ -84,41 +82,6 @@ def _room(state: np.ndarray, new: int, cap: int) -> None:
 def _no_slot(status: int) -> None:
     if status < 0:
         raise ValueError("voxel table: no free slot left (fuller than its state says)")
-
-
-def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys) -> int:
-    """See :func:`ipmap.fusion._kernels.integrate_frame`."""
-    if depth.dtype == np.uint16:
-        fn = _lib.integrate_uint16_t
-    elif depth.dtype == np.float32:
-        fn = _lib.integrate_float
-    else:
-        raise TypeError("depth: uint16 or float32 images only")
-    h, w = depth.shape
-    coef = np.ascontiguousarray(coef, dtype=np.float64)
-    if coef.shape != (3, 4) or not np.isfinite(coef).all():
-        raise ValueError("coef: (3, 4) finite values expected")
-    if not (np.isfinite(s) and s > 0) or np.isnan(lo) or np.isnan(hi):
-        raise ValueError("voxel size must be positive and finite, the depth range a number")
-    if row_keys.shape[0] < w:
-        raise ValueError("row_keys: shorter than an image row")
-    tp, cap = _table(table, state)
-    _room(state, h * w, cap)
-    added = fn(
-        _ptr(depth, depth.dtype, "depth", 2),
-        h,
-        w,
-        coef.ctypes.data,
-        float(s),
-        float(lo),
-        float(hi),
-        tp,
-        cap,
-        state.ctypes.data,
-        _ptr(row_keys, np.int64, "row_keys", 1, written=True),
-    )
-    _no_slot(added)
-    return added
 
 
 def _frame_args(depth, coef, s, lo, hi):

@@ -34,83 +34,20 @@ def _find(keys: np.ndarray, key: int, shift: np.uint64) -> int:
 
 
 @njit(cache=True, nogil=True)
-def integrate_frame(depth, coef, s, lo, hi, table, state, row_keys):
-    """Add every pixel of ``depth`` whose value lies in [lo, hi] to the voxel ``table``.
-
-    The table has one 40-byte record per slot, (key, sum x, sum y, sum z, count), the key's
-    bits stored in the float64 column 0: a look-up touches one cache line (two where a
-    record straddles them), not one in a key array and another in a value array (measured
-    5-15 % faster).
+def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals):
+    """The voxel runs of every pixel of ``depth`` whose value lies in [lo, hi], for the
+    decoding threads (no table): returns (runs, pixels they hold).
 
     A pixel (u, v) with value d lands at world coordinate d * (a_k u + b_k(v)) + t_k on axis k,
     with ``coef[k] = (a_k, b_k(0), db_k/dv, t_k)``; its voxel is floor(w / s). Pixels of one
     image row that fall in one voxel form a run whose point sum is a_k sum(u d) + b_k(v)
-    sum(d) + t_k n: the run adds that to its voxel's slot, one look-up per run. For integer
-    depth the run sums of d and u d are exact integers (below 2^53). (A per-column cache of
-    the previous row's slots, and a frame-local table in the L2 cache, both measured slower
-    than looking every run up in the table: 1.8 and 2.1 against 1.6 ms per 640x360 frame.)
-
-    ``state`` is (voxels used, hash shift); the caller keeps room for a whole frame of new
-    voxels. Returns the number of pixels added.
+    sum(d) + t_k n: each run gives its key (``out_keys``) and that sum with its pixel count
+    (``out_vals`` rows: x, y, z, n), which :func:`add_runs` adds to the voxel's slot, one
+    look-up per run. For integer depth the run sums of d and u d are exact integers (below
+    2^53). The outputs have room for a run per pixel. (A per-column cache of the previous
+    row's slots, and a frame-local table in the L2 cache, both measured slower than looking
+    every run up in the table.)
     """
-    keys = table.view(np.int64)
-    h, w = depth.shape
-    shift = np.uint64(state[1])
-    used = state[0]
-    a0, a1, a2 = coef[0, 0], coef[1, 0], coef[2, 0]
-    t0, t1, t2 = coef[0, 3], coef[1, 3], coef[2, 3]
-    n_added = 0
-    for v in range(h):
-        b0 = coef[0, 1] + coef[0, 2] * v
-        b1 = coef[1, 1] + coef[1, 2] * v
-        b2 = coef[2, 1] + coef[2, 2] * v
-        row = depth[v]
-        # Keys of the row, branch-free so that it vectorises; coordinates are offset to be
-        # positive, where truncation is floor.
-        for u in range(w):
-            d = np.float64(row[u])
-            ok = (d >= lo) & (d <= hi)  # NaN fails both
-            fu = np.float64(u)
-            ix = np.int32((d * (a0 * fu + b0) + t0) / s + _OFFSET)
-            iy = np.int32((d * (a1 * fu + b1) + t1) / s + _OFFSET)
-            iz = np.int32((d * (a2 * fu + b2) + t2) / s + _OFFSET)
-            key = (np.int64(ix) << 42) | (np.int64(iy) << 21) | np.int64(iz)
-            row_keys[u] = key if ok else EMPTY
-        u = 0
-        while u < w:
-            key = row_keys[u]
-            if key == EMPTY:
-                u += 1
-                continue
-            u0 = u
-            sum_d = 0.0
-            sum_ud = 0.0
-            while u < w and row_keys[u] == key:
-                d = np.float64(row[u])
-                sum_d += d
-                sum_ud += d * u
-                u += 1
-            n = u - u0
-            slot = _find(keys, key, shift)
-            if slot < 0:
-                slot = -1 - slot
-                keys[slot, 0] = key
-                used += 1
-            table[slot, 1] += a0 * sum_ud + b0 * sum_d + t0 * n
-            table[slot, 2] += a1 * sum_ud + b1 * sum_d + t1 * n
-            table[slot, 3] += a2 * sum_ud + b2 * sum_d + t2 * n
-            table[slot, 4] += n
-            n_added += n
-    state[0] = used
-    return n_added
-
-
-@njit(cache=True, nogil=True)
-def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals):
-    """The first half of :func:`integrate_frame`, for the decoding threads: the frame's runs,
-    each as its key (``out_keys``) and the very sums integrate_frame adds to its slot
-    (``out_vals`` rows: x, y, z point sums and the pixel count), without the table. Returns
-    (runs, pixels they hold); the outputs have room for every pixel."""
     h, w = depth.shape
     a0, a1, a2 = coef[0, 0], coef[1, 0], coef[2, 0]
     t0, t1, t2 = coef[0, 3], coef[1, 3], coef[2, 3]
@@ -157,7 +94,13 @@ def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals):
 
 @njit(cache=True, nogil=True)
 def add_runs(table, state, run_keys, run_vals):
-    """The second half, for the thread that owns the table: each run's sums into its slot."""
+    """Add each run's sums to its key's slot, in order (the thread that owns the table).
+
+    The table has one 40-byte record per slot, (key, sum x, sum y, sum z, count), the key's
+    bits stored in the float64 column 0: a look-up touches one cache line (two where a
+    record straddles them), not one in a key array and another in a value array (measured
+    5-15 % faster). ``state`` is (voxels used, hash shift); the caller keeps room for every
+    new voxel."""
     keys = table.view(np.int64)
     shift = np.uint64(state[1])
     used = state[0]

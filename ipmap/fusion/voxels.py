@@ -1,11 +1,12 @@
 """Streaming fusion of depth frames into a voxel map.
 
 Every valid pixel of every frame is back-projected and added to a hash table of occupied
-voxels (point sums and counts) by one compiled pass per frame: no per-point arrays are
-formed. The kernels are C where ipmap's install compiled them (:mod:`ipmap.fusion._ckernels`),
-else numba's (:mod:`ipmap.fusion._kernels`); the two agree bit for bit. Frames are added in
-frame order by one thread while worker threads decode the next images, so the sums, and every
-output bit, are the same for any number of workers. Memory grows with the mapped volume
+voxels (point sums and counts) by two compiled passes per frame: the decoding threads group
+the frame's pixels into runs that share a voxel, and one thread adds the runs to the table;
+no per-point arrays are formed. The kernels are C where ipmap's install compiled them
+(:mod:`ipmap.fusion._ckernels`), else numba's (:mod:`ipmap.fusion._kernels`); the two agree
+bit for bit. Runs are added in frame order, so the sums, and every output bit, are the same
+for any number of workers. Memory grows with the mapped volume
 (occupied voxels), never with the number of frames or raw points.
 """
 
@@ -182,9 +183,9 @@ class VoxelTable:
 class FrameIntegrator:
     """Adds depth frames of one camera to a :class:`VoxelTable`, one compiled pass each.
 
-    :meth:`integrate` is for one thread at a time (it owns a row buffer); :meth:`runs` may
-    run in any number of threads at once (each has buffers of its own), and
-    :meth:`add_runs` in the one thread that owns the table.
+    :meth:`runs` may run in any number of threads at once (each has buffers of its own);
+    :meth:`add_runs` (and :meth:`integrate`, which does both) in the one thread that owns the
+    table.
     """
 
     def __init__(self, camera: Camera, cfg: FusionConfig) -> None:
@@ -194,8 +195,6 @@ class FrameIntegrator:
         lo = max(1, int(np.ceil(round(cfg.min_depth_m / camera.depth_scale_m, 6))))
         hi = min(65535, int(np.floor(round(cfg.max_depth_m / camera.depth_scale_m, 6))))
         self._raw_range = (float(lo), float(hi))
-        w = camera.width
-        self._row_keys = np.empty(w, np.int64)
         # A quick bound for the key-range check: no point is further from the camera than
         # the depth limit times this, the length of the longest ray (an image corner's) per
         # unit of depth.
@@ -217,7 +216,7 @@ class FrameIntegrator:
 
     def _coefficients(self, T_world_cam: np.ndarray, scale: float) -> np.ndarray:
         """(3, 4): per world axis k, (a_k, b_k, c_k, t_k) such that the pixel (u, v) with
-        value d lies at d (a_k u + b_k + c_k v) + t_k (see ``integrate_frame``)."""
+        value d lies at d (a_k u + b_k + c_k v) + t_k (see ``frame_runs``)."""
         cam = self.camera
         T = np.asarray(T_world_cam, dtype=np.float64)
         R, t = T[:3, :3], T[:3, 3]
@@ -270,21 +269,14 @@ class FrameIntegrator:
         return np.ascontiguousarray(depth), coef, lo, hi
 
     def integrate(self, table: VoxelTable, depth: np.ndarray, T_world_cam: np.ndarray) -> int:
-        """Add one frame's valid pixels; returns how many were added."""
-        depth, coef, lo, hi = self._prepared(depth, T_world_cam)
-        table.make_room()
-        n = table._k.integrate_frame(
-            depth, coef, self.cfg.voxel_size_m, lo, hi, table.table, table.state, self._row_keys
-        )
-        table.points_added += n
-        return n
+        """Add one frame's valid pixels; returns how many were added (:meth:`runs`, then
+        :meth:`add_runs`, in this thread)."""
+        return self.add_runs(table, self.runs(depth, T_world_cam))
 
     def runs(self, depth: np.ndarray, T_world_cam: np.ndarray) -> FrameRuns:
         """The first half of :meth:`integrate`, safe in any thread (the decoding threads run
         it): the frame's runs of pixels that share a voxel, with their point sums, ready for
-        :meth:`add_runs`. The keys and sums are the ones ``integrate`` computes, so
-        ``add_runs(table, runs(depth, T))`` leaves the table as ``integrate`` does, bit for
-        bit."""
+        :meth:`add_runs` (see :func:`ipmap.fusion._kernels.frame_runs`)."""
         depth, coef, lo, hi = self._prepared(depth, T_world_cam)
         rows = getattr(self._scratch, "rows", None)
         if rows is None:  # this thread's row buffer
@@ -301,8 +293,8 @@ class FrameIntegrator:
         return FrameRuns(keys[:n_runs], vals[:n_runs], n_pixels, (keys, vals))
 
     def add_runs(self, table: VoxelTable, runs: FrameRuns) -> int:
-        """The second half of :meth:`integrate`: add a frame's runs to the table (the thread
-        that owns it); returns the pixels added."""
+        """Add a frame's runs to the table (in the thread that owns it); returns the pixels
+        added."""
         if runs.keys is None:
             raise ValueError("these runs were added to a table already")
         table.make_room(len(runs.keys))

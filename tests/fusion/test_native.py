@@ -48,11 +48,19 @@ def _frames(seq, n):
         yield integ, depth, integ._coefficients(seq.T_world_cam[i], seq.camera.depth_scale_m)
 
 
+def _runs(k, depth, coef, s, lo, hi):
+    n = depth.size
+    rows, keys, vals = np.empty(4096, np.int64), np.empty(n, np.int64), np.empty((n, 4))
+    n_runs, pixels = k.frame_runs(depth, coef, s, lo, hi, rows, keys, vals)
+    return keys[:n_runs].copy(), vals[:n_runs].copy(), pixels
+
+
 @pytest.mark.parametrize("scene", ["3dmatch", "demo", "demo-float"])
-def test_integrate_frame_table_is_bit_identical(scene, demo_scene):
+def test_runs_and_tables_are_bit_identical(scene, demo_scene):
+    """fuse()'s two passes (runs in the decoding threads, look-ups in the table's thread):
+    the same runs and the same table in C and numba."""
     seq = open_source(shared("3dmatch") if scene == "3dmatch" else demo_scene)
     tables = {k: _fresh(1 << 21) for k in (C, N)}
-    rows = np.empty(4096, np.int64)
     for integ, depth, coef in _frames(seq, 6):
         lo, hi, s = *integ._raw_range, integ.cfg.voxel_size_m
         if scene == "demo-float":  # 32FC1 images in metres, with NaN holes
@@ -60,38 +68,15 @@ def test_integrate_frame_table_is_bit_identical(scene, demo_scene):
             depth[::7, ::5] = np.nan
             lo, hi = integ.cfg.min_depth_m, integ.cfg.max_depth_m
             coef = integ._coefficients(seq.T_world_cam[0], 1.0)
-        added = {k: k.integrate_frame(depth, coef, s, lo, hi, *tables[k], rows) for k in (C, N)}
-        assert added[C] == added[N] > 0
+        runs = {k: _runs(k, depth, coef, s, lo, hi) for k in (C, N)}
+        assert runs[C][2] == runs[N][2] > 0 and 0 < len(runs[C][0]) <= runs[C][2]
+        assert np.array_equal(runs[C][0], runs[N][0])
+        assert _same(runs[C][1], runs[N][1])
+        assert runs[C][1][:, 3].sum() == runs[C][2]  # every valid pixel in one run
+        for k in (C, N):
+            k.add_runs(*tables[k], *runs[k][:2])
     assert _same(tables[C][0], tables[N][0])
     assert np.array_equal(tables[C][1], tables[N][1])
-
-
-@pytest.mark.parametrize("scene", ["3dmatch", "demo-float"])
-def test_runs_then_add_runs_is_integrate_frame_bit_for_bit(scene, demo_scene):
-    """fuse() splits integrate_frame in two (runs in the decoding threads, look-ups in the
-    table's thread): the same table, with either kernels."""
-    seq = open_source(shared("3dmatch") if scene == "3dmatch" else demo_scene)
-    whole = {k: _fresh(1 << 21) for k in (C, N)}
-    split = {k: _fresh(1 << 21) for k in (C, N)}
-    rows = np.empty(4096, np.int64)
-    for integ, depth, coef in _frames(seq, 5):
-        lo, hi, s = *integ._raw_range, integ.cfg.voxel_size_m
-        if scene == "demo-float":
-            depth = depth.astype(np.float32) * np.float32(seq.camera.depth_scale_m)
-            depth[::3, ::7] = np.nan
-            lo, hi = integ.cfg.min_depth_m, integ.cfg.max_depth_m
-            coef = integ._coefficients(seq.T_world_cam[0], 1.0)
-        n = depth.size
-        for k in (C, N):
-            added = k.integrate_frame(depth, coef, s, lo, hi, *whole[k], rows)
-            keys, vals = np.empty(n, np.int64), np.empty((n, 4))
-            n_runs, pixels = k.frame_runs(depth, coef, s, lo, hi, rows, keys, vals)
-            assert pixels == added > 0 and 0 < n_runs <= pixels
-            k.add_runs(*split[k], keys[:n_runs].copy(), vals[:n_runs].copy())
-    for k in (C, N):
-        assert _same(whole[k][0], split[k][0])
-        assert np.array_equal(whole[k][1], split[k][1])
-    assert _same(split[C][0], split[N][0])
 
 
 def test_run_kernels_refuse_bad_arguments():
@@ -162,14 +147,15 @@ def test_kernel_choice_is_checked(monkeypatch):
 
 def test_bad_arguments_never_reach_c():
     table, state = _fresh(1 << 12)
-    rows, wide = np.empty(8, np.int64), np.empty(64, np.int64)
+    rows = np.empty(8, np.int64)
     coef = np.zeros((3, 4))
-    with pytest.raises(TypeError, match="uint16 or float32"):
-        C.integrate_frame(np.zeros((4, 4), np.int32), coef, 0.1, 1, 9, table, state, rows)
+    keys, vals = np.empty(64 * 64, np.int64), np.empty((64 * 64, 4))
     with pytest.raises(TypeError, match="C-contiguous"):
-        C.integrate_frame(np.zeros((4, 8), np.uint16)[:, ::2], coef, 0.1, 1, 9, table, state, rows)
+        C.frame_runs(np.zeros((4, 8), np.uint16)[:, ::2], coef, 0.1, 1, 9, rows, keys, vals)
+    with pytest.raises(ValueError, match="shorter than an image row"):
+        C.frame_runs(np.zeros((64, 64), np.uint16), coef, 0.1, 1, 9, rows, keys, vals)
     with pytest.raises(ValueError, match="no room"):  # a full table would probe forever
-        C.integrate_frame(np.zeros((64, 64), np.uint16), coef, 0.1, 1, 9, table, state, wide)
+        C.add_runs(table, state, np.arange(4096, dtype=np.int64), np.zeros((4096, 4)))
     with pytest.raises(ValueError, match="power of two"):
         C.compact(np.zeros((3000, 5)), 0)
     with pytest.raises(ValueError, match="must match the table"):
@@ -220,23 +206,25 @@ def test_corrupt_or_read_only_tables_raise_instead_of_crashing():
     with pytest.raises(ValueError, match="key twice"):
         C.rehash(dup, _fresh(1 << 13)[0], 64 - 13)
     table, state = _fresh(1 << 12)
+    one, val = np.array([1], np.int64), np.zeros((1, 4))
+    keys, vals = np.empty(16, np.int64), np.empty((16, 4))
     with pytest.raises(ValueError, match="read-only"):
-        C.integrate_frame(depth, coef, 0.1, 1, 9, _frozen(table), state, rows)
+        C.add_runs(_frozen(table), state, one, val)
     with pytest.raises(ValueError, match="read-only"):
-        C.integrate_frame(depth, coef, 0.1, 1, 9, table, state, _frozen(rows))
+        C.frame_runs(depth, coef, 0.1, 1, 9, _frozen(rows), keys, vals)
     with pytest.raises(ValueError, match="out of range"):
-        C.integrate_frame(depth, coef, 0.1, 1, 9, table, np.array([-(10**9), 52]), rows)
+        C.add_runs(table, np.array([-(10**9), 52]), one, val)
     full = np.zeros((4096, 5))
     full.view(np.int64)[:, 0] = np.arange(10, 4106)  # no free slot, although state says 0
     with pytest.raises(ValueError, match="no free slot"):
-        C.integrate_frame(np.full((4, 4), 5, np.uint16), coef, 0.1, 1, 9, full, state, rows)
+        C.add_runs(full, state, one, val)
     with pytest.raises(ValueError, match="no free slot"):
         C.add_points(full, state, np.array([1], np.int64), np.zeros((1, 3)))
     for bad_s in (0.0, -1.0, np.nan, np.inf):
         with pytest.raises(ValueError, match="voxel size"):
-            C.integrate_frame(depth, coef, bad_s, 1, 9, table, state, rows)
+            C.frame_runs(depth, coef, bad_s, 1, 9, rows, keys, vals)
     with pytest.raises(ValueError, match="finite"):
-        C.integrate_frame(depth, np.full((3, 4), np.nan), 0.1, 1, 9, table, state, rows)
+        C.frame_runs(depth, np.full((3, 4), np.nan), 0.1, 1, 9, rows, keys, vals)
 
 
 def test_found_by_probing_foreign_or_spent_runs_and_bad_shifts_are_refused(demo_scene):
