@@ -366,7 +366,7 @@ def test_example_project_file_loads():
     assert garage.inputs == classic.inputs == [root / "demo_out" / "scene"]
     assert classic.map.cost.model == "iplanner" and classic.map.terrain.mode == "absolute"
     assert classic.fusion.voxel_size_m == pytest.approx(0.045)  # iPlanner fuses at 0.9 x
-    assert project.dataset_dir == root / "demo_out" / "project" / "dataset"
+    assert project.dataset_dir == root / "project_out" / "dataset"  # not in demo_out/
 
 
 def test_dry_run_names_a_missing_input(tmp_path):
