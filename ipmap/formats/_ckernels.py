@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ipmap._native import I64, P, array, load_library, ptr
-from ipmap.formats._decimal import _P10_HI, _P10_LO, MAX_VALUE_BYTES
+from ipmap.formats._decimal import MAX_VALUE_BYTES, powers_of_ten
 
 _SIGNATURES = {"format_rows": (I64, [P, I64, I64, P, P, P])}
 MODULE = "ipmap.formats._ctext"
@@ -30,4 +30,5 @@ def format_rows(values: np.ndarray, buf: np.ndarray) -> int:
     bp = ptr(buf, np.uint8, "buf", 1, written=True)
     if len(buf) < rows * cols * MAX_VALUE_BYTES + rows:
         raise ValueError("buf: too small for these values")
-    return int(_lib.format_rows(vp, rows, cols, bp, _P10_HI.ctypes.data, _P10_LO.ctypes.data))
+    p10_hi, p10_lo = powers_of_ten()
+    return int(_lib.format_rows(vp, rows, cols, bp, p10_hi.ctypes.data, p10_lo.ctypes.data))

@@ -7,6 +7,7 @@ fast path's limits.
 
 from __future__ import annotations
 
+import functools
 from fractions import Fraction
 
 import numpy as np
@@ -21,9 +22,11 @@ _SPLIT = 134217729.0  # 2^27 + 1
 MAX_VALUE_BYTES = 25
 
 
-def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
+@functools.cache
+def powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
     """10^k for k in [_K_MIN, _K_MAX] as (hi, lo) doubles: hi the nearest double, lo the
-    nearest double to the remainder (exact rational arithmetic)."""
+    nearest double to the remainder (exact rational arithmetic; computed on first use, 5 ms,
+    which every command importing the text formats would otherwise pay)."""
     ks = range(_K_MIN, _K_MAX + 1)
     hi = np.empty(len(ks))
     lo = np.empty(len(ks))
@@ -31,7 +34,5 @@ def _powers_of_ten() -> tuple[np.ndarray, np.ndarray]:
         exact = Fraction(10) ** k
         hi[i] = float(exact)
         lo[i] = float(exact - Fraction(hi[i]))
+    hi.flags.writeable = lo.flags.writeable = False
     return hi, lo
-
-
-_P10_HI, _P10_LO = _powers_of_ten()

@@ -17,8 +17,10 @@ import math
 import numpy as np
 from numba import njit
 
-from ipmap.formats._decimal import _K_MIN, _MAX_ABS, _MIN_ABS, _P10_HI, _P10_LO, _SPLIT
+from ipmap.formats._decimal import _K_MIN, _MAX_ABS, _MIN_ABS, _SPLIT, powers_of_ten
 from ipmap.formats._decimal import MAX_VALUE_BYTES as MAX_VALUE_BYTES
+
+_P10_HI, _P10_LO = powers_of_ten()  # numba freezes module globals as constants
 
 
 @njit(cache=True, nogil=True)
