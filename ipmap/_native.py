@@ -19,6 +19,7 @@ import ctypes
 import importlib.util
 import os
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -129,6 +130,16 @@ def array(a: Any, what: str, ndim: int | None = None) -> np.ndarray:
     return a
 
 
+#: 0.5.0's name for the fusion kernels' choice alone; where set, it wins over IPMAP_KERNELS.
+FUSION_KERNELS_ENV = "IPMAP_FUSION_KERNELS"
+
+
+def fusion_kernels_env() -> str:
+    """The variable that chooses the fusion kernels: ``IPMAP_FUSION_KERNELS`` where it is set,
+    else ``IPMAP_KERNELS``."""
+    return FUSION_KERNELS_ENV if os.environ.get(FUSION_KERNELS_ENV, "").strip() else KERNELS_ENV
+
+
 def check_kernels() -> None:
     """Refuse a bad ``IPMAP_KERNELS`` (or ``IPMAP_FUSION_KERNELS``), or ``c`` where a C library
     was not built, before any work starts (each stage would refuse it only when it begins)."""
@@ -136,11 +147,7 @@ def check_kernels() -> None:
     from ipmap.fusion import _ckernels as fusion
     from ipmap.maps import _ckernels as maps
 
-    fusion_env = "IPMAP_FUSION_KERNELS"
-    if os.environ.get(fusion_env, "").strip():
-        use_c(fusion.load, "fusion kernels", fusion_env)
-    else:
-        use_c(fusion.load, "fusion kernels")
+    use_c(fusion.load, "fusion kernels", fusion_kernels_env())
     use_c(maps.load, "map kernels")
     use_c(text.load, "text-map kernels")
 
@@ -151,3 +158,21 @@ def worker_count() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return max(1, os.cpu_count() or 1)
+
+
+def pieces(start: int, stop: int, parallel: bool) -> list[tuple[int, int]]:
+    """[a, b) pieces of range(start, stop): one for serial work, else a few per CPU (so that
+    an uneven piece does not keep the others waiting)."""
+    n = stop - start
+    count = min(n, 4 * worker_count()) if parallel else 1
+    bounds = np.linspace(start, stop, max(count, 1) + 1).astype(np.int64)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
+
+
+def run_pieces(fn: Callable[[int, int], Any], parts: list[tuple[int, int]]) -> list:
+    """``fn(a, b)`` for every piece, on threads where there are several (each piece's C call
+    releases the GIL and writes only its own part of the output)."""
+    if len(parts) <= 1:
+        return [fn(*p) for p in parts]
+    with ThreadPoolExecutor(min(len(parts), worker_count())) as pool:
+        return list(pool.map(lambda p: fn(*p), parts))

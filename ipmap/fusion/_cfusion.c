@@ -93,6 +93,17 @@ INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned
 ROW_KEYS(uint16_t)
 ROW_KEYS(float)
 
+/* The slot of key, claimed (and counted in used) if the key is new; NO_SLOT when the table
+ * is full. */
+INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shift,
+                          int64_t *used) {
+    const int64_t slot = find_slot(keys, cap, key, shift);
+    if (slot >= 0 || slot == NO_SLOT) return slot;
+    keys[(-1 - slot) * REC] = key;
+    (*used)++;
+    return -1 - slot;
+}
+
 /* See frame_runs in _kernels.py, for the decoding threads: keys per row, then the frame's
  * runs of equal keys, each as its key and point sum with count (a_k sum(u d) + b_k(v) sum(d)
  * + t_k n, k = x, y, z; n), without touching the table. Returns the number of runs; n_pixels
@@ -160,15 +171,10 @@ int64_t add_runs(double *table, int64_t cap, int64_t *state, const int64_t *run_
             const uint64_t ahead = ((uint64_t)run_keys[i + PREFETCH] * GOLDEN) >> shift;
             PREFETCH_RW(table + ahead * REC);
         }
-        int64_t slot = find_slot(keys, cap, run_keys[i], shift);
+        const int64_t slot = claim_slot(keys, cap, run_keys[i], shift, &used);
         if (slot == NO_SLOT) {
             state[0] = used;
             return -1;
-        }
-        if (slot < 0) {
-            slot = -1 - slot;
-            keys[slot * REC] = run_keys[i];
-            used++;
         }
         double *rec = table + slot * REC;
         for (int k = 0; k < 4; k++) rec[1 + k] += run_vals[i * 4 + k];
@@ -184,15 +190,10 @@ int64_t add_points(double *table, int64_t cap, int64_t *state, const int64_t *po
     const unsigned shift = (unsigned)state[1];
     int64_t used = state[0];
     for (int64_t i = 0; i < n; i++) {
-        int64_t slot = find_slot(keys, cap, point_keys[i], shift);
+        const int64_t slot = claim_slot(keys, cap, point_keys[i], shift, &used);
         if (slot == NO_SLOT) {
             state[0] = used;
             return -1;
-        }
-        if (slot < 0) {
-            slot = -1 - slot;
-            keys[slot * REC] = point_keys[i];
-            used++;
         }
         double *rec = table + slot * REC;
         for (int k = 0; k < 3; k++) rec[1 + k] += points[i * 3 + k];
@@ -276,6 +277,22 @@ void gather_centroids(const int64_t *keys, const double *vals, const int64_t *or
  * Squared distances are summed in axis order, as scipy's cKDTree does, so the distances are
  * the ones it returns, bit for bit. */
 
+/* Restore the max-heap order of heap[0, size) after its root changed. */
+static void sift_down(double *heap, int64_t size) {
+    int64_t i = 0;
+    for (;;) {
+        const int64_t l = 2 * i + 1, r = l + 1;
+        int64_t m = i;
+        if (l < size && heap[l] > heap[m]) m = l;
+        if (r < size && heap[r] > heap[m]) m = r;
+        if (m == i) return;
+        const double t = heap[m];
+        heap[m] = heap[i];
+        heap[i] = t;
+        i = m;
+    }
+}
+
 static void heap_push(double *heap, int64_t *size, int64_t k, double d2) {
     /* a max-heap of the k smallest values seen */
     if (*size < k) {
@@ -291,18 +308,7 @@ static void heap_push(double *heap, int64_t *size, int64_t k, double d2) {
         }
     } else if (d2 < heap[0]) {
         heap[0] = d2;
-        int64_t i = 0;
-        for (;;) {
-            const int64_t l = 2 * i + 1, r = l + 1;
-            int64_t m = i;
-            if (l < k && heap[l] > heap[m]) m = l;
-            if (r < k && heap[r] > heap[m]) m = r;
-            if (m == i) break;
-            const double t = heap[m];
-            heap[m] = heap[i];
-            heap[i] = t;
-            i = m;
-        }
+        sift_down(heap, k);
     }
 }
 
@@ -312,18 +318,7 @@ static void heap_sort(double *heap, int64_t k) {
         const double top = heap[0];
         heap[0] = heap[end];
         heap[end] = top;
-        int64_t i = 0;
-        for (;;) {
-            const int64_t l = 2 * i + 1, r = l + 1;
-            int64_t m = i;
-            if (l < end && heap[l] > heap[m]) m = l;
-            if (r < end && heap[r] > heap[m]) m = r;
-            if (m == i) break;
-            const double t = heap[m];
-            heap[m] = heap[i];
-            heap[i] = t;
-            i = m;
-        }
+        sift_down(heap, end);
     }
 }
 
@@ -356,11 +351,11 @@ static int64_t knn_find_cell(const int64_t *table, int64_t cap, int64_t shift,
 }
 
 /* For the query points q0 <= q < q1 (indices into pts): their k smallest distances to pts,
- * ascending, in out (k per query). pts (n, 3) sorted by cell; cell (n, 3) their integer
+ * ascending, in out (k per query). pts (N, 3) sorted by cell; cell (N, 3) their integer
  * cells; cell_keys, cell_start, cell_count per occupied cell; the cell table from
  * knn_cell_table. A query whose k nearest are not all within max_ring rings gets NaN (the
  * caller answers it otherwise). Returns 0, or -2 out of memory. */
-int64_t knn_distances(const double *pts, const int64_t *cell, int64_t n, int64_t k, double h,
+int64_t knn_distances(const double *pts, const int64_t *cell, int64_t k, double h,
                       const int64_t *cell_keys, const int64_t *cell_start,
                       const int64_t *cell_count, const int64_t *table, int64_t cap,
                       int64_t shift, int64_t max_ring, int64_t q0, int64_t q1, double *out) {

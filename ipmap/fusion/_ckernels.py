@@ -16,7 +16,6 @@ forever. The library needs no Python headers: it is never imported as a module, 
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -24,7 +23,7 @@ import numpy as np
 from ipmap._native import F64 as _D
 from ipmap._native import I64 as _I
 from ipmap._native import P as _P
-from ipmap._native import array, load_library, worker_count
+from ipmap._native import array, load_library, pieces, run_pieces
 from ipmap._native import ptr as _ptr
 
 #: Marks a free slot (see :mod:`ipmap.fusion._kernels`).
@@ -42,7 +41,7 @@ _SIGNATURES = {
     "knn_cell_table": (_I, [_P, _I, _P, _I, _I]),
     "knn_distances": (
         _I,
-        [_P, _P, _I, _I, _D, _P, _P, _P, _P, _I, _I, _I, _I, _I, _P],
+        [_P, _P, _I, _D, _P, _P, _P, _P, _I, _I, _I, _I, _I, _P],
     ),
 }
 _lib: Any = None  # the ctypes library once loaded
@@ -125,47 +124,28 @@ def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals) -> tuple[in
     return int(n_runs), int(n_pixels[0])
 
 
+def _add_keyed(fn, table, state, keys, rows, cols: int, what: tuple[str, str]) -> None:
+    """One row of ``cols`` values per key into the table (``add_runs``, ``add_points``)."""
+    tp, cap = _table(table, state)
+    n = len(array(keys, what[0], 1))
+    array(rows, what[1])
+    _room(state, n, cap)
+    if n and keys.min() < 0:  # packed keys never are; -1 would mark a free slot
+        raise ValueError(f"{what[0]}: a negative key")
+    if rows.shape != (n, cols):
+        raise ValueError(f"{what[1]}: (N, {cols}) expected, one row per key")
+    keys_p = _ptr(keys, np.int64, what[0], 1)
+    _no_slot(fn(tp, cap, state.ctypes.data, keys_p, _ptr(rows, np.float64, what[1], 2, cols), n))
+
+
 def add_runs(table, state, run_keys, run_vals) -> None:
     """See :func:`ipmap.fusion._kernels.add_runs`."""
-    tp, cap = _table(table, state)
-    n = len(array(run_keys, "run_keys", 1))
-    array(run_vals, "run_vals")
-    _room(state, n, cap)
-    if n and run_keys.min() < 0:  # packed keys never are; -1 would mark a free slot
-        raise ValueError("run_keys: a negative key")
-    if run_vals.shape != (n, 4):
-        raise ValueError("run_vals: (N, 4) expected, one row per key")
-    _no_slot(
-        _lib.add_runs(
-            tp,
-            cap,
-            state.ctypes.data,
-            _ptr(run_keys, np.int64, "run_keys", 1),
-            _ptr(run_vals, np.float64, "run_vals", 2, 4),
-            n,
-        )
-    )
+    _add_keyed(_lib.add_runs, table, state, run_keys, run_vals, 4, ("run_keys", "run_vals"))
 
 
 def add_points(table, state, point_keys, points) -> None:
     """See :func:`ipmap.fusion._kernels.add_points`."""
-    tp, cap = _table(table, state)
-    n = len(point_keys)
-    _room(state, n, cap)
-    if n and point_keys.min() < 0:  # packed keys never are; -1 would mark a free slot
-        raise ValueError("point_keys: a negative key")
-    if points.shape != (n, 3):
-        raise ValueError("points: (N, 3) expected, one row per key")
-    _no_slot(
-        _lib.add_points(
-            tp,
-            cap,
-            state.ctypes.data,
-            _ptr(point_keys, np.int64, "point_keys", 1),
-            _ptr(points, np.float64, "points", 2, 3),
-            n,
-        )
-    )
+    _add_keyed(_lib.add_points, table, state, point_keys, points, 3, ("point_keys", "points"))
 
 
 def rehash(table, new_table, new_shift) -> None:
@@ -235,19 +215,22 @@ def knn_grid(pts: np.ndarray, k: int) -> tuple | None:
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     extent = float(np.max(hi - lo))
     h = max(extent / max(n, 1) ** (1 / 3), 1e-9) if extent > 0 else 1.0
+
+    def cell_keys_of(h: float) -> tuple[np.ndarray, np.ndarray]:
+        # cells from 1: a ring around a point never wraps below 0
+        cells = np.floor((pts - lo) / h).astype(np.int64) + 1
+        return cells, (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+
     for _ in range(4):  # per cell count ~ h^2 on a surface, h^3 in a volume
         if extent / h >= KNN_MAX_CELLS - 2:
             return None
-        cells = np.floor((pts - lo) / h).astype(np.int64)
-        keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
-        per_cell = n / len(np.unique(keys))
+        per_cell = n / len(np.unique(cell_keys_of(h)[1]))
         if 0.25 * k <= per_cell <= k:
             break
         h *= (0.5 * k / per_cell) ** 0.5
     if extent / h >= KNN_MAX_CELLS - 2:
         return None
-    cells = np.floor((pts - lo) / h).astype(np.int64) + 1  # >= 1: a ring never wraps below 0
-    keys = (cells[:, 0] << 42) | (cells[:, 1] << 21) | cells[:, 2]
+    cells, keys = cell_keys_of(h)
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
     cell_keys, start, count = np.unique(keys, return_index=True, return_counts=True)
@@ -280,47 +263,41 @@ def knn_mean_distances(pts: np.ndarray, k: int, chunk: int = 16_384) -> np.ndarr
     max_ring = 6
     out = np.empty((min(chunk, n), k), np.float64)
     avg = np.empty(n, np.float64)
-    workers = worker_count()
     tree: Any = None
+    for c0 in range(0, n, chunk):
+        c1 = min(n, c0 + chunk)
 
-    def run(q0: int, q1: int, base: int) -> int:
-        return int(
-            _lib.knn_distances(
-                spts.ctypes.data,
-                cells.ctypes.data,
-                n,
-                k,
-                float(h),
-                ck.ctypes.data,
-                st.ctypes.data,
-                ct.ctypes.data,
-                table.ctypes.data,
-                cap,
-                shift,
-                max_ring,
-                q0,
-                q1,
-                out[q0 - base :].ctypes.data,
+        def run(q0: int, q1: int, c0: int = c0) -> int:
+            return int(
+                _lib.knn_distances(
+                    spts.ctypes.data,
+                    cells.ctypes.data,
+                    k,
+                    float(h),
+                    ck.ctypes.data,
+                    st.ctypes.data,
+                    ct.ctypes.data,
+                    table.ctypes.data,
+                    cap,
+                    shift,
+                    max_ring,
+                    q0,
+                    q1,
+                    out[q0 - c0 :].ctypes.data,
+                )
             )
-        )
 
-    with ThreadPoolExecutor(workers) as pool:
-        for c0 in range(0, n, chunk):
-            c1 = min(n, c0 + chunk)
-            bounds = np.linspace(c0, c1, min(c1 - c0, 4 * workers) + 1).astype(np.int64)
-            parts = [(int(a), int(b), c0) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-            status = list(pool.map(lambda p: run(*p), [p for p in parts if p[1] > p[0]]))
-            if any(s < 0 for s in status):
-                raise MemoryError("knn: out of memory")
-            block = out[: c1 - c0]
-            isolated = np.flatnonzero(np.isnan(block[:, 0]))
-            if len(isolated):  # a few points far from the rest: scipy's k-d tree
-                if tree is None:
-                    from scipy.spatial import cKDTree
+        if any(status < 0 for status in run_pieces(run, pieces(c0, c1, parallel=True))):
+            raise MemoryError("knn: out of memory")
+        block = out[: c1 - c0]
+        isolated = np.flatnonzero(np.isnan(block[:, 0]))
+        if len(isolated):  # a few points far from the rest: scipy's k-d tree
+            if tree is None:
+                from scipy.spatial import cKDTree
 
-                    tree = cKDTree(spts)
-                dist, _ = tree.query(spts[c0 + isolated], k=k, workers=-1)
-                block[isolated] = dist.reshape(len(isolated), -1)
-            # numpy's mean of each row, as after a cKDTree query: the same sums, the same order
-            avg[order[c0:c1]] = block.mean(axis=1)
+                tree = cKDTree(spts)
+            dist, _ = tree.query(spts[c0 + isolated], k=k, workers=-1)
+            block[isolated] = dist.reshape(len(isolated), -1)
+        # numpy's mean of each row, as after a cKDTree query: the same sums, the same order
+        avg[order[c0:c1]] = block.mean(axis=1)
     return avg

@@ -12,7 +12,6 @@ for any number of workers. Memory grows with the mapped volume
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections.abc import Callable
@@ -80,17 +79,16 @@ def unpack_keys(keys: np.ndarray) -> np.ndarray:
 #: ``numba``. Both give the same table bit for bit.
 KERNELS_ENV = _native.KERNELS_ENV
 #: 0.5.0's name, for the fusion kernels alone; where set, it wins over ``IPMAP_KERNELS``.
-FUSION_KERNELS_ENV = "IPMAP_FUSION_KERNELS"
+FUSION_KERNELS_ENV = _native.FUSION_KERNELS_ENV
 
 
 def _kernels():
     """The compiled kernels, loaded on first use: C (:mod:`ipmap.fusion._ckernels`, loaded in
     a millisecond) where ipmap's install built them, else numba's (0.25-0.5 s to import and
     load on the first call)."""
-    env = FUSION_KERNELS_ENV if os.environ.get(FUSION_KERNELS_ENV, "").strip() else KERNELS_ENV
     from ipmap.fusion import _ckernels
 
-    if _native.use_c(_ckernels.load, "fusion kernels", env):
+    if _native.use_c(_ckernels.load, "fusion kernels", _native.fusion_kernels_env()):
         return _ckernels
     from ipmap.fusion import _kernels as _fusion_kernels
 

@@ -10,12 +10,11 @@ result is the same for any thread count.
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
 
-from ipmap._native import F64, I64, P, array, int64, load_library, ptr, worker_count
+from ipmap._native import F64, I64, P, array, int64, load_library, pieces, ptr, run_pieces
 
 _SIGNATURES = {
     "run_top": (None, [P, P, P, P, I64, I64, I64, P]),
@@ -135,21 +134,6 @@ def edges(low, top, observed, support, limit, gx, gy, robot_h, reach, edge, off)
 # ---- exact Euclidean distance ----------------------------------------------------------
 
 
-def _ranges(n: int, parallel: bool) -> list[tuple[int, int]]:
-    """[start, stop) pieces of range(n): one for serial work, else a few per worker (so that
-    an uneven piece does not keep the others waiting)."""
-    pieces = min(n, 4 * worker_count()) if parallel else 1
-    bounds = np.linspace(0, n, max(pieces, 1) + 1).astype(int)
-    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
-
-
-def _run(fn, parts: list[tuple[int, int]]) -> list:
-    if len(parts) <= 1:
-        return [fn(*p) for p in parts]
-    with ThreadPoolExecutor(min(len(parts), worker_count())) as pool:
-        return list(pool.map(lambda p: fn(*p), parts))
-
-
 def _volume(occ: np.ndarray) -> tuple[int, int, int]:
     array(occ, "occ", 3)
     if occ.size >= 2**31:
@@ -164,13 +148,13 @@ def feature_transform(occ, parallel: bool = False) -> tuple[np.ndarray, np.ndarr
     d = np.empty((nx, ny, nz), np.float32)
     feat = np.empty((nx, ny, nz), np.int32)
     dp, fp = d.ctypes.data, feat.ctypes.data
-    status = _run(
+    status = run_pieces(
         lambda i0, i1: _lib.feature_transform_planes(op, nx, ny, nz, i0, i1, dp, fp),
-        _ranges(nx, parallel),
+        pieces(0, nx, parallel),
     )
-    status += _run(
+    status += run_pieces(
         lambda j0, j1: _lib.feature_transform_columns(nx, ny, nz, j0, j1, dp, fp),
-        _ranges(ny, parallel),
+        pieces(0, ny, parallel),
     )
     if any(s < 0 for s in status):
         raise MemoryError("distance transform: out of memory for a grid line")
@@ -189,8 +173,8 @@ def surface_distance(d2, feat, occ, sub, band2, parallel: bool = False) -> np.nd
     if feat.size and (int(feat.max()) >= feat.size or int(feat.min()) < -1):
         raise ValueError("feat: cell indices outside the grid")
     out = np.empty(shape, np.float32)
-    _run(
+    run_pieces(
         lambda i0, i1: _lib.surface_distance(*args, *shape, float(band2), i0, i1, out.ctypes.data),
-        _ranges(shape[0], parallel),
+        pieces(0, shape[0], parallel),
     )
     return out
