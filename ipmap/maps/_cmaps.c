@@ -273,6 +273,20 @@ static void line_free(Line *L) {
     free(L->fe);
 }
 
+/* One grid line's pass: the n cells first, first + stride, ... of d and feat, in place. */
+static void envelope_line(float *d, int32_t *feat, int64_t first, int64_t stride, int64_t n,
+                          Line *L) {
+    for (int64_t q = 0; q < n; q++) {
+        L->f[q] = (double)d[first + q * stride];
+        L->fe[q] = feat[first + q * stride];
+    }
+    envelope(L->f, n, L->od, L->oa, L->v, L->z);
+    for (int64_t q = 0; q < n; q++) {
+        d[first + q * stride] = (float)L->od[q];
+        feat[first + q * stride] = L->oa[q] >= 0 ? L->fe[L->oa[q]] : -1;
+    }
+}
+
 /* The first two passes of esdf._feature_transform_py (axes 2 and 1) for planes i0 <= i < i1:
  * each plane is independent, so threads run disjoint ranges. Returns 0, or -1 out of memory. */
 int64_t feature_transform_planes(const uint8_t *occ, int64_t nx, int64_t ny, int64_t nz,
@@ -309,17 +323,7 @@ int64_t feature_transform_planes(const uint8_t *occ, int64_t nx, int64_t ny, int
         return -1;
     }
     for (int64_t i = i0; i < i1; i++) {
-        for (int64_t k = 0; k < nz; k++) {
-            for (int64_t j = 0; j < ny; j++) {
-                L.f[j] = (double)d[(i * ny + j) * nz + k];
-                L.fe[j] = feat[(i * ny + j) * nz + k];
-            }
-            envelope(L.f, ny, L.od, L.oa, L.v, L.z);
-            for (int64_t j = 0; j < ny; j++) {
-                d[(i * ny + j) * nz + k] = (float)L.od[j];
-                feat[(i * ny + j) * nz + k] = L.oa[j] >= 0 ? L.fe[L.oa[j]] : -1;
-            }
-        }
+        for (int64_t k = 0; k < nz; k++) envelope_line(d, feat, i * ny * nz + k, nz, ny, &L);
     }
     line_free(&L);
     return 0;
@@ -335,17 +339,7 @@ int64_t feature_transform_columns(int64_t nx, int64_t ny, int64_t nz, int64_t j0
         return -1;
     }
     for (int64_t j = j0; j < j1; j++) {
-        for (int64_t k = 0; k < nz; k++) {
-            for (int64_t i = 0; i < nx; i++) {
-                L.f[i] = (double)d[(i * ny + j) * nz + k];
-                L.fe[i] = feat[(i * ny + j) * nz + k];
-            }
-            envelope(L.f, nx, L.od, L.oa, L.v, L.z);
-            for (int64_t i = 0; i < nx; i++) {
-                d[(i * ny + j) * nz + k] = (float)L.od[i];
-                feat[(i * ny + j) * nz + k] = L.oa[i] >= 0 ? L.fe[L.oa[i]] : -1;
-            }
-        }
+        for (int64_t k = 0; k < nz; k++) envelope_line(d, feat, j * nz + k, ny * nz, nx, &L);
     }
     line_free(&L);
     return 0;
