@@ -34,6 +34,16 @@ def _find(keys: np.ndarray, key: int, shift: np.uint64) -> int:
 
 
 @njit(cache=True, nogil=True)
+def _claim(keys: np.ndarray, key: int, shift: np.uint64) -> int:
+    """The slot of ``key``; a new key is written into its free slot, returned as ``-1 - slot``
+    (so that the caller counts it)."""
+    slot = _find(keys, key, shift)
+    if slot < 0:
+        keys[-1 - slot, 0] = key
+    return slot
+
+
+@njit(cache=True, nogil=True)
 def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals):
     """The voxel runs of every pixel of ``depth`` whose value lies in [lo, hi], for the
     decoding threads (no table): returns (runs, pixels they hold).
@@ -105,11 +115,9 @@ def add_runs(table, state, run_keys, run_vals):
     shift = np.uint64(state[1])
     used = state[0]
     for i in range(run_keys.size):
-        slot = _find(keys, run_keys[i], shift)
-        if slot < 0:
-            slot = -1 - slot
-            keys[slot, 0] = run_keys[i]
-            used += 1
+        slot = _claim(keys, run_keys[i], shift)
+        used += slot < 0
+        slot = slot if slot >= 0 else -1 - slot
         for k in range(4):
             table[slot, 1 + k] += run_vals[i, k]
     state[0] = used
@@ -122,11 +130,9 @@ def add_points(table, state, point_keys, points):
     shift = np.uint64(state[1])
     used = state[0]
     for i in range(point_keys.size):
-        slot = _find(keys, point_keys[i], shift)
-        if slot < 0:
-            slot = -1 - slot
-            keys[slot, 0] = point_keys[i]
-            used += 1
+        slot = _claim(keys, point_keys[i], shift)
+        used += slot < 0
+        slot = slot if slot >= 0 else -1 - slot
         for k in range(3):
             table[slot, 1 + k] += points[i, k]
         table[slot, 4] += 1.0
