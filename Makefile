@@ -8,7 +8,7 @@ FULL := $(VENV)/.ipmap-full
 .PHONY: setup setup-full demo test test-quick lint typecheck docs bench clean
 
 # The C sources too: a stale kernel library would otherwise outlive an edit of its source.
-CSRC := ipmap/fusion/_cfusion.c ipmap/maps/_cmaps.c ipmap/formats/_ctext.c
+CSRC := ipmap/fusion/_cfusion.c ipmap/maps/_cmaps.c ipmap/formats/_ctext.c ipmap/formats/_cpng.c
 
 $(CORE): pyproject.toml setup.py scripts/setup.sh $(CSRC)
 	@VENV=$(VENV) bash scripts/setup.sh core

@@ -22,6 +22,7 @@ KERNELS = [
     ("ipmap.fusion._cfusion", "ipmap/fusion/_cfusion.c"),
     ("ipmap.maps._cmaps", "ipmap/maps/_cmaps.c"),
     ("ipmap.formats._ctext", "ipmap/formats/_ctext.c"),
+    ("ipmap.formats._cpng", "ipmap/formats/_cpng.c"),
 ]
 setup(
     ext_modules=[

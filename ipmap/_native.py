@@ -144,12 +144,14 @@ def check_kernels() -> None:
     """Refuse a bad ``IPMAP_KERNELS`` (or ``IPMAP_FUSION_KERNELS``), or ``c`` where a C library
     was not built, before any work starts (each stage would refuse it only when it begins)."""
     from ipmap.formats import _ckernels as text
+    from ipmap.formats import png16
     from ipmap.fusion import _ckernels as fusion
     from ipmap.maps import _ckernels as maps
 
     use_c(fusion.load, "fusion kernels", fusion_kernels_env())
     use_c(maps.load, "map kernels")
     use_c(text.load, "text-map kernels")
+    use_c(png16.load, "PNG kernels")
 
 
 def worker_count() -> int:

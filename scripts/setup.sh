@@ -63,7 +63,7 @@ fi
 "$VENV/bin/python" -c "import open3d, cv2, h5py, rosbags"
 # The C kernels are optional (built when a C compiler is there); say which ones run.
 "$VENV/bin/python" -c "
-from ipmap.formats import _ckernels as text
+from ipmap.formats import _ckernels as text, png16
 from ipmap.fusion import _ckernels as fusion
 from ipmap.maps import _ckernels as maps
 built = {'fusion': fusion.load(), 'map': maps.load(), 'text-map': text.load()}
@@ -71,7 +71,9 @@ c = [k for k, ok in built.items() if ok]
 missing = [k for k, ok in built.items() if not ok]
 print('setup: compiled kernels: C for ' + (', '.join(c) or 'none') + (
     '; numba for ' + ', '.join(missing) + ' (the C libraries did not build: no C compiler? '
-    'Each command starts 0.3-0.5 s slower, with the same results)' if missing else ''))"
+    'Each command starts 0.3-0.5 s slower, with the same results)' if missing else ''))
+print('setup: 16-bit PNG depth: ' + ('ipmap\'s reader (libdeflate + C)' if png16.load() else
+    'OpenCV (the C reader did not build; decoding is about 2.5x slower, same pixels)'))"
 touch "$VENV/.ipmap-core"
 [ "$LEVEL" = full ] && touch "$VENV/.ipmap-full"
 echo "setup: $LEVEL set-up ready in $VENV (run commands as $VENV/bin/ipmap, or first: \

@@ -96,7 +96,7 @@ def _check_odometry(env: Path, problems: list[str]) -> int | None:
 
 
 def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
-    import cv2
+    from ipmap.formats.depth_image import decode_bytes
 
     folder = env / "depth"
     names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() == ".png")
@@ -131,7 +131,11 @@ def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
     size = None
     for k in picks:
         path = folder / f"{indices[k]}.png"
-        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        try:
+            img = decode_bytes(path.read_bytes())
+        except OSError as exc:
+            problems.append(f"{path}: cannot read ({exc.strerror or exc})")
+            continue
         if img is None:
             problems.append(f"{path}: not a readable image")
             continue

@@ -1,4 +1,5 @@
-"""Reading depth images with clear errors (OpenCV does the decoding)."""
+"""Reading depth images with clear errors: 16-bit greyscale PNGs by ipmap's fast reader
+(:mod:`ipmap.formats.png16`), everything else (and every file it does not take) by OpenCV."""
 
 from __future__ import annotations
 
@@ -9,18 +10,32 @@ import cv2
 import numpy as np
 
 from ipmap.errors import InputError
+from ipmap.formats.png16 import decode_png16
+
+
+def decode_bytes(blob: bytes) -> np.ndarray | None:
+    """An encoded image's pixels as stored (16-bit PNGs by ipmap's reader, the rest by
+    OpenCV), or None where it does not decode."""
+    data = decode_png16(blob)
+    if data is not None:
+        return data
+    try:
+        return cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error:
+        return None
 
 
 def read_depth_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
     """Read a single-channel 16-bit (or float) depth image; ``size`` is (width, height)."""
-    data = None
     try:
-        data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    except cv2.error:
-        data = None
+        with open(path, "rb") as f:
+            blob = f.read()
+    except FileNotFoundError:
+        raise InputError(f"{path}: depth image not found") from None
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    data = decode_bytes(blob)
     if data is None:
-        if not Path(path).exists():
-            raise InputError(f"{path}: depth image not found")
         raise InputError(f"{path}: not a readable image")
     if data.ndim != 2:
         raise InputError(f"{path}: depth image has {data.shape[2]} channels, expected 1")

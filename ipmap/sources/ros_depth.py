@@ -8,10 +8,11 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ipmap.errors import BagError
+from ipmap.formats.depth_image import decode_bytes
+from ipmap.formats.png16 import PNG_SIGNATURE
 
 #: Raw encodings that carry depth: (numpy little-endian dtype, metres per unit).
 RAW_DEPTH_ENCODINGS = {
@@ -19,7 +20,7 @@ RAW_DEPTH_ENCODINGS = {
     "mono16": ("<u2", 0.001),
     "32fc1": ("<f4", 1.0),
 }
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PNG_MAGIC = PNG_SIGNATURE
 #: compressed_depth_image_transport prefixes its PNG with a 12-byte ConfigHeader
 #: (int32 format, float32 depthQuantA, float32 depthQuantB).
 COMPRESSED_DEPTH_HEADER = struct.Struct("<iff")
@@ -96,7 +97,7 @@ def decode_compressed(msg, topic: str) -> np.ndarray:
             f"record with the png format"
         )
     payload, header = _png_payload(bytes(msg.data), topic, fmt)
-    img = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_UNCHANGED)
+    img = decode_bytes(payload)
     if img is None:
         raise BagError(f"topic {topic}: PNG data does not decode (format {fmt!r})")
     if img.ndim != 2 or img.dtype != np.uint16:

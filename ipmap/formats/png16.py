@@ -1,0 +1,122 @@
+"""A fast reader for the one PNG kind depth cameras write: 16-bit greyscale, not interlaced.
+
+Decoding depth PNGs is the largest single cost of fusing frames. OpenCV (libpng with zlib)
+takes about 1.7 ms for a 640x360 frame; this reader takes about 0.65 ms for the same pixels:
+it inflates with libdeflate (the ``deflate`` package, about twice as fast as zlib, releasing
+the GIL) and unfilters the rows in C (``_cpng.c``), which also swaps the big-endian samples
+to native order. It is strict, and gives back None for any file it does not take, which then
+goes to OpenCV as before, errors included:
+
+- another colour type, bit depth or interlacing, a ``tRNS``, ``sBIT`` or unknown chunk;
+- any chunk CRC that does not match, an IDAT stream that does not inflate to exactly the
+  image's size (libdeflate checks the zlib stream's Adler-32), an unknown filter type;
+- IDAT chunks that are not consecutive, no IEND, more than a million pixels a side.
+
+Where it answers, the image is the one OpenCV reads, pixel for pixel
+(tests/formats/test_png16.py: all five filters, every OpenCV compression level and strategy,
+many IDAT chunks, the ancillary chunks below, and the real depth images of the test data).
+``IPMAP_KERNELS=numba`` (no C) leaves all decoding to OpenCV.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from typing import Any
+
+import numpy as np
+
+from ipmap._native import I64, P, load_library, use_c
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: Chunks that change nothing in OpenCV's reading of a 16-bit greyscale image (it sets no
+#: gamma, colour or background transforms); any other chunk sends the file to OpenCV.
+HARMLESS_CHUNKS = frozenset(
+    {b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs", b"gAMA", b"cHRM", b"sRGB", b"iCCP", b"bKGD"}
+)
+#: libpng's default limit on either side; larger images go to OpenCV (which refuses them)
+MAX_SIDE = 1_000_000
+#: deflate cannot expand data more than about 1032 times: a larger claimed image is corrupt,
+#: and refusing it here keeps a forged header from allocating gigabytes
+MAX_INFLATE_RATIO = 1032
+
+_SIGNATURES = {"unfilter16": (I64, [P, I64, I64, P])}
+MODULE = "ipmap.formats._cpng"
+_lib: Any = None
+_inflate: Any = None
+_inflate_error: Any = None
+
+
+def load() -> bool:
+    """Load the C library and libdeflate; False when either is missing."""
+    global _lib, _inflate, _inflate_error
+    if _lib is None:
+        _lib = load_library(MODULE, _SIGNATURES)
+        try:
+            import deflate
+
+            _inflate, _inflate_error = deflate.zlib_decompress, deflate.DeflateError
+        except ImportError:
+            _lib = False
+    return bool(_lib)
+
+
+def decode_png16(data: bytes | memoryview) -> np.ndarray | None:
+    """The uint16 image (rows x columns) of a 16-bit greyscale PNG's bytes, or None where this
+    reader does not take the file (see the module's notes) or C kernels are not chosen."""
+    if not use_c(load, "PNG kernels") or data[:8] != PNG_SIGNATURE:
+        return None
+    view = memoryview(data)
+    pos, end = 8, len(view)
+    idat: list[memoryview] = []
+    header = None
+    idat_done = False
+    while pos + 12 <= end:
+        length, kind = struct.unpack_from(">I4s", view, pos)
+        body_end = pos + 8 + length
+        if length > 0x7FFFFFFF or body_end + 4 > end:
+            return None
+        (crc,) = struct.unpack_from(">I", view, body_end)
+        if zlib.crc32(view[pos + 4 : body_end]) != crc:
+            return None
+        body = view[pos + 8 : body_end]
+        pos = body_end + 4
+        if header is None:
+            if kind != b"IHDR" or length != 13:
+                return None
+            header = struct.unpack_from(">IIBBBBB", body)
+            continue
+        if kind == b"IDAT":
+            if idat_done:
+                return None
+            idat.append(body)
+            continue
+        if idat:
+            idat_done = True
+        if kind == b"IEND":
+            return _pixels(header, idat)
+        if kind not in HARMLESS_CHUNKS:
+            return None
+    return None
+
+
+def _pixels(header: tuple, idat: list[memoryview]) -> np.ndarray | None:
+    width, height, bit_depth, colour, method, filter_method, interlace = header
+    if (bit_depth, colour, method, filter_method, interlace) != (16, 0, 0, 0, 0):
+        return None
+    if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE) or not idat:
+        return None
+    size = height * (2 * width + 1)
+    stream = idat[0] if len(idat) == 1 else b"".join(idat)
+    if size > MAX_INFLATE_RATIO * len(stream) + 64:
+        return None
+    try:
+        raw = _inflate(stream, size)
+    except _inflate_error:  # a bad stream, or one that inflates to more than the image
+        return None
+    if len(raw) != size:
+        return None
+    out = np.empty((height, width), np.uint16)
+    if _lib.unfilter16(np.frombuffer(raw, np.uint8).ctypes.data, height, width, out.ctypes.data):
+        return None
+    return out
