@@ -36,6 +36,8 @@ from pathlib import Path
 # which made first builds 2-3x slower on the VMs measured; set before numpy is imported, and
 # inherited by the child processes. An explicit NUMPY_MADVISE_HUGEPAGE wins.
 os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
+# and OpenBLAS with one thread, whose idle pool threads would spin on the second core
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
 

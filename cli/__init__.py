@@ -16,3 +16,42 @@ except ValueError:
         f"error: NUMPY_MADVISE_HUGEPAGE={os.environ['NUMPY_MADVISE_HUGEPAGE']!r}: use 0 or 1\n"
     )
     raise SystemExit(2) from None
+# OpenBLAS (numpy's and scipy's each) starts a thread per core, and after any call those
+# threads spin for a while waiting for more: during the start-up imports alone they burned
+# 0.2-0.3 s of the second core (CPU time 1.9x wall time), the core that ipmap's own threads
+# (decoding, kernels, background writes) need. ipmap's matrix products are tiny (poses, 3x3
+# rotations); its heavy work is in its C kernels. An explicit OPENBLAS_NUM_THREADS wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+
+class _LazySubmodules:
+    """Loads some numpy submodules only when first used (``importlib.util.LazyLoader``).
+
+    scipy's array-API layer, imported with ``scipy.ndimage``, runs ``from numpy import *``,
+    which imports every lazy numpy submodule: ``numpy.f2py`` (which brings charset_normalizer)
+    and ``numpy.testing`` took 0.09-0.11 s of every map build's start-up, a fifth of the time
+    to decode 300 depth images, and no ipmap command uses them. Here they become modules that
+    load on their first attribute access, so anything that does use them still works.
+    """
+
+    names = frozenset({"numpy.f2py", "numpy.testing"})
+
+    def find_spec(self, name, path, target=None):
+        if name not in self.names:
+            return None
+        import importlib.util
+
+        for finder in sys.meta_path:  # the finders after this one, as the import system would
+            if finder is self or not hasattr(finder, "find_spec"):
+                continue
+            spec = finder.find_spec(name, path, target)
+            if spec is None:
+                continue
+            if spec.loader is not None and hasattr(spec.loader, "exec_module"):
+                spec.loader = importlib.util.LazyLoader(spec.loader)
+            return spec
+        return None
+
+
+if not any(isinstance(f, _LazySubmodules) for f in sys.meta_path):
+    sys.meta_path.insert(0, _LazySubmodules())

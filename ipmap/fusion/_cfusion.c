@@ -93,6 +93,43 @@ INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned
 ROW_KEYS(uint16_t)
 ROW_KEYS(float)
 
+/* The keys of row_keys_T computed with a multiplication by 1/s instead of the division (3
+ * divisions a pixel were half of frame_runs' time). The product differs from the quotient
+ * by a few units in the last place (about 1e-9 of a voxel), so the voxel index can differ
+ * only for a coordinate that close to a voxel face: this returns nonzero when any valid
+ * pixel's coordinate lies within NEAR_FACE of one, and the caller then recomputes the row
+ * with row_keys_T (about one row in 250), so the keys are always the division's. */
+#define NEAR_FACE 1e-6
+#define ROW_KEYS_FAST(T)                                                                      \
+    INLINE int64_t row_keys_fast_##T(const T *RESTRICT row, int64_t w,                        \
+                                     const double *RESTRICT abt, double inv_s, double lo,     \
+                                     double hi, int64_t *RESTRICT out) {                      \
+        const double a0 = abt[0], a1 = abt[1], a2 = abt[2];                                   \
+        const double b0 = abt[3], b1 = abt[4], b2 = abt[5];                                   \
+        const double t0 = abt[6], t1 = abt[7], t2 = abt[8];                                   \
+        int64_t near = 0;                                                                     \
+        for (int64_t u = 0; u < w; u++) {                                                     \
+            const double raw = (double)row[u];                                                \
+            const int64_t ok = -(int64_t)((raw >= lo) & (raw <= hi));                         \
+            const double d = ok ? raw : 0.0;                                                  \
+            const double fu = (double)u;                                                      \
+            const double x = (d * (a0 * fu + b0) + t0) * inv_s + OFFSET;                      \
+            const double y = (d * (a1 * fu + b1) + t1) * inv_s + OFFSET;                      \
+            const double z = (d * (a2 * fu + b2) + t2) * inv_s + OFFSET;                      \
+            const int32_t ix = (int32_t)x, iy = (int32_t)y, iz = (int32_t)z;                  \
+            const double fx = x - (double)ix, fy = y - (double)iy, fz = z - (double)iz;       \
+            near |= ok & -(int64_t)((fx < NEAR_FACE) | (fx > 1.0 - NEAR_FACE) |               \
+                                    (fy < NEAR_FACE) | (fy > 1.0 - NEAR_FACE) |               \
+                                    (fz < NEAR_FACE) | (fz > 1.0 - NEAR_FACE));               \
+            const int64_t key = ((int64_t)ix << (2 * BITS)) | ((int64_t)iy << BITS) | iz;     \
+            out[u] = (key & ok) | ~ok;                                                        \
+        }                                                                                     \
+        return near;                                                                          \
+    }
+
+ROW_KEYS_FAST(uint16_t)
+ROW_KEYS_FAST(float)
+
 /* The slot of key, claimed (and counted in used) if the key is new; NO_SLOT when the table
  * is full. */
 INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shift,
@@ -122,7 +159,8 @@ INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shif
             const double b2 = coef[9] + coef[10] * fv;                                        \
             const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};                       \
             const T *row = depth + v * w;                                                     \
-            row_keys_##T(row, w, abt, s, lo, hi, row_keys);                                   \
+            if (row_keys_fast_##T(row, w, abt, 1.0 / s, lo, hi, row_keys))                   \
+                row_keys_##T(row, w, abt, s, lo, hi, row_keys);                               \
             int64_t u = 0;                                                                    \
             while (u < w) {                                                                   \
                 const int64_t key = row_keys[u];                                              \
@@ -154,8 +192,67 @@ INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shif
         return n_runs;                                                                        \
     }
 
-FRAME_RUNS(uint16_t)
 FRAME_RUNS(float)
+
+/* The same for 16-bit depth, faster: runs average about three pixels, so the run loop above
+ * mispredicts a branch at nearly every run's end. Here each pixel either starts a run or
+ * extends the current one without a branch (masks), the run's sums are int64 (exact, so the
+ * same values as the double sums above and in the numba twin: every partial sum is an
+ * integer below 2^53), and each pixel stores its run's sums so far and its own index as the
+ * run's last pixel. Runs cover the whole row (invalid pixels form EMPTY runs, dropped in the
+ * second loop), so a run's pixel count is the distance between consecutive last pixels.
+ * scratch holds 4 * w values: the row's keys, then per run its last pixel, sum d, sum u d. */
+CLONES int64_t frame_runs_uint16_t(const uint16_t *depth, int64_t h, int64_t w,
+                                   const double *coef, double s, double lo, double hi,
+                                   int64_t *scratch, int64_t *out_keys, double *out_vals,
+                                   int64_t *n_pixels) {
+    const double a0 = coef[0], a1 = coef[4], a2 = coef[8];
+    const double t0 = coef[3], t1 = coef[7], t2 = coef[11];
+    int64_t *RESTRICT keys = scratch;
+    int64_t *RESTRICT last = scratch + w;
+    int64_t *RESTRICT sum_d = scratch + 2 * w;
+    int64_t *RESTRICT sum_ud = scratch + 3 * w;
+    int64_t n_runs = 0, n_added = 0;
+    for (int64_t v = 0; v < h && w > 0; v++) {
+        const double fv = (double)v;
+        const double b0 = coef[1] + coef[2] * fv;
+        const double b1 = coef[5] + coef[6] * fv;
+        const double b2 = coef[9] + coef[10] * fv;
+        const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};
+        const uint16_t *row = depth + v * w;
+        if (row_keys_fast_uint16_t(row, w, abt, 1.0 / s, lo, hi, keys))
+            row_keys_uint16_t(row, w, abt, s, lo, hi, keys);
+        int64_t r = -1, prev = ~keys[0], sd = 0, sud = 0;
+        for (int64_t u = 0; u < w; u++) {
+            const int64_t key = keys[u], d = (int64_t)row[u];
+            const int64_t start = key != prev;
+            const int64_t keep = start - 1; /* all ones within a run, 0 at its start */
+            r += start;
+            sd = (sd & keep) + d;
+            sud = (sud & keep) + d * u;
+            last[r] = u;
+            sum_d[r] = sd;
+            sum_ud[r] = sud;
+            prev = key;
+        }
+        for (int64_t j = 0, end_before = -1; j <= r; end_before = last[j], j++) {
+            const int64_t key = keys[last[j]];
+            if (key == EMPTY) continue;
+            const int64_t n = last[j] - end_before;
+            const double fd = (double)sum_d[j], fud = (double)sum_ud[j], fn = (double)n;
+            double *val = out_vals + n_runs * 4;
+            out_keys[n_runs] = key;
+            val[0] = a0 * fud + b0 * fd + t0 * fn;
+            val[1] = a1 * fud + b1 * fd + t1 * fn;
+            val[2] = a2 * fud + b2 * fd + t2 * fn;
+            val[3] = fn;
+            n_runs++;
+            n_added += n;
+        }
+    }
+    *n_pixels = n_added;
+    return n_runs;
+}
 
 /* For the thread that owns the table: each run's sums added to its key's slot, in order.
  * 0, or -1 if the table filled up (the caller keeps room). */
@@ -312,6 +409,16 @@ static void heap_push(double *heap, int64_t *size, int64_t k, double d2) {
     }
 }
 
+/* Summed in axis order from 0.0, as cKDTree sums them. */
+static inline double squared_distance(const double *p, const double *o) {
+    const double d0 = p[0] - o[0], d1 = p[1] - o[1], d2 = p[2] - o[2];
+    double s = 0.0;
+    s += d0 * d0;
+    s += d1 * d1;
+    s += d2 * d2;
+    return s;
+}
+
 /* The heap's k values in ascending order, in place (heapsort's second half). */
 static void heap_sort(double *heap, int64_t k) {
     for (int64_t end = k - 1; end > 0; end--) {
@@ -377,15 +484,8 @@ int64_t knn_distances(const double *pts, const int64_t *cell, int64_t k, double 
                         const int64_t c = knn_find_cell(table, cap, shift, cell_keys, key);
                         if (c < 0) continue;
                         const int64_t end = cell_start[c] + cell_count[c];
-                        for (int64_t j = cell_start[c]; j < end; j++) {
-                            const double *o = pts + j * 3;
-                            const double d0 = p[0] - o[0], d1 = p[1] - o[1], d2 = p[2] - o[2];
-                            double s = 0.0;
-                            s += d0 * d0;
-                            s += d1 * d1;
-                            s += d2 * d2;
-                            heap_push(heap, &size, k, s);
-                        }
+                        for (int64_t j = cell_start[c]; j < end; j++)
+                            heap_push(heap, &size, k, squared_distance(p, pts + j * 3));
                     }
                 }
             }
@@ -399,6 +499,24 @@ int64_t knn_distances(const double *pts, const int64_t *cell, int64_t k, double 
         }
         heap_sort(heap, k);
         for (int64_t i = 0; i < k; i++) out[(q - q0) * k + i] = sqrt(heap[i]);
+    }
+    free(heap);
+    return 0;
+}
+
+/* The k nearest distances of the points queries[0, nq) among all n points, by looking at
+ * every point: for the few points that knn_distances leaves isolated (far from the rest,
+ * beyond its rings), with the same sums and heap, so the same values. */
+int64_t knn_brute(const double *pts, int64_t n, int64_t k, const int64_t *queries, int64_t nq,
+                  double *out) {
+    double *heap = malloc(sizeof(double) * (size_t)(k > 0 ? k : 1));
+    if (!heap) return -2;
+    for (int64_t q = 0; q < nq; q++) {
+        const double *p = pts + queries[q] * 3;
+        int64_t size = 0;
+        for (int64_t j = 0; j < n; j++) heap_push(heap, &size, k, squared_distance(p, pts + j * 3));
+        heap_sort(heap, k);
+        for (int64_t i = 0; i < k; i++) out[q * k + i] = sqrt(heap[i]);
     }
     free(heap);
     return 0;

@@ -43,6 +43,7 @@ _SIGNATURES = {
         _I,
         [_P, _P, _I, _D, _P, _P, _P, _P, _I, _I, _I, _I, _I, _P],
     ),
+    "knn_brute": (_I, [_P, _I, _I, _P, _I, _P]),
 }
 _lib: Any = None  # the ctypes library once loaded
 
@@ -102,8 +103,8 @@ def frame_runs(depth, coef, s, lo, hi, row_keys, out_keys, out_vals) -> tuple[in
         array(a, what, 2 if what == "out_vals" else 1)
     coef = _frame_args(depth, coef, s, lo, hi)
     h, w = depth.shape
-    if row_keys.shape[0] < w:
-        raise ValueError("row_keys: shorter than an image row")
+    if row_keys.shape[0] < 4 * w:  # the C kernel's row scratch (the numba one uses w)
+        raise ValueError("row_keys: room for 4 values per image column is needed")
     if out_keys.shape[0] < h * w or out_vals.shape[0] < h * w:
         raise ValueError("out_keys, out_vals: room for a run per pixel is needed")
     fn = _lib.frame_runs_uint16_t if depth.dtype == np.uint16 else _lib.frame_runs_float
@@ -237,6 +238,33 @@ def knn_grid(pts: np.ndarray, k: int) -> tuple | None:
     return order, pts[order], np.ascontiguousarray(cells[order]), h, cell_keys, start, count
 
 
+#: Isolated points times points up to which :func:`knn_brute` answers them (about 0.1 s on
+#: one core); beyond, a k-d tree does (importing scipy.spatial takes 0.07 s).
+KNN_BRUTE_PAIRS = 50_000_000
+
+
+def knn_brute(pts: np.ndarray, k: int, queries: np.ndarray) -> np.ndarray:
+    """The k smallest distances (ascending) from each of the points ``pts[queries]`` to all
+    of ``pts`` (itself included), summed as cKDTree sums them; one row per query."""
+    pp = _ptr(array(pts, "pts", 2), np.float64, "pts", 2, cols=3)
+    q = np.ascontiguousarray(queries, dtype=np.int64)
+    n, k = len(pts), int(k)
+    if not 0 < k <= n:
+        raise ValueError("k: between 1 and the number of points")
+    if q.ndim != 1 or (len(q) and (q.min() < 0 or q.max() >= n)):
+        raise ValueError("queries: indices of points are needed")
+    out = np.empty((len(q), k), np.float64)
+    if len(q) == 0:
+        return out
+
+    def run(a: int, b: int) -> int:
+        return int(_lib.knn_brute(pp, n, k, q[a:].ctypes.data, b - a, out[a:].ctypes.data))
+
+    if any(status < 0 for status in run_pieces(run, pieces(0, len(q), parallel=len(q) > 1))):
+        raise MemoryError("knn: out of memory")
+    return out
+
+
 def knn_mean_distances(pts: np.ndarray, k: int, chunk: int = 16_384) -> np.ndarray | None:
     """Per point, the mean distance to its k nearest points (itself included), computed as
     scipy's cKDTree query and numpy's mean do it, bit for bit; a chunk of queries at a time
@@ -291,7 +319,10 @@ def knn_mean_distances(pts: np.ndarray, k: int, chunk: int = 16_384) -> np.ndarr
             raise MemoryError("knn: out of memory")
         block = out[: c1 - c0]
         isolated = np.flatnonzero(np.isnan(block[:, 0]))
-        if len(isolated):  # a few points far from the rest: scipy's k-d tree
+        if len(isolated) and len(isolated) * n <= KNN_BRUTE_PAIRS:
+            # a few points far from the rest: against every point
+            block[isolated] = knn_brute(spts, k, c0 + isolated)
+        elif len(isolated):  # many: scipy's k-d tree
             if tree is None:
                 from scipy.spatial import cKDTree
 

@@ -277,8 +277,8 @@ class FrameIntegrator:
         :meth:`add_runs` (see :func:`ipmap.fusion._kernels.frame_runs`)."""
         depth, coef, lo, hi = self._prepared(depth, T_world_cam)
         rows = getattr(self._scratch, "rows", None)
-        if rows is None:  # this thread's row buffer
-            rows = self._scratch.rows = np.empty(self.camera.width, np.int64)
+        if rows is None:  # this thread's row scratch (4 values per column)
+            rows = self._scratch.rows = np.empty(4 * self.camera.width, np.int64)
         try:  # a buffer pair add_runs has finished with (no copy, no fresh pages per frame)
             keys, vals = self._free_buffers.pop()
         except IndexError:

@@ -51,6 +51,47 @@ def test_commands_run_without_numpy_huge_pages_unless_told(tmp_path):
         assert out.stdout.strip() == expected
 
 
+def test_commands_keep_openblas_to_one_thread_unless_told():
+    """The command line starts numpy's and scipy's OpenBLAS with one thread (its idle threads
+    spin on the cores ipmap's own threads need); an explicit OPENBLAS_NUM_THREADS wins."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import ipmap.cli.main, numpy, scipy.ndimage, os;"
+        "print(os.environ['OPENBLAS_NUM_THREADS'], len(os.listdir('/proc/self/task')))"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    for setting in (None, "3"):
+        if setting is not None:
+            env["OPENBLAS_NUM_THREADS"] = setting
+        out = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env
+        )
+        value, threads = out.stdout.split()
+        assert value == (setting or "1")
+        if setting is None and os.path.isdir("/proc/self/task"):
+            assert threads == "1"  # no OpenBLAS pool threads
+
+
+def test_numpy_submodules_no_command_uses_load_only_when_used():
+    """scipy.ndimage's import runs ``from numpy import *``; under the command line that no
+    longer executes numpy.f2py and numpy.testing (0.1 s), and both still work when used."""
+    import subprocess
+    import sys
+
+    code = (
+        "import ipmap.cli.main, scipy.ndimage, sys, numpy;"
+        "lazy = [type(sys.modules[m]).__name__ for m in ('numpy.f2py', 'numpy.testing')];"
+        "numpy.testing.assert_equal(1, 1);"
+        "from numpy.f2py import crackfortran;"
+        "print(*lazy, type(sys.modules['numpy.testing']).__name__, callable(numpy.f2py.run_main))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["_LazyModule", "_LazyModule", "module", "True"]
+
+
 def test_a_bad_huge_page_setting_is_one_line(tmp_path):
     import os
     import subprocess

@@ -79,15 +79,42 @@ def test_runs_and_tables_are_bit_identical(scene, demo_scene):
     assert np.array_equal(tables[C][1], tables[N][1])
 
 
+@pytest.mark.parametrize("voxel", [0.05, 0.045, 0.1])
+def test_runs_on_voxel_faces_are_the_divisions(voxel):
+    """The C kernel multiplies by 1/s where the numba one divides by s, and recomputes a row
+    with the division where a coordinate lies within 1e-6 voxel of a face. Here every depth
+    value's x coordinate lies just below a face, where the product and the quotient round
+    to different voxels for thousands of them: the runs must still be the division's."""
+    off = float(1 << 20)
+    depth = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    # x = d * s - s * 1.01 * 2^-33: just below x / s = d, by about half a unit in the last
+    # place of d + 2^20; y and z are mid-voxel
+    coef = np.array(
+        [
+            [0.0, voxel, 0.0, -voxel * 1.01 * 2.0**-33],
+            [0.0] * 3 + [0.3 * voxel],
+            [0.0] * 3 + [0.6 * voxel],
+        ]
+    )
+    x = depth.astype(np.float64) * coef[0, 1] + coef[0, 3]
+    assert (np.floor(x / voxel + off) != np.floor(x * (1.0 / voxel) + off)).sum() > 1000
+    runs = {k: _runs(k, depth, coef, voxel, 1.0, 65535.0) for k in (C, N)}
+    assert np.array_equal(runs[C][0], runs[N][0])
+    assert _same(runs[C][1], runs[N][1])
+    assert runs[C][2] == runs[N][2] == depth.size - 1
+
+
 def test_run_kernels_refuse_bad_arguments():
     table, state = _fresh(1 << 12)
-    rows, coef = np.empty(8, np.int64), np.zeros((3, 4))
+    rows, coef = np.empty(16, np.int64), np.zeros((3, 4))
     keys, vals = np.empty(16, np.int64), np.empty((16, 4))
     depth = np.zeros((4, 4), np.uint16)
     with pytest.raises(TypeError, match="uint16 or float32"):
         C.frame_runs(depth.astype(np.int32), coef, 0.1, 1, 9, rows, keys, vals)
     with pytest.raises(ValueError, match="room for a run per pixel"):
         C.frame_runs(depth, coef, 0.1, 1, 9, rows, keys[:15], vals)
+    with pytest.raises(ValueError, match="4 values per image column"):
+        C.frame_runs(depth, coef, 0.1, 1, 9, rows[:15], keys, vals)
     with pytest.raises(ValueError, match="read-only"):
         C.frame_runs(depth, coef, 0.1, 1, 9, rows, keys, _frozen(vals))
     with pytest.raises(ValueError, match="voxel size"):
@@ -147,12 +174,12 @@ def test_kernel_choice_is_checked(monkeypatch):
 
 def test_bad_arguments_never_reach_c():
     table, state = _fresh(1 << 12)
-    rows = np.empty(8, np.int64)
+    rows = np.empty(16, np.int64)
     coef = np.zeros((3, 4))
     keys, vals = np.empty(64 * 64, np.int64), np.empty((64 * 64, 4))
     with pytest.raises(TypeError, match="C-contiguous"):
         C.frame_runs(np.zeros((4, 8), np.uint16)[:, ::2], coef, 0.1, 1, 9, rows, keys, vals)
-    with pytest.raises(ValueError, match="shorter than an image row"):
+    with pytest.raises(ValueError, match="4 values per image column"):
         C.frame_runs(np.zeros((64, 64), np.uint16), coef, 0.1, 1, 9, rows, keys, vals)
     with pytest.raises(ValueError, match="no room"):  # a full table would probe forever
         C.add_runs(table, state, np.arange(4096, dtype=np.int64), np.zeros((4096, 4)))
