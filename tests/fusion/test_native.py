@@ -289,11 +289,18 @@ def _kd_mean_distances(pts: np.ndarray, k: int) -> np.ndarray:
     return dist.reshape(len(pts), -1).mean(axis=1)  # as remove_outliers does
 
 
-@pytest.mark.parametrize("case", ["3dmatch", "plane+outliers", "duplicates", "line", "tiny"])
-def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case):
+@pytest.mark.parametrize(
+    "case", ["3dmatch", "plane+outliers", "plane+outliers, k-d tree", "duplicates", "line", "tiny"]
+)
+def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case, monkeypatch):
     """The statistical outlier filter's k nearest neighbours, found on a grid in C (no
-    scipy.spatial import): the same mean distances as scipy's cKDTree, so the same points kept."""
+    scipy.spatial import): the same mean distances as scipy's cKDTree, so the same points
+    kept. Points beyond the grid's rings are compared with every point (knn_brute), or, when
+    there are too many of them for that, given to the k-d tree."""
     rng = np.random.default_rng(5)
+    if case.endswith("k-d tree"):
+        monkeypatch.setattr(C, "KNN_BRUTE_PAIRS", 0)
+        case = case.split(",")[0]
     if case == "3dmatch":
         seq = open_source(shared("3dmatch"), SourceConfig(max_frames=10))
         pts = fuse(seq, FusionConfig(voxel_size_m=0.03)).points
@@ -310,6 +317,39 @@ def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case):
         got = C.knn_mean_distances(pts, k, chunk=4096)
         assert got is not None
         assert np.array_equal(got, _kd_mean_distances(pts, k)), (case, k)
+
+
+def test_isolated_points_are_compared_with_every_point():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(8)
+    pts = np.vstack([rng.normal(size=(3000, 3)), rng.uniform(-500, 500, (40, 3)), [[0, 0, 0]]])
+    queries = np.array([0, 3000, 3039, 3040, 3040])
+    for k in (1, 8, 50):
+        d, _ = cKDTree(pts).query(pts[queries], k=k)
+        assert np.array_equal(C.knn_brute(pts, k, queries), d.reshape(len(queries), -1))
+    with pytest.raises(ValueError, match="queries"):
+        C.knn_brute(pts, 3, np.array([len(pts)]))
+    with pytest.raises(ValueError, match="k:"):
+        C.knn_brute(pts, 0, queries)
+    assert C.knn_brute(pts, 2, np.array([], np.int64)).shape == (0, 2)
+
+
+def test_outlier_filter_with_isolated_points_never_imports_scipy_spatial():
+    """Importing scipy.spatial costs 0.07 s of every map build: the few points far from the
+    rest that the grid search leaves are answered in C too."""
+    code = (
+        "import sys, numpy as np; from ipmap.fusion.voxels import remove_outliers;"
+        "rng = np.random.default_rng(5);"
+        "plane = np.c_[rng.uniform(0, 10, (20000, 2)), np.zeros(20000)];"
+        "pts = np.vstack([plane, rng.uniform(-50, 50, (200, 3))]);"
+        "keep = remove_outliers(pts, 50, 2.0);"
+        "print(len(keep) < len(pts), 'scipy.spatial' in sys.modules)"
+    )
+    env = {**os.environ, KERNELS_ENV: "auto"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["True", "False"]
 
 
 def test_outlier_removal_keeps_the_same_points_either_way(monkeypatch):
