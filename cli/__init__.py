@@ -28,13 +28,17 @@ class _LazySubmodules:
     """Loads some numpy submodules only when first used (``importlib.util.LazyLoader``).
 
     scipy's array-API layer, imported with ``scipy.ndimage``, runs ``from numpy import *``,
-    which imports every lazy numpy submodule: ``numpy.f2py`` (which brings charset_normalizer)
-    and ``numpy.testing`` took 0.09-0.11 s of every map build's start-up, a fifth of the time
-    to decode 300 depth images, and no ipmap command uses them. Here they become modules that
-    load on their first attribute access, so anything that does use them still works.
+    which imports every lazy numpy submodule, and ``scipy.ndimage`` imports ``scipy.special``
+    for its spline filters. ``numpy.f2py`` (which brings charset_normalizer), ``numpy.testing``,
+    ``numpy.ma``, ``numpy.polynomial`` and ``scipy.special`` took 0.12-0.15 s of every map
+    build's start-up, a quarter of the time to decode 300 depth images, and the map build uses
+    none of them. Here they become modules that load on their first attribute access, so
+    anything that does use them still works.
     """
 
-    names = frozenset({"numpy.f2py", "numpy.testing"})
+    names = frozenset(
+        {"numpy.f2py", "numpy.testing", "numpy.ma", "numpy.polynomial", "scipy.special"}
+    )
 
     def find_spec(self, name, path, target=None):
         if name not in self.names:

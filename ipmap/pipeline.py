@@ -377,6 +377,7 @@ def _build_map_steps(
         if bar is not None:
             stack.callback(bar.close)
         writer = stack.enter_context(TrainingFolderWriter(Path(iplanner_out), seq, name, bar))
+        writer.format_cloud(points)
     cm, summary = build_cost_map(
         points,
         map_cfg,
@@ -390,12 +391,16 @@ def _build_map_steps(
     )
     if writer is not None:  # the text maps, while this thread writes map.h5 and the preview
         writer.start_maps(
-            cm, points[np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))]
+            cm, keep=np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))
         )
     if cloud_job is not None:  # done by now; its errors come first, as they always did
         cloud_job.result()
+    # the preview is drawn on the second thread while this one writes map.h5
+    preview = background.submit(
+        lambda: write_png(out_dir / "preview.png", render_panel(cm, trajectory=traj))
+    )
     cm.save(out_dir / "map.h5")
-    write_png(out_dir / "preview.png", render_panel(cm, trajectory=traj))
+    preview.result()
     add_owned(out_dir, "map", list(MAP_FILES))
     if writer is not None:
         writer.finish(points, map_cfg.cost.clear_distance_m, cloud_file=cloud_path)

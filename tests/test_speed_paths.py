@@ -114,6 +114,43 @@ def test_text_maps_read_back_exactly(tmp_path, shape):
     np.testing.assert_array_equal(ours.view(np.int64), np.asarray(a).view(np.int64))
 
 
+@pytest.mark.parametrize("kind", ["ordinary", "extreme"])
+def test_kept_rows_of_a_formatted_cloud_are_the_kept_values_text(tmp_path, kind):
+    """The map cloud's rows are formatted before the map exists and written once it says
+    which to keep: the same bytes as formatting the kept points."""
+    from ipmap.formats.iplanner_text import _text_rows, _write_kept_rows, write_text_map
+
+    rng = np.random.default_rng(4)
+    pts = rng.normal(size=(5000, 3)) * 10
+    if kind == "extreme":  # rows that need Python's repr (beyond 1e+-270)
+        pts[::97, 1] = 1e-300
+    rows = _text_rows(pts)
+    masks = {
+        "all": np.ones(len(pts), bool),
+        "none": np.zeros(len(pts), bool),
+        "alternate": np.arange(len(pts)) % 2 == 0,
+        "runs": (np.arange(len(pts)) // 333) % 3 != 1,
+        "random": rng.random(len(pts)) < 0.9,
+        "ends": np.r_[False, np.ones(len(pts) - 2, bool), False],
+    }
+    if kind == "extreme":
+        masks["no extreme row"] = pts[:, 1] != 1e-300
+    for name, keep in masks.items():
+        _write_kept_rows(tmp_path / "kept.txt", rows, keep)
+        write_text_map(tmp_path / "direct.txt", pts[keep])
+        if kind == "ordinary":
+            assert (tmp_path / "kept.txt").read_bytes() == (tmp_path / "direct.txt").read_bytes()
+        if not keep.any():
+            assert (tmp_path / "kept.txt").read_bytes() == b""
+            continue
+        # what iPlanner reads: exactly the kept values (repr where a row block needs it)
+        back = np.loadtxt(tmp_path / "kept.txt", ndmin=2).reshape(-1, 3)
+        assert np.array_equal(back.view(np.int64), pts[keep].view(np.int64)), name
+    with pytest.raises(ValueError, match="keep: 3 rows for 5000"):
+        _write_kept_rows(tmp_path / "bad.txt", rows, np.ones(3, bool))
+    assert not (tmp_path / "bad.txt").exists()
+
+
 def test_text_map_compiled_path_covers_ordinary_values():
     """Ordinary values never fall back to Python's repr, and come out short."""
     from ipmap.formats import _text_kernels as K

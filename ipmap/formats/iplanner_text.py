@@ -148,6 +148,35 @@ def write_text_map(path: Path, values: np.ndarray, chunk_rows: int | None = None
         raise
 
 
+def _text_rows(values: np.ndarray) -> tuple[memoryview | bytes, np.ndarray]:
+    """:func:`format_text_rows` of (N, C) values, with the end offset of each row's line."""
+    text = _format_text_rows(values)
+    ends = np.flatnonzero(np.frombuffer(text, np.uint8) == ord("\n")) + 1
+    return text, ends
+
+
+def _write_kept_rows(path: Path, rows, keep: np.ndarray) -> None:
+    """The lines of ``rows`` (a :func:`_text_rows` result, or a future of one) that ``keep``
+    selects, written through a temporary file and a rename: the same bytes as
+    :func:`write_text_map` of the kept values, one write per run of kept rows."""
+    text, ends = rows.result() if hasattr(rows, "result") else rows
+    keep = np.asarray(keep, dtype=bool)
+    if len(keep) != len(ends):
+        raise ValueError(f"keep: {len(keep)} rows for {len(ends)} formatted ones")
+    starts = np.concatenate([[0], ends[:-1]])
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], keep.view(np.int8), [0]])))
+    view = memoryview(text)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as fh:
+            for a, b in zip(edges[0::2], edges[1::2], strict=True):
+                fh.write(view[starts[a] : ends[b - 1]])
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
     path = Path(path)
@@ -332,6 +361,7 @@ class TrainingFolderWriter:
         self.out, self.seq, self.name, self.progress = Path(out), seq, name, progress
         self._atomic = AtomicFolder(self.out)
         self._complete = False
+        self._cloud_rows = None
 
     def __enter__(self) -> TrainingFolderWriter:
         self.tmp = self._atomic.__enter__()
@@ -361,16 +391,34 @@ class TrainingFolderWriter:
         self.start_maps(cost_map, map_points)
         self.finish(cloud_points, clear_distance_m, cloud_file)
 
-    def start_maps(self, cost_map, map_points: np.ndarray) -> None:
-        """Start writing the text maps (cloud, cost, ground) in the background."""
+    def format_cloud(self, points: np.ndarray) -> None:
+        """Start formatting the text rows of every point of the cloud in the background,
+        before the map exists: :meth:`start_maps` then writes the rows its ``keep`` mask
+        selects. The cloud's text is most of the text maps' work (0.1 s for 0.6 M points),
+        and this moves it from the end, when map.h5 and the preview keep both cores busy,
+        to the map build, which leaves one mostly idle."""
+        self._cloud_rows = self._pool.submit(_text_rows, points)
+
+    def start_maps(
+        self, cost_map, map_points: np.ndarray | None = None, keep: np.ndarray | None = None
+    ) -> None:
+        """Start writing the text maps (cloud, cost, ground) in the background: the cloud is
+        ``map_points``, or the rows ``keep`` selects of the points given to
+        :meth:`format_cloud`."""
         tmp, name = self.tmp, self.name
         self._grid = cost_map.grid
-        self._maps = [
-            self._pool.submit(write_text_map, tmp / "maps" / sub / f"{name}_{kind}.txt", values)
-            for sub, kind, values in (
-                ("cloud", "cloud", map_points),
-                ("data", "map", cost_map.layer("cost")),
-                ("data", "ground", cost_map.layer("ground_height")),
+        cloud_path = tmp / "maps" / "cloud" / f"{name}_cloud.txt"
+        if keep is not None:
+            cloud = self._pool.submit(_write_kept_rows, cloud_path, self._cloud_rows, keep)
+        elif map_points is not None:
+            cloud = self._pool.submit(write_text_map, cloud_path, map_points)
+        else:
+            raise ValueError("start_maps: give map_points, or keep after format_cloud")
+        self._maps = [cloud] + [
+            self._pool.submit(write_text_map, tmp / "maps" / "data" / f"{name}_{kind}.txt", values)
+            for kind, values in (
+                ("map", cost_map.layer("cost")),
+                ("ground", cost_map.layer("ground_height")),
             )
         ]
 

@@ -388,9 +388,10 @@ def fuse(
 ) -> FusionResult:
     """Fuse every valid pixel of every frame into a voxel-centroid cloud (streaming).
 
-    ``workers`` threads decode frames ahead while this thread adds them to the voxel table
-    in frame order (the compiled pass releases the GIL): the result does not depend on how
-    many workers there are.
+    ``workers`` threads (this one included) each decode a frame and group its pixels into
+    runs, then add to the voxel table whatever frames are ready next in frame order (see
+    :class:`_OrderedAdds`); the compiled passes release the GIL. The result does not depend on
+    how many workers there are.
     """
     cfg = cfg or FusionConfig()
     cfg.validate()
@@ -400,31 +401,31 @@ def fuse(
     integ = FrameIntegrator(seq.camera, cfg)
 
     def frame_runs(i: int, depth: np.ndarray) -> FrameRuns:
-        # In the decoding threads: decoding a frame and grouping its pixels into runs are
-        # ~60 % of the work, so this thread is left only the table look-ups.
         try:
             return integ.runs(depth, seq.T_world_cam[i])
         except DataError as exc:
             raise DataError(f"{seq.path}: frame {i}: {exc}") from None
 
-    frames = seq.iter_depth(prefetch=2 * workers + 2, workers=workers, then=frame_runs)
-    table = integ.new_table()
+    adds = _OrderedAdds(integ, progress)
+    if seq.stream_depth is not None or workers <= 1:
+        # a stream decodes in its own order (a bag's messages): this thread adds its frames
+        frames = seq.iter_depth(prefetch=2 * workers + 2, workers=workers, then=frame_runs)
+        n_frames = 0
+        for n_frames, runs in enumerate(frames, 1):
+            adds.deliver(n_frames - 1, runs)
+        if n_frames != len(seq):
+            raise DataError(f"{seq.path}: the depth stream ended early")
+    else:
+        indices = seq.source_indices
+
+        def read(i: int) -> FrameRuns:
+            return frame_runs(i, seq.read_depth(int(indices[i])))
+
+        adds.run(read, len(seq), workers)
+    table = adds.table
     dropped = dict(seq.dropped)
-    used = 0
-    peak = 0
-    n_frames = 0
-    for runs in frames:
-        n_frames += 1
-        if integ.add_runs(table, runs):
-            used += 1
-        else:
-            key = "no valid depth in range"
-            dropped[key] = dropped.get(key, 0) + 1
-        peak = max(peak, table.nbytes())
-        if progress is not None:
-            progress.update(1)
-    if n_frames != len(seq):
-        raise DataError(f"{seq.path}: the depth stream ended early")
+    if adds.empty:
+        dropped["no valid depth in range"] = dropped.get("no valid depth in range", 0) + adds.empty
     pts, counts, vox = table.centroids(cfg.min_points_per_voxel, release=True)
     n_before = len(pts)
     if cfg.outlier_nb_neighbors > 0 and len(pts) > cfg.outlier_nb_neighbors:
@@ -433,15 +434,118 @@ def fuse(
     return FusionResult(
         points=pts,
         counts=counts,
-        voxel_size_m=cfg.voxel_size_m,
         voxel_coords=vox,
-        frames_used=used,
+        voxel_size_m=cfg.voxel_size_m,
+        frames_used=adds.used,
         dropped=dropped,
         points_integrated=table.points_added,
         voxels_before_filter=n_before,
         seconds=time.perf_counter() - t0,
-        peak_table_bytes=peak,
+        peak_table_bytes=adds.peak,
     )
+
+
+class _OrderedAdds:
+    """Frames' runs added to one voxel table in frame order, by whichever thread is free.
+
+    With a table thread of its own, the table's look-ups waited for a core while two
+    decoding threads held both (three threads on two cores): it got about half of one, and
+    fusion took 0.55 s where this takes 0.45 (300 frames, two cores). Here each of the
+    ``workers`` threads takes the next frame, decodes it, groups its runs, and hands them in;
+    the thread that hands in the next frame to add adds it, and any later frames that are
+    already waiting, while the others go on decoding. At most ``in_flight`` frames are
+    decoded and not yet added (bounded memory). The order of the adds, and so every bit of
+    the table, is that of the frames, whatever the threads do.
+    """
+
+    def __init__(self, integ: FrameIntegrator, progress: Progress | None, in_flight: int = 8):
+        self.integ, self.progress = integ, progress
+        self.table = integ.new_table()
+        self.used = self.empty = self.peak = 0
+        self._lock = threading.Lock()
+        self._ready: dict[int, FrameRuns] = {}
+        self._next_add = 0
+        self._adding = False
+        self._next_frame = 0
+        self._room = threading.Semaphore(in_flight)
+        self._failed: list[tuple[int, BaseException]] = []
+        self._workers = 1
+
+    def deliver(self, i: int, runs: FrameRuns) -> None:
+        """Hand in frame i's runs; adds them (and those after them that are waiting) if they
+        are next and no other thread is adding."""
+        with self._lock:
+            self._ready[i] = runs
+            if self._adding:
+                return
+            self._adding = True
+        while True:
+            with self._lock:
+                runs = self._ready.pop(self._next_add, None)  # type: ignore[assignment]
+                if runs is None or self._failed:
+                    self._adding = False
+                    return
+                self._next_add += 1
+            try:
+                self._add(runs)
+            except BaseException:
+                with self._lock:
+                    self._adding = False
+                raise
+            finally:
+                self._room.release()
+
+    def _add(self, runs: FrameRuns) -> None:
+        if self.integ.add_runs(self.table, runs):
+            self.used += 1
+        else:
+            self.empty += 1
+        self.peak = max(self.peak, self.table.nbytes())
+        if self.progress is not None:
+            self.progress.update(1)
+
+    def run(self, read: Callable[[int], FrameRuns], n: int, workers: int) -> None:
+        """Frames 0..n-1, ``read(i)`` giving frame i's runs, on ``workers`` threads (this one
+        and workers - 1 more). The first failing frame's error is raised."""
+        threads = [threading.Thread(target=self._work, args=(read, n)) for _ in range(workers - 1)]
+        for t in threads:
+            t.start()
+        self._workers = workers
+        try:
+            self._work(read, n)
+        except BaseException as exc:  # KeyboardInterrupt, say: the others stop too
+            self._fail(-1, exc)
+            raise
+        finally:
+            for t in threads:
+                t.join()
+        if self._failed:
+            raise min(self._failed, key=lambda f: f[0])[1]
+        if self._next_add != n:  # never: every frame was handed in
+            raise RuntimeError(f"fusion added {self._next_add} of {n} frames")
+
+    def _work(self, read: Callable[[int], FrameRuns], n: int) -> None:
+        while True:
+            self._room.acquire()
+            with self._lock:
+                i = self._next_frame
+                self._next_frame += 1
+                stop = i >= n or bool(self._failed)
+            if stop:
+                self._room.release()
+                return
+            try:
+                self.deliver(i, read(i))
+            except Exception as exc:  # noqa: BLE001 - handed to the calling thread
+                self._fail(i, exc)
+                return
+
+    def _fail(self, i: int, exc: BaseException) -> None:
+        """Record frame i's error; no frame is added after it, and threads waiting for room
+        are let go (the frames holding it will never be added)."""
+        with self._lock:
+            self._failed.append((i, exc))
+        self._room.release(self._workers)
 
 
 def remove_outliers(

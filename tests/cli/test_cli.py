@@ -75,21 +75,27 @@ def test_commands_keep_openblas_to_one_thread_unless_told():
             assert threads == "1"  # no OpenBLAS pool threads
 
 
-def test_numpy_submodules_no_command_uses_load_only_when_used():
-    """scipy.ndimage's import runs ``from numpy import *``; under the command line that no
-    longer executes numpy.f2py and numpy.testing (0.1 s), and both still work when used."""
+def test_modules_no_map_build_uses_load_only_when_used():
+    """scipy.ndimage's import runs ``from numpy import *`` and imports scipy.special; under the
+    command line those modules (0.1-0.15 s) load only when used, and then work."""
     import subprocess
     import sys
 
+    from cli import _LazySubmodules
+
     code = (
-        "import ipmap.cli.main, scipy.ndimage, sys, numpy;"
-        "lazy = [type(sys.modules[m]).__name__ for m in ('numpy.f2py', 'numpy.testing')];"
-        "numpy.testing.assert_equal(1, 1);"
+        "import ipmap.cli.main, scipy.ndimage, sys, numpy as np;"
+        f"names = {sorted(_LazySubmodules.names)!r};"
+        "lazy = {type(sys.modules[m]).__name__ for m in names};"
+        "np.testing.assert_equal(1, 1);"
         "from numpy.f2py import crackfortran;"
-        "print(*lazy, type(sys.modules['numpy.testing']).__name__, callable(numpy.f2py.run_main))"
+        "from scipy import special;"
+        "assert special.gammaln(5.0) > 3.17 and np.ma.masked_array([1, 2], [0, 1]).sum() == 1;"
+        "assert np.polynomial.Polynomial([1, 2])(2) == 5;"
+        "print(*lazy, callable(np.f2py.run_main), type(sys.modules['scipy.special']).__name__)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.split() == ["_LazyModule", "_LazyModule", "module", "True"]
+    assert out.stdout.split() == ["_LazyModule", "True", "module"]
 
 
 def test_a_bad_huge_page_setting_is_one_line(tmp_path):

@@ -214,6 +214,42 @@ def test_fusion_is_deterministic(demo_scene):
     assert a.frames_used == b.frames_used == len(seq)
 
 
+def test_fusion_is_the_same_for_any_worker_count_and_room(demo_scene):
+    """Frames are decoded by whichever thread is free and added in frame order: the table,
+    so the cloud, is bit for bit the same for 1-5 workers and any number in flight."""
+    from ipmap.fusion import voxels
+
+    seq = open_source(demo_scene, SourceConfig(max_frames=30))
+    ref = fuse(seq, workers=1)
+    for workers in (2, 3, 5):
+        got = fuse(seq, workers=workers)
+        np.testing.assert_array_equal(got.points, ref.points)
+        np.testing.assert_array_equal(got.counts, ref.counts)
+        assert got.frames_used == ref.frames_used == 30
+    for in_flight in (1, 2):
+        adds = voxels._OrderedAdds(
+            voxels.FrameIntegrator(seq.camera, FusionConfig()), None, in_flight
+        )
+        integ = adds.integ
+        adds.run(lambda i: integ.runs(seq.read_depth(i), seq.T_world_cam[i]), len(seq), 3)
+        assert adds.used == 30 and adds.table.points_added == ref.points_integrated
+
+
+@pytest.mark.parametrize("workers", [1, 2, 4])
+def test_the_first_bad_frame_is_reported_and_nothing_hangs(demo_scene, tmp_path, workers):
+    """Two unreadable frames: the earlier one is named whatever the threads did, and the
+    threads waiting for room are let go."""
+    import shutil
+
+    d = tmp_path / "env"
+    shutil.copytree(demo_scene, d)
+    for k in (7, 19):
+        (d / "depth" / f"{k}.png").write_bytes(b"\x89PNG not really")
+    seq = open_source(d)
+    with pytest.raises(Exception, match="7.png: not a readable image"):
+        fuse(seq, workers=workers)
+
+
 def test_fusion_with_jumping_cameras_matches_reference(demo_scene):
     """Frames far apart are never reduced with one local origin (their keys would wrap)."""
     import dataclasses
