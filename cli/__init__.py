@@ -30,15 +30,13 @@ class _LazySubmodules:
     scipy's array-API layer, imported with ``scipy.ndimage``, runs ``from numpy import *``,
     which imports every lazy numpy submodule, and ``scipy.ndimage`` imports ``scipy.special``
     for its spline filters. ``numpy.f2py`` (which brings charset_normalizer), ``numpy.testing``,
-    ``numpy.ma``, ``numpy.polynomial`` and ``scipy.special`` took 0.12-0.15 s of every map
-    build's start-up, a quarter of the time to decode 300 depth images, and the map build uses
-    none of them. Here they become modules that load on their first attribute access, so
-    anything that does use them still works.
+    ``numpy.polynomial`` and ``scipy.special`` took 0.1-0.13 s of every map build's start-up,
+    a fifth of the time to decode 300 depth images, and the map build uses none of them
+    (``numpy.ma`` it does: ``np.unique`` asks it). Here they become modules that load on
+    their first attribute access, so anything that does use them still works.
     """
 
-    names = frozenset(
-        {"numpy.f2py", "numpy.testing", "numpy.ma", "numpy.polynomial", "scipy.special"}
-    )
+    names = frozenset({"numpy.f2py", "numpy.testing", "numpy.polynomial", "scipy.special"})
 
     def find_spec(self, name, path, target=None):
         if name not in self.names:

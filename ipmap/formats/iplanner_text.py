@@ -9,7 +9,7 @@ import math
 import os
 import re
 import shutil
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -361,7 +361,7 @@ class TrainingFolderWriter:
         self.out, self.seq, self.name, self.progress = Path(out), seq, name, progress
         self._atomic = AtomicFolder(self.out)
         self._complete = False
-        self._cloud_rows = None
+        self._cloud_rows: Future | None = None
 
     def __enter__(self) -> TrainingFolderWriter:
         self.tmp = self._atomic.__enter__()
@@ -409,6 +409,8 @@ class TrainingFolderWriter:
         self._grid = cost_map.grid
         cloud_path = tmp / "maps" / "cloud" / f"{name}_cloud.txt"
         if keep is not None:
+            if self._cloud_rows is None:
+                raise ValueError("start_maps: keep needs format_cloud first")
             cloud = self._pool.submit(_write_kept_rows, cloud_path, self._cloud_rows, keep)
         elif map_points is not None:
             cloud = self._pool.submit(write_text_map, cloud_path, map_points)

@@ -481,13 +481,13 @@ class _OrderedAdds:
             self._adding = True
         while True:
             with self._lock:
-                runs = self._ready.pop(self._next_add, None)  # type: ignore[assignment]
-                if runs is None or self._failed:
+                ready = self._ready.pop(self._next_add, None)
+                if ready is None or self._failed:
                     self._adding = False
                     return
                 self._next_add += 1
             try:
-                self._add(runs)
+                self._add(ready)
             except BaseException:
                 with self._lock:
                     self._adding = False

@@ -231,7 +231,7 @@ def test_fusion_is_the_same_for_any_worker_count_and_room(demo_scene):
             voxels.FrameIntegrator(seq.camera, FusionConfig()), None, in_flight
         )
         integ = adds.integ
-        adds.run(lambda i: integ.runs(seq.read_depth(i), seq.T_world_cam[i]), len(seq), 3)
+        adds.run(lambda i, k=integ: k.runs(seq.read_depth(i), seq.T_world_cam[i]), len(seq), 3)
         assert adds.used == 30 and adds.table.points_added == ref.points_integrated
 
 

@@ -225,12 +225,17 @@ def test_a_missing_library_is_refused_before_any_work(demo_scene, tmp_path, monk
 
 def test_the_iplanner_job_never_imports_numba(demo_scene, tmp_path):
     """What the C kernels are for: ``build-cost-map --iplanner-out`` starts without numba's
-    0.3-0.5 s and 100 MB."""
+    0.3-0.5 s and 100 MB (nor scipy.spatial's 0.07 s), and the modules the command line
+    loads lazily (cli._LazySubmodules) are never loaded."""
     code = (
         "import sys; from cli.main import cli;"
         f"cli([{str(demo_scene)!r}, '-o', {str(tmp_path / 'map')!r}, '--cost-model', 'iplanner',"
         f"'--terrain', 'absolute', '--iplanner-out', {str(tmp_path / 'out' / 'env')!r},"
         "'--esdf-3d'], standalone_mode=False);"
+        "from cli import _LazySubmodules;"
+        "lazy = {type(sys.modules[m]).__name__ for m in _LazySubmodules.names};"
+        "assert lazy == {'_LazyModule'}, lazy;"
+        "assert 'scipy.spatial' not in sys.modules;"
         "print('numba' in sys.modules)"
     )
     code = code.replace("cli([", "cli(['build-cost-map', ")
