@@ -2,6 +2,7 @@
 
 import os
 import sys
+import types
 
 # numpy asks the kernel for transparent huge pages for every array of 4 MB or more. A short
 # process that fills fresh arrays once pays for them: on the 2-core VMs measured, a map build's
@@ -25,7 +26,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
 class _LazySubmodules:
-    """Loads some numpy submodules only when first used (``importlib.util.LazyLoader``).
+    """Loads some modules only when first used.
 
     scipy's array-API layer, imported with ``scipy.ndimage``, runs ``from numpy import *``,
     which imports every lazy numpy submodule, and ``scipy.ndimage`` imports ``scipy.special``
@@ -33,7 +34,9 @@ class _LazySubmodules:
     ``numpy.polynomial`` and ``scipy.special`` took 0.1-0.13 s of every map build's start-up,
     a fifth of the time to decode 300 depth images, and the map build uses none of them
     (``numpy.ma`` it does: ``np.unique`` asks it). Here they become modules that load on
-    their first attribute access, so anything that does use them still works.
+    their first attribute access (:class:`_LazyModule`), so anything that does use them still
+    works. Not ``importlib.util.LazyLoader``: before Python 3.12 its first load is not
+    thread-safe (a probe found ``scipy.special.gamma`` missing when two threads used it at once).
     """
 
     names = frozenset({"numpy.f2py", "numpy.testing", "numpy.polynomial", "scipy.special"})
@@ -41,8 +44,6 @@ class _LazySubmodules:
     def find_spec(self, name, path, target=None):
         if name not in self.names:
             return None
-        import importlib.util
-
         for finder in sys.meta_path:  # the finders after this one, as the import system would
             if finder is self or not hasattr(finder, "find_spec"):
                 continue
@@ -50,9 +51,51 @@ class _LazySubmodules:
             if spec is None:
                 continue
             if spec.loader is not None and hasattr(spec.loader, "exec_module"):
-                spec.loader = importlib.util.LazyLoader(spec.loader)
+                spec.loader = _LazyLoader(spec.loader)  # type: ignore[assignment]
             return spec
         return None
+
+
+_LAZY = "__ipmap_lazy__"
+
+
+class _LazyLoader:
+    """Creates the module as its own loader would, and leaves its execution to the first
+    attribute access."""
+
+    def __init__(self, loader) -> None:
+        self.loader = loader
+
+    def create_module(self, spec):
+        return self.loader.create_module(spec)
+
+    def exec_module(self, module) -> None:
+        import threading
+
+        module.__spec__.loader = module.__loader__ = self.loader
+        module.__dict__[_LAZY] = {"loader": self.loader, "lock": threading.RLock(), "busy": False}
+        module.__class__ = _LazyModule
+
+
+class _LazyModule(types.ModuleType):
+    """A module not executed yet: the first attribute access executes it, under a lock that
+    other threads wait on (the executing thread itself sees the module as it fills, as in any
+    import), then it becomes a plain module."""
+
+    def __getattribute__(self, name):
+        d = object.__getattribute__(self, "__dict__")
+        state = d.get(_LAZY)
+        if state is not None:
+            with state["lock"]:
+                if _LAZY in d and not state["busy"]:
+                    state["busy"] = True
+                    try:
+                        state["loader"].exec_module(self)
+                    finally:
+                        state["busy"] = False
+                    d.pop(_LAZY, None)
+                    object.__setattr__(self, "__class__", types.ModuleType)
+        return object.__getattribute__(self, name)
 
 
 if not any(isinstance(f, _LazySubmodules) for f in sys.meta_path):

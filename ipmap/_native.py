@@ -3,10 +3,11 @@ checking arrays before their pointers reach C.
 
 Three libraries, each the twin of numba kernels that give the same results bit for bit:
 ``ipmap.fusion._cfusion`` (depth integration), ``ipmap.maps._cmaps`` (terrain analysis and the
-exact distance transforms) and ``ipmap.formats._ctext`` (text maps). They load with ctypes in
-about a millisecond, where numba's import and cache loading take 0.3-0.5 s per process and
-about 100 MB. ctypes releases the GIL for each call. A library that was not built (no C
-compiler at install time) is None here, and numba's kernels run instead.
+exact distance transforms) and ``ipmap.formats._ctext`` (text maps); and a fourth with no
+twin, ``ipmap.formats._cpng`` (16-bit PNG rows: without it OpenCV decodes every image). They
+load with ctypes in about a millisecond, where numba's import and cache loading take 0.3-0.5 s
+per process and about 100 MB. ctypes releases the GIL for each call. A library that was not
+built (no C compiler at install time) is None here, and numba's kernels run instead.
 
 ``IPMAP_KERNELS`` picks: ``auto`` (C where built, else numba; the default), ``c`` (C, or a
 one-line error where a library is missing) or ``numba``. ``IPMAP_FUSION_KERNELS`` (0.5.0's
@@ -18,8 +19,9 @@ from __future__ import annotations
 import ctypes
 import importlib.util
 import os
+import queue
+import threading
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -171,10 +173,117 @@ def pieces(start: int, stop: int, parallel: bool) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:], strict=True) if b > a]
 
 
+class _PieceCall:
+    """One run_pieces call: its pieces, claimed one at a time by the calling thread and by any
+    helper that joins in. A helper runs pieces only while counted in ``active`` (both under
+    the lock), and the caller closes the call and waits for ``active`` to reach 0 before it
+    returns or raises, so no piece runs once the call is over."""
+
+    def __init__(self, fn: Callable[[int, int], Any], parts: list[tuple[int, int]]) -> None:
+        self.fn, self.parts = fn, parts
+        self.results: list[Any] = [None] * len(parts)
+        self.errors: list[BaseException] = []
+        self.todo = iter(range(len(parts)))
+        self.closed = False
+        self.active = 0
+        self.cond = threading.Condition(threading.Lock())
+
+    def join_in(self) -> None:
+        """Run pieces until none is left (a helper thread)."""
+        with self.cond:
+            if self.closed:
+                return
+            self.active += 1
+        try:
+            self.work()
+        finally:
+            with self.cond:
+                self.active -= 1
+                self.cond.notify_all()
+
+    def work(self) -> None:
+        while True:
+            with self.cond:
+                k = None if self.errors or self.closed else next(self.todo, None)
+            if k is None:
+                return
+            try:
+                self.results[k] = self.fn(*self.parts[k])
+            except BaseException as exc:  # handed to the calling thread
+                with self.cond:
+                    self.errors.append(exc)
+                return
+
+    def close(self) -> None:
+        """No piece starts any more; returns once every helper has left (a Ctrl-C while
+        waiting is held back: the helpers' C calls use the caller's arrays)."""
+        interrupted = None
+        while True:
+            try:
+                with self.cond:
+                    self.closed = True
+                    while self.active:
+                        self.cond.wait()
+                break
+            except BaseException as exc:
+                interrupted = interrupted or exc
+        if interrupted is not None:
+            raise interrupted
+
+
+class _Helpers:
+    """worker_count() - 1 daemon threads, started once per process, that join the run_pieces
+    calls handed to them."""
+
+    def __init__(self) -> None:
+        self.queue: queue.SimpleQueue[_PieceCall] = queue.SimpleQueue()
+        self.count = 0
+        self.lock = threading.Lock()
+
+    def hand(self, call: _PieceCall, n: int) -> None:
+        with self.lock:
+            while self.count < n:
+                self.count += 1
+                threading.Thread(target=self._serve, name="ipmap-piece", daemon=True).start()
+        for _ in range(n):
+            self.queue.put(call)
+
+    def _serve(self) -> None:
+        while True:
+            self.queue.get().join_in()
+
+
+_helpers = _Helpers()
+
+
+def _forget_helpers() -> None:
+    global _helpers
+    _helpers = _Helpers()  # a forked child has none of its parent's threads
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_helpers)
+
+
 def run_pieces(fn: Callable[[int, int], Any], parts: list[tuple[int, int]]) -> list:
-    """``fn(a, b)`` for every piece, on threads where there are several (each piece's C call
-    releases the GIL and writes only its own part of the output)."""
+    """``fn(a, b)`` for every piece, on up to one thread per CPU (this one among them) where
+    there are several (each piece's C call releases the GIL and writes only its own part of
+    the output); the results in the order of ``parts``.
+
+    The pieces get raw pointers, not the arrays, so no piece may run once this returns or
+    raises, a KeyboardInterrupt included: the helper threads are started once per process
+    (not per call) and each call waits for its helpers to leave (:class:`_PieceCall`). A probe
+    found the thread pool used before unsafe: Ctrl-C while it started a thread left one it
+    never joined, in C on arrays the caller had freed. After an error no further piece starts.
+    """
     if len(parts) <= 1:
         return [fn(*p) for p in parts]
-    with ThreadPoolExecutor(min(len(parts), worker_count())) as pool:
-        return list(pool.map(lambda p: fn(*p), parts))
+    call = _PieceCall(fn, parts)
+    try:
+        _helpers.hand(call, min(len(parts), worker_count()) - 1)
+        call.work()
+    finally:
+        call.close()
+    if call.errors:
+        raise call.errors[0]
+    return call.results

@@ -155,8 +155,12 @@ def write_owner(folder: Path | str, kind: str, names: list[str] | None = None) -
         "files": sorted(set(names) - {OWNER_FILE}),
     }
     tmp = temp_path(folder / OWNER_FILE)
-    tmp.write_text(json.dumps(record, indent=0))
-    os.replace(tmp, folder / OWNER_FILE)
+    try:
+        tmp.write_text(json.dumps(record, indent=0))
+        os.replace(tmp, folder / OWNER_FILE)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def add_owned(folder: Path | str, kind: str, names: list[str]) -> None:

@@ -332,8 +332,12 @@ def _build_map_steps(
         out_dir.mkdir(parents=True, exist_ok=True)
         if Path(srcs[0]).resolve() != cloud_path.resolve():
             tmp = temp_path(cloud_path)
-            shutil.copyfile(srcs[0], tmp)
-            os.replace(tmp, cloud_path)
+            try:
+                shutil.copyfile(srcs[0], tmp)
+                os.replace(tmp, cloud_path)
+            except BaseException:
+                tmp.unlink(missing_ok=True)
+                raise
         # No fingerprint: this cloud is never reused for a recording.
         write_text_atomic(
             side,

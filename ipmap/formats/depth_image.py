@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 
 from ipmap.errors import InputError
-from ipmap.formats.png16 import decode_png16
+from ipmap.formats.png16 import decode_png16, png_size
 
 
 def decode_bytes(blob: bytes) -> np.ndarray | None:
@@ -34,6 +34,12 @@ def read_depth_image(path: Path, size: tuple[int, int] | None = None) -> np.ndar
         raise InputError(f"{path}: depth image not found") from None
     except OSError as exc:
         raise InputError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    declared = png_size(blob)
+    if size is not None and declared is not None and declared != tuple(size):
+        # before decoding: a header claiming a huge image costs nothing to refuse
+        raise InputError(
+            f"{path}: image is {declared[0]}x{declared[1]}, expected {size[0]}x{size[1]}"
+        )
     data = decode_bytes(blob)
     if data is None:
         raise InputError(f"{path}: not a readable image")

@@ -38,6 +38,9 @@ def write_ply(path, points: np.ndarray) -> None:
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise DataError(f"{path}: cannot write the PLY ({exc.strerror or exc})") from None
+    except BaseException:  # Ctrl-C: no temporary file left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def own_ply_layout(path) -> tuple[int, int] | None:

@@ -10,7 +10,8 @@ goes to OpenCV as before, errors included:
 - another colour type, bit depth or interlacing, a ``tRNS``, ``sBIT`` or unknown chunk;
 - any chunk CRC that does not match, an IDAT stream that does not inflate to exactly the
   image's size (libdeflate checks the zlib stream's Adler-32), an unknown filter type;
-- IDAT chunks that are not consecutive, no IEND, more than a million pixels a side.
+- IDAT chunks that are not consecutive, no IEND, more than a million pixels a side or 2^30
+  in all (OpenCV's limits).
 
 Where it answers, the image is the one OpenCV reads, pixel for pixel
 (tests/formats/test_png16.py: all five filters, every OpenCV compression level and strategy,
@@ -21,6 +22,7 @@ many IDAT chunks, the ancillary chunks below, and the real depth images of the t
 from __future__ import annotations
 
 import struct
+import threading
 import zlib
 from typing import Any
 
@@ -32,10 +34,12 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 #: Chunks that change nothing in OpenCV's reading of a 16-bit greyscale image (it sets no
 #: gamma, colour or background transforms); any other chunk sends the file to OpenCV.
 HARMLESS_CHUNKS = frozenset(
-    {b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs", b"gAMA", b"cHRM", b"sRGB", b"iCCP", b"bKGD"}
+    {b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs", b"gAMA", b"cHRM", b"sRGB", b"iCCP"}
 )
-#: libpng's default limit on either side; larger images go to OpenCV (which refuses them)
+#: libpng's default limit on either side, and OpenCV's on the pixel count: larger images go
+#: to OpenCV, which refuses them
 MAX_SIDE = 1_000_000
+MAX_PIXELS = 1 << 30
 #: deflate cannot expand data more than about 1032 times: a larger claimed image is corrupt,
 #: and refusing it here keeps a forged header from allocating gigabytes
 MAX_INFLATE_RATIO = 1032
@@ -45,20 +49,34 @@ MODULE = "ipmap.formats._cpng"
 _lib: Any = None
 _inflate: Any = None
 _inflate_error: Any = None
+_load_lock = threading.Lock()
 
 
 def load() -> bool:
-    """Load the C library and libdeflate; False when either is missing."""
+    """Load the C library and libdeflate; False when either is missing. (The library is set
+    last, under a lock: decoding threads call this first, and one seeing the library must
+    see libdeflate too.)"""
     global _lib, _inflate, _inflate_error
     if _lib is None:
-        _lib = load_library(MODULE, _SIGNATURES)
-        try:
-            import deflate
+        with _load_lock:
+            if _lib is None:
+                lib = load_library(MODULE, _SIGNATURES)
+                try:
+                    import deflate
 
-            _inflate, _inflate_error = deflate.zlib_decompress, deflate.DeflateError
-        except ImportError:
-            _lib = False
+                    _inflate, _inflate_error = deflate.zlib_decompress, deflate.DeflateError
+                except ImportError:
+                    lib = False
+                _lib = lib if lib is not None else False
     return bool(_lib)
+
+
+def png_size(data: bytes | memoryview) -> tuple[int, int] | None:
+    """(width, height) from a PNG's header, or None where ``data`` does not start with one:
+    a reader that knows the size it expects can refuse a frame before decoding it."""
+    if len(data) < 24 or data[:8] != PNG_SIGNATURE or data[12:16] != b"IHDR":
+        return None
+    return struct.unpack_from(">II", data, 16)
 
 
 def decode_png16(data: bytes | memoryview) -> np.ndarray | None:
@@ -105,6 +123,8 @@ def _pixels(header: tuple, idat: list[memoryview]) -> np.ndarray | None:
     if (bit_depth, colour, method, filter_method, interlace) != (16, 0, 0, 0, 0):
         return None
     if not (0 < width <= MAX_SIDE and 0 < height <= MAX_SIDE) or not idat:
+        return None
+    if width * height > MAX_PIXELS:
         return None
     size = height * (2 * width + 1)
     stream = idat[0] if len(idat) == 1 else b"".join(idat)

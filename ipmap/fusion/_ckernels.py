@@ -183,19 +183,23 @@ def gather_centroids(keys, vals, order, min_points):
         raise ValueError("order: a 1-D array of indices is needed")
     if n and (order.min() < 0 or order.max() >= len(keys) or len(vals) != len(keys)):
         raise ValueError("order: indices outside keys")
-    m = _lib.count_at_least(vp, order.ctypes.data, n, float(min_points))
+    # In pieces on all cores (random reads of a table of 0.5 M+ voxels): each piece's output
+    # starts where the kept voxels of the pieces before it end.
+    parts = pieces(0, n, parallel=n >= 1 << 16)
+    op, lo = order.ctypes.data, float(min_points)
+    kept = run_pieces(lambda a, b: int(_lib.count_at_least(vp, op + 8 * a, b - a, lo)), parts)
+    starts = np.concatenate([[0], np.cumsum(kept)]).astype(np.int64)
+    m = int(starts[-1])
     pts = np.empty((m, 3), np.float64)
     counts = np.empty(m, np.int64)
     vox = np.empty((m, 3), np.int64)
-    _lib.gather_centroids(
-        kp,
-        vp,
-        order.ctypes.data,
-        n,
-        float(min_points),
-        pts.ctypes.data,
-        counts.ctypes.data,
-        vox.ctypes.data,
+    pp, cp, xp = pts.ctypes.data, counts.ctypes.data, vox.ctypes.data
+    at = {a: int(j) for (a, _), j in zip(parts, starts, strict=False)}
+    run_pieces(
+        lambda a, b: _lib.gather_centroids(
+            kp, vp, op + 8 * a, b - a, lo, pp + 24 * at[a], cp + 8 * at[a], xp + 24 * at[a]
+        ),
+        parts,
     )
     return pts, counts, vox
 

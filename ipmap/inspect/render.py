@@ -800,7 +800,10 @@ def write_png(path: Path | str, img: np.ndarray) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path, keep_suffix=True)
-    if not cv2.imwrite(str(tmp), img):
-        tmp.unlink(missing_ok=True)  # a full disk leaves a partial file
-        raise ConfigError(f"{path}: cannot write the image (disk full or not writable?)")
-    os.replace(tmp, path)
+    try:
+        if not cv2.imwrite(str(tmp), img):
+            raise ConfigError(f"{path}: cannot write the image (disk full or not writable?)")
+        os.replace(tmp, path)
+    except BaseException:  # a full disk leaves a partial file; Ctrl-C a whole one
+        tmp.unlink(missing_ok=True)
+        raise

@@ -98,6 +98,32 @@ def test_modules_no_map_build_uses_load_only_when_used():
     assert out.stdout.split() == ["_LazyModule", "True", "module"]
 
 
+def test_lazy_modules_load_once_when_two_threads_use_them_at_once():
+    """Found by a probe: with importlib's LazyLoader (Python 3.11) a second thread saw the
+    module half executed (``scipy.special`` without ``gamma``, every time)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import threading, ipmap.cli, scipy.special, numpy.polynomial as P\n"
+        "bar = threading.Barrier(4)\n"
+        "errs = []\n"
+        "def go(k):\n"
+        "    bar.wait()\n"
+        "    try:\n"
+        "        assert (scipy.special.gamma(5.0) if k % 2 else P.Polynomial([1, 2])(2)) > 4\n"
+        "    except Exception as e:\n"
+        "        errs.append(repr(e))\n"
+        "ts = [threading.Thread(target=go, args=(k,)) for k in range(4)]\n"
+        "[t.start() for t in ts]\n"
+        "[t.join() for t in ts]\n"
+        "print(errs or 'ok')\n"
+    )
+    for _ in range(3):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert out.stdout.strip() == "ok", out.stdout + out.stderr[-1500:]
+
+
 def test_a_bad_huge_page_setting_is_one_line(tmp_path):
     import os
     import subprocess

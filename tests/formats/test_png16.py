@@ -146,6 +146,8 @@ def test_what_it_does_not_take_goes_to_opencv(tmp_path):
         "tRNS": encode(img, extra=[chunk(b"tRNS", struct.pack(">H", 0))]),
         "sBIT": encode(img, extra=[chunk(b"sBIT", b"\x0c")]),
         "unknown ancillary": encode(img, extra=[chunk(b"zzZz", b"?")]),
+        # OpenCV refuses a bKGD of the wrong length (found by a probe)
+        "bKGD of 3 bytes": encode(img, extra=[chunk(b"bKGD", b"\x00\x01\x02")]),
         "colour": encode(
             np.zeros((20, 30), np.uint16), colour=2, raw=b"\x00" * (20 * (6 * 30 + 1))
         ),
@@ -205,6 +207,27 @@ def test_corrupt_files_are_refused_and_named(tmp_path):
                 read_depth_image(path)
         else:  # OpenCV reads what it can (libpng warns); so does ipmap, through it
             assert np.array_equal(read_depth_image(path), theirs), name
+
+
+def test_huge_images_are_left_to_opencv_and_wrong_sizes_refused_unread(tmp_path, monkeypatch):
+    """Found by a probe: a 2 MB file declaring 40000 x 27000 pixels (more than OpenCV's 2^30)
+    was inflated into 4 GB. It goes to OpenCV now, which refuses it, and a reader expecting
+    another size refuses it from the header, before any decoding."""
+    inflated = []
+    real = png16._inflate
+    monkeypatch.setattr(png16, "_inflate", lambda *a: inflated.append(1) or real(*a))
+    stream = np.random.default_rng(0).integers(0, 256, 2_200_000, dtype=np.uint8).tobytes()
+    ihdr = struct.pack(">IIBBBBB", 40000, 27000, 16, 0, 0, 0, 0)
+    blob = png16.PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", stream) + chunk(b"IEND", b"")
+    assert png16.png_size(blob) == (40000, 27000)
+    assert decode_png16(blob) is None and not inflated
+    path = tmp_path / "0.png"
+    path.write_bytes(blob)
+    with pytest.raises(InputError, match="0.png: image is 40000x27000, expected 640x360"):
+        read_depth_image(path, (640, 360))
+    with pytest.raises(InputError, match="0.png: not a readable image"):
+        read_depth_image(path)
+    assert not inflated
 
 
 def test_no_c_kernels_means_opencv_decodes(monkeypatch):

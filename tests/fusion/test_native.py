@@ -319,6 +319,41 @@ def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case, monkeypatch):
         assert np.array_equal(got, _kd_mean_distances(pts, k)), (case, k)
 
 
+def test_no_piece_runs_once_run_pieces_is_interrupted():
+    """Found by a probe: Ctrl-C while a thread pool started a thread left a thread running C
+    on the caller's freed arrays (a segfault). run_pieces' helpers are started once per
+    process, and an interrupted call returns only when no piece of it runs any more."""
+    import threading
+
+    from ipmap import _native
+
+    if _native.worker_count() < 2:
+        pytest.skip("one CPU: no helper threads")
+    lock = threading.Lock()
+    running, seen = [0], []
+
+    def piece(a: int, b: int) -> int:
+        with lock:
+            running[0] += 1
+        try:
+            if threading.current_thread() is threading.main_thread():
+                raise KeyboardInterrupt  # as a Ctrl-C arriving after the caller's piece
+            return b - a
+        finally:
+            with lock:
+                running[0] -= 1
+                seen.append(a)
+
+    for _ in range(50):
+        with pytest.raises(KeyboardInterrupt):
+            _native.run_pieces(piece, _native.pieces(0, 64, parallel=True))
+        with lock:
+            assert running[0] == 0
+    assert _native.run_pieces(lambda a, b: b - a, _native.pieces(0, 64, True)) == [
+        b - a for a, b in _native.pieces(0, 64, True)
+    ]
+
+
 def test_isolated_points_are_compared_with_every_point():
     from scipy.spatial import cKDTree
 
