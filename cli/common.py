@@ -179,8 +179,32 @@ def _input_name(kwargs: dict) -> str:
     return ""
 
 
+class QuietBar:
+    """What :func:`progress` gives where no bar would show (stderr is not a terminal): the part
+    of tqdm's interface ipmap uses, without importing tqdm, whose version lookup reads the
+    installed packages' metadata (0.03-0.04 s of a 300-frame map build's 1.3 s)."""
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+
+    def refresh(self) -> None:
+        pass
+
+    def set_postfix(self, *args, **kwargs) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
 def progress(total: int, desc: str, unit: str = "frame"):
     """A tqdm progress bar on stderr (quiet when stderr is not a terminal)."""
+    stream = sys.stderr
+    if stream is None or not stream.isatty():  # as tqdm's disable=None decides
+        return QuietBar()
     from tqdm import tqdm
 
     return tqdm(

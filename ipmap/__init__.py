@@ -4,7 +4,6 @@ from __future__ import annotations
 
 __version__ = "0.7.0"
 
-import importlib.abc
 import importlib.util
 import sys
 import types
@@ -54,11 +53,14 @@ _MOVED = {
 }
 
 
-class _MovedModules(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+class _MovedModules:
+    """Finder and loader of the old names (duck-typed: importing importlib.abc for the base
+    classes cost every command 9 ms of start-up)."""
+
     def find_spec(self, fullname: str, path: object = None, target: object = None):
         if fullname not in _MOVED:
             return None
-        return importlib.util.spec_from_loader(fullname, self)
+        return importlib.util.spec_from_loader(fullname, self)  # type: ignore[arg-type]
 
     def create_module(self, spec: object) -> None:
         return None

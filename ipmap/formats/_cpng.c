@@ -27,17 +27,21 @@ static inline uint8_t paeth(int a, int b, int c) {
 }
 
 /* Unfilter `rows` scanlines of `width` 16-bit samples (each scanline: a filter-type byte,
- * then 2 * width big-endian bytes) from `raw` into `out` (rows x width, native order).
- * Samples are two independent byte lanes: each byte's left neighbour is the byte two back.
- * Returns 0, or 1 + the index of the first row with an unknown filter type (nothing after it
- * is written). */
-int64_t unfilter16(const uint8_t *raw, int64_t rows, int64_t width, uint16_t *out) {
+ * then 2 * width big-endian bytes) in `raw`, in place: the image (rows x width, native
+ * order) ends up at the start of the buffer, so decoding needs one buffer, not two (half the
+ * fresh pages per frame). Row y's samples land y + 1 bytes before its filtered bytes, and
+ * each sample is written after its own two bytes are read, so no unread byte is overwritten
+ * (the pointers alias: no restrict). Samples are two independent byte lanes: each byte's
+ * left neighbour is the byte two back. Returns 0, or 1 + the index of the first row with an
+ * unknown filter type (rows before it are done, the rest undefined). */
+int64_t unfilter16(uint8_t *raw, int64_t rows, int64_t width) {
+    uint16_t *out = (uint16_t *)raw;
     const int64_t stride = 2 * width + 1;
     for (int64_t y = 0; y < rows; y++) {
+        const uint8_t type = raw[y * stride];
         const uint8_t *f = raw + y * stride + 1;
         uint16_t *cur = out + y * width;
         const uint16_t *prev = y > 0 ? out + (y - 1) * width : NULL;
-        const uint8_t type = raw[y * stride];
         int ah = 0, al = 0; /* left sample's bytes */
         int ch = 0, cl = 0; /* upper-left sample's bytes */
         switch (type) {

@@ -44,7 +44,7 @@ MAX_PIXELS = 1 << 30
 #: and refusing it here keeps a forged header from allocating gigabytes
 MAX_INFLATE_RATIO = 1032
 
-_SIGNATURES = {"unfilter16": (I64, [P, I64, I64, P])}
+_SIGNATURES = {"unfilter16": (I64, [P, I64, I64])}
 MODULE = "ipmap.formats._cpng"
 _lib: Any = None
 _inflate: Any = None
@@ -136,7 +136,7 @@ def _pixels(header: tuple, idat: list[memoryview]) -> np.ndarray | None:
         return None
     if len(raw) != size:
         return None
-    out = np.empty((height, width), np.uint16)
-    if _lib.unfilter16(np.frombuffer(raw, np.uint8).ctypes.data, height, width, out.ctypes.data):
+    buf = np.frombuffer(raw, np.uint8)  # libdeflate's bytearray: writable, ours alone
+    if _lib.unfilter16(buf.ctypes.data, height, width):
         return None
-    return out
+    return buf[: 2 * width * height].view(np.uint16).reshape(height, width)

@@ -484,19 +484,8 @@ def classify(
         raise DataError(f"unknown terrain mode {cfg.mode!r} (absolute or relative)")
     em = analyse(points, grid, cfg, cells, trajectory_xy)
     if cfg.mode == "absolute":
-        h = cfg.base_height_m
-        if h is None:
-            h = (
-                float(np.mean(base_heights))
-                if base_heights is not None and len(base_heights)
-                else cfg.robot_height_m / 1.5
-            )
-        band = cfg.ground_band_m
-        obstacle = (z > band) & (z < 1.5 * h)
-        ground = (z > -band) & (z < band)
-        ground_height = np.zeros(grid.shape)
-        hag = z.copy()
-        edge = np.zeros(grid.shape, bool)  # iPlanner's rule has no terrain edges
+        obstacle, ground = absolute_classes(z, cfg, base_heights)
+        return absolute_result(obstacle, ground, z, cells, grid, em)
     else:
         ground_height = em["ground"]
         ix = np.clip(cells[:, 0], 0, grid.shape[0] - 1)
@@ -505,6 +494,33 @@ def classify(
         obstacle = (hag > cfg.obstacle_height_m) & (hag < cfg.robot_height_m)
         ground = np.abs(hag) <= cfg.obstacle_height_m
         edge = em["edge"]
+    return _result(obstacle, ground, ground_height, hag, cells, edge, em)
+
+
+def absolute_classes(
+    z: np.ndarray, cfg: TerrainConfig, base_heights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """iPlanner's rule: (obstacle, ground) per point from its height alone, which is why
+    build_cost_map can analyse the elevation map on a second thread in absolute mode."""
+    h = cfg.base_height_m
+    if h is None:
+        h = (
+            float(np.mean(base_heights))
+            if base_heights is not None and len(base_heights)
+            else cfg.robot_height_m / 1.5
+        )
+    band = cfg.ground_band_m
+    return (z > band) & (z < 1.5 * h), (z > -band) & (z < band)
+
+
+def absolute_result(obstacle, ground, z, cells, grid: Grid2D, em: dict) -> TerrainResult:
+    """The absolute mode's result: ground at 0, heights above it the points' z, no terrain
+    edges (iPlanner's rule has none), the elevation map's layers from ``em``."""
+    edge = np.zeros(grid.shape, bool)
+    return _result(obstacle, ground, np.zeros(grid.shape), z.copy(), cells, edge, em)
+
+
+def _result(obstacle, ground, ground_height, hag, cells, edge, em: dict) -> TerrainResult:
     return TerrainResult(
         obstacle,
         ground,

@@ -181,6 +181,36 @@ def test_map_file_round_trip_and_sampling(garage_map, tmp_path):
     assert np.isnan(cm.sample("cost", np.array([[1e4, 0.0]]))[0])
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (3, 1000), (1000, 3), (530, 530), (2000, 700)])
+def test_layers_are_stored_as_plain_hdf5_gzip_and_shuffle(tmp_path, shape):
+    """map.h5's layers are compressed by ipmap (libdeflate, beside the preview) into HDF5's own
+    shuffle + gzip chunks: any HDF5 reader gets the exact values, and the same map gives the
+    same file."""
+    import h5py
+
+    from ipmap.maps.costmap import Grid2D
+
+    rng = np.random.default_rng(len(shape) + shape[0])
+    grid = Grid2D(np.array([0.0, 0.0]), 0.05, shape)
+    layers = {
+        "cost": rng.normal(size=shape).astype(np.float32),
+        "occupancy": rng.integers(-1, 2, shape).astype(np.int8),
+        "traversable": rng.integers(0, 2, shape).astype(np.uint8),
+        "obstacle_points": rng.integers(0, 1000, shape).astype(np.int32),
+    }
+    layers["cost"][0, 0] = np.nan
+    cm = CostMap(grid, layers)
+    cm.save(tmp_path / "a.h5")
+    cm.save(tmp_path / "b.h5")
+    assert (tmp_path / "a.h5").read_bytes() == (tmp_path / "b.h5").read_bytes()
+    with h5py.File(tmp_path / "a.h5") as f:
+        for name, arr in layers.items():
+            d = f["layers"][name]
+            assert d.compression == "gzip" and d.shuffle and d.dtype == arr.dtype
+            np.testing.assert_array_equal(d[()], arr)
+            assert d.chunks[1] == shape[1] and d.id.get_storage_size() > 0
+
+
 def test_esdf_cost_shape():
     from ipmap.maps.cost_models import CostConfig, esdf_cost
 
