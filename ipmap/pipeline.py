@@ -11,6 +11,11 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import ExitStack
 from pathlib import Path
 
+# Every map build ends by writing map.h5. Imported here, with the other map-stage libraries,
+# rather than in CostMap.save: at the end of a build it held the GIL for 0.035 s while the
+# preview was drawn on the other thread (the end of a 300-frame build 0.02-0.03 s shorter).
+import h5py  # noqa: F401
+
 from ipmap import __version__, _native
 from ipmap.atomic import (
     OWNER_FILE,
@@ -394,8 +399,9 @@ def _build_map_steps(
         },
     )
     if writer is not None:  # the text maps, while this thread writes map.h5 and the preview
+        # the map cloud: the points on the map's known cells (found in the writer's thread)
         writer.start_maps(
-            cm, keep=np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))
+            cm, keep=lambda: np.isin(cm.lookup("occupancy", points[:, :2], outside=-1), (0, 1))
         )
     if cloud_job is not None:  # done by now; its errors come first, as they always did
         cloud_job.result()

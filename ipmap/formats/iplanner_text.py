@@ -155,12 +155,13 @@ def _text_rows(values: np.ndarray) -> tuple[memoryview | bytes, np.ndarray]:
     return text, ends
 
 
-def _write_kept_rows(path: Path, rows, keep: np.ndarray) -> None:
+def _write_kept_rows(path: Path, rows, keep) -> None:
     """The lines of ``rows`` (a :func:`_text_rows` result, or a future of one) that ``keep``
-    selects, written through a temporary file and a rename: the same bytes as
-    :func:`write_text_map` of the kept values, one write per run of kept rows."""
+    (a boolean mask, or a function giving one: computed in this thread) selects, written
+    through a temporary file and a rename: the same bytes as :func:`write_text_map` of the
+    kept values, one write per run of kept rows."""
     text, ends = rows.result() if hasattr(rows, "result") else rows
-    keep = np.asarray(keep, dtype=bool)
+    keep = np.asarray(keep() if callable(keep) else keep, dtype=bool)
     if len(keep) != len(ends):
         raise ValueError(f"keep: {len(keep)} rows for {len(ends)} formatted ones")
     starts = np.concatenate([[0], ends[:-1]])
@@ -399,12 +400,11 @@ class TrainingFolderWriter:
         to the map build, which leaves one mostly idle."""
         self._cloud_rows = self._pool.submit(_text_rows, points)
 
-    def start_maps(
-        self, cost_map, map_points: np.ndarray | None = None, keep: np.ndarray | None = None
-    ) -> None:
+    def start_maps(self, cost_map, map_points: np.ndarray | None = None, keep=None) -> None:
         """Start writing the text maps (cloud, cost, ground) in the background: the cloud is
         ``map_points``, or the rows ``keep`` selects of the points given to
-        :meth:`format_cloud`."""
+        :meth:`format_cloud` (a boolean mask, or a function the background thread calls for
+        it)."""
         tmp, name = self.tmp, self.name
         self._grid = cost_map.grid
         cloud_path = tmp / "maps" / "cloud" / f"{name}_cloud.txt"
