@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmap.errors import IpmapError
+from ipmap.errors import FormatError, IpmapError
 from ipmap.formats.iplanner_text import parse_number_line, read_single_line
 from ipmap.geometry.transforms import quat_is_unit
 
@@ -135,6 +135,9 @@ def _check_depth(env: Path, n_poses: int | None, problems: list[str]) -> dict:
             img = decode_bytes(path.read_bytes())
         except OSError as exc:
             problems.append(f"{path}: cannot read ({exc.strerror or exc})")
+            continue
+        except FormatError as exc:
+            problems.append(f"{path}: {exc}")
             continue
         if img is None:
             problems.append(f"{path}: not a readable image")

@@ -9,13 +9,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ipmap.errors import InputError
+from ipmap.errors import FormatError, InputError
 from ipmap.formats.png16 import decode_png16, png_size
 
 
 def decode_bytes(blob: bytes) -> np.ndarray | None:
     """An encoded image's pixels as stored (16-bit PNGs by ipmap's reader, the rest by
-    OpenCV), or None where it does not decode."""
+    OpenCV), or None where it does not decode; FormatError for a 16-bit PNG that is corrupt
+    (see :func:`ipmap.formats.png16.decode_png16`)."""
     data = decode_png16(blob)
     if data is not None:
         return data
@@ -40,7 +41,10 @@ def read_depth_image(path: Path, size: tuple[int, int] | None = None) -> np.ndar
         raise InputError(
             f"{path}: image is {declared[0]}x{declared[1]}, expected {size[0]}x{size[1]}"
         )
-    data = decode_bytes(blob)
+    try:
+        data = decode_bytes(blob)
+    except FormatError as exc:
+        raise InputError(f"{path}: {exc}") from None
     if data is None:
         raise InputError(f"{path}: not a readable image")
     if data.ndim != 2:

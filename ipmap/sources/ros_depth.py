@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ipmap.errors import BagError
+from ipmap.errors import BagError, FormatError
 from ipmap.formats.depth_image import decode_bytes
 from ipmap.formats.png16 import PNG_SIGNATURE
 
@@ -97,7 +97,10 @@ def decode_compressed(msg, topic: str) -> np.ndarray:
             f"record with the png format"
         )
     payload, header = _png_payload(bytes(msg.data), topic, fmt)
-    img = decode_bytes(payload)
+    try:
+        img = decode_bytes(payload)
+    except FormatError as exc:
+        raise BagError(f"topic {topic}: {exc} (format {fmt!r})") from None
     if img is None:
         raise BagError(f"topic {topic}: PNG data does not decode (format {fmt!r})")
     if img.ndim != 2 or img.dtype != np.uint16:

@@ -5,6 +5,7 @@ mixes."""
 
 from __future__ import annotations
 
+import re
 import struct
 import zlib
 from pathlib import Path
@@ -13,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from ipmap.errors import InputError
+from ipmap.errors import FormatError, InputError
 from ipmap.formats import png16
 from ipmap.formats.depth_image import read_depth_image
 from ipmap.formats.png16 import decode_png16
@@ -195,18 +196,92 @@ def corrupt_cases(img: np.ndarray) -> dict[str, bytes]:
     }
 
 
+#: corrupt cases libpng refuses too, which ipmap's reader reports itself (what it says)
+REPORTED = {
+    "truncated": "the data ends inside a chunk",
+    "no IEND": "the data ends before its IEND chunk",
+    "bad IDAT CRC": "IDAT chunk CRC mismatch",
+    "bad IHDR CRC": "IHDR chunk CRC mismatch",
+    "filter type 5": "row 3 has an unknown filter type (5)",
+    "short stream": "the image data ends early",
+    "IDAT split by a chunk": "its IDAT chunks are split by another chunk",
+}
+
+
 def test_corrupt_files_are_refused_and_named(tmp_path):
+    """Where libpng refuses a 16-bit greyscale PNG, ipmap's reader says why in one line
+    (OpenCV would print libpng's messages on stderr and return nothing); anything it is not
+    sure of goes to OpenCV, which then reads it or refuses it as before."""
     img = depth_like(24, 40)
     for name, blob in corrupt_cases(img).items():
-        assert decode_png16(blob) is None, name
         path = tmp_path / "0.png"
         path.write_bytes(blob)
         theirs = opencv(blob)
-        if theirs is None:  # OpenCV refuses it too: the one-line error names the file
+        if name in REPORTED:
+            assert theirs is None, name  # OpenCV refuses it too
+            with pytest.raises(FormatError, match=re.escape(REPORTED[name])):
+                decode_png16(blob)
+            with pytest.raises(
+                InputError, match=f"0.png: corrupt PNG: {re.escape(REPORTED[name])}"
+            ):
+                read_depth_image(path)
+            continue
+        assert decode_png16(blob) is None, name
+        if theirs is None:  # OpenCV refuses it: the one-line error names the file
             with pytest.raises(InputError, match="0.png: not a readable image"):
                 read_depth_image(path)
         else:  # OpenCV reads what it can (libpng warns); so does ipmap, through it
             assert np.array_equal(read_depth_image(path), theirs), name
+
+
+def test_truncated_and_flipped_files_never_disagree_with_opencv():
+    """A file cut at every offset and 600 single-bit flips: where ipmap's reader reports a
+    fault OpenCV refuses the file too, and where it decodes one, OpenCV decodes the same."""
+    import random
+
+    rng = random.Random(1)
+    good = encode(depth_like(13, 17), extra=[chunk(b"tEXt", b"k\x00v")], idat_parts=3)
+    cases = [good[:k] for k in range(len(good))]
+    for _ in range(600):
+        b = bytearray(good)
+        b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+        cases.append(bytes(b))
+    reported = 0
+    for blob in cases:
+        theirs = opencv(blob)
+        try:
+            ours = decode_png16(blob)
+        except FormatError:
+            reported += 1
+            assert theirs is None
+            continue
+        if ours is not None:
+            assert theirs is not None and np.array_equal(ours, theirs)
+    assert reported > 100  # the test reaches the reported faults
+
+
+def test_a_corrupt_frame_is_one_line_on_the_command_line(demo_scene, tmp_path):
+    """Through ``ipmap fuse``: exactly one line on stderr, naming the file and the fault, and
+    no libpng lines."""
+    import shutil
+    import subprocess
+    import sys
+
+    d = tmp_path / "env"
+    shutil.copytree(demo_scene, d)
+    blob = (d / "depth" / "5.png").read_bytes()
+    (d / "depth" / "5.png").write_bytes(blob[: len(blob) // 2])
+    out = subprocess.run(
+        [sys.executable, "-m", "cli.main", "fuse", str(d), "-o", str(tmp_path / "c.ply")],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert out.returncode != 0
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1, out.stderr
+    assert "5.png: corrupt PNG: the data ends inside a chunk" in lines[0]
+    assert not (tmp_path / "c.ply").exists()
 
 
 def test_huge_images_are_left_to_opencv_and_wrong_sizes_refused_unread(tmp_path, monkeypatch):

@@ -93,5 +93,8 @@ def test_compressed_rejections():
     with pytest.raises(BagError, match="single-channel 16-bit"):
         decode_compressed(compressed(png8, "png"), "/c")
     broken = cv2.imencode(".png", DEPTH)[1].tobytes()[:40]
-    with pytest.raises(BagError, match="does not decode"):
+    with pytest.raises(BagError, match="topic /c: corrupt PNG: the data ends .*truncated"):
         decode_compressed(compressed(broken, "png"), "/c")
+    png8_broken = png8[:40]  # not ipmap's reader's kind: OpenCV's verdict
+    with pytest.raises(BagError, match="does not decode"):
+        decode_compressed(compressed(png8_broken, "png"), "/c")
