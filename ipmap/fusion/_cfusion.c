@@ -141,6 +141,27 @@ INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shif
     return -1 - slot;
 }
 
+/* Row v's coefficients (a_k, b_k(v), t_k for k = x, y, z) as row_keys_T takes them. */
+INLINE void row_coefficients(const double *coef, int64_t v, double *abt) {
+    const double fv = (double)v;
+    abt[0] = coef[0], abt[1] = coef[4], abt[2] = coef[8];
+    abt[3] = coef[1] + coef[2] * fv;
+    abt[4] = coef[5] + coef[6] * fv;
+    abt[5] = coef[9] + coef[10] * fv;
+    abt[6] = coef[3], abt[7] = coef[7], abt[8] = coef[11];
+}
+
+/* One run's key and point sums, a_k sum(u d) + b_k(v) sum(d) + t_k n, with its count n. */
+INLINE void emit_run(int64_t *out_keys, double *out_vals, int64_t r, int64_t key,
+                     const double *abt, double sum_ud, double sum_d, double n) {
+    double *val = out_vals + r * 4;
+    out_keys[r] = key;
+    val[0] = abt[0] * sum_ud + abt[3] * sum_d + abt[6] * n;
+    val[1] = abt[1] * sum_ud + abt[4] * sum_d + abt[7] * n;
+    val[2] = abt[2] * sum_ud + abt[5] * sum_d + abt[8] * n;
+    val[3] = n;
+}
+
 /* See frame_runs in _kernels.py, for the decoding threads: keys per row, then the frame's
  * runs of equal keys, each as its key and point sum with count (a_k sum(u d) + b_k(v) sum(d)
  * + t_k n, k = x, y, z; n), without touching the table. Returns the number of runs; n_pixels
@@ -149,15 +170,10 @@ INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shif
     CLONES int64_t frame_runs_##T(const T *depth, int64_t h, int64_t w, const double *coef,   \
                                   double s, double lo, double hi, int64_t *row_keys,          \
                                   int64_t *out_keys, double *out_vals, int64_t *n_pixels) {   \
-        const double a0 = coef[0], a1 = coef[4], a2 = coef[8];                                \
-        const double t0 = coef[3], t1 = coef[7], t2 = coef[11];                               \
         int64_t n_runs = 0, n_added = 0;                                                      \
         for (int64_t v = 0; v < h; v++) {                                                     \
-            const double fv = (double)v;                                                      \
-            const double b0 = coef[1] + coef[2] * fv;                                         \
-            const double b1 = coef[5] + coef[6] * fv;                                         \
-            const double b2 = coef[9] + coef[10] * fv;                                        \
-            const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};                       \
+            double abt[9];                                                                    \
+            row_coefficients(coef, v, abt);                                                   \
             const T *row = depth + v * w;                                                     \
             if (row_keys_fast_##T(row, w, abt, 1.0 / s, lo, hi, row_keys))                   \
                 row_keys_##T(row, w, abt, s, lo, hi, row_keys);                               \
@@ -177,14 +193,7 @@ INLINE int64_t claim_slot(int64_t *keys, int64_t cap, int64_t key, unsigned shif
                     u++;                                                                      \
                 }                                                                             \
                 const int64_t n = u - u0;                                                     \
-                const double fn = (double)n;                                                  \
-                double *val = out_vals + n_runs * 4;                                          \
-                out_keys[n_runs] = key;                                                       \
-                val[0] = a0 * sum_ud + b0 * sum_d + t0 * fn;                                  \
-                val[1] = a1 * sum_ud + b1 * sum_d + t1 * fn;                                  \
-                val[2] = a2 * sum_ud + b2 * sum_d + t2 * fn;                                  \
-                val[3] = fn;                                                                  \
-                n_runs++;                                                                     \
+                emit_run(out_keys, out_vals, n_runs++, key, abt, sum_ud, sum_d, (double)n);   \
                 n_added += n;                                                                 \
             }                                                                                 \
         }                                                                                     \
@@ -206,19 +215,14 @@ CLONES int64_t frame_runs_uint16_t(const uint16_t *depth, int64_t h, int64_t w,
                                    const double *coef, double s, double lo, double hi,
                                    int64_t *scratch, int64_t *out_keys, double *out_vals,
                                    int64_t *n_pixels) {
-    const double a0 = coef[0], a1 = coef[4], a2 = coef[8];
-    const double t0 = coef[3], t1 = coef[7], t2 = coef[11];
     int64_t *RESTRICT keys = scratch;
     int64_t *RESTRICT last = scratch + w;
     int64_t *RESTRICT sum_d = scratch + 2 * w;
     int64_t *RESTRICT sum_ud = scratch + 3 * w;
     int64_t n_runs = 0, n_added = 0;
     for (int64_t v = 0; v < h && w > 0; v++) {
-        const double fv = (double)v;
-        const double b0 = coef[1] + coef[2] * fv;
-        const double b1 = coef[5] + coef[6] * fv;
-        const double b2 = coef[9] + coef[10] * fv;
-        const double abt[9] = {a0, a1, a2, b0, b1, b2, t0, t1, t2};
+        double abt[9];
+        row_coefficients(coef, v, abt);
         const uint16_t *row = depth + v * w;
         if (row_keys_fast_uint16_t(row, w, abt, 1.0 / s, lo, hi, keys))
             row_keys_uint16_t(row, w, abt, s, lo, hi, keys);
@@ -239,14 +243,8 @@ CLONES int64_t frame_runs_uint16_t(const uint16_t *depth, int64_t h, int64_t w,
             const int64_t key = keys[last[j]];
             if (key == EMPTY) continue;
             const int64_t n = last[j] - end_before;
-            const double fd = (double)sum_d[j], fud = (double)sum_ud[j], fn = (double)n;
-            double *val = out_vals + n_runs * 4;
-            out_keys[n_runs] = key;
-            val[0] = a0 * fud + b0 * fd + t0 * fn;
-            val[1] = a1 * fud + b1 * fd + t1 * fn;
-            val[2] = a2 * fud + b2 * fd + t2 * fn;
-            val[3] = fn;
-            n_runs++;
+            emit_run(out_keys, out_vals, n_runs++, key, abt, (double)sum_ud[j], (double)sum_d[j],
+                     (double)n);
             n_added += n;
         }
     }
