@@ -22,7 +22,7 @@ import json
 import os
 import re
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from ipmap import __version__
@@ -48,6 +48,20 @@ def temp_path(path: Path | str, keep_suffix: bool = False) -> Path:
     if keep_suffix:
         return path.with_name(f".{path.stem}{TEMP_TAG}{os.getpid()}{path.suffix}")
     return path.with_name(f".{path.name}{TEMP_TAG}{os.getpid()}")
+
+
+@contextlib.contextmanager
+def replacing(path: Path | str, keep_suffix: bool = False) -> Iterator[Path]:
+    """A :func:`temp_path` of ``path`` to write in the block; renamed over ``path`` when the
+    block ends, removed when it raises anything (a full disk, Ctrl-C): the old file stays,
+    and no temporary one."""
+    tmp = temp_path(path, keep_suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def aside_path(path: Path | str) -> Path:
@@ -154,13 +168,8 @@ def write_owner(folder: Path | str, kind: str, names: list[str] | None = None) -
         "ipmap_version": __version__,
         "files": sorted(set(names) - {OWNER_FILE}),
     }
-    tmp = temp_path(folder / OWNER_FILE)
-    try:
+    with replacing(folder / OWNER_FILE) as tmp:
         tmp.write_text(json.dumps(record, indent=0))
-        os.replace(tmp, folder / OWNER_FILE)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def add_owned(folder: Path | str, kind: str, names: list[str]) -> None:

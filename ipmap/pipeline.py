@@ -26,7 +26,7 @@ from ipmap.atomic import (
     leftover_of,
     read_owner,
     remove_tree,
-    temp_path,
+    replacing,
 )
 from ipmap.cache import content_key
 from ipmap.config import FusionConfig, SourceConfig, apply_overrides, to_dict
@@ -331,18 +331,12 @@ def _build_map_steps(
         points = read_ply(srcs[0])
         fusion_summary = {"input_cloud": str(srcs[0]), "points": int(len(points))}
         source_desc = {"kind": "ply", "path": str(srcs[0])}
-        import os
         import shutil
 
         out_dir.mkdir(parents=True, exist_ok=True)
         if Path(srcs[0]).resolve() != cloud_path.resolve():
-            tmp = temp_path(cloud_path)
-            try:
+            with replacing(cloud_path) as tmp:
                 shutil.copyfile(srcs[0], tmp)
-                os.replace(tmp, cloud_path)
-            except BaseException:
-                tmp.unlink(missing_ok=True)
-                raise
         # No fingerprint: this cloud is never reused for a recording.
         write_text_atomic(
             side,

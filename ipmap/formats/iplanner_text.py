@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ipmap import _native
-from ipmap.atomic import AtomicFolder, temp_path
+from ipmap.atomic import AtomicFolder, replacing
 from ipmap.errors import FormatError, InputError
 from ipmap.formats._decimal import MAX_VALUE_BYTES
 from ipmap.formats.depth_image import DepthFileReader
@@ -133,19 +133,13 @@ def write_text_map(path: Path, values: np.ndarray, chunk_rows: int | None = None
     a = np.asarray(values, dtype=np.float64)
     if chunk_rows is None:
         chunk_rows = max(1, 65_536 // max(1, a[0].size if a.ndim > 1 and len(a) else 1))
-    tmp = temp_path(path)
     buf = None
-    try:
-        with open(tmp, "wb") as fh:
-            for start in range(0, max(len(a), 1), chunk_rows):
-                block = a[start : start + chunk_rows]
-                if buf is None and len(a):  # one buffer for every block: no fresh pages
-                    buf = np.empty(block.size * MAX_VALUE_BYTES + len(block), np.uint8)
-                fh.write(_format_text_rows(block, buf) if len(a) else b"")
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with replacing(path) as tmp, open(tmp, "wb") as fh:
+        for start in range(0, max(len(a), 1), chunk_rows):
+            block = a[start : start + chunk_rows]
+            if buf is None and len(a):  # one buffer for every block: no fresh pages
+                buf = np.empty(block.size * MAX_VALUE_BYTES + len(block), np.uint8)
+            fh.write(_format_text_rows(block, buf) if len(a) else b"")
 
 
 def _text_rows(values: np.ndarray) -> tuple[memoryview | bytes, np.ndarray]:
@@ -167,27 +161,15 @@ def _write_kept_rows(path: Path, rows, keep) -> None:
     starts = np.concatenate([[0], ends[:-1]])
     edges = np.flatnonzero(np.diff(np.concatenate([[0], keep.view(np.int8), [0]])))
     view = memoryview(text)
-    tmp = temp_path(path)
-    try:
-        with open(tmp, "wb") as fh:
-            for a, b in zip(edges[0::2], edges[1::2], strict=True):
-                fh.write(view[starts[a] : ends[b - 1]])
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with replacing(path) as tmp, open(tmp, "wb") as fh:
+        for a, b in zip(edges[0::2], edges[1::2], strict=True):
+            fh.write(view[starts[a] : ends[b - 1]])
 
 
 def write_text_atomic(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
-    path = Path(path)
-    tmp = temp_path(path)
-    try:
+    with replacing(path) as tmp:
         tmp.write_text(text)
-        os.replace(tmp, path)
-    except BaseException:  # a full disk: leave the old file, and no temporary one
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def intrinsics_from_numbers(values: np.ndarray) -> tuple[float, float, float, float]:

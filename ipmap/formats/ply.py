@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ipmap.atomic import temp_path
+from ipmap.atomic import replacing
 from ipmap.errors import DataError, InputError
 
 #: The header ipmap writes (as Open3D does, less its comment): x, y, z as little-endian doubles.
@@ -29,18 +29,12 @@ def write_ply(path, points: np.ndarray) -> None:
     if len(points) == 0:
         raise DataError(f"{path}: no points to write (all depth invalid or out of range?)")
     pts = np.ascontiguousarray(points, dtype="<f8").reshape(-1, 3)
-    tmp = temp_path(path, keep_suffix=True)
     try:
-        with open(tmp, "wb") as fh:
+        with replacing(path, keep_suffix=True) as tmp, open(tmp, "wb") as fh:
             fh.write(_PLY_HEADER.format(n=len(pts)).encode("ascii"))
             fh.write(pts.data.cast("B"))
-        os.replace(tmp, path)
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
         raise DataError(f"{path}: cannot write the PLY ({exc.strerror or exc})") from None
-    except BaseException:  # Ctrl-C: no temporary file left behind
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def own_ply_layout(path) -> tuple[int, int] | None:

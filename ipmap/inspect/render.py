@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ipmap.atomic import temp_path
+from ipmap.atomic import replacing
 from ipmap.dataset.goals import collision_cost
 from ipmap.errors import ConfigError, setting
 from ipmap.maps.costmap import FREE, OBSTACLE, UNKNOWN, CostMap, Grid2D
@@ -799,11 +799,6 @@ def write_png(path: Path | str, img: np.ndarray) -> None:
     """Write a PNG atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = temp_path(path, keep_suffix=True)
-    try:
+    with replacing(path, keep_suffix=True) as tmp:  # a full disk leaves a partial file
         if not cv2.imwrite(str(tmp), img):
             raise ConfigError(f"{path}: cannot write the image (disk full or not writable?)")
-        os.replace(tmp, path)
-    except BaseException:  # a full disk leaves a partial file; Ctrl-C a whole one
-        tmp.unlink(missing_ok=True)
-        raise

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -17,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ipmap import __version__
-from ipmap.atomic import temp_path
+from ipmap.atomic import replacing
 from ipmap.config import MAX_RESOLUTION_M, MIN_RESOLUTION_M
 from ipmap.errors import ConfigError, InputError
 
@@ -251,17 +250,11 @@ class CostMap:
         buf = io.BytesIO()
         with h5py.File(buf, "w") as f:
             self.write_h5(f)
-        tmp = temp_path(path)
         try:
-            with open(tmp, "wb") as out:
+            with replacing(path) as tmp, open(tmp, "wb") as out:
                 out.write(buf.getbuffer())
-            os.replace(tmp, path)
         except OSError as exc:  # a full disk: the old map stays, no temporary file
-            tmp.unlink(missing_ok=True)
             raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
 
     def write_h5(self, f, with_3d: bool = True) -> None:
         """Write the map into an open HDF5 file or group (``with_3d``: the 3-D ESDF too)."""

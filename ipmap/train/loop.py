@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import re
 import time
 from dataclasses import asdict, fields, replace
@@ -17,7 +16,7 @@ import torch
 from torch.utils.data import DataLoader, WeightedRandomSampler
 
 from ipmap import __version__
-from ipmap.atomic import read_owner, temp_path
+from ipmap.atomic import read_owner, replacing
 from ipmap.config import apply_overrides
 from ipmap.dataset import validate
 from ipmap.dataset.goals import collision_cost
@@ -218,13 +217,8 @@ def state_digest(obj) -> str:
 def _save(path: Path, state: dict) -> None:
     state = {**state, "format": CHECKPOINT_FORMAT}
     state["sha256"] = state_digest(state)
-    tmp = temp_path(path)
-    try:
+    with replacing(path) as tmp:
         torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def _first_line(exc: BaseException) -> str:
