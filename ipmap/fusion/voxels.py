@@ -507,10 +507,10 @@ class _OrderedAdds:
     def run(self, read: Callable[[int], FrameRuns], n: int, workers: int) -> None:
         """Frames 0..n-1, ``read(i)`` giving frame i's runs, on ``workers`` threads (this one
         and workers - 1 more). The first failing frame's error is raised."""
+        self._workers = workers  # before any thread can fail and let the others go
         threads = [threading.Thread(target=self._work, args=(read, n)) for _ in range(workers - 1)]
         for t in threads:
             t.start()
-        self._workers = workers
         try:
             self._work(read, n)
         except BaseException as exc:  # KeyboardInterrupt, say: the others stop too
