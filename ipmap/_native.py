@@ -22,6 +22,7 @@ import os
 import queue
 import threading
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -154,6 +155,16 @@ def check_kernels() -> None:
     use_c(maps.load, "map kernels")
     use_c(text.load, "text-map kernels")
     use_c(png16.load, "PNG kernels")
+
+
+def in_background(fn: Callable[..., Any], *args: Any, name: str) -> Future:
+    """``fn(*args)`` on a thread of its own, named ``name``; its Future (the thread ends with
+    the job: nothing to shut down)."""
+    pool = ThreadPoolExecutor(1, thread_name_prefix=name)
+    try:
+        return pool.submit(fn, *args)
+    finally:
+        pool.shutdown(wait=False)
 
 
 def worker_count() -> int:

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
 from ipmap import __version__
+from ipmap._native import in_background
 from ipmap.config import MapConfig, to_dict
 from ipmap.errors import DataError, setting
 from ipmap.geometry.bounds import column_bounds
@@ -88,9 +88,9 @@ def build_cost_map(
         # 300-frame build on two cores, the same layers.
         cells = data_grid.cell_of(pts)
         obstacle, ground = absolute_classes(pts[:, 2], cfg.terrain, base_heights)
-        pool = ThreadPoolExecutor(1, thread_name_prefix="ipmap-elevation")
-        elevation = pool.submit(analyse, pts, data_grid, cfg.terrain, cells, traj_xy)
-        pool.shutdown(wait=False)
+        elevation = in_background(
+            analyse, pts, data_grid, cfg.terrain, cells, traj_xy, name="ipmap-elevation"
+        )
         obstacle_pts, ground_pts = pts[obstacle], pts[ground]
     else:
         terr = classify(pts, data_grid, cfg.terrain, base_heights, traj_xy)

@@ -10,12 +10,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy import ndimage
 
+from ipmap._native import in_background
 from ipmap.config import CostConfig, MapConfig
 from ipmap.errors import DataError
 from ipmap.fusion.voxels import remove_outliers, voxel_down_sample
@@ -229,9 +229,9 @@ class IPlannerRecipeModel:
         # The recipe needs only the points, so it runs on a second thread while this one
         # builds the occupancy and the signed distance on its grid (scipy's filters and EDT
         # release the GIL): 0.05-0.06 s less of a 300-frame map build on two cores.
-        pool = ThreadPoolExecutor(1, thread_name_prefix="ipmap-iplanner-cost")
-        job = pool.submit(iplanner_recipe_cost, obs, inputs.ground_pts, cc, True)
-        pool.shutdown(wait=False)
+        job = in_background(
+            iplanner_recipe_cost, obs, inputs.ground_pts, cc, True, name="ipmap-iplanner-cost"
+        )
 
         def cost(layers: CostLayers) -> np.ndarray:
             ip = job.result()
