@@ -42,18 +42,85 @@ class _LazySubmodules:
     names = frozenset({"numpy.f2py", "numpy.testing", "numpy.polynomial", "scipy.special"})
 
     def find_spec(self, name, path, target=None):
+        if name == _ScipyDocNotes.module:
+            return _ScipyDocNotes.spec(self, name, path, target)
         if name not in self.names:
             return None
-        for finder in sys.meta_path:  # the finders after this one, as the import system would
-            if finder is self or not hasattr(finder, "find_spec"):
-                continue
-            spec = finder.find_spec(name, path, target)
-            if spec is None:
-                continue
-            if spec.loader is not None and hasattr(spec.loader, "exec_module"):
-                spec.loader = _LazyLoader(spec.loader)  # type: ignore[assignment]
+        spec = _next_spec(self, name, path, target)
+        if spec is not None and spec.loader is not None and hasattr(spec.loader, "exec_module"):
+            spec.loader = _LazyLoader(spec.loader)
+        return spec
+
+
+def _next_spec(me, name, path, target):
+    """The spec the finders after ``me`` give ``name``, as the import system would find it."""
+    for finder in sys.meta_path:
+        if finder is me or not hasattr(finder, "find_spec"):
+            continue
+        spec = finder.find_spec(name, path, target)
+        if spec is not None:
             return spec
-        return None
+    return None
+
+
+class _ScipyDocNotes:
+    """Leaves scipy's functions their own docstrings.
+
+    From scipy 1.16 on, ``scipy.ndimage``'s import appends an array-API support table to the
+    docstring of each of its 80 functions, parsing and re-rendering every docstring with
+    numpydoc's ``FunctionDoc``: 0.04 s of every map build's serial start-up (measured with
+    ``-X importtime``), for text the ``ipmap`` command never shows. In the versions checked
+    (1.16, 1.17) the decorator doing it, ``xp_capabilities``, records the function's
+    capabilities and then rewrites its docstring; here it records them as before and keeps
+    the docstring. Only in the ``ipmap`` command's own process (this package), not in the
+    library; any other scipy version is left as it is.
+    """
+
+    module = "scipy._lib._array_api"
+    versions = ((1, 16), (1, 17))
+
+    @classmethod
+    def spec(cls, me, name, path, target):
+        spec = _next_spec(me, name, path, target)
+        scipy = sys.modules.get("scipy")
+        try:
+            version = tuple(int(v) for v in scipy.__version__.split(".")[:2])  # type: ignore[union-attr]
+        except (AttributeError, ValueError):
+            return spec
+        if spec is None or version not in cls.versions or not hasattr(spec.loader, "exec_module"):
+            return spec
+        spec.loader = _KeepDocsLoader(spec.loader)
+        return spec
+
+
+class _KeptDoc:
+    """Stands in for numpydoc's ``FunctionDoc`` in ``xp_capabilities``: its sections take
+    the note, and its text is the function's docstring as it was (after the signature line
+    the decorator strips)."""
+
+    def __init__(self, func) -> None:
+        self._doc = func.__doc__ or ""
+        self._sections: dict = {}
+
+    def __getitem__(self, key):
+        return self._sections.setdefault(key, [])
+
+    def __str__(self) -> str:
+        return "\n" + self._doc
+
+
+class _KeepDocsLoader:
+    def __init__(self, loader) -> None:
+        self.loader = loader
+
+    def create_module(self, spec):
+        return self.loader.create_module(spec)
+
+    def exec_module(self, module) -> None:
+        module.__spec__.loader = module.__loader__ = self.loader
+        self.loader.exec_module(module)
+        if "FunctionDoc" in module.__dict__ and "xp_capabilities" in module.__dict__:
+            module.FunctionDoc = _KeptDoc
 
 
 _LAZY = "__ipmap_lazy__"

@@ -14,6 +14,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 #if defined(__FAST_MATH__) || defined(__ASSOCIATIVE_MATH__) || defined(__RECIPROCAL_MATH__) || \
     (defined(__FINITE_MATH_ONLY__) && __FINITE_MATH_ONLY__)
@@ -36,8 +37,20 @@ static const double OFFSET = (double)(1 << (BITS - 1));
  * for the machine it runs on; this picks AVX-512, AVX2 or the baseline when loaded). */
 #if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__)
 #define CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+/* How row keys are computed (row_keys_any_T): four pixels at a time where the CPU has
+ * AVX2 (the AVX2 and AVX-512 clones), else by the division, which the baseline x86-64 code
+ * runs faster than the scalar multiplication (measured on a Zen 3 core: 1.0 ms a frame
+ * against 1.7). */
+#define VECTOR_KEYS (__GNUC__ >= 9)
+#define VECTOR_ROWS (VECTOR_KEYS && __builtin_cpu_supports("avx2"))
+#define MULTIPLY_ROWS 0
 #else
 #define CLONES
+/* elsewhere (other compilers and CPUs, not measured with the vector pass) as before: the
+ * multiplication, then the division for a row with a coordinate near a voxel face */
+#define VECTOR_KEYS 0
+#define VECTOR_ROWS 0
+#define MULTIPLY_ROWS 1
 #endif
 #if defined(__GNUC__) || defined(__clang__)
 #define INLINE static inline __attribute__((always_inline))
@@ -93,22 +106,22 @@ INLINE int64_t find_slot(const int64_t *keys, int64_t cap, int64_t key, unsigned
 ROW_KEYS(uint16_t)
 ROW_KEYS(float)
 
-/* The keys of row_keys_T computed with a multiplication by 1/s instead of the division (3
- * divisions a pixel were half of frame_runs' time). The product differs from the quotient
- * by a few units in the last place (about 1e-9 of a voxel), so the voxel index can differ
- * only for a coordinate that close to a voxel face: this returns nonzero when any valid
- * pixel's coordinate lies within NEAR_FACE of one, and the caller then recomputes the row
- * with row_keys_T (about one row in 250), so the keys are always the division's. */
+/* The keys of row_keys_T computed with a multiplication by 1/s instead of the division, for
+ * the pixels u0 <= u < w. The product differs from the quotient by a few units in the last
+ * place (about 1e-9 of a voxel), so the voxel index can differ only for a coordinate that
+ * close to a voxel face: this returns nonzero when any valid pixel's coordinate lies within
+ * NEAR_FACE of one, and the caller then recomputes the row with row_keys_T (about one row in
+ * 250), so the keys are always the division's. */
 #define NEAR_FACE 1e-6
 #define ROW_KEYS_FAST(T)                                                                      \
-    INLINE int64_t row_keys_fast_##T(const T *RESTRICT row, int64_t w,                        \
+    INLINE int64_t row_keys_fast_##T(const T *RESTRICT row, int64_t u0, int64_t w,            \
                                      const double *RESTRICT abt, double inv_s, double lo,     \
                                      double hi, int64_t *RESTRICT out) {                      \
         const double a0 = abt[0], a1 = abt[1], a2 = abt[2];                                   \
         const double b0 = abt[3], b1 = abt[4], b2 = abt[5];                                   \
         const double t0 = abt[6], t1 = abt[7], t2 = abt[8];                                   \
         int64_t near = 0;                                                                     \
-        for (int64_t u = 0; u < w; u++) {                                                     \
+        for (int64_t u = u0; u < w; u++) {                                                    \
             const double raw = (double)row[u];                                                \
             const int64_t ok = -(int64_t)((raw >= lo) & (raw <= hi));                         \
             const double d = ok ? raw : 0.0;                                                  \
@@ -129,6 +142,88 @@ ROW_KEYS(float)
 
 ROW_KEYS_FAST(uint16_t)
 ROW_KEYS_FAST(float)
+
+#if VECTOR_KEYS
+/* row_keys_fast_T four pixels at a time in GCC's vector types: the same operations in the
+ * same order on each lane, so the same keys and the same near-face answer. Scalar code
+ * compiles the fast loop badly (its mix of integer masks and doubles is not vectorised,
+ * and its compares and conversions made it slower than the division on a Zen 3 core);
+ * this runs at 0.8 ms a 640x360 frame there, against 1.7 for the scalar loop and 1.0 for
+ * the division. Only where AVX2 is present (VECTOR_ROWS): without it the 64-bit lanes are
+ * emulated and the division is faster. */
+typedef double v4d __attribute__((vector_size(32)));
+typedef int64_t v4l __attribute__((vector_size(32)));
+typedef int32_t v4i __attribute__((vector_size(16)));
+typedef uint16_t v4u16 __attribute__((vector_size(8)));
+typedef float v4f __attribute__((vector_size(16)));
+#define ROW_KEYS_VEC(T, V)                                                                    \
+    INLINE int64_t row_keys_vec_##T(const T *RESTRICT row, int64_t w,                         \
+                                    const double *RESTRICT abt, double inv_s, double lo,      \
+                                    double hi, int64_t *RESTRICT out) {                       \
+        const double a0 = abt[0], a1 = abt[1], a2 = abt[2];                                   \
+        const double b0 = abt[3], b1 = abt[4], b2 = abt[5];                                   \
+        const double t0 = abt[6], t1 = abt[7], t2 = abt[8];                                   \
+        const v4d lane = {0.0, 1.0, 2.0, 3.0};                                                \
+        v4l near = {0, 0, 0, 0};                                                              \
+        int64_t u = 0;                                                                        \
+        for (; u + 4 <= w; u += 4) {                                                          \
+            V packed;                                                                         \
+            memcpy(&packed, row + u, sizeof packed);                                          \
+            const v4d raw = __builtin_convertvector(packed, v4d);                             \
+            const v4l ok = (raw >= lo) & (raw <= hi);                                         \
+            const v4d d = (v4d)((v4l)raw & ok);                                               \
+            const v4d fu = lane + (double)u;                                                  \
+            const v4d x = (d * (a0 * fu + b0) + t0) * inv_s + OFFSET;                         \
+            const v4d y = (d * (a1 * fu + b1) + t1) * inv_s + OFFSET;                         \
+            const v4d z = (d * (a2 * fu + b2) + t2) * inv_s + OFFSET;                         \
+            const v4i ix = __builtin_convertvector(x, v4i);                                   \
+            const v4i iy = __builtin_convertvector(y, v4i);                                   \
+            const v4i iz = __builtin_convertvector(z, v4i);                                   \
+            const v4d fx = x - __builtin_convertvector(ix, v4d);                              \
+            const v4d fy = y - __builtin_convertvector(iy, v4d);                              \
+            const v4d fz = z - __builtin_convertvector(iz, v4d);                              \
+            near |= ok & ((fx < NEAR_FACE) | (fx > 1.0 - NEAR_FACE) | (fy < NEAR_FACE) |      \
+                          (fy > 1.0 - NEAR_FACE) | (fz < NEAR_FACE) | (fz > 1.0 - NEAR_FACE)); \
+            const v4l key = (__builtin_convertvector(ix, v4l) << (2 * BITS)) |                \
+                            (__builtin_convertvector(iy, v4l) << BITS) |                      \
+                            __builtin_convertvector(iz, v4l);                                 \
+            const v4l keys = (key & ok) | ~ok;                                                \
+            memcpy(out + u, &keys, sizeof keys);                                              \
+        }                                                                                     \
+        return (near[0] | near[1] | near[2] | near[3]) |                                     \
+               row_keys_fast_##T(row, u, w, abt, inv_s, lo, hi, out);                         \
+    }
+
+ROW_KEYS_VEC(uint16_t, v4u16)
+ROW_KEYS_VEC(float, v4f)
+#else
+#define ROW_KEYS_VEC(T)                                                                       \
+    INLINE int64_t row_keys_vec_##T(const T *RESTRICT row, int64_t w,                         \
+                                    const double *RESTRICT abt, double inv_s, double lo,      \
+                                    double hi, int64_t *RESTRICT out) {                       \
+        return row_keys_fast_##T(row, 0, w, abt, inv_s, lo, hi, out);                         \
+    }
+ROW_KEYS_VEC(uint16_t)
+ROW_KEYS_VEC(float)
+#endif
+
+/* A row's keys as row_keys_T computes them, by the fastest of the passes above on this CPU. */
+#define ROW_KEYS_ANY(T)                                                                       \
+    INLINE void row_keys_any_##T(const T *RESTRICT row, int64_t w, const double *RESTRICT abt, \
+                                 double s, double lo, double hi, int64_t *RESTRICT out) {     \
+        if (VECTOR_ROWS) {                                                                    \
+            if (row_keys_vec_##T(row, w, abt, 1.0 / s, lo, hi, out))                          \
+                row_keys_##T(row, w, abt, s, lo, hi, out);                                    \
+        } else if (MULTIPLY_ROWS) {                                                           \
+            if (row_keys_fast_##T(row, 0, w, abt, 1.0 / s, lo, hi, out))                      \
+                row_keys_##T(row, w, abt, s, lo, hi, out);                                    \
+        } else {                                                                              \
+            row_keys_##T(row, w, abt, s, lo, hi, out);                                        \
+        }                                                                                     \
+    }
+
+ROW_KEYS_ANY(uint16_t)
+ROW_KEYS_ANY(float)
 
 /* The slot of key, claimed (and counted in used) if the key is new; NO_SLOT when the table
  * is full. */
@@ -175,8 +270,7 @@ INLINE void emit_run(int64_t *out_keys, double *out_vals, int64_t r, int64_t key
             double abt[9];                                                                    \
             row_coefficients(coef, v, abt);                                                   \
             const T *row = depth + v * w;                                                     \
-            if (row_keys_fast_##T(row, w, abt, 1.0 / s, lo, hi, row_keys))                   \
-                row_keys_##T(row, w, abt, s, lo, hi, row_keys);                               \
+            row_keys_any_##T(row, w, abt, s, lo, hi, row_keys);                               \
             int64_t u = 0;                                                                    \
             while (u < w) {                                                                   \
                 const int64_t key = row_keys[u];                                              \
@@ -224,8 +318,7 @@ CLONES int64_t frame_runs_uint16_t(const uint16_t *depth, int64_t h, int64_t w,
         double abt[9];
         row_coefficients(coef, v, abt);
         const uint16_t *row = depth + v * w;
-        if (row_keys_fast_uint16_t(row, w, abt, 1.0 / s, lo, hi, keys))
-            row_keys_uint16_t(row, w, abt, s, lo, hi, keys);
+        row_keys_any_uint16_t(row, w, abt, s, lo, hi, keys);
         int64_t r = -1, prev = ~keys[0], sd = 0, sud = 0;
         for (int64_t u = 0; u < w; u++) {
             const int64_t key = keys[u], d = (int64_t)row[u];

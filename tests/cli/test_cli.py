@@ -98,6 +98,40 @@ def test_modules_no_map_build_uses_load_only_when_used():
     assert out.stdout.split() == ["_LazyModule", "True", "module"]
 
 
+def test_scipy_functions_keep_their_docstrings_under_the_command_line():
+    """Under the command line scipy.ndimage's import does not rewrite its functions'
+    docstrings (0.04 s of start-up); it still records their array-API capabilities, and the
+    functions are scipy's own. Outside it (the library) scipy is left as it is."""
+    import subprocess
+    import sys
+
+    import scipy
+
+    from cli import _ScipyDocNotes
+
+    code = (
+        "import sys\n"
+        "if sys.argv[1] == 'cli': import ipmap.cli\n"
+        "import numpy as np, scipy.ndimage as nd, scipy._lib._array_api as A\n"
+        "f = nd.gaussian_filter\n"
+        "print(A.FunctionDoc.__name__, f in A.xp_capabilities_table,"
+        " 'Array API Standard Support' in f.__doc__, f.__doc__.startswith('Multidimensional'),"
+        " float(f(np.eye(3), 1.0).sum().round(6)))\n"
+    )
+    runs = {
+        where: subprocess.run(
+            [sys.executable, "-c", code, where], capture_output=True, text=True, check=True
+        ).stdout.split()
+        for where in ("cli", "library")
+    }
+    version = tuple(int(v) for v in scipy.__version__.split(".")[:2])
+    if version not in _ScipyDocNotes.versions:
+        assert runs["cli"] == runs["library"]  # left as it is
+        return
+    assert runs["cli"] == ["_KeptDoc", "True", "False", "True", "3.0"]
+    assert runs["library"] == ["FunctionDoc", "True", "True", "True", "3.0"]
+
+
 def test_lazy_modules_load_once_when_two_threads_use_them_at_once():
     """Found by a probe: with importlib's LazyLoader (Python 3.11) a second thread saw the
     module half executed (``scipy.special`` without ``gamma``, every time)."""

@@ -80,13 +80,17 @@ def test_runs_and_tables_are_bit_identical(scene, demo_scene):
 
 
 @pytest.mark.parametrize("voxel", [0.05, 0.045, 0.1])
-def test_runs_on_voxel_faces_are_the_divisions(voxel):
-    """The C kernel multiplies by 1/s where the numba one divides by s, and recomputes a row
-    with the division where a coordinate lies within 1e-6 voxel of a face. Here every depth
+@pytest.mark.parametrize("shape", [(256, 256), (257, 255)])
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_runs_on_voxel_faces_are_the_divisions(voxel, shape, dtype):
+    """The C kernel multiplies by 1/s where the numba one divides by s (four pixels at a
+    time where the CPU has AVX2, the rest of a row one at a time), and recomputes a row with
+    the division where a coordinate lies within 1e-6 voxel of a face. Here every depth
     value's x coordinate lies just below a face, where the product and the quotient round
-    to different voxels for thousands of them: the runs must still be the division's."""
+    to different voxels for thousands of them: the runs must still be the division's, in
+    rows whose width is a multiple of four and in rows that end in a remainder."""
     off = float(1 << 20)
-    depth = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    depth = np.arange(shape[0] * shape[1]).reshape(shape).astype(dtype)
     # x = d * s - s * 1.01 * 2^-33: just below x / s = d, by about half a unit in the last
     # place of d + 2^20; y and z are mid-voxel
     coef = np.array(
@@ -101,7 +105,7 @@ def test_runs_on_voxel_faces_are_the_divisions(voxel):
     runs = {k: _runs(k, depth, coef, voxel, 1.0, 65535.0) for k in (C, N)}
     assert np.array_equal(runs[C][0], runs[N][0])
     assert _same(runs[C][1], runs[N][1])
-    assert runs[C][2] == runs[N][2] == depth.size - 1
+    assert runs[C][2] == runs[N][2] == depth.size - 1  # all but depth 0
 
 
 def test_run_kernels_refuse_bad_arguments():
