@@ -352,25 +352,52 @@ def _to_image(arr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(arr.T[::-1])
 
 
+def _paint(img: np.ndarray, mask: np.ndarray, bgr: tuple[int, int, int]) -> None:
+    """``img[mask] = bgr`` in place, by OpenCV's masked copy: numpy's boolean indexing of a
+    colour image (or a broadcast masked copy) took 3-7 ms a layer, most of the preview's
+    time; this takes 0.3."""
+    # (numpy broadcasting a colour over an image is slow too: one row, repeated)
+    row = np.tile(np.array(bgr, np.uint8), (1, img.shape[1], 1))
+    solid = np.repeat(row, img.shape[0], axis=0)
+    out = cv2.copyTo(solid, np.ascontiguousarray(mask).view(np.uint8), img)
+    assert out is img or np.shares_memory(out, img), "OpenCV wrote the copy elsewhere"
+
+
+def _class_colours(arr: np.ndarray, classes) -> np.ndarray:
+    """BGR image of a categorical layer: each class code's colour, others off-map; by one
+    table look-up where the codes are small integers."""
+    if arr.dtype.kind in "iub" and arr.dtype.itemsize == 1:
+        table = np.empty((256, 3), np.uint8)
+        table[:] = OFF_MAP_BGR
+        lo, hi = (
+            (0, 1) if arr.dtype == np.bool_ else (np.iinfo(arr.dtype).min, np.iinfo(arr.dtype).max)
+        )
+        for code, _, bgr in reversed(classes):  # the first class listed wins, as below
+            if lo <= code <= hi:  # a code the cells can hold
+                table[np.array(code).astype(arr.dtype).view(np.uint8)] = bgr
+        return cv2.LUT(cv2.merge([arr.view(np.uint8)] * 3), table[None])
+    img = np.empty((*arr.shape, 3), np.uint8)
+    img[:] = OFF_MAP_BGR
+    for code, _, bgr in classes:
+        _paint(img, arr == code, bgr)
+    return img
+
+
 def colorize(cm: CostMap, layer: str, scale: Scale) -> np.ndarray:
     """BGR image of a layer, one pixel per cell, rows north up."""
     style = scale.style
     arr = _to_image(layer_array(cm, layer))
-    img = np.empty((*arr.shape, 3), np.uint8)
     if style.classes is not None:
-        img[:] = OFF_MAP_BGR
-        for code, _, bgr in style.classes:
-            img[arr == code] = bgr
-        return img
+        return _class_colours(arr, style.classes)
     a = arr if arr.dtype == np.float32 else arr.astype(np.float64)
+    img = np.ascontiguousarray(scale.bgr(a), dtype=np.uint8)
     finite = np.isfinite(a)
-    img[:] = scale.bgr(a)
     if not finite.all():
-        img[~finite] = OFF_MAP_BGR
+        _paint(img, ~finite, OFF_MAP_BGR)
     if style.ground_only and "occupancy" in cm.layers:
         occ = _to_image(cm.layer("occupancy"))
-        img[occ == UNKNOWN] = UNKNOWN_BGR
-        img[occ == OBSTACLE] = OBSTACLE_BGR
+        _paint(img, occ == UNKNOWN, UNKNOWN_BGR)
+        _paint(img, occ == OBSTACLE, OBSTACLE_BGR)
     return img
 
 

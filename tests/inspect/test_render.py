@@ -246,3 +246,37 @@ def test_cli_layer_choices_match_the_renderer():
     from ipmap.inspect.render import LAYERS
 
     assert tuple(LAYER_CHOICES) == tuple(LAYERS)
+
+
+@pytest.mark.parametrize("dtype", [np.int8, np.uint8, np.bool_, np.int16, np.float32])
+def test_layer_colours_are_the_masked_assignments(dtype):
+    """colorize by look-up tables and OpenCV's masked copies: each cell the colour the plain
+    numpy assignments give (class codes, codes of no class, NaN, unknown and obstacle cells
+    on ground-only layers), for byte codes (one table look-up) and wider ones."""
+    from ipmap.inspect.render import OFF_MAP_BGR, _to_image
+
+    rng = np.random.default_rng(3)
+    shape = (37, 23)  # odd sizes: no row or column lines up with anything
+    occ = rng.choice([UNKNOWN, FREE, OBSTACLE, 5], size=shape).astype(dtype)
+    height = rng.normal(0, 0.3, shape).astype(np.float32)
+    height[rng.random(shape) < 0.1] = np.nan
+    trav = rng.choice([0, 1, 2], size=shape).astype(np.uint8 if dtype == np.bool_ else dtype)
+    cm = _map({"occupancy": occ, "ground_height": height, "traversable": trav})
+    for layer in ("occupancy", "traversable", "height"):
+        scale = layer_scale(cm, layer)
+        style = scale.style
+        arr = _to_image(cm.layer(style.key))
+        want = np.empty((*arr.shape, 3), np.uint8)
+        if style.classes is not None:
+            want[:] = OFF_MAP_BGR
+            for code, _, bgr in style.classes:
+                want[arr == code] = bgr
+        else:
+            want[:] = scale.bgr(arr)
+            want[~np.isfinite(arr)] = OFF_MAP_BGR
+            o = _to_image(cm.layer("occupancy"))
+            want[o == UNKNOWN] = UNKNOWN_BGR
+            want[o == OBSTACLE] = OBSTACLE_BGR
+        got = colorize(cm, layer, scale)
+        assert got.dtype == np.uint8 and got.flags.c_contiguous
+        assert np.array_equal(got, want), layer
