@@ -755,10 +755,19 @@ def titled_line(img: np.ndarray, title: str) -> None:
     _text(img, title, (8, 20), _fit_text(title, img.shape[1] - 16, 0.5))
 
 
+#: The height of the white bar :func:`titled` puts above an image.
+TITLE_BAR_PX = 30
+
+
+def _title_bar(bar: np.ndarray, title: str) -> None:
+    """Writes ``title`` into ``bar``, a white strip ``TITLE_BAR_PX`` high."""
+    _text(bar, title, (8, 21), _fit_text(title, bar.shape[1] - 16, 0.6), thick=1)
+
+
 def titled(img: np.ndarray, title: str) -> np.ndarray:
     """``img`` under a white bar with ``title``, so that no title covers the image."""
-    bar = np.full((30, img.shape[1], 3), 255, np.uint8)
-    _text(bar, title, (8, 21), _fit_text(title, img.shape[1] - 16, 0.6), thick=1)
+    bar = np.full((TITLE_BAR_PX, img.shape[1], 3), 255, np.uint8)
+    _title_bar(bar, title)
     return np.vstack([bar, img])
 
 
@@ -788,11 +797,16 @@ def render_panel(
     ]
     h = max(t.shape[0] for t in tiles)
     w = max(t.shape[1] for t in tiles)
-    tiles = [pad_to(t, h, w) for t in tiles]
-    if len(tiles) % 2:
-        tiles.append(np.full_like(tiles[0], 255))
-    grid = np.vstack([np.hstack(tiles[k : k + 2]) for k in range(0, len(tiles), 2)])
-    return titled(grid, describe(cm))
+    # One white canvas with the tiles pasted in, not padded tiles stacked into rows, a grid
+    # and a titled copy of it: each of those was a fresh 11 MB image to write (and to fault
+    # in), a third of the first preview's time.
+    rows = (len(tiles) + 1) // 2
+    canvas = np.full((TITLE_BAR_PX + rows * h, 2 * w, 3), 255, np.uint8)
+    for k, t in enumerate(tiles):
+        y, x = TITLE_BAR_PX + (k // 2) * h, (k % 2) * w
+        canvas[y : y + t.shape[0], x : x + t.shape[1]] = t
+    _title_bar(canvas[:TITLE_BAR_PX], describe(cm))
+    return canvas
 
 
 def render_esdf3d_slices(
