@@ -40,6 +40,7 @@ os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
+from _rss import own_peak_rss_mb  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The environment that makes ipmap fuse with its numba kernels instead of the C ones.
@@ -97,7 +98,7 @@ def fuse_child(folder: str, n: int, laps: int = 1, workers: int = 2) -> None:
     c0, t0 = cpu_seconds(), time.perf_counter()
     res = fuse(seq, FusionConfig(), workers=workers)
     dt, dc = time.perf_counter() - t0, cpu_seconds() - c0
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_mb = own_peak_rss_mb()
     print(
         json.dumps(
             {

@@ -42,6 +42,7 @@ os.environ.setdefault("NUMPY_MADVISE_HUGEPAGE", "0")
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import cv2  # noqa: E402
+from _rss import own_peak_rss_mb, own_rss_mb  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 JOB_ARGS = ["--cost-model", "iplanner", "--terrain", "absolute"]
@@ -67,6 +68,9 @@ def run_cli(tree: Path, args: list[str]) -> dict:
     user sees them (interpreter start-up and exit included), the process's CPU seconds and
     peak RSS (MB), exit status."""
     env = {**os.environ, "PYTHONPATH": str(tree)}
+    # the child's ru_maxrss is at least this process's memory at the fork (Linux carries it
+    # across exec): a peak no higher than that would be this process's, not the job's
+    parent_mb = own_rss_mb()
     t0 = time.perf_counter()
     proc = subprocess.Popen(
         [sys.executable, "-m", "cli.main", *args],
@@ -81,16 +85,18 @@ def run_cli(tree: Path, args: list[str]) -> dict:
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode:
         sys.exit(f"ipmap {args[0]} ({tree}) failed ({proc.returncode}): {err.decode()[-400:]}")
+    peak_mb = usage.ru_maxrss / 1024
+    if peak_mb <= parent_mb + 1:
+        sys.exit(f"ipmap {args[0]}: its peak memory cannot be told from this process's")
     return {
         "seconds": seconds,
         "cpu_seconds": usage.ru_utime + usage.ru_stime,
-        "peak_rss_mb": usage.ru_maxrss / 1024,
+        "peak_rss_mb": peak_mb,
     }
 
 
 def stages_child(src: str, map_dir: str, out: str) -> None:
     """The job's stages through the API, as ``build_map`` runs them, each timed."""
-    import resource
 
     t0 = time.perf_counter()
     import numpy as np
@@ -105,7 +111,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     from ipmap.sources import open_source
 
     times = {"imports": time.perf_counter() - t0, "imports_cpu": cpu_seconds()}
-    rss_imports = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss_imports = own_peak_rss_mb()
     map_cfg = MapConfig(terrain=TerrainConfig(mode="absolute"), cost=CostConfig(model="iplanner"))
     fus_cfg = default_fusion_config(map_cfg)
     t, c = time.perf_counter(), cpu_seconds()
@@ -114,7 +120,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     Path(map_dir).mkdir(parents=True, exist_ok=True)
     result, _ = fuse_source(src, cloud, SourceConfig(), fus_cfg, seq=seq)
     times["fuse"], times["fuse_cpu"] = time.perf_counter() - t, cpu_seconds() - c
-    rss = {"after_fuse": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    rss = {"after_fuse": own_peak_rss_mb()}
     t, c = time.perf_counter(), cpu_seconds()
     traj = seq.T_world_cam[:, :3, 3]
     cm, _ = build_cost_map(
@@ -127,7 +133,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
     cm.save(Path(map_dir) / "map.h5")
     write_png(Path(map_dir) / "preview.png", render_panel(cm, trajectory=traj))
     times["map"], times["map_cpu"] = time.perf_counter() - t, cpu_seconds() - c
-    rss["after_map"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss["after_map"] = own_peak_rss_mb()
     t, c = time.perf_counter(), cpu_seconds()
     pts = result.points
     occ = pts[np.isin(cm.lookup("occupancy", pts[:, :2], outside=-1), (0, 1))]
@@ -135,7 +141,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
         Path(out), seq, cm, pts, occ, "tsdf1", map_cfg.cost.clear_distance_m, cloud_file=cloud
     )
     times["writes"], times["writes_cpu"] = time.perf_counter() - t, cpu_seconds() - c
-    rss["after_writes"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss["after_writes"] = own_peak_rss_mb()
     times["total"] = time.perf_counter() - t0
     # The three text maps once more, by ipmap and by np.savetxt (one thread, CPU time).
     from ipmap.formats.iplanner_text import write_text_map
@@ -158,7 +164,7 @@ def stages_child(src: str, map_dir: str, out: str) -> None:
                 "peak_rss_mb_by_stage": {"imports": rss_imports, **rss},
                 "voxels": len(pts),
                 "map_cells": int(cm.grid.shape[0] * cm.grid.shape[1]),
-                "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "peak_rss_mb": own_peak_rss_mb(),
             }
         )
     )

@@ -548,17 +548,66 @@ static int64_t knn_find_cell(const int64_t *table, int64_t cap, int64_t shift,
     return -1;
 }
 
+/* The k smallest of v[0, n) moved to v[0, k) (in no order), by quickselect with a median
+ * of three pivot: linear in n, where pushing every candidate through a heap of k cost a
+ * sift-down for most of the ones kept (two thirds of the search's time for k = 50). */
+static void select_smallest(double *v, int64_t n, int64_t k) {
+    int64_t lo = 0, hi = n - 1;
+    while (hi > lo) {
+        const int64_t mid = lo + (hi - lo) / 2;
+        /* order v[lo], v[mid], v[hi]; the median goes to mid */
+        if (v[mid] < v[lo]) { const double t = v[mid]; v[mid] = v[lo]; v[lo] = t; }
+        if (v[hi] < v[lo]) { const double t = v[hi]; v[hi] = v[lo]; v[lo] = t; }
+        if (v[hi] < v[mid]) { const double t = v[hi]; v[hi] = v[mid]; v[mid] = t; }
+        const double pivot = v[mid];
+        int64_t i = lo, j = hi;
+        while (i <= j) {
+            while (v[i] < pivot) i++;
+            while (v[j] > pivot) j--;
+            if (i <= j) {
+                const double t = v[i];
+                v[i] = v[j];
+                v[j] = t;
+                i++;
+                j--;
+            }
+        }
+        /* now v[lo..j] <= pivot <= v[i..hi], and v(j, i) == pivot */
+        if (k - 1 <= j) hi = j;
+        else if (k - 1 >= i) lo = i;
+        else return;
+    }
+}
+
+/* v[0, n) ascending (n is k: a few dozen). */
+static void insertion_sort(double *v, int64_t n) {
+    for (int64_t i = 1; i < n; i++) {
+        const double x = v[i];
+        int64_t j = i - 1;
+        while (j >= 0 && v[j] > x) {
+            v[j + 1] = v[j];
+            j--;
+        }
+        v[j + 1] = x;
+    }
+}
+
 /* For the query points q0 <= q < q1 (indices into pts): their k smallest distances to pts,
  * ascending, in out (k per query). pts (N, 3) sorted by cell; cell (N, 3) their integer
  * cells; cell_keys, cell_start, cell_count per occupied cell; the cell table from
  * knn_cell_table. A query whose k nearest are not all within max_ring rings gets NaN (the
- * caller answers it otherwise). Returns 0, or -2 out of memory. */
+ * caller answers it otherwise). Returns 0, or -2 out of memory. The candidates' squared
+ * distances are collected ring by ring and the k smallest selected after each ring: the
+ * same k values as knn_brute's heap, so the same distances. */
 int64_t knn_distances(const double *pts, const int64_t *cell, int64_t k, double h,
                       const int64_t *cell_keys, const int64_t *cell_start,
                       const int64_t *cell_count, const int64_t *table, int64_t cap,
                       int64_t shift, int64_t max_ring, int64_t q0, int64_t q1, double *out) {
-    double *heap = malloc(sizeof(double) * (size_t)(k > 0 ? k : 1));
-    if (!heap) return -2;
+    /* the squared distances of the candidates so far (after each ring only the k smallest
+     * are kept), grown as needed */
+    int64_t room = 4096 > 2 * k ? 4096 : 2 * k;
+    double *cand = malloc(sizeof(double) * (size_t)room);
+    if (!cand) return -2;
     const int64_t mask = ((int64_t)1 << BITS) - 1;
     for (int64_t q = q0; q < q1; q++) {
         const double *p = pts + q * 3;
@@ -574,24 +623,43 @@ int64_t knn_distances(const double *pts, const int64_t *cell, int64_t k, double 
                                             (((cy + dy) & mask) << BITS) | ((cz + dz) & mask);
                         const int64_t c = knn_find_cell(table, cap, shift, cell_keys, key);
                         if (c < 0) continue;
-                        const int64_t end = cell_start[c] + cell_count[c];
-                        for (int64_t j = cell_start[c]; j < end; j++)
-                            heap_push(heap, &size, k, squared_distance(p, pts + j * 3));
+                        const int64_t start = cell_start[c], count = cell_count[c];
+                        if (size + count > room) {
+                            int64_t grown = 2 * room;
+                            while (size + count > grown) grown *= 2;
+                            double *more = realloc(cand, sizeof(double) * (size_t)grown);
+                            if (!more) {
+                                free(cand);
+                                return -2;
+                            }
+                            cand = more, room = grown;
+                        }
+                        for (int64_t j = 0; j < count; j++)
+                            cand[size + j] = squared_distance(p, pts + (start + j) * 3);
+                        size += count;
                     }
                 }
             }
-            /* (a margin for the rounding of the squared distances) */
+            if (size < k) continue;
+            /* the k nearest so far, and the k-th of them: the heap's top in knn_brute */
+            select_smallest(cand, size, k);
+            size = k;
+            double kth = cand[0];
+            for (int64_t i = 1; i < k; i++)
+                if (cand[i] > kth) kth = cand[i];
+            /* every point not seen yet lies at least r h away (a margin for the rounding of
+             * the squared distances) */
             const double reach = (double)r * h;
-            if (size == k && heap[0] < reach * reach * (1.0 - 1e-9)) done = 1;
+            if (kth < reach * reach * (1.0 - 1e-9)) done = 1;
         }
         if (!done) { /* isolated beyond max_ring cells: left to the caller (NaN) */
             for (int64_t i = 0; i < k; i++) out[(q - q0) * k + i] = NAN;
             continue;
         }
-        heap_sort(heap, k);
-        for (int64_t i = 0; i < k; i++) out[(q - q0) * k + i] = sqrt(heap[i]);
+        insertion_sort(cand, k);
+        for (int64_t i = 0; i < k; i++) out[(q - q0) * k + i] = sqrt(cand[i]);
     }
-    free(heap);
+    free(cand);
     return 0;
 }
 

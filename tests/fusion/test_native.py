@@ -294,7 +294,16 @@ def _kd_mean_distances(pts: np.ndarray, k: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize(
-    "case", ["3dmatch", "plane+outliers", "plane+outliers, k-d tree", "duplicates", "line", "tiny"]
+    "case",
+    [
+        "3dmatch",
+        "plane+outliers",
+        "plane+outliers, k-d tree",
+        "duplicates",
+        "one spot",
+        "line",
+        "tiny",
+    ],
 )
 def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case, monkeypatch):
     """The statistical outlier filter's k nearest neighbours, found on a grid in C (no
@@ -313,6 +322,8 @@ def test_grid_knn_gives_the_k_d_trees_distances_bit_for_bit(case, monkeypatch):
         pts = np.vstack([plane, rng.uniform(-50, 50, (200, 3))])
     elif case == "duplicates":
         pts = np.repeat(rng.normal(size=(300, 3)), 7, axis=0)
+    elif case == "one spot":  # 6000 copies in one cell: more candidates than the first buffer
+        pts = np.vstack([np.zeros((6000, 3)), rng.normal(size=(500, 3))])
     elif case == "line":
         pts = np.c_[np.linspace(0, 100, 5000), np.zeros(5000), np.zeros(5000)]
     else:
