@@ -17,7 +17,8 @@ import numpy as np
 from ipmap._native import F64, I64, P, array, int64, load_library, pieces, ptr, run_pieces
 
 _SIGNATURES = {
-    "run_top": (None, [P, P, P, P, I64, I64, I64, P]),
+    "cell_keys": (I64, [P, P, I64, I64, I64, I64, F64, I64, P]),
+    "cell_quantiles": (None, [P, I64, I64, F64, F64, I64, P, P]),
     "link_labels": (None, [P, P, I64, I64, F64, P]),
     "plane_fit": (None, [P, P, I64, I64, P, I64, P, P, P]),
     "edges": (None, [P, P, P, P, P, P, P, I64, I64, F64, I64, P, P]),
@@ -44,24 +45,37 @@ def _grid(a: np.ndarray, dtype: Any, what: str, shape: tuple[int, ...], written=
 # ---- terrain ---------------------------------------------------------------------------
 
 
-def run_top(keys, starts, counts, pick, mask, span) -> np.ndarray:
-    """See :func:`ipmap.maps.terrain._run_top_py`."""
-    n = len(array(starts, "starts", 1))
+def cell_keys(ij, z, nx, ny, z0, bits, keys) -> int:
+    """See :func:`ipmap.maps.terrain._cell_keys_py`."""
+    n = len(array(ij, "ij", 2))
+    ijp = ptr(ij, np.int64, "ij", 2, shape=(n, 2))
+    z = array(z, "z", 1)
+    if z.dtype != np.float64 or len(z) != n or z.strides[0] <= 0 or z.strides[0] % 8:
+        raise ValueError("z: float64 heights, one per cell, with a positive stride")
+    kp = ptr(keys, np.int64, "keys", 1, written=True, shape=(n,))
+    bits = int64(bits, "bits")
+    if not 0 < bits < 63 or int64(nx, "nx") * int64(ny, "ny") >= 1 << (63 - bits):
+        raise ValueError("bits: the cell index and the height must fit in 63 bits")
+    z_stride = z.strides[0] // 8
+    got = _lib.cell_keys(ijp, z.ctypes.data, z_stride, n, nx, ny, float(z0), bits, kp)
+    if got < 0:
+        raise ValueError("cell_keys: a cell outside the grid or a height outside the bits")
+    return int(got)
+
+
+def cell_quantiles(keys, bits, q, z0, span, out, top) -> None:
+    """See :func:`ipmap.maps.terrain._cell_quantiles_py`: fills ``out`` (and ``top``)."""
+    n = len(array(keys, "keys", 1))
     kp = ptr(keys, np.int64, "keys", 1)
-    runs = [
-        ptr(a, np.int64, what, 1, shape=(n,))
-        for a, what in ((starts, "starts"), (counts, "counts"), (pick, "pick"))
-    ]
-    if n and (
-        starts.min() < 0
-        or (starts + counts).max() > len(keys)
-        or np.any(pick < starts)
-        or np.any(pick >= starts + counts)
-    ):
-        raise ValueError("run_top: runs outside the keys")
-    out = np.empty(n, np.int64)
-    _lib.run_top(kp, *runs, n, int64(mask, "mask"), int64(span, "span"), out.ctypes.data)
-    return out
+    bits = int64(bits, "bits")
+    if not 0 < bits < 63:
+        raise ValueError("bits: between 1 and 62")
+    size = len(array(out, "out", 1))
+    op = ptr(out, np.float64, "out", 1, written=True)
+    tp = 0 if top is None else ptr(top, np.float64, "top", 1, written=True, shape=(size,))
+    if n and (keys[0] < 0 or (int(keys[-1]) >> bits) >= size or np.any(keys[1:] < keys[:-1])):
+        raise ValueError("cell_quantiles: the keys must be sorted, their cells in out")
+    _lib.cell_quantiles(kp, n, bits, float(q), float(z0), int64(span, "span"), op, tp)
 
 
 def link_labels(filled, linkable, max_step) -> np.ndarray:

@@ -26,20 +26,52 @@
 
 /* ---- terrain ---------------------------------------------------------------------------- */
 
-/* Per run of sorted keys (one cell): the highest z within span of the run's quantile
- * (terrain._run_top_py). */
-void run_top(const int64_t *keys, const int64_t *starts, const int64_t *counts,
-             const int64_t *pick, int64_t n_runs, int64_t mask, int64_t span, int64_t *out) {
-    for (int64_t r = 0; r < n_runs; r++) {
-        const int64_t limit = (keys[pick[r]] & mask) + span;
-        int64_t best = keys[pick[r]] & mask;
-        const int64_t end = starts[r] + counts[r];
-        for (int64_t k = pick[r]; k < end; k++) {
-            const int64_t z = keys[k] & mask;
-            if (z > limit) break;
-            best = z;
+/* The sort keys of terrain._cell_low_quantile (terrain._cell_keys_py): per point its grid
+ * cell's linear index above its height in whole millimetres over z0, rounded half to even
+ * as numpy's round does. ij (n, 2) cells, z heights with a stride of z_stride doubles.
+ * Returns how many keys are not below the one before (an almost sorted cloud sorts faster
+ * with a merge sort), or -1 for a cell outside the nx x ny grid or a height below z0. */
+int64_t cell_keys(const int64_t *ij, const double *z, int64_t z_stride, int64_t n, int64_t nx,
+                  int64_t ny, double z0, int64_t bits, int64_t *keys) {
+    int64_t ordered = 0, prev = INT64_MIN;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t ci = ij[2 * i], cj = ij[2 * i + 1];
+        if (ci < 0 || ci >= nx || cj < 0 || cj >= ny) return -1;
+        const double mm = rint((z[i * z_stride] - z0) * 1000.0);
+        if (!(mm >= 0.0) || mm >= (double)((int64_t)1 << bits)) return -1;
+        const int64_t key = ((ci * ny + cj) << bits) | (int64_t)mm;
+        ordered += i > 0 && key >= prev;
+        prev = key;
+        keys[i] = key;
+    }
+    return ordered;
+}
+
+/* Per run of sorted keys (one cell; terrain._cell_quantiles_py): the q-quantile height
+ * (the key at floor(q (count - 1)) of the run) in out[cell], and with top, the highest
+ * height within span millimetres above it in top[cell]; heights in metres, z0 + mm / 1000. */
+void cell_quantiles(const int64_t *keys, int64_t n, int64_t bits, double q, double z0,
+                    int64_t span, double *out, double *top) {
+    const int64_t mask = ((int64_t)1 << bits) - 1;
+    int64_t start = 0;
+    while (start < n) {
+        const int64_t cell = keys[start] >> bits;
+        int64_t end = start + 1;
+        while (end < n && (keys[end] >> bits) == cell) end++;
+        const int64_t pick = start + (int64_t)floor(q * (double)(end - start - 1));
+        const int64_t low = keys[pick] & mask;
+        out[cell] = (double)low / 1000.0 + z0;
+        if (top) {
+            const int64_t limit = low + span;
+            int64_t best = low;
+            for (int64_t k = pick; k < end; k++) {
+                const int64_t v = keys[k] & mask;
+                if (v > limit) break;
+                best = v;
+            }
+            top[cell] = (double)best / 1000.0 + z0;
         }
-        out[r] = best;
+        start = end;
     }
 }
 

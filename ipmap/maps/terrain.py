@@ -76,19 +76,48 @@ class TerrainResult:
     """Grid (nx, ny, 2): where in an edge cell the edge lies, in cells from its centre."""
 
 
-def _run_top_py(keys, starts, counts, pick, mask, span):
-    """Per run of sorted keys (one cell): the highest z within ``span`` of its quantile."""
-    out = np.empty(len(starts), np.int64)
-    for r in range(len(starts)):
-        limit = (keys[pick[r]] & mask) + span
-        best = keys[pick[r]] & mask
-        for k in range(pick[r], starts[r] + counts[r]):
-            z = keys[k] & mask
-            if z > limit:
-                break
-            best = z
-        out[r] = best
-    return out
+def _cell_keys_py(ij, z, nx, ny, z0, bits, keys):
+    """Per point: its cell's linear index above its height in whole millimetres over z0
+    (rounded half to even, as numpy rounds); how many keys are not below the one before;
+    -1 for a cell outside the grid or a height outside the bits."""
+    ordered = 0
+    for i in range(len(keys)):
+        ci, cj = ij[i, 0], ij[i, 1]
+        if ci < 0 or ci >= nx or cj < 0 or cj >= ny:
+            return -1
+        mm = np.rint((z[i] - z0) * 1000.0)
+        if not mm >= 0.0 or mm >= float(1 << bits):
+            return -1
+        keys[i] = ((ci * ny + cj) << bits) | np.int64(mm)
+        if i > 0 and keys[i] >= keys[i - 1]:
+            ordered += 1
+    return ordered
+
+
+def _cell_quantiles_py(keys, bits, q, z0, span, out, top):
+    """Per run of sorted keys (one cell): its q-quantile height in ``out``, and the highest
+    height within ``span`` mm above that in ``top`` (when given)."""
+    mask = (np.int64(1) << bits) - 1
+    n = len(keys)
+    start = 0
+    while start < n:
+        cell = keys[start] >> bits
+        end = start + 1
+        while end < n and (keys[end] >> bits) == cell:
+            end += 1
+        pick = start + np.int64(np.floor(q * float(end - start - 1)))
+        low = keys[pick] & mask
+        out[cell] = low / 1000.0 + z0
+        if top is not None:
+            limit = low + span
+            best = low
+            for k in range(pick, end):
+                v = keys[k] & mask
+                if v > limit:
+                    break
+                best = v
+            top[cell] = best / 1000.0 + z0
+        start = end
 
 
 @functools.cache
@@ -100,51 +129,65 @@ def _kernels() -> SimpleNamespace:
 
     if _native.use_c(C.load, "map kernels"):
         return SimpleNamespace(
-            run_top=C.run_top, link_labels=C.link_labels, plane_fit=C.plane_fit, edges=C.edges
+            cell_keys=C.cell_keys,
+            cell_quantiles=C.cell_quantiles,
+            link_labels=C.link_labels,
+            plane_fit=C.plane_fit,
+            edges=C.edges,
         )
     jit = numba_module().njit(cache=True)
     globals()["_find"] = jit(_find_py)
     return SimpleNamespace(
-        run_top=jit(_run_top_py),
+        cell_keys=_jit_cell_keys(jit(_cell_keys_py)),
+        cell_quantiles=jit(_cell_quantiles_py),
         link_labels=jit(_link_labels_py),
         plane_fit=jit(_plane_fit_py),
         edges=jit(_edges_py),
     )
 
 
+def _jit_cell_keys(kernel):
+    """The numba cell_keys with the C one's arguments (a strided view of z is passed as it
+    is)."""
+
+    def cell_keys(ij, z, nx, ny, z0, bits, keys):
+        got = kernel(ij, z, nx, ny, z0, bits, keys)
+        if got < 0:
+            raise ValueError("cell_keys: a cell outside the grid or a height outside the bits")
+        return got
+
+    return cell_keys
+
+
 def _cell_low_quantile(
     ij: np.ndarray, z: np.ndarray, shape: tuple[int, int], q: float, span_m: float | None = None
 ):
-    """Per-cell q-quantile of z (NaN for empty cells), vectorised with one integer sort;
-    with ``span_m``, also the highest z below that quantile + span_m (a riser's top).
+    """Per-cell q-quantile of z (NaN for empty cells), with one integer sort; with
+    ``span_m``, also the highest z below that quantile + span_m (a riser's top).
 
     z is quantised to 1 mm and packed below the cell index, so a single ``np.sort`` of int64
-    keys orders points by (cell, z); a lexsort of two arrays is several times slower.
+    keys orders points by (cell, z); a lexsort of two arrays is several times slower. The
+    keys are made, and the sorted runs read, by one compiled pass each: the numpy passes
+    they replace made a dozen arrays the size of the cloud (0.02 s and 5500 page faults for
+    0.58 M points).
     """
-    lin = ij[:, 0] * shape[1] + ij[:, 1]
-    z0 = float(z.min())
-    zq = np.round((z - z0) * 1000.0).astype(np.int64)
-    bits = max(1, int(zq.max()).bit_length())
-    keys = (lin << bits) | zq
+    k = _kernels()
+    z0, z_max = float(z.min()), float(z.max())
+    bits = max(1, int(np.rint((z_max - z0) * 1000.0)).bit_length())
+    keys = np.empty(len(z), np.int64)
+    z = np.asarray(z, np.float64)
+    ij = np.ascontiguousarray(ij, np.int64)
+    ordered = k.cell_keys(ij, z, shape[0], shape[1], z0, bits, keys)
     # A fused cloud comes out in voxel order, so its keys are nearly sorted already: then
     # numpy's stable sort (timsort, which merges existing runs) is ~15x faster than quicksort;
     # on an unordered cloud quicksort is the faster one.
-    nearly_sorted = len(keys) > 1 and np.count_nonzero(keys[1:] >= keys[:-1]) > 0.9 * len(keys)
-    keys = np.sort(keys, kind="stable" if nearly_sorted else "quicksort")
-    cell = keys >> bits
-    starts = np.flatnonzero(np.concatenate(([True], cell[1:] != cell[:-1])))
-    counts = np.diff(np.append(starts, len(cell)))
-    pick = starts + np.floor(q * (counts - 1)).astype(np.int64)
+    keys.sort(kind="stable" if len(keys) > 1 and ordered > 0.9 * len(keys) else "quicksort")
     out = np.full(shape[0] * shape[1], np.nan)
-    mask = (1 << bits) - 1
-    out[cell[starts]] = (keys[pick] & mask) / 1000.0 + z0
-    if span_m is None:
+    top = None if span_m is None else np.full(shape[0] * shape[1], np.nan)
+    span = 0 if span_m is None else int(round(span_m * 1000.0))
+    k.cell_quantiles(keys, bits, float(q), z0, span, out, top)
+    if top is None:
         return out.reshape(shape)
-    top = np.full(shape[0] * shape[1], np.nan)
-    top[cell[starts]] = (
-        _kernels().run_top(keys, starts, counts, pick, mask, int(round(span_m * 1000.0))) / 1000.0
-        + z0
-    )
     return out.reshape(shape), top.reshape(shape)
 
 
@@ -425,9 +468,9 @@ def analyse(
     ok = grid.inside(ij)
     if not ok.any():
         raise DataError("no points inside the map grid: cannot estimate the ground")
-    low, top = _cell_low_quantile(
-        ij[ok], points[ok, 2], grid.shape, cfg.ground_quantile, cfg.robot_height_m
-    )
+    # (a map's own grid holds every point: no copies of the cloud then)
+    ij_in, z_in = (ij, points[:, 2]) if ok.all() else (ij[ok], points[ok, 2])
+    low, top = _cell_low_quantile(ij_in, z_in, grid.shape, cfg.ground_quantile, cfg.robot_height_m)
     observed = np.isfinite(low)
     # A cell holding a face higher than a step (a wall, a box's side) is not ground: its low
     # quantile would sit part-way up the face.

@@ -104,14 +104,15 @@ def test_terrain_kernels_are_bit_identical_on_random_grids(kernels):
     rng = np.random.default_rng(7)
     (tc, _), (tn, _) = kernels("c"), kernels("numba")
     nx, ny = 37, 53
-    # run_top: sorted keys of random cells and heights
-    keys = np.sort(rng.integers(0, 1 << 30, 5000)).astype(np.int64)
-    cell = keys >> 12
-    starts = np.flatnonzero(np.concatenate(([True], cell[1:] != cell[:-1])))
-    counts = np.diff(np.append(starts, len(keys)))
-    pick = starts + (counts - 1) // 3
-    args = (keys, starts, counts, pick, (1 << 12) - 1, 400)
-    assert _same(tc.run_top(*args), tn.run_top(*args))
+    # cell_quantiles: sorted keys of random cells and heights
+    keys = np.sort(rng.integers(0, nx * ny << 12, 5000)).astype(np.int64)
+    for top in (None, True):
+        res = [
+            (np.full(nx * ny, np.nan), np.full(nx * ny, np.nan) if top else None) for _ in range(2)
+        ]
+        for k, (out, t) in zip((tc, tn), res, strict=True):
+            k.cell_quantiles(keys, 12, 0.3, -0.25, 400, out, t)
+        assert _same(res[0][0], res[1][0]) and (top is None or _same(res[0][1], res[1][1]))
     # heights with steps, NaN-free as terrain passes them; a sparse support set
     filled = np.round(rng.normal(0, 0.2, (nx, ny)), 2) + (np.arange(ny) > 20) * 0.3
     linkable = rng.random((nx, ny)) < 0.8
@@ -183,9 +184,6 @@ def test_bad_arguments_never_reach_c():
         edge = np.zeros((4, 5), bool)
         edge.flags.writeable = False
         C.edges(g, g, b, b, g, g, g, 1.0, 2, edge, np.zeros((4, 5, 2), np.float32))
-    with pytest.raises(ValueError, match="runs outside"):
-        k = np.arange(4, dtype=np.int64)
-        C.run_top(k, np.array([0]), np.array([9]), np.array([0]), 3, 1)
     occ = np.zeros((3, 3, 3), bool)
     with pytest.raises(ValueError, match="3-D"):
         C.feature_transform(np.zeros((3, 3), bool))
@@ -206,7 +204,7 @@ def test_kernel_choice(monkeypatch, kernels):
         terrain._kernels()
     monkeypatch.setattr(C, "load", lambda: False)  # as where no C compiler built it
     kernels("auto")
-    assert terrain._kernels().run_top is not C.run_top
+    assert terrain._kernels().cell_quantiles is not C.cell_quantiles
     with pytest.raises(ConfigError, match="were not built"):
         kernels("c")
 
@@ -251,9 +249,8 @@ def test_found_by_probing_out_of_range_integers_and_non_arrays_are_refused():
     """Found by a hostile probe: ctypes wrapped integers beyond int64 silently, huge window
     half-widths overflowed in C, and lists failed with AttributeErrors."""
     k = np.arange(4, dtype=np.int64)
-    one = np.array([0], np.int64)
-    with pytest.raises(ValueError, match="mask"):
-        C.run_top(k, one, np.array([3]), one, 2**70, 2)
+    with pytest.raises(ValueError, match="span"):
+        C.cell_quantiles(k, 2, 0.5, 0.0, 2**70, np.zeros(4), None)
     g, b = np.zeros((4, 5)), np.zeros((4, 5), bool)
     with pytest.raises(ValueError, match="half-widths"):
         C.plane_fit(g, b, np.array([2**62], np.int64))
@@ -267,3 +264,69 @@ def test_found_by_probing_out_of_range_integers_and_non_arrays_are_refused():
     misaligned = np.frombuffer(bytearray(8 * 20 + 1), np.uint8)[1:].view(np.float64).reshape(4, 5)
     with pytest.raises(TypeError, match="aligned"):
         C.link_labels(misaligned, b, 0.1)
+
+
+def _cell_low_quantile_numpy(ij, z, shape, q, span_m=None):
+    """terrain._cell_low_quantile as numpy passes (0.7.0), the reference of its kernels."""
+    lin = ij[:, 0] * shape[1] + ij[:, 1]
+    z0 = float(z.min())
+    zq = np.round((z - z0) * 1000.0).astype(np.int64)
+    bits = max(1, int(zq.max()).bit_length())
+    keys = np.sort((lin << bits) | zq)
+    cell = keys >> bits
+    starts = np.flatnonzero(np.concatenate(([True], cell[1:] != cell[:-1])))
+    counts = np.diff(np.append(starts, len(cell)))
+    pick = starts + np.floor(q * (counts - 1)).astype(np.int64)
+    out = np.full(shape[0] * shape[1], np.nan)
+    mask = (1 << bits) - 1
+    out[cell[starts]] = (keys[pick] & mask) / 1000.0 + z0
+    if span_m is None:
+        return out.reshape(shape)
+    span = int(round(span_m * 1000.0))
+    top = np.full(shape[0] * shape[1], np.nan)
+    best = np.empty(len(starts), np.int64)
+    for r, (s, c, p) in enumerate(zip(starts, counts, pick, strict=True)):
+        run = keys[p : s + c] & mask
+        best[r] = run[run <= run[0] + span][-1]
+    top[cell[starts]] = best / 1000.0 + z0
+    return out.reshape(shape), top.reshape(shape)
+
+
+@pytest.mark.parametrize("case", ["random", "voxel order", "strided z", "one cell", "one point"])
+def test_cell_quantiles_are_the_numpy_passes(case, kernels):
+    """_cell_low_quantile's two kernels (keys, then the sorted runs), C and numba: the same
+    low quantiles and riser tops as the numpy passes they replace, bit for bit."""
+    rng = np.random.default_rng(11)
+    shape = (41, 29)
+    n = {"one point": 1}.get(case, 6000)
+    ij = np.c_[rng.integers(0, shape[0], n), rng.integers(0, shape[1], n)].astype(np.int64)
+    if case == "one cell":
+        ij[:] = (3, 7)
+    pts = np.c_[ij.astype(np.float64), np.round(rng.normal(0.3, 0.4, n), 4)]
+    if case == "voxel order":  # a fused cloud's order: almost sorted (merge sort path)
+        pts = pts[np.lexsort((pts[:, 2], ij[:, 1], ij[:, 0]))]
+        ij = pts[:, :2].astype(np.int64)
+    z = pts[:, 2] if case == "strided z" else np.ascontiguousarray(pts[:, 2])
+    for q in (0.0, 0.2, 0.5, 1.0):
+        for span in (None, 0.15):
+            want = _cell_low_quantile_numpy(ij, np.ascontiguousarray(z), shape, q, span)
+            for which in ("c", "numba"):
+                kernels(which)
+                got = terrain._cell_low_quantile(ij, z, shape, q, span)
+                for g, w in zip(got if span else (got,), want if span else (want,), strict=True):
+                    assert _same(g, w), (case, q, span, which)
+
+
+def test_cell_kernels_refuse_bad_input():
+    keys = np.empty(2, np.int64)
+    z = np.zeros(2)
+    with pytest.raises(ValueError, match="outside the grid"):
+        C.cell_keys(np.array([[0, 0], [5, 0]], np.int64), z, 5, 4, 0.0, 4, keys)
+    with pytest.raises(ValueError, match="outside the bits"):
+        C.cell_keys(np.zeros((2, 2), np.int64), np.array([0.0, 1.0]), 5, 4, 0.0, 4, keys)
+    with pytest.raises(ValueError, match="63 bits"):
+        C.cell_keys(np.zeros((2, 2), np.int64), z, 1 << 40, 1 << 20, 0.0, 4, keys)
+    with pytest.raises(ValueError, match="sorted"):
+        C.cell_quantiles(np.array([32, 16], np.int64), 4, 0.5, 0.0, 0, np.zeros(4), None)
+    with pytest.raises(ValueError, match="sorted"):
+        C.cell_quantiles(np.array([16, 99], np.int64), 4, 0.5, 0.0, 0, np.zeros(4), None)
