@@ -20,7 +20,7 @@ _SIGNATURES = {
     "cell_keys": (I64, [P, P, I64, I64, I64, I64, F64, I64, P]),
     "cell_quantiles": (None, [P, I64, I64, F64, F64, I64, P, P]),
     "link_labels": (None, [P, P, I64, I64, F64, P]),
-    "plane_fit": (None, [P, P, I64, I64, P, I64, P, P, P]),
+    "plane_fit": (None, [P, P, I64, I64, P, I64, P, I64, P, P]),
     "edges": (None, [P, P, P, P, P, P, P, I64, I64, F64, I64, P, P]),
     "feature_transform_planes": (I64, [P, I64, I64, I64, I64, I64, P, P]),
     "feature_transform_columns": (I64, [I64, I64, I64, I64, I64, P, P]),
@@ -102,7 +102,8 @@ def plane_fit(ground, support, halves) -> tuple[np.ndarray, np.ndarray]:
     if len(halves) and (halves.min() < 0 or halves.max() > 2**20):
         raise ValueError("halves: window half-widths must lie in [0, 2^20] cells")
     nh = len(halves)
-    scratch = np.empty((nx + 1) * (ny + 1) * 9, np.float64)
+    ring = 2 * (int(halves.max()) if nh else 0) + 2  # prefix-sum rows the widest window spans
+    scratch = np.empty(ring * (ny + 1) * 9, np.float64)
     gx = np.full((nh, nx, ny), np.nan)
     gy = np.full((nh, nx, ny), np.nan)
     _lib.plane_fit(
@@ -113,6 +114,7 @@ def plane_fit(ground, support, halves) -> tuple[np.ndarray, np.ndarray]:
         hp,
         nh,
         scratch.ctypes.data,
+        ring,
         gx.ctypes.data,
         gy.ctypes.data,
     )

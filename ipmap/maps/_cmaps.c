@@ -114,9 +114,14 @@ void link_labels(const double *filled, const uint8_t *linkable, int64_t nx, int6
  * (terrain._plane_fit_py). P: scratch of (nx + 1) * (ny + 1) * 9 doubles; gx, gy: nh * nx * ny,
  * filled with NaN by the caller. */
 void plane_fit(const double *ground, const uint8_t *support, int64_t nx, int64_t ny,
-               const int64_t *halves, int64_t nh, double *P, double *gx, double *gy) {
+               const int64_t *halves, int64_t nh, double *P, int64_t ring, double *gx,
+               double *gy) {
+    /* Prefix-sum row r (0..nx) is row r - 1's plus the prefix sums along row r - 1 of the
+     * grid, added in the order the twin's two passes add them (a + b in either order is the
+     * same double), so the window sums are the twin's bit for bit. Only the rows the widest
+     * window reaches are kept, in a ring of ring rows (2 max(halves) + 2): half a megabyte for
+     * a 13-cell window over a 530-cell row instead of the whole 20 MB table. */
     const int64_t py = ny + 1;
-    for (int64_t k = 0; k < (nx + 1) * py * 9; k++) P[k] = 0.0;
     double z0 = 0.0;
     int64_t n0 = 0;
     for (int64_t k = 0; k < nx * ny; k++) {
@@ -126,44 +131,59 @@ void plane_fit(const double *ground, const uint8_t *support, int64_t nx, int64_t
         }
     }
     z0 = z0 / (double)(n0 > 0 ? n0 : 1);
+    int64_t hmax = 0;
+    for (int64_t h = 0; h < nh; h++)
+        if (halves[h] > hmax) hmax = halves[h];
+    /* prefix-sum row r lives at ring slot r % ring */
+#define PROW(r) (P + ((r) % ring) * py * 9)
+    for (int64_t k = 0; k < py * 9; k++) PROW(0)[k] = 0.0;
+    int64_t done = 0; /* prefix-sum rows 0..done are computed */
     for (int64_t i = 0; i < nx; i++) {
-        const double x = (double)i;
-        for (int64_t j = 0; j < ny; j++) {
-            if (!support[i * ny + j]) continue;
-            const double y = (double)j;
-            const double z = ground[i * ny + j] - z0;
-            double *p = P + ((i + 1) * py + (j + 1)) * 9;
-            p[0] = 1.0;
-            p[1] = x;
-            p[2] = y;
-            p[3] = x * x;
-            p[4] = y * y;
-            p[5] = x * y;
-            p[6] = z;
-            p[7] = x * z;
-            p[8] = y * z;
+        const int64_t need = i + hmax + 1 < nx ? i + hmax + 1 : nx;
+        for (; done < need; done++) {
+            const int64_t r = done + 1, gi = done; /* prefix row r from grid row gi */
+            const double x = (double)gi;
+            const double *prev = PROW(r - 1);
+            double *row = PROW(r);
+            double run[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+            for (int m = 0; m < 9; m++) row[m] = 0.0 + prev[m];
+            for (int64_t j = 0; j < ny; j++) {
+                double v[9] = {0, 0, 0, 0, 0, 0, 0, 0, 0};
+                if (support[gi * ny + j]) {
+                    const double y = (double)j;
+                    const double z = ground[gi * ny + j] - z0;
+                    v[0] = 1.0;
+                    v[1] = x;
+                    v[2] = y;
+                    v[3] = x * x;
+                    v[4] = y * y;
+                    v[5] = x * y;
+                    v[6] = z;
+                    v[7] = x * z;
+                    v[8] = y * z;
+                }
+                double *out = row + (j + 1) * 9;
+                const double *up = prev + (j + 1) * 9;
+                for (int m = 0; m < 9; m++) {
+                    run[m] = v[m] + run[m];
+                    out[m] = run[m] + up[m];
+                }
+            }
         }
-    }
-    for (int64_t i = 0; i < nx + 1; i++)
-        for (int64_t j = 1; j < ny + 1; j++)
-            for (int m = 0; m < 9; m++) P[(i * py + j) * 9 + m] += P[(i * py + j - 1) * 9 + m];
-    for (int64_t j = 0; j < ny + 1; j++)
-        for (int64_t i = 1; i < nx + 1; i++)
-            for (int m = 0; m < 9; m++) P[(i * py + j) * 9 + m] += P[((i - 1) * py + j) * 9 + m];
-    for (int64_t h = 0; h < nh; h++) {
-        const int64_t half = halves[h];
-        const int64_t w = 2 * half + 1;
-        const double area = (double)(w * w);
-        const double w4 = (double)(w * w * w * w);
-        for (int64_t i = 0; i < nx; i++) {
+        for (int64_t h = 0; h < nh; h++) {
+            const int64_t half = halves[h];
+            const int64_t w = 2 * half + 1;
+            const double area = (double)(w * w);
+            const double w4 = (double)(w * w * w * w);
             const int64_t i0 = i - half > 0 ? i - half : 0;
             const int64_t i1 = i + half + 1 < nx ? i + half + 1 : nx;
+            const double *top = PROW(i0), *bottom = PROW(i1);
             for (int64_t j = 0; j < ny; j++) {
                 const int64_t j0 = j - half > 0 ? j - half : 0;
                 const int64_t j1 = j + half + 1 < ny ? j + half + 1 : ny;
                 double S[9];
-                const double *a = P + (i1 * py + j1) * 9, *b = P + (i0 * py + j1) * 9;
-                const double *c = P + (i1 * py + j0) * 9, *d = P + (i0 * py + j0) * 9;
+                const double *a = bottom + j1 * 9, *b = top + j1 * 9;
+                const double *c = bottom + j0 * 9, *d = top + j0 * 9;
                 for (int m = 0; m < 9; m++) S[m] = (a[m] - b[m] - c[m] + d[m]) / area;
                 const double s0 = S[0];
                 if (s0 < 0.25) continue;
@@ -179,6 +199,7 @@ void plane_fit(const double *ground, const uint8_t *support, int64_t nx, int64_t
             }
         }
     }
+#undef PROW
 }
 
 /* Drop-off and riser edges along both grid axes (terrain._edges_py). edge (nx * ny) and off
