@@ -174,6 +174,11 @@ def _cell_low_quantile(
     k = _kernels()
     z0, z_max = float(z.min()), float(z.max())
     bits = max(1, int(np.rint((z_max - z0) * 1000.0)).bit_length())
+    if bits + max(1, shape[0] * shape[1]).bit_length() > 62:
+        raise DataError(
+            f"the cloud's heights span {z_max - z0:.3g} m over {shape[0]} x {shape[1]} cells: "
+            "more than a terrain grid can sort in millimetres (is a coordinate corrupt?)"
+        )
     keys = np.empty(len(z), np.int64)
     z = np.asarray(z, np.float64)
     ij = np.ascontiguousarray(ij, np.int64)

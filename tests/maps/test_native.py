@@ -330,3 +330,14 @@ def test_cell_kernels_refuse_bad_input():
         C.cell_quantiles(np.array([32, 16], np.int64), 4, 0.5, 0.0, 0, np.zeros(4), None)
     with pytest.raises(ValueError, match="sorted"):
         C.cell_quantiles(np.array([16, 99], np.int64), 4, 0.5, 0.0, 0, np.zeros(4), None)
+
+
+def test_heights_beyond_the_sort_keys_are_one_data_error():
+    """A cloud whose heights span more than the keys can hold in millimetres (a corrupt
+    coordinate): one DataError, not overflowing keys."""
+    from ipmap.errors import DataError
+
+    ij = np.zeros((3, 2), np.int64)
+    z = np.array([0.0, 1.0, 4e15])
+    with pytest.raises(DataError, match="heights span 4e\\+15 m"):
+        terrain._cell_low_quantile(ij, z, (10, 10), 0.2, 1.0)
