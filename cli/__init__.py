@@ -109,13 +109,18 @@ class _KeptDoc:
         return "\n" + self._doc
 
 
-class _KeepDocsLoader:
+class _WrappingLoader:
+    """A loader standing in for a module's own: creates the module as that one would; the
+    subclass decides how it is executed."""
+
     def __init__(self, loader) -> None:
         self.loader = loader
 
     def create_module(self, spec):
         return self.loader.create_module(spec)
 
+
+class _KeepDocsLoader(_WrappingLoader):
     def exec_module(self, module) -> None:
         module.__spec__.loader = module.__loader__ = self.loader
         self.loader.exec_module(module)
@@ -126,15 +131,8 @@ class _KeepDocsLoader:
 _LAZY = "__ipmap_lazy__"
 
 
-class _LazyLoader:
-    """Creates the module as its own loader would, and leaves its execution to the first
-    attribute access."""
-
-    def __init__(self, loader) -> None:
-        self.loader = loader
-
-    def create_module(self, spec):
-        return self.loader.create_module(spec)
+class _LazyLoader(_WrappingLoader):
+    """Leaves the module's execution to its first attribute access."""
 
     def exec_module(self, module) -> None:
         import threading
