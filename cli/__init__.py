@@ -25,6 +25,34 @@ except ValueError:
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 
+def _abort_start_up(signum, frame) -> None:
+    """Ctrl-C before the command runs: nothing has been written yet, so the process ends at
+    once, as click's own handler would put it, instead of a traceback from the imports."""
+    sys.stderr.write("Aborted!\n")
+    sys.stderr.flush()
+    os._exit(1)
+
+
+def _guard_start_up() -> None:
+    """Ctrl-C during the start-up imports of the ``ipmap`` command (0.1-0.3 s) printed a
+    traceback of whatever module was loading; :func:`cli.main.main` hands Ctrl-C back to
+    Python (and so to click and to ipmap's clean-up) before the command runs. Only in the
+    command's own process: the console script, or ``python -m cli.main``."""
+    import signal
+    import threading
+
+    command = os.path.basename(sys.argv[0]) in ("ipmap", "ipmap.exe") or sys.argv[0] == "-m"
+    if (
+        command
+        and threading.current_thread() is threading.main_thread()
+        and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    ):
+        signal.signal(signal.SIGINT, _abort_start_up)
+
+
+_guard_start_up()
+
+
 class _LazySubmodules:
     """Loads some modules only when first used.
 

@@ -50,8 +50,13 @@ _register()
 
 
 def main() -> None:
+    import signal
+
+    from . import _abort_start_up
     from .fast_exit import run
 
+    if signal.getsignal(signal.SIGINT) is _abort_start_up:  # see cli._guard_start_up
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     run(lambda: cli(prog_name="ipmap"))
 
 

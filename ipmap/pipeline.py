@@ -18,6 +18,7 @@ import h5py  # noqa: F401
 
 from ipmap import __version__, _native
 from ipmap.atomic import (
+    LOCK_FILE,
     OWNER_FILE,
     DirLock,
     add_owned,
@@ -170,7 +171,7 @@ def check_map_folder(out_dir: Path) -> None:
     ipmap tool's folder."""
 
     out_dir = Path(out_dir)
-    if not holds_something(out_dir):
+    if not holds_something(out_dir) or not _entries_besides_leftovers(out_dir):
         return
     record = read_owner(out_dir)
     if record is not None and record.get("kind") != "map":
@@ -190,6 +191,23 @@ def check_map_folder(out_dir: Path) -> None:
         raise InputError(
             f"{out_dir}: exists and is not an ipmap map folder{what}; choose a new or empty folder"
         )
+
+
+def _leftover(p: Path) -> bool:
+    """A temporary file ipmap writes a map file or the owner record under (a killed run's)."""
+    info = leftover_of(p.name)
+    return info is not None and info[0] in (*MAP_FILES, OWNER_FILE) and not p.is_symlink()
+
+
+def _entries_besides_leftovers(out_dir: Path) -> bool:
+    return any(p.name != LOCK_FILE and not _leftover(p) for p in out_dir.iterdir())
+
+
+def _remove_leftovers(out_dir: Path) -> None:
+    """Delete what killed runs left half-written (the caller holds the folder's lock)."""
+    for p in out_dir.iterdir():
+        if _leftover(p):
+            remove_tree(p)
 
 
 def _remove_own_files(out_dir: Path) -> None:
@@ -249,6 +267,11 @@ def build_map(
     # One writer at a time: two runs into one folder would mix their map and cloud.
     with DirLock(out_dir, "map folder"):
         check_map_folder(out_dir)  # again, now that no other run can change it
+        _remove_leftovers(out_dir)
+        # The folder is claimed before any map file is in it: a run killed part-way (kill -9,
+        # a power cut: no clean-up) leaves a map folder the next run takes over, not one that
+        # holds a cloud and no record of whose it is.
+        add_owned(out_dir, "map", list(MAP_FILES))
         try:
             return _build_map_locked(
                 source, out_dir, src_cfg, fus_cfg, map_cfg, iplanner_out, name, progress_factory, t0
@@ -405,7 +428,6 @@ def _build_map_steps(
     )
     cm.save(out_dir / "map.h5")
     preview.result()
-    add_owned(out_dir, "map", list(MAP_FILES))
     if writer is not None:
         writer.finish(points, map_cfg.cost.clear_distance_m, cloud_file=cloud_path)
     notes = {"source_notes": seq.notes} if seq is not None else {}

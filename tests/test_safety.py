@@ -111,6 +111,32 @@ def test_a_map_is_never_written_into_a_folder_that_is_not_a_map(demo_scene, tmp_
     assert sorted(os.listdir(mine)) == ["cloud.ply"]
 
 
+def test_a_map_build_killed_at_any_point_leaves_a_folder_the_next_run_takes_over(
+    demo_scene, tmp_path
+):
+    """Found by a probe: a build killed (kill -9: no clean-up) after it wrote cloud.ply into
+    the folder it made, and before its owner record, left a folder every later run refused as
+    not ipmap's. The folder is claimed before any map file is written: killed before each of
+    its file system changes in turn, the next run builds the map there."""
+    from ipmap.maps.build import MapConfig
+    from ipmap.maps.cost_models import CostConfig
+    from ipmap.maps.costmap import CostMap
+    from ipmap.pipeline import build_map
+
+    cfg = MapConfig(cost=CostConfig(resolution_m=0.2))
+    for k in range(40):
+        out = tmp_path / f"m{k}"
+        status = _killed_at(
+            k, build_map, demo_scene, out, None, None, cfg, watch=lambda p, o=str(out): o in p
+        )
+        if status == 0:
+            break
+        assert status == 137, status
+        build_map(demo_scene, out, None, None, cfg)  # takes the half-built folder over
+        assert CostMap.load(out / "map.h5").layer("cost").size > 0
+    assert k > 3, "the build finished before it was killed"
+
+
 def test_an_unreadable_source_leaves_no_output_folder(scene_map, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
@@ -252,25 +278,30 @@ def test_a_folder_swap_killed_between_its_renames_is_put_back(tmp_path):
 # -- T, U: a kill at any point loses no environment -------------------------------------------
 
 
-def _killed_at(k: int, target, *args) -> int:
+def _dataset_paths(p: str) -> bool:
+    return "/envs/" in p or p.endswith("/envs") or "manifest.json" in p
+
+
+def _killed_at(k: int, target, *args, watch=_dataset_paths) -> int:
     """Run ``target(*args)`` in a forked child that dies like kill -9 (``os._exit``, no
-    clean-up) just before its ``k``-th change of the file system once it touches the
-    dataset's environments or manifest. Exit status: 0 when it ran to the end."""
+    clean-up) just before its ``k``-th change of the file system once it touches a path
+    ``watch`` picks (default: the dataset's environments or manifest). Exit status: 0 when it
+    ran to the end."""
     ctx = mp.get_context("fork")
-    proc = ctx.Process(target=_child, args=(k, target, args))
+    proc = ctx.Process(target=_child, args=(k, target, args, watch))
     proc.start()
     proc.join()
     return proc.exitcode
 
 
-def _child(k: int, target, args) -> None:
+def _child(k: int, target, args, watch) -> None:
     count = [0]
     armed = [False]
 
     def wrap(fn):
         def inner(*a, **kw):
             paths = [str(x) for x in a if isinstance(x, str | os.PathLike)]
-            if any("/envs/" in p or p.endswith("/envs") or "manifest.json" in p for p in paths):
+            if any(watch(p) for p in paths):
                 armed[0] = True
             if armed[0]:
                 if count[0] == k:

@@ -274,14 +274,14 @@ def knn_mean_distances(pts: np.ndarray, k: int, chunk: int = 16_384) -> np.ndarr
     scipy's cKDTree query and numpy's mean do it, bit for bit; a chunk of queries at a time
     (bounded memory), on all cores. None where the grid cannot hold the cloud (the caller
     uses a k-d tree then)."""
+    k = int(k)
+    if not 0 < k <= len(pts):
+        raise ValueError("k: between 1 and the number of points")
     grid = knn_grid(pts, k)
     if grid is None:
         return None
     order, spts, cells, h, cell_keys, start, count = grid
     n = len(spts)
-    k = int(k)
-    if not 0 < k <= n:
-        raise ValueError("k: between 1 and the number of points")
     cap = 1 << max(4, (2 * len(cell_keys)).bit_length())
     shift = 64 - (cap.bit_length() - 1)
     table = np.empty(cap, np.int64)

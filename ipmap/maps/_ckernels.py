@@ -70,6 +70,8 @@ def cell_quantiles(keys, bits, q, z0, span, out, top) -> None:
     bits = int64(bits, "bits")
     if not 0 < bits < 63:
         raise ValueError("bits: between 1 and 62")
+    if not 0.0 <= float(q) <= 1.0:  # (NaN too) a pick outside its run
+        raise ValueError("q: a quantile between 0 and 1")
     size = len(array(out, "out", 1))
     op = ptr(out, np.float64, "out", 1, written=True)
     tp = 0 if top is None else ptr(top, np.float64, "top", 1, written=True, shape=(size,))
@@ -102,7 +104,8 @@ def plane_fit(ground, support, halves) -> tuple[np.ndarray, np.ndarray]:
     if len(halves) and (halves.min() < 0 or halves.max() > 2**20):
         raise ValueError("halves: window half-widths must lie in [0, 2^20] cells")
     nh = len(halves)
-    ring = 2 * (int(halves.max()) if nh else 0) + 2  # prefix-sum rows the widest window spans
+    # the prefix-sum rows the widest window spans, at most all nx + 1 of them
+    ring = min(2 * (int(halves.max()) if nh else 0) + 2, nx + 1)
     scratch = np.empty(ring * (ny + 1) * 9, np.float64)
     gx = np.full((nh, nx, ny), np.nan)
     gy = np.full((nh, nx, ny), np.nan)

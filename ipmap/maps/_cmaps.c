@@ -119,8 +119,9 @@ void plane_fit(const double *ground, const uint8_t *support, int64_t nx, int64_t
     /* Prefix-sum row r (0..nx) is row r - 1's plus the prefix sums along row r - 1 of the
      * grid, added in the order the twin's two passes add them (a + b in either order is the
      * same double), so the window sums are the twin's bit for bit. Only the rows the widest
-     * window reaches are kept, in a ring of ring rows (2 max(halves) + 2): half a megabyte for
-     * a 13-cell window over a 530-cell row instead of the whole 20 MB table. */
+     * window reaches are kept, in a ring of ring rows (2 max(halves) + 2, or all nx + 1 where
+     * that is fewer): half a megabyte for a 13-cell window over a 530-cell row instead of the
+     * whole 20 MB table. */
     const int64_t py = ny + 1;
     double z0 = 0.0;
     int64_t n0 = 0;

@@ -171,6 +171,8 @@ def _cell_low_quantile(
     they replace made a dozen arrays the size of the cloud (0.02 s and 5500 page faults for
     0.58 M points).
     """
+    if not 0.0 <= q <= 1.0:
+        raise ValueError(f"q: a quantile between 0 and 1, not {q}")
     k = _kernels()
     z0, z_max = float(z.min()), float(z.max())
     bits = max(1, int(np.rint((z_max - z0) * 1000.0)).bit_length())

@@ -132,6 +132,40 @@ def test_scipy_functions_keep_their_docstrings_under_the_command_line():
     assert runs["library"] == ["FunctionDoc", "True", "True", "True", "3.0"]
 
 
+def test_ctrl_c_during_the_commands_start_up_is_one_line():
+    """Found by a probe: Ctrl-C in the first 0.1 s of ``ipmap`` printed the traceback of the
+    module being imported. In the command's process a Ctrl-C before the command runs ends it
+    with click's "Aborted!" (nothing is written by then); a library import, and the command
+    once it runs, keep Python's own Ctrl-C (KeyboardInterrupt, which ipmap's clean-up uses)."""
+    import subprocess
+    import sys
+
+    def run(argv0: str, then: str) -> subprocess.CompletedProcess:
+        code = (
+            f"import sys, os, signal; sys.argv[0] = {argv0!r}\n"
+            "import cli\n"
+            f"{then}\n"
+            "os.kill(os.getpid(), signal.SIGINT)\n"
+            "print('survived', flush=True)\n"
+        )
+        return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+
+    out = run("/usr/bin/ipmap", "import cli.main")  # still importing: the guard
+    assert (out.returncode, out.stderr, out.stdout) == (1, "Aborted!\n", "")
+    out = run("/tmp/script.py", "import cli.main")  # not the command: Python's own
+    assert out.returncode != 0 and "KeyboardInterrupt" in out.stderr
+    # the command itself runs with Python's handler again
+    then = (
+        "import cli.main, click\n"
+        "cli.main.cli.add_command(click.Command('probe', callback=lambda: print("
+        "signal.getsignal(signal.SIGINT) is signal.default_int_handler)))\n"
+        "sys.argv[1:] = ['probe']\n"
+        "cli.main.main()"
+    )
+    out = run("/usr/bin/ipmap", then)
+    assert out.stdout.split()[0] == "True", out.stdout + out.stderr
+
+
 def test_lazy_modules_load_once_when_two_threads_use_them_at_once():
     """Found by a probe: with importlib's LazyLoader (Python 3.11) a second thread saw the
     module half executed (``scipy.special`` without ``gamma``, every time)."""
