@@ -37,19 +37,17 @@ static const double OFFSET = (double)(1 << (BITS - 1));
  * for the machine it runs on; this picks AVX-512, AVX2 or the baseline when loaded). */
 #if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__)
 #define CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
-/* How row keys are computed (row_keys_any_T): four pixels at a time where the CPU has
- * AVX2 (the AVX2 and AVX-512 clones), else by the division, which the baseline x86-64 code
- * runs faster than the scalar multiplication (measured on a Zen 3 core: 1.0 ms a frame
- * against 1.7). */
+/* How row keys are computed (row_keys_any_T): by the multiplication four pixels at a time
+ * where the CPU has AVX2 (the AVX2 and AVX-512 clones), else by the division, which the
+ * baseline x86-64 code runs faster than the scalar multiplication (measured on a Zen 3 core:
+ * 1.0 ms a frame against 1.7). */
 #define VECTOR_KEYS (__GNUC__ >= 9)
-#define VECTOR_ROWS (VECTOR_KEYS && __builtin_cpu_supports("avx2"))
-#define MULTIPLY_ROWS 0
+#define MULTIPLY_ROWS (VECTOR_KEYS && __builtin_cpu_supports("avx2"))
 #else
 #define CLONES
 /* elsewhere (other compilers and CPUs, not measured with the vector pass) as before: the
- * multiplication, then the division for a row with a coordinate near a voxel face */
+ * scalar multiplication, then the division for a row with a coordinate near a voxel face */
 #define VECTOR_KEYS 0
-#define VECTOR_ROWS 0
 #define MULTIPLY_ROWS 1
 #endif
 #if defined(__GNUC__) || defined(__clang__)
@@ -149,7 +147,7 @@ ROW_KEYS_FAST(float)
  * compiles the fast loop badly (its mix of integer masks and doubles is not vectorised,
  * and its compares and conversions made it slower than the division on a Zen 3 core);
  * this runs at 0.8 ms a 640x360 frame there, against 1.7 for the scalar loop and 1.0 for
- * the division. Only where AVX2 is present (VECTOR_ROWS): without it the 64-bit lanes are
+ * the division. Only where AVX2 is present (MULTIPLY_ROWS): without it the 64-bit lanes are
  * emulated and the division is faster. */
 typedef double v4d __attribute__((vector_size(32)));
 typedef int64_t v4l __attribute__((vector_size(32)));
@@ -207,19 +205,13 @@ ROW_KEYS_VEC(uint16_t)
 ROW_KEYS_VEC(float)
 #endif
 
-/* A row's keys as row_keys_T computes them, by the fastest of the passes above on this CPU. */
+/* A row's keys as row_keys_T computes them, by the fastest of the passes above on this CPU
+ * (row_keys_vec_T is the scalar multiplication where the vector types are not used). */
 #define ROW_KEYS_ANY(T)                                                                       \
     INLINE void row_keys_any_##T(const T *RESTRICT row, int64_t w, const double *RESTRICT abt, \
                                  double s, double lo, double hi, int64_t *RESTRICT out) {     \
-        if (VECTOR_ROWS) {                                                                    \
-            if (row_keys_vec_##T(row, w, abt, 1.0 / s, lo, hi, out))                          \
-                row_keys_##T(row, w, abt, s, lo, hi, out);                                    \
-        } else if (MULTIPLY_ROWS) {                                                           \
-            if (row_keys_fast_##T(row, 0, w, abt, 1.0 / s, lo, hi, out))                      \
-                row_keys_##T(row, w, abt, s, lo, hi, out);                                    \
-        } else {                                                                              \
+        if (!MULTIPLY_ROWS || row_keys_vec_##T(row, w, abt, 1.0 / s, lo, hi, out))           \
             row_keys_##T(row, w, abt, s, lo, hi, out);                                        \
-        }                                                                                     \
     }
 
 ROW_KEYS_ANY(uint16_t)

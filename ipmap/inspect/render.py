@@ -352,13 +352,17 @@ def _to_image(arr: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(arr.T[::-1])
 
 
+def _solid(h: int, w: int, bgr: tuple[int, int, int]) -> np.ndarray:
+    """An h x w image of one colour: one row, repeated (numpy broadcasting a colour over an
+    image took 2 ms for 530 x 530 pixels, this 0.06)."""
+    return np.repeat(np.tile(np.array(bgr, np.uint8), (1, w, 1)), h, axis=0)
+
+
 def _paint(img: np.ndarray, mask: np.ndarray, bgr: tuple[int, int, int]) -> None:
     """``img[mask] = bgr`` in place, by OpenCV's masked copy: numpy's boolean indexing of a
     colour image (or a broadcast masked copy) took 3-7 ms a layer, most of the preview's
     time; this takes 0.3."""
-    # (numpy broadcasting a colour over an image is slow too: one row, repeated)
-    row = np.tile(np.array(bgr, np.uint8), (1, img.shape[1], 1))
-    solid = np.repeat(row, img.shape[0], axis=0)
+    solid = _solid(img.shape[0], img.shape[1], bgr)
     out = cv2.copyTo(solid, np.ascontiguousarray(mask).view(np.uint8), img)
     assert out is img or np.shares_memory(out, img), "OpenCV wrote the copy elsewhere"
 
@@ -376,8 +380,7 @@ def _class_colours(arr: np.ndarray, classes) -> np.ndarray:
             if lo <= code <= hi:  # a code the cells can hold
                 table[np.array(code).astype(arr.dtype).view(np.uint8)] = bgr
         return cv2.LUT(cv2.merge([arr.view(np.uint8)] * 3), table[None])
-    img = np.empty((*arr.shape, 3), np.uint8)
-    img[:] = OFF_MAP_BGR
+    img = _solid(arr.shape[0], arr.shape[1], OFF_MAP_BGR)
     for code, _, bgr in classes:
         _paint(img, arr == code, bgr)
     return img
